@@ -1,0 +1,1 @@
+//! Dataset readers, the benchmark builder (`matr prepare`) and the training / evaluation loader.

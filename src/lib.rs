@@ -1,0 +1,17 @@
+//! matr: detection-free registration of a camera image against a 3D point cloud
+//! (2D3D-MATR, ICCV 2023) in pure Rust.
+//!
+//! Architecture, one folder per layer:
+//! - `autodiff/` (separate crate): tensors, the reverse-mode tape, operations, optimisers;
+//! - [`geometry`]: point clouds, cameras, SE(3), grid subsampling, spatial search, the KPConv graph pyramid;
+//! - [`pnp`]: native P3P / EPnP / refinement and RANSAC;
+//! - [`data`]: dataset readers, the benchmark builder (`matr prepare`) and the sample loader;
+//! - [`synth`]: the procedural indoor scene generator (`matr synth`);
+//! - [`cli`]: the `matr` command line.
+
+pub mod cli;
+pub mod data;
+pub mod geometry;
+pub mod pnp;
+pub mod progress;
+pub mod synth;

@@ -1,0 +1,1 @@
+//! Native perspective-n-point: P3P, EPnP, reprojection refinement and RANSAC.
