@@ -14,4 +14,5 @@ pub mod data;
 pub mod geometry;
 pub mod pnp;
 pub mod progress;
+pub mod rng;
 pub mod synth;

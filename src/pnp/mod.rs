@@ -1,1 +1,142 @@
-//! Native perspective-n-point: P3P, EPnP, reprojection refinement and RANSAC.
+//! Native perspective-n-point: P3P (Lambda Twist), EPnP, Levenberg–Marquardt refinement and
+//! RANSAC, all in f64 with nalgebra and without OpenCV.
+//!
+//! Conventions (CONTRACTS.md): 3D points are in the fragment frame; pixels are given as
+//! (row, col) and converted here to x = col, y = row; intrinsics are `[fx, fy, cx, cy]`; the
+//! estimated [`Pose`] maps fragment points into the camera frame, x_cam = R·x + t.
+//!
+//! The solvers ([`p3p`], [`epnp`], [`refine_lm`]) work in *normalised* image coordinates
+//! ((x − cx)/fx, (y − cy)/fy); [`solve_pnp_ransac`] is the entry point that takes pixels.
+
+mod epnp;
+mod p3p;
+mod ransac;
+mod refine;
+
+pub use epnp::epnp;
+pub use p3p::{p3p, P3pSolutions};
+pub use ransac::{solve_pnp_ransac, NoPose, PnpResult, RansacMode, RansacParams};
+pub use refine::refine_lm;
+
+use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
+use std::fmt;
+
+/// Pinhole intrinsics: col = fx·X/Z + cx, row = fy·Y/Z + cy.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Self {
+        Intrinsics { fx, fy, cx, cy }
+    }
+
+    /// Finite values and positive focal lengths, or the reason why not.
+    pub fn validate(&self) -> Result<(), PnpError> {
+        let all = [self.fx, self.fy, self.cx, self.cy];
+        if all.iter().any(|v| !v.is_finite()) || self.fx <= 0.0 || self.fy <= 0.0 {
+            return Err(PnpError::BadIntrinsics(*self));
+        }
+        Ok(())
+    }
+
+    /// Pixel (row, col) to normalised image coordinates (x, y) with x along columns.
+    pub fn normalise(&self, row_col: [f64; 2]) -> Vector2<f64> {
+        Vector2::new(
+            (row_col[1] - self.cx) / self.fx,
+            (row_col[0] - self.cy) / self.fy,
+        )
+    }
+}
+
+/// A rigid transform x_cam = R·x + t.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pose {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Pose {
+    pub fn new(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
+        Pose {
+            rotation,
+            translation,
+        }
+    }
+
+    pub fn transform(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * p + self.translation
+    }
+
+    /// The homogeneous 4×4 matrix [R t; 0 1].
+    pub fn to_matrix(&self) -> Matrix4<f64> {
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.rotation);
+        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&self.translation);
+        m
+    }
+
+    /// Squared reprojection error in pixels of one correspondence (normalised observation `xn`),
+    /// or +∞ when the point is not strictly in front of the camera.
+    pub fn sq_error_in_front(&self, p: &Vector3<f64>, xn: &Vector2<f64>, fx: f64, fy: f64) -> f64 {
+        let c = self.transform(p);
+        if c.z <= 0.0 {
+            return f64::INFINITY;
+        }
+        let ex = fx * (c.x / c.z - xn.x);
+        let ey = fy * (c.y / c.z - xn.y);
+        ex * ex + ey * ey
+    }
+}
+
+/// Invalid input to a PnP routine. Geometric failures on valid input (too few or degenerate
+/// correspondences, no consensus) are not errors of [`solve_pnp_ransac`]: it reports them as a
+/// `None` transform with a [`NoPose`] reason.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PnpError {
+    /// The 3D and 2D slices have different lengths.
+    LengthMismatch { points: usize, pixels: usize },
+    /// Correspondence `index` holds NaN or ±∞.
+    NonFinite { index: usize },
+    /// Non-finite intrinsics or a non-positive focal length.
+    BadIntrinsics(Intrinsics),
+    /// A RANSAC parameter is out of range (name and value).
+    BadParameter { name: &'static str, value: f64 },
+    /// A direct solver got fewer points than it needs.
+    TooFewPoints { needed: usize, got: usize },
+    /// The 3D points are coincident or collinear, so the pose is not determined.
+    DegeneratePoints,
+}
+
+impl fmt::Display for PnpError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            PnpError::LengthMismatch { points, pixels } => {
+                write!(f, "{points} 3D points but {pixels} pixels")
+            }
+            PnpError::NonFinite { index } => {
+                write!(f, "correspondence {index} holds a NaN or infinite value")
+            }
+            PnpError::BadIntrinsics(k) => write!(
+                f,
+                "bad intrinsics fx={}, fy={}, cx={}, cy={} (need finite values, fx, fy > 0)",
+                k.fx, k.fy, k.cx, k.cy
+            ),
+            PnpError::BadParameter { name, value } => {
+                write!(f, "parameter {name} = {value} is out of range")
+            }
+            PnpError::TooFewPoints { needed, got } => {
+                write!(f, "need at least {needed} correspondences, got {got}")
+            }
+            PnpError::DegeneratePoints => {
+                write!(f, "the 3D points are coincident or collinear")
+            }
+        }
+    }
+}
+
+impl std::error::Error for PnpError {}

@@ -1,0 +1,558 @@
+//! Robust PnP: RANSAC over P3P hypotheses, in two modes.
+//!
+//! * [`RansacMode::Reference`] replicates OpenCV's `solvePnPRansac` with `SOLVEPNP_P3P` as
+//!   SPEC.md §11.2 describes it: 4-point samples (P3P on three, the fourth picks among the
+//!   solutions), inlier iff squared reprojection error ≤ threshold², a hypothesis replaces the
+//!   best if it has more than max(best, 3) inliers, OpenCV's adaptive iteration count, a final
+//!   EPnP re-fit on the inliers; N = 4 is solved directly. Only the random sequence differs.
+//! * [`RansacMode::LoRansac`] (default) is faster and more accurate, through three general
+//!   techniques:
+//!   1. *3-point samples, every P3P solution scored.* A hypothesis is good as soon as its three
+//!      points are inliers, so a sample succeeds with probability ε³ instead of ε⁴: ten times
+//!      fewer samples at ε = 0.1 (OpenCV's adaptive rule needs ~46 000 there).
+//!   2. *SPRT early rejection* (Matas & Chum, "Randomized RANSAC with Sequential Probability
+//!      Ratio Test", ICCV 2005): points are checked in a random order and a hypothesis is
+//!      dropped once the likelihood ratio of "bad model" (inlier probability δ, estimated
+//!      online from rejected models) over "good model" (ε, the best inlier ratio so far)
+//!      exceeds A; bad models are typically dismissed after a few dozen points instead of N.
+//!      A good model is lost with probability ≤ 1/A, which the stopping rule accounts for.
+//!   3. *Local optimisation* (Chum, Matas & Kittler, "Locally Optimized RANSAC", DAGM 2003):
+//!      every new best is re-fitted by Levenberg–Marquardt on its inliers until the inlier set
+//!      stops growing, so the inlier-ratio estimate (hence the adaptive stop) reaches the true
+//!      ratio after the first good sample; a final LM refinement on the inliers gives the pose.
+//!
+//!   Inliers must also lie in front of the camera (cheirality).
+
+use super::epnp::{epnp, principal_axes};
+use super::p3p::p3p;
+use super::refine::refine_lm;
+use super::{Intrinsics, PnpError, Pose};
+use crate::rng::SplitMix64;
+use nalgebra::{Matrix4, Vector2, Vector3};
+use std::fmt;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RansacMode {
+    /// OpenCV `solvePnPRansac(SOLVEPNP_P3P)` semantics (SPEC.md §11.2).
+    Reference,
+    /// 3-point samples, SPRT pre-test, local optimisation, final LM.
+    LoRansac,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RansacParams {
+    pub mode: RansacMode,
+    /// Inlier threshold on the reprojection distance, pixels.
+    pub threshold_px: f64,
+    /// Upper bound on the number of samples.
+    pub max_iterations: usize,
+    /// Probability of having drawn at least one good sample when the adaptive rule stops.
+    pub confidence: f64,
+    pub seed: u64,
+}
+
+impl Default for RansacParams {
+    /// LO-RANSAC with the reference threshold and budget. Confidence 0.9999 (PoseLib's default)
+    /// instead of OpenCV's 0.99: the cheap sampler can afford the extra samples, and it keeps
+    /// the failure rate per call at ~1e-4 rather than ~1e-2.
+    fn default() -> Self {
+        RansacParams {
+            mode: RansacMode::LoRansac,
+            threshold_px: 8.0,
+            max_iterations: 50_000,
+            confidence: 0.9999,
+            seed: 0,
+        }
+    }
+}
+
+impl RansacParams {
+    /// The settings of SPEC.md §11.2: P3P, 8 px, 50 000 iterations, confidence 0.99.
+    pub fn reference() -> Self {
+        RansacParams {
+            mode: RansacMode::Reference,
+            confidence: 0.99,
+            ..RansacParams::default()
+        }
+    }
+}
+
+/// Why a valid input produced no pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NoPose {
+    /// Fewer than four correspondences (the count is given).
+    TooFewCorrespondences(usize),
+    /// All 3D points coincide or lie on one line.
+    DegeneratePoints,
+    /// All pixels coincide.
+    DegenerateImage,
+    /// No hypothesis had more than three inliers.
+    NoConsensus,
+    /// The best hypothesis puts (most of) its inliers behind the camera.
+    BehindCamera,
+}
+
+impl fmt::Display for NoPose {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            NoPose::TooFewCorrespondences(n) => write!(f, "{n} correspondences, at least 4 needed"),
+            NoPose::DegeneratePoints => write!(f, "the 3D points are coincident or collinear"),
+            NoPose::DegenerateImage => write!(f, "all pixels coincide"),
+            NoPose::NoConsensus => write!(f, "no hypothesis has more than 3 inliers"),
+            NoPose::BehindCamera => write!(f, "the inliers lie behind the camera"),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PnpResult {
+    /// The cloud→camera 4×4 [R t; 0 1], or `None` (then `failure` says why).
+    pub transform: Option<Matrix4<f64>>,
+    pub pose: Option<Pose>,
+    /// Number of `true` entries of `inlier_mask`.
+    pub inliers: usize,
+    pub inlier_mask: Vec<bool>,
+    /// Samples drawn (1 for the direct N = 4 solve, 0 when nothing was tried).
+    pub iterations: usize,
+    pub failure: Option<NoPose>,
+}
+
+impl PnpResult {
+    fn failed(n: usize, iterations: usize, reason: NoPose) -> Self {
+        PnpResult {
+            transform: None,
+            pose: None,
+            inliers: 0,
+            inlier_mask: vec![false; n],
+            iterations,
+            failure: Some(reason),
+        }
+    }
+
+    fn success(pose: Pose, inlier_mask: Vec<bool>, iterations: usize) -> Self {
+        PnpResult {
+            transform: Some(pose.to_matrix()),
+            pose: Some(pose),
+            inliers: inlier_mask.iter().filter(|&&m| m).count(),
+            inlier_mask,
+            iterations,
+            failure: None,
+        }
+    }
+}
+
+/// Robust pose from `points` (fragment frame) and `pixels_row_col` ((row, col) each) with
+/// intrinsics `k`. Invalid input (length mismatch, NaN/∞, bad intrinsics or parameters) is an
+/// error; geometric failure is a result with `transform: None` and a [`NoPose`] reason.
+pub fn solve_pnp_ransac(
+    points: &[Vector3<f64>],
+    pixels_row_col: &[[f64; 2]],
+    k: &Intrinsics,
+    params: &RansacParams,
+) -> Result<PnpResult, PnpError> {
+    k.validate()?;
+    if !(params.threshold_px.is_finite() && params.threshold_px > 0.0) {
+        return Err(PnpError::BadParameter {
+            name: "threshold_px",
+            value: params.threshold_px,
+        });
+    }
+    if !(params.confidence > 0.0 && params.confidence < 1.0) {
+        return Err(PnpError::BadParameter {
+            name: "confidence",
+            value: params.confidence,
+        });
+    }
+    if params.max_iterations == 0 {
+        return Err(PnpError::BadParameter {
+            name: "max_iterations",
+            value: 0.0,
+        });
+    }
+    if points.len() != pixels_row_col.len() {
+        return Err(PnpError::LengthMismatch {
+            points: points.len(),
+            pixels: pixels_row_col.len(),
+        });
+    }
+    let finite = |i: usize| {
+        points[i]
+            .iter()
+            .chain(&pixels_row_col[i])
+            .all(|v| v.is_finite())
+    };
+    if let Some(index) = (0..points.len()).find(|&i| !finite(i)) {
+        return Err(PnpError::NonFinite { index });
+    }
+    let n = points.len();
+    if n < 4 {
+        return Ok(PnpResult::failed(n, 0, NoPose::TooFewCorrespondences(n)));
+    }
+    if principal_axes(points).is_none() {
+        return Ok(PnpResult::failed(n, 0, NoPose::DegeneratePoints));
+    }
+    let normalised: Vec<Vector2<f64>> = pixels_row_col.iter().map(|&p| k.normalise(p)).collect();
+    let spread = normalised
+        .iter()
+        .map(|p| (p - normalised[0]).norm())
+        .fold(0.0, f64::max);
+    if spread * k.fx.min(k.fy) < 1e-9 {
+        return Ok(PnpResult::failed(n, 0, NoPose::DegenerateImage));
+    }
+    let problem = Problem {
+        world: points,
+        bearings: normalised
+            .iter()
+            .map(|p| Vector3::new(p.x, p.y, 1.0))
+            .collect(),
+        normalised,
+        fx: k.fx,
+        fy: k.fy,
+        threshold_sq: params.threshold_px * params.threshold_px,
+    };
+    Ok(match params.mode {
+        RansacMode::Reference => reference(&problem, params),
+        RansacMode::LoRansac => lo_ransac(&problem, params),
+    })
+}
+
+struct Problem<'a> {
+    world: &'a [Vector3<f64>],
+    normalised: Vec<Vector2<f64>>,
+    bearings: Vec<Vector3<f64>>,
+    fx: f64,
+    fy: f64,
+    threshold_sq: f64,
+}
+
+impl Problem<'_> {
+    fn len(&self) -> usize {
+        self.world.len()
+    }
+
+    /// Inlier test without division: |f·(c_xy − x·c_z)|² ≤ τ²·c_z² equals OpenCV's
+    /// |f·c_xy/c_z − f·x|² ≤ τ² for c_z ≠ 0; `in_front` adds cheirality (c_z > 0).
+    #[inline]
+    fn is_inlier(&self, pose: &Pose, i: usize, in_front: bool) -> bool {
+        let c = pose.rotation * self.world[i] + pose.translation;
+        if in_front && c.z <= 0.0 || c.z == 0.0 {
+            return false;
+        }
+        let uv = &self.normalised[i];
+        let ex = self.fx * (c.x - uv.x * c.z);
+        let ey = self.fy * (c.y - uv.y * c.z);
+        ex * ex + ey * ey <= self.threshold_sq * c.z * c.z
+    }
+
+    fn inlier_mask(&self, pose: &Pose, in_front: bool) -> Vec<bool> {
+        (0..self.len())
+            .map(|i| self.is_inlier(pose, i, in_front))
+            .collect()
+    }
+
+    /// OpenCV-style squared pixel error (no cheirality), for choosing among P3P solutions.
+    fn sq_error(&self, pose: &Pose, i: usize) -> f64 {
+        let c = pose.rotation * self.world[i] + pose.translation;
+        let uv = &self.normalised[i];
+        let e = (self.fx * (c.x / c.z - uv.x)).powi(2) + (self.fy * (c.y / c.z - uv.y)).powi(2);
+        if e.is_nan() {
+            f64::INFINITY
+        } else {
+            e
+        }
+    }
+
+    /// P3P on the first three indices; the fourth picks the solution (as OpenCV's P3P does).
+    fn p3p_with_fourth(&self, s: [usize; 4]) -> Option<Pose> {
+        let world = [self.world[s[0]], self.world[s[1]], self.world[s[2]]];
+        let rays = [
+            self.bearings[s[0]],
+            self.bearings[s[1]],
+            self.bearings[s[2]],
+        ];
+        p3p(&world, &rays)
+            .as_slice()
+            .iter()
+            .map(|pose| (self.sq_error(pose, s[3]), *pose))
+            .min_by(|a, b| a.0.total_cmp(&b.0))
+            .map(|(_, pose)| pose)
+    }
+
+    fn subset(&self, mask: &[bool]) -> (Vec<Vector3<f64>>, Vec<Vector2<f64>>) {
+        let idx = (0..self.len()).filter(|&i| mask[i]);
+        (
+            idx.clone().map(|i| self.world[i]).collect(),
+            idx.map(|i| self.normalised[i]).collect(),
+        )
+    }
+
+    fn refine(&self, pose: &Pose, mask: &[bool], iterations: usize) -> Pose {
+        let (w, x) = self.subset(mask);
+        refine_lm(&w, &x, self.fx, self.fy, pose, iterations)
+    }
+}
+
+/// `K` distinct indices below `n` (n ≥ K).
+fn sample<const K: usize>(rng: &mut SplitMix64, n: usize) -> [usize; K] {
+    let mut s = [0; K];
+    for i in 0..K {
+        s[i] = loop {
+            let candidate = rng.below(n);
+            if !s[..i].contains(&candidate) {
+                break candidate;
+            }
+        };
+    }
+    s
+}
+
+/// OpenCV's `RANSACUpdateNumIters`: samples needed so that with probability `confidence` one
+/// of them is outlier-free, for outlier ratio `outlier_ratio` and `sample_size` points; never
+/// more than `current`.
+fn opencv_update_iterations(
+    confidence: f64,
+    outlier_ratio: f64,
+    sample_size: i32,
+    current: usize,
+) -> usize {
+    let num = (1.0 - confidence.clamp(0.0, 1.0)).max(f64::MIN_POSITIVE);
+    let denom = 1.0 - (1.0 - outlier_ratio.clamp(0.0, 1.0)).powi(sample_size);
+    if denom < f64::MIN_POSITIVE {
+        return 0;
+    }
+    let (num, denom) = (num.ln(), denom.ln());
+    if denom >= 0.0 || -num >= current as f64 * -denom {
+        current
+    } else {
+        (num / denom).round() as usize
+    }
+}
+
+/// Final guard of both modes: a pose whose inliers are mostly behind the camera explains the
+/// pixels only through the projection's sign ambiguity and is never returned.
+fn finish(problem: &Problem, pose: Pose, mask: Vec<bool>, iterations: usize) -> PnpResult {
+    let inliers = mask.iter().filter(|&&m| m).count();
+    let in_front = (0..problem.len())
+        .filter(|&i| mask[i] && pose.transform(&problem.world[i]).z > 0.0)
+        .count();
+    if in_front < 4 || 2 * in_front < inliers {
+        return PnpResult::failed(problem.len(), iterations, NoPose::BehindCamera);
+    }
+    PnpResult::success(pose, mask, iterations)
+}
+
+fn reference(problem: &Problem, params: &RansacParams) -> PnpResult {
+    let n = problem.len();
+    if n == 4 {
+        // OpenCV solves four points directly. Its mask marks all four; ours is honest.
+        return match problem.p3p_with_fourth([0, 1, 2, 3]) {
+            Some(pose) => finish(problem, pose, problem.inlier_mask(&pose, false), 1),
+            None => PnpResult::failed(n, 1, NoPose::NoConsensus),
+        };
+    }
+    let mut rng = SplitMix64::new(params.seed);
+    let mut budget = params.max_iterations;
+    let mut best: Option<(Pose, usize)> = None;
+    let mut iterations = 0;
+    while iterations < budget {
+        iterations += 1;
+        let Some(pose) = problem.p3p_with_fourth(sample::<4>(&mut rng, n)) else {
+            continue;
+        };
+        let count = (0..n)
+            .filter(|&i| problem.is_inlier(&pose, i, false))
+            .count();
+        if count > best.map_or(0, |b| b.1).max(3) {
+            best = Some((pose, count));
+            budget = opencv_update_iterations(
+                params.confidence,
+                (n - count) as f64 / n as f64,
+                4,
+                budget,
+            );
+        }
+    }
+    let Some((pose, _)) = best else {
+        return PnpResult::failed(n, iterations, NoPose::NoConsensus);
+    };
+    let mask = problem.inlier_mask(&pose, false);
+    let (w, x) = problem.subset(&mask);
+    let refit = epnp(&w, &x).unwrap_or(pose);
+    finish(problem, refit, mask, iterations)
+}
+
+/// SPRT decision threshold A: a good model is rejected with probability ≤ 1/A.
+const SPRT_A: f64 = 1000.0;
+
+/// Sequential test state: ε = inlier ratio of the best model, δ = inlier ratio of bad models.
+struct Sprt {
+    epsilon: f64,
+    bad_inliers: f64,
+    bad_points: f64,
+}
+
+impl Sprt {
+    fn new() -> Self {
+        // Prior for δ: 1 % inliers over 100 pseudo-observations, soon outweighed by the data.
+        Sprt {
+            epsilon: 0.0,
+            bad_inliers: 1.0,
+            bad_points: 100.0,
+        }
+    }
+
+    fn delta(&self) -> f64 {
+        (self.bad_inliers / self.bad_points).max(1e-4)
+    }
+
+    /// Log-likelihood steps (inlier, outlier) or `None` while ε is not clearly above δ (then
+    /// the test cannot tell good from bad and every point is checked).
+    fn steps(&self) -> Option<(f64, f64)> {
+        let (e, d) = (self.epsilon, self.delta());
+        (e > 2.0 * d && e < 1.0).then(|| ((d / e).ln(), ((1.0 - d) / (1.0 - e)).ln()))
+    }
+
+    fn observe_bad(&mut self, inliers: usize, points: usize) {
+        self.bad_inliers += inliers as f64;
+        self.bad_points += points as f64;
+    }
+}
+
+enum Verdict {
+    Rejected,
+    Counted(usize),
+}
+
+fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
+    let n = problem.len();
+    if n == 4 {
+        return match problem.p3p_with_fourth([0, 1, 2, 3]) {
+            Some(pose) => {
+                let pose = problem.refine(&pose, &[true; 4], 20);
+                finish(problem, pose, problem.inlier_mask(&pose, true), 1)
+            }
+            None => PnpResult::failed(n, 1, NoPose::NoConsensus),
+        };
+    }
+    let mut rng = SplitMix64::new(params.seed);
+    // Points are tested in one random order, from a random start per hypothesis, so SPRT's
+    // prefix is an unbiased sample whatever the input order.
+    let mut order: Vec<usize> = (0..n).collect();
+    for i in (1..n).rev() {
+        order.swap(i, rng.below(i + 1));
+    }
+    let mut sprt = Sprt::new();
+    let mut budget = params.max_iterations;
+    let mut best: Option<(Pose, usize)> = None;
+    let mut iterations = 0;
+    while iterations < budget {
+        iterations += 1;
+        let s = sample::<3>(&mut rng, n);
+        let world = [
+            problem.world[s[0]],
+            problem.world[s[1]],
+            problem.world[s[2]],
+        ];
+        let rays = [
+            problem.bearings[s[0]],
+            problem.bearings[s[1]],
+            problem.bearings[s[2]],
+        ];
+        for pose in p3p(&world, &rays).as_slice() {
+            let best_count = best.map_or(0, |b| b.1);
+            let start = rng.below(n);
+            let verdict = evaluate(problem, pose, &order, start, &mut sprt);
+            let Verdict::Counted(count) = verdict else {
+                continue;
+            };
+            if count <= best_count.max(3) {
+                if sprt.steps().is_none() {
+                    sprt.observe_bad(count, n);
+                }
+                continue;
+            }
+            let (pose, count) = local_optimisation(problem, *pose, count);
+            best = Some((pose, count));
+            sprt.epsilon = count as f64 / n as f64;
+            // A good sample must be all-inlier (ε³) and survive the test (≥ 1 − 1/A).
+            let good = sprt.epsilon.powi(3)
+                * if sprt.steps().is_some() {
+                    1.0 - 1.0 / SPRT_A
+                } else {
+                    1.0
+                };
+            budget = budget.min(samples_needed(params.confidence, good));
+        }
+    }
+    let Some((pose, count)) = best else {
+        return PnpResult::failed(n, iterations, NoPose::NoConsensus);
+    };
+    let mask = problem.inlier_mask(&pose, true);
+    let refined = problem.refine(&pose, &mask, 20);
+    let refined_mask = problem.inlier_mask(&refined, true);
+    if refined_mask.iter().filter(|&&m| m).count() >= count {
+        finish(problem, refined, refined_mask, iterations)
+    } else {
+        finish(problem, pose, mask, iterations)
+    }
+}
+
+/// Samples needed to draw a good one with probability `confidence` when each is good with
+/// probability `good`.
+fn samples_needed(confidence: f64, good: f64) -> usize {
+    if good >= 1.0 {
+        return 1;
+    }
+    let k = (1.0 - confidence).ln() / (1.0 - good).ln();
+    if k.is_finite() {
+        k.ceil().max(1.0) as usize
+    } else {
+        usize::MAX
+    }
+}
+
+/// Counts the inliers of `pose` (with cheirality), or rejects it early by SPRT.
+fn evaluate(
+    problem: &Problem,
+    pose: &Pose,
+    order: &[usize],
+    start: usize,
+    sprt: &mut Sprt,
+) -> Verdict {
+    let steps = sprt.steps();
+    let threshold = SPRT_A.ln();
+    let mut log_ratio = 0.0;
+    let mut inliers = 0;
+    for (checked, &i) in order[start..].iter().chain(&order[..start]).enumerate() {
+        let inlier = problem.is_inlier(pose, i, true);
+        inliers += inlier as usize;
+        if let Some((step_in, step_out)) = steps {
+            log_ratio += if inlier { step_in } else { step_out };
+            if log_ratio > threshold {
+                sprt.observe_bad(inliers, checked + 1);
+                return Verdict::Rejected;
+            }
+        }
+    }
+    Verdict::Counted(inliers)
+}
+
+/// LM on the inliers, repeated while the inlier set grows.
+fn local_optimisation(problem: &Problem, pose: Pose, count: usize) -> (Pose, usize) {
+    let (mut best, mut best_count) = (pose, count);
+    for _ in 0..4 {
+        let mask = problem.inlier_mask(&best, true);
+        let candidate = problem.refine(&best, &mask, 10);
+        let c = problem
+            .inlier_mask(&candidate, true)
+            .iter()
+            .filter(|&&m| m)
+            .count();
+        if c <= best_count {
+            break;
+        }
+        best = candidate;
+        best_count = c;
+    }
+    (best, best_count)
+}
