@@ -294,7 +294,9 @@ fn binary_quadratic_rays(
     }
 }
 
-/// Gauss–Newton on λᵢ² + λⱼ² − 2bᵢⱼλᵢλⱼ = aᵢⱼ; steps that do not reduce the residual stop it.
+/// Gauss–Newton on λᵢ² + λⱼ² − 2bᵢⱼλᵢλⱼ = aᵢⱼ; stops at rounding level or when a step does not
+/// reduce the residual. The closed form is usually that accurate already, so this costs one
+/// residual evaluation in most calls.
 fn refine_depths(lambda: &mut Vector3<f64>, a: [f64; 3], b: [f64; 3]) {
     let pairs = [(0, 1), (0, 2), (1, 2)];
     let residual = |l: &Vector3<f64>| {
@@ -303,17 +305,21 @@ fn refine_depths(lambda: &mut Vector3<f64>, a: [f64; 3], b: [f64; 3]) {
             l[i] * l[i] + l[j] * l[j] - 2.0 * b[k] * l[i] * l[j] - a[k]
         })
     };
+    let tolerance = (1e-15 * (a[0] + a[1] + a[2])).powi(2);
     let mut r = residual(lambda);
     for _ in 0..5 {
+        if r.norm_squared() <= tolerance {
+            return;
+        }
         let mut jac = Matrix3::zeros();
         for (k, &(i, j)) in pairs.iter().enumerate() {
             jac[(k, i)] = 2.0 * (lambda[i] - b[k] * lambda[j]);
             jac[(k, j)] = 2.0 * (lambda[j] - b[k] * lambda[i]);
         }
-        let Some(step) = jac.lu().solve(&r) else {
+        let Some(inverse) = jac.try_inverse() else {
             return;
         };
-        let candidate = *lambda - step;
+        let candidate = *lambda - inverse * r;
         let r_new = residual(&candidate);
         if !(r_new.norm_squared() < r.norm_squared()) {
             return;

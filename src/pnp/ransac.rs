@@ -384,21 +384,40 @@ fn reference(problem: &Problem, params: &RansacParams) -> PnpResult {
 /// SPRT decision threshold A: a good model is rejected with probability ≤ 1/A.
 const SPRT_A: f64 = 1000.0;
 
-/// Sequential test state: ε = inlier ratio of the best model, δ = inlier ratio of bad models.
+/// The inlier ratio ε_min below which even the whole budget K of 3-point samples misses the
+/// good sample with probability above 1 − confidence: (1 − ε³)^K ≤ 1 − c ⇔
+/// ε ≥ ε_min ≈ (−ln(1 − c)/K)^(1/3) (≈ 0.057 for K = 50 000, c = 0.9999).
+fn smallest_detectable_ratio(params: &RansacParams) -> f64 {
+    (-(1.0 - params.confidence).ln() / params.max_iterations as f64)
+        .cbrt()
+        .min(1.0)
+}
+
+/// Sequential test state: ε = inlier ratio assumed for a good model, δ = for a bad one.
 struct Sprt {
+    /// max(best inlier ratio so far, ε_min): before a good model is found the test already
+    /// assumes the smallest ratio the budget can handle, so bad models are rejected early from
+    /// the first sample on (a good model with a lower ratio is still rarely rejected, since its
+    /// inliers pull the likelihood ratio down strongly).
     epsilon: f64,
+    floor: f64,
     bad_inliers: f64,
     bad_points: f64,
 }
 
 impl Sprt {
-    fn new() -> Self {
+    fn new(floor: f64) -> Self {
         // Prior for δ: 1 % inliers over 100 pseudo-observations, soon outweighed by the data.
         Sprt {
-            epsilon: 0.0,
+            epsilon: floor,
+            floor,
             bad_inliers: 1.0,
             bad_points: 100.0,
         }
+    }
+
+    fn set_best_ratio(&mut self, ratio: f64) {
+        self.epsilon = ratio.max(self.floor);
     }
 
     fn delta(&self) -> f64 {
@@ -441,7 +460,7 @@ fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
     for i in (1..n).rev() {
         order.swap(i, rng.below(i + 1));
     }
-    let mut sprt = Sprt::new();
+    let mut sprt = Sprt::new(smallest_detectable_ratio(params));
     let mut budget = params.max_iterations;
     let mut best: Option<(Pose, usize)> = None;
     let mut iterations = 0;
@@ -473,14 +492,15 @@ fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
             }
             let (pose, count) = local_optimisation(problem, *pose, count);
             best = Some((pose, count));
-            sprt.epsilon = count as f64 / n as f64;
+            let ratio = count as f64 / n as f64;
+            sprt.set_best_ratio(ratio);
             // A good sample must be all-inlier (ε³) and survive the test (≥ 1 − 1/A).
-            let good = sprt.epsilon.powi(3)
-                * if sprt.steps().is_some() {
-                    1.0 - 1.0 / SPRT_A
-                } else {
-                    1.0
-                };
+            let survives = if sprt.steps().is_some() {
+                1.0 - 1.0 / SPRT_A
+            } else {
+                1.0
+            };
+            let good = ratio.powi(3) * survives;
             budget = budget.min(samples_needed(params.confidence, good));
         }
     }
