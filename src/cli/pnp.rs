@@ -1,10 +1,117 @@
-//! `matr pnp` (see CONTRACTS.md).
+//! `matr pnp` (see CONTRACTS.md): PnP-RANSAC on an (M, 5) correspondence array
+//! (row, col, x, y, z; float64 or float32), printing
+//! `{"transform": 4×4 row-major or null, "inliers": n, "iterations": k}`.
 
 use super::CliError;
+use crate::pnp::{solve_pnp_ransac, Intrinsics, RansacParams};
+use nalgebra::Vector3;
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
-pub struct PnpArgs {}
+pub struct PnpArgs {
+    /// (M, 5) .npy array, float64 or float32: row, col, x, y, z (x, y, z in the fragment frame).
+    #[arg(long)]
+    correspondences: PathBuf,
+    /// Camera intrinsics "fx,fy,cx,cy" in pixels.
+    #[arg(long)]
+    intrinsics: String,
+    /// Inlier threshold on the reprojection distance, pixels.
+    #[arg(long, default_value_t = 8.0)]
+    threshold: f64,
+    /// Maximum number of RANSAC samples.
+    #[arg(long, default_value_t = 50_000)]
+    iterations: usize,
+    /// Seed of the sampler.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// `lo` (LO-RANSAC, default) or `reference` (OpenCV solvePnPRansac semantics, SPEC.md §11.2).
+    #[arg(long, value_enum, default_value_t = Mode::Lo)]
+    mode: Mode,
+}
 
-pub fn run(_args: &PnpArgs) -> Result<(), CliError> {
-    Err("`matr pnp` is not built yet".into())
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum Mode {
+    Lo,
+    Reference,
+}
+
+pub fn run(args: &PnpArgs) -> Result<(), CliError> {
+    let k = parse_intrinsics(&args.intrinsics)?;
+    let (points, pixels) = read_correspondences(&args.correspondences)?;
+    let base = match args.mode {
+        Mode::Lo => RansacParams::default(),
+        Mode::Reference => RansacParams::reference(),
+    };
+    let params = RansacParams {
+        threshold_px: args.threshold,
+        max_iterations: args.iterations,
+        seed: args.seed,
+        ..base
+    };
+    let result = solve_pnp_ransac(&points, &pixels, &k, &params)
+        .map_err(|e| format!("{}: {e}", args.correspondences.display()))?;
+    let transform = result.transform.map(|m| {
+        (0..4)
+            .map(|i| (0..4).map(|j| m[(i, j)]).collect::<Vec<f64>>())
+            .collect::<Vec<_>>()
+    });
+    let json = serde_json::json!({
+        "transform": transform,
+        "inliers": result.inliers,
+        "iterations": result.iterations,
+    });
+    println!("{json}");
+    Ok(())
+}
+
+fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy"))?;
+    let [fx, fy, cx, cy] = values[..] else {
+        return Err(format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy").into());
+    };
+    let k = Intrinsics::new(fx, fy, cx, cy);
+    k.validate().map_err(|e| format!("--intrinsics: {e}"))?;
+    Ok(k)
+}
+
+/// Reads the (M, 5) array; every problem is reported with the file name.
+pub fn read_correspondences(path: &Path) -> Result<(Vec<Vector3<f64>>, Vec<[f64; 2]>), CliError> {
+    let fail = |what: String| -> CliError { format!("{}: {what}", path.display()).into() };
+    let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+    let npy =
+        npyz::NpyFile::new(&bytes[..]).map_err(|e| fail(format!("not a valid .npy file: {e}")))?;
+    let shape = npy.shape().to_vec();
+    if shape.len() != 2 || shape[1] != 5 {
+        return Err(fail(format!("expected shape (M, 5), got {shape:?}")));
+    }
+    if npy.order() != npyz::Order::C {
+        return Err(fail("Fortran-ordered arrays are not supported".into()));
+    }
+    let descr = npy.dtype().descr();
+    let values: Vec<f64> = match &npy.dtype() {
+        npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 8 => {
+            npy.into_vec::<f64>()
+                .map_err(|e| fail(format!("cannot read data: {e}")))?
+        }
+        npyz::DType::Plain(t) if t.type_char() == npyz::TypeChar::Float && t.size_field() == 4 => {
+            npy.into_vec::<f32>()
+                .map_err(|e| fail(format!("cannot read data: {e}")))?
+                .into_iter()
+                .map(f64::from)
+                .collect()
+        }
+        _ => {
+            return Err(fail(format!(
+                "expected float64 or float32, got dtype {descr}"
+            )))
+        }
+    };
+    let rows = values.chunks_exact(5);
+    let pixels = rows.clone().map(|r| [r[0], r[1]]).collect();
+    let points = rows.map(|r| Vector3::new(r[2], r[3], r[4])).collect();
+    Ok((points, pixels))
 }
