@@ -1,10 +1,58 @@
-//! `matr synth` (see CONTRACTS.md).
+//! `matr synth`: render a procedural indoor RGB-D sequence in the 7-Scenes layout.
+
+use std::path::PathBuf;
+use std::time::Instant;
 
 use super::CliError;
+use crate::synth::{write_sequence, Intrinsics, SensorNoise, SynthConfig};
 
 #[derive(clap::Args, Debug)]
-pub struct SynthArgs {}
+pub struct SynthArgs {
+    /// Output folder; the sequence goes to OUT/<scene>/seq-01, K to OUT/<scene>/camera-intrinsics.txt.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Number of frames (30 Hz-like spacing).
+    #[arg(long, default_value_t = 100)]
+    pub frames: usize,
+    /// Seed of the scene, camera path and noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Image width; the 585 px focal length of 640 px scales with it.
+    #[arg(long, default_value_t = 640)]
+    pub width: u32,
+    /// Image height.
+    #[arg(long, default_value_t = 480)]
+    pub height: u32,
+    /// Scene folder name [default: synth-<seed>].
+    #[arg(long)]
+    pub scene: Option<String>,
+    /// Render clean colour and depth (no sensor noise, no holes).
+    #[arg(long)]
+    pub no_noise: bool,
+    /// Replace an existing scene folder.
+    #[arg(long)]
+    pub force: bool,
+}
 
-pub fn run(_args: &SynthArgs) -> Result<(), CliError> {
-    Err("`matr synth` is not built yet".into())
+pub fn run(args: &SynthArgs) -> Result<(), CliError> {
+    let mut config = SynthConfig::new(args.seed);
+    config.frames = args.frames;
+    config.width = args.width;
+    config.height = args.height;
+    config.intrinsics = Intrinsics::for_size(args.width, args.height);
+    config.noise = (!args.no_noise).then(SensorNoise::default);
+    if let Some(name) = &args.scene {
+        config.scene_name = name.clone();
+    }
+    config.force = args.force;
+    config.progress = true;
+    let start = Instant::now();
+    let out = write_sequence(&config, &args.out)?;
+    eprintln!(
+        "wrote {} frames to {} in {:.1} s",
+        out.frames,
+        out.sequence_dir.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }

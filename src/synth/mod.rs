@@ -1,1 +1,42 @@
 //! Procedural indoor RGB-D scenes rendered into the 7-Scenes layout (`matr synth`).
+//!
+//! The project's own data: test fixtures, the scene of `matr demo`, and extra training data.
+//! Everything is a pure function of a seed (same seed, same bits).
+//!
+//! - [`Scene::generate`]`(seed)` builds a room (~4 × 5 × 2.7 m: four walls, floor, ceiling) with a
+//!   table, objects on it, chairs, cabinets, shelves with books, sideboards, bins, lamps and posters:
+//!   yawed boxes and vertical cylinders, each with its own procedural texture (see [`texture`]).
+//! - [`Scene::camera_path`]`(frames)` is a smooth 30 Hz-like trajectory circling the table.
+//! - [`Scene::render`]`(&camera_to_world, &intrinsics, w, h)` ray-casts colour (Lambert shading from
+//!   one point light plus ambient) and depth along the optical axis (Z, not ray length) in mm;
+//!   [`Scene::render_noisy`] adds Kinect-like noise and holes ([`SensorNoise`]).
+//! - [`write_sequence`]`(&config, out_dir)` writes a whole sequence:
+//!
+//! ```text
+//! OUT/<scene>/camera-intrinsics.txt           3×3 K (colour and depth share it: use --no-rescale)
+//! OUT/<scene>/seq-01/frame-XXXXXX.color.png   8-bit RGB
+//! OUT/<scene>/seq-01/frame-XXXXXX.depth.png   16-bit, mm along the optical axis, 0 = invalid
+//! OUT/<scene>/seq-01/frame-XXXXXX.pose.txt    4×4 camera-to-world, row-major, metres
+//! ```
+//!
+//! Camera convention: OpenCV (x right, y down, z forward); col = fx·X/Z + cx, row = fy·Y/Z + cy,
+//! and pixel (row, col) samples the ray through exactly that image point. World: z up, metres.
+//!
+//! ```no_run
+//! use matr::synth::{Intrinsics, Scene};
+//! let scene = Scene::generate(42);
+//! let poses = scene.camera_path(100);
+//! let (rgb, depth) = scene.render(&poses[0], &Intrinsics::for_size(640, 480), 640, 480);
+//! assert_eq!(depth.dimensions(), rgb.dimensions());
+//! ```
+
+mod render;
+pub mod rng;
+mod scene;
+mod sequence;
+pub mod shapes;
+pub mod texture;
+
+pub use render::{DepthImage, Intrinsics, SensorNoise};
+pub use scene::Scene;
+pub use sequence::{format_matrix, write_sequence, SynthConfig, SynthError, SynthOutput};

@@ -1,0 +1,359 @@
+//! Ray-cast rendering of colour and depth, and a Kinect-like sensor noise model.
+
+use image::{ImageBuffer, Luma, RgbImage};
+use nalgebra::Isometry3;
+use rayon::prelude::*;
+
+use super::rng::{approx_normal_from_hash, hash2, unit_f64, SplitMix64};
+use super::scene::Scene;
+use super::shapes::{Ray, V3};
+
+/// A 16-bit depth map in millimetres along the optical axis; 0 = no measurement.
+pub type DepthImage = ImageBuffer<Luma<u16>, Vec<u16>>;
+
+/// Pinhole intrinsics: col = fx·X/Z + cx, row = fy·Y/Z + cy (camera x right, y down, z forward).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    /// The 7-Scenes depth camera (585, 585, 320, 240) scaled to a `width × height` image: focal
+    /// length scales with the width (square pixels), the principal point sits at the centre.
+    pub fn for_size(width: u32, height: u32) -> Intrinsics {
+        let f = 585.0 * width as f64 / 640.0;
+        Intrinsics {
+            fx: f,
+            fy: f,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+        }
+    }
+
+    /// `[fx, fy, cx, cy]`, the project's usual order.
+    pub fn to_array(&self) -> [f64; 4] {
+        [self.fx, self.fy, self.cx, self.cy]
+    }
+}
+
+/// Kinect-v1-like degradations applied by [`Scene::render_noisy`]. All randomness is a hash of
+/// (seed, pixel), so the result does not depend on thread scheduling.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SensorNoise {
+    /// Axial depth noise σ = `depth_sigma_per_m2`·Z² metres (Khoshelham & Elberink 2012 measured
+    /// ≈ 1.4e-3·Z² for the Kinect v1).
+    pub depth_sigma_per_m2: f64,
+    /// Depth comes from disparity quantised in 1/8 pixel: Z = c / round(c / Z) with
+    /// c = focal·baseline·8 ≈ 585 px · 0.075 m · 8 = 351 m. `None` leaves depth continuous.
+    pub disparity_constant: Option<f64>,
+    /// Below this |cos(incidence)| depth drops out, with certainty below half of it.
+    pub grazing_cos: f64,
+    /// Probability that a pixel on the far side of a depth discontinuity is lost.
+    pub edge_hole_probability: f64,
+    /// Mean number of small elliptic dropout blobs per 640×480 frame.
+    pub blobs_per_frame: f64,
+    /// Colour noise σ in 8-bit levels.
+    pub colour_sigma: f64,
+}
+
+impl Default for SensorNoise {
+    fn default() -> Self {
+        SensorNoise {
+            depth_sigma_per_m2: 1.5e-3,
+            disparity_constant: Some(351.0),
+            grazing_cos: 0.2,
+            edge_hole_probability: 0.6,
+            blobs_per_frame: 6.0,
+            colour_sigma: 2.0,
+        }
+    }
+}
+
+/// Per-pixel render result before quantisation.
+struct RawFrame {
+    width: usize,
+    height: usize,
+    /// Linear colour in [0, 1].
+    colour: Vec<[f32; 3]>,
+    /// Depth along the optical axis in metres.
+    z: Vec<f64>,
+    /// |cos| of the angle between the viewing ray and the surface normal.
+    cos_incidence: Vec<f32>,
+}
+
+const AMBIENT: f32 = 0.32;
+const TILE: usize = 16;
+
+impl Scene {
+    /// Renders colour and depth (mm along the optical axis, rounded) from `camera_to_world`, with
+    /// no sensor noise. Pixel (row, col) shows the ray through image point (col, row) exactly.
+    pub fn render(
+        &self,
+        camera_to_world: &Isometry3<f64>,
+        intrinsics: &Intrinsics,
+        width: u32,
+        height: u32,
+    ) -> (RgbImage, DepthImage) {
+        let raw = self.trace(camera_to_world, intrinsics, width as usize, height as usize);
+        let rgb: Vec<u8> = raw
+            .colour
+            .par_iter()
+            .flat_map_iter(|p| p.map(|x| (x * 255.0).round().clamp(0.0, 255.0) as u8))
+            .collect();
+        let depth: Vec<u16> = raw.z.par_iter().map(|&z| metres_to_mm(z)).collect();
+        images(width, height, rgb, depth)
+    }
+
+    /// As [`Scene::render`], then degraded by `noise`; `seed` picks the noise realisation.
+    pub fn render_noisy(
+        &self,
+        camera_to_world: &Isometry3<f64>,
+        intrinsics: &Intrinsics,
+        width: u32,
+        height: u32,
+        noise: &SensorNoise,
+        seed: u64,
+    ) -> (RgbImage, DepthImage) {
+        let raw = self.trace(camera_to_world, intrinsics, width as usize, height as usize);
+        let (w, h) = (raw.width, raw.height);
+        let holes = hole_mask(&raw, noise, seed);
+        let depth: Vec<u16> = (0..w * h)
+            .into_par_iter()
+            .map(|i| {
+                if holes[i] {
+                    return 0;
+                }
+                let z = raw.z[i];
+                let sigma = noise.depth_sigma_per_m2 * z * z;
+                let mut noisy = z + sigma * approx_normal_from_hash(hash2(seed, 4 * i as u64));
+                if let Some(c) = noise.disparity_constant {
+                    noisy = c / (c / noisy).round();
+                }
+                metres_to_mm(noisy)
+            })
+            .collect();
+        let rgb: Vec<u8> = (0..w * h)
+            .into_par_iter()
+            .flat_map_iter(|i| {
+                let p = raw.colour[i];
+                (0..3).map(move |k| {
+                    let n = noise.colour_sigma
+                        * approx_normal_from_hash(hash2(seed, 4 * i as u64 + 1 + k as u64));
+                    (p[k] as f64 * 255.0 + n).round().clamp(0.0, 255.0) as u8
+                })
+            })
+            .collect();
+        images(width, height, rgb, depth)
+    }
+
+    /// Screen-space culling: for each `TILE`×`TILE` tile, the objects whose projected corners may
+    /// cover it, sorted by a lower bound on their depth so a pixel can stop at the first object
+    /// that starts behind its current hit. Much cheaper than a BVH here: most primitives are small
+    /// and a pixel's list is short.
+    fn tile_lists(
+        &self,
+        pose: &Isometry3<f64>,
+        k: &Intrinsics,
+        width: usize,
+        height: usize,
+    ) -> Vec<Vec<(f64, u32)>> {
+        let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
+        let mut lists = vec![Vec::new(); tiles_x * tiles_y];
+        let world_to_camera = pose.inverse();
+        for (index, prim) in self.objects.iter().enumerate() {
+            let corners = prim
+                .corners()
+                .map(|c| world_to_camera * nalgebra::Point3::from(c));
+            let near = corners.iter().map(|c| c.z).fold(f64::INFINITY, f64::min);
+            let far = corners
+                .iter()
+                .map(|c| c.z)
+                .fold(f64::NEG_INFINITY, f64::max);
+            if far <= 0.0 {
+                continue; // entirely behind the camera
+            }
+            let (mut c0, mut c1, mut r0, mut r1) = (0, width - 1, 0, height - 1);
+            if near > 1e-6 {
+                // In front of the camera, the projection of the hull of the corners bounds the
+                // projection of the shape.
+                let (mut u_lo, mut u_hi, mut v_lo, mut v_hi) = (
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                    f64::INFINITY,
+                    f64::NEG_INFINITY,
+                );
+                for c in &corners {
+                    let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                    (u_lo, u_hi, v_lo, v_hi) = (u_lo.min(u), u_hi.max(u), v_lo.min(v), v_hi.max(v));
+                }
+                if u_hi < 0.0
+                    || v_hi < 0.0
+                    || u_lo > (width - 1) as f64
+                    || v_lo > (height - 1) as f64
+                {
+                    continue;
+                }
+                c0 = u_lo.floor().max(0.0) as usize;
+                c1 = (u_hi.ceil() as usize).min(width - 1);
+                r0 = v_lo.floor().max(0.0) as usize;
+                r1 = (v_hi.ceil() as usize).min(height - 1);
+            }
+            for ty in r0 / TILE..=r1 / TILE {
+                for tx in c0 / TILE..=c1 / TILE {
+                    lists[ty * tiles_x + tx].push((near.max(0.0), index as u32));
+                }
+            }
+        }
+        for list in &mut lists {
+            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        }
+        lists
+    }
+
+    fn trace(
+        &self,
+        pose: &Isometry3<f64>,
+        k: &Intrinsics,
+        width: usize,
+        height: usize,
+    ) -> RawFrame {
+        let n = width * height;
+        let tiles_x = width.div_ceil(TILE);
+        let lists = if n == 0 {
+            Vec::new()
+        } else {
+            self.tile_lists(pose, k, width, height)
+        };
+        let mut colour = vec![[0.0f32; 3]; n];
+        let mut z = vec![0.0f64; n];
+        let mut cos_incidence = vec![0.0f32; n];
+        let rotation = pose.rotation.to_rotation_matrix();
+        let origin = pose.translation.vector;
+        colour
+            .par_chunks_mut(width.max(1))
+            .zip(z.par_chunks_mut(width.max(1)))
+            .zip(cos_incidence.par_chunks_mut(width.max(1)))
+            .enumerate()
+            .for_each(|(row, ((colour_row, z_row), cos_row))| {
+                for col in 0..width {
+                    // Camera ray with unit Z component: the hit parameter is the axial depth.
+                    let d_cam =
+                        V3::new((col as f64 - k.cx) / k.fx, (row as f64 - k.cy) / k.fy, 1.0);
+                    let ray = Ray {
+                        origin,
+                        dir: rotation * d_cam,
+                    };
+                    let mut hit = self.room.intersect(&ray);
+                    for &(near, index) in &lists[(row / TILE) * tiles_x + col / TILE] {
+                        if near >= hit.t {
+                            break;
+                        }
+                        if let Some(h) = self.objects[index as usize].intersect(&ray, 1e-9) {
+                            if h.t < hit.t {
+                                hit = h;
+                            }
+                        }
+                    }
+                    let p = ray.origin + ray.dir * hit.t;
+                    let cos = (hit.normal.dot(&ray.dir) / ray.dir.norm()).abs();
+                    // Metres of surface under one pixel, stretched at oblique incidence.
+                    let footprint = (hit.t / k.fx) / cos.max(0.25);
+                    let albedo = self.materials[hit.material as usize].albedo(
+                        hit.uv,
+                        hit.face,
+                        footprint as f32,
+                    );
+                    let to_light = self.light - p;
+                    let dist2 = to_light.norm_squared();
+                    let lambert = (hit.normal.dot(&to_light) / dist2.sqrt()).max(0.0);
+                    // Soft sky term (surfaces facing up are brighter) plus one point light.
+                    let shade = AMBIENT * (0.85 + 0.15 * hit.normal.z as f32)
+                        + 0.85 * (lambert * 5.0 / (3.0 + dist2)) as f32;
+                    colour_row[col] = albedo.map(|a| (a * shade).min(1.0));
+                    z_row[col] = hit.t;
+                    cos_row[col] = cos as f32;
+                }
+            });
+        RawFrame {
+            width,
+            height,
+            colour,
+            z,
+            cos_incidence,
+        }
+    }
+}
+
+fn images(width: u32, height: u32, rgb: Vec<u8>, depth: Vec<u16>) -> (RgbImage, DepthImage) {
+    let rgb = RgbImage::from_raw(width, height, rgb).expect("one RGB triple per pixel");
+    let depth = DepthImage::from_raw(width, height, depth).expect("one depth per pixel");
+    (rgb, depth)
+}
+
+fn metres_to_mm(z: f64) -> u16 {
+    let mm = (z * 1000.0).round();
+    if mm >= 1.0 && mm < 65535.0 {
+        mm as u16
+    } else {
+        0
+    }
+}
+
+/// Which pixels lose their depth: grazing incidence, the far side of depth discontinuities
+/// (where the Kinect's projector and camera do not both see the surface), and random blobs.
+fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
+    let (w, h) = (raw.width, raw.height);
+    let mut holes: Vec<bool> = (0..w * h)
+        .into_par_iter()
+        .map(|i| {
+            let u = unit_f64(hash2(seed, 4 * i as u64 + 3));
+            let cos = raw.cos_incidence[i] as f64;
+            let g = noise.grazing_cos;
+            if g > 0.0 && cos < g && u < ((g - cos) / (0.5 * g)).min(1.0) {
+                return true;
+            }
+            let (r, c) = ((i / w) as isize, (i % w) as isize);
+            let z = raw.z[i];
+            // Two pixels sideways (the projector baseline is horizontal), one vertically.
+            let far_side = [(0, -2), (0, -1), (0, 1), (0, 2), (-1, 0), (1, 0)]
+                .iter()
+                .any(|&(dr, dc)| {
+                    let (rr, cc) = (r + dr, c + dc);
+                    rr >= 0
+                        && cc >= 0
+                        && (rr as usize) < h
+                        && (cc as usize) < w
+                        && raw.z[rr as usize * w + cc as usize] < 0.97 * z - 0.02
+                });
+            far_side && unit_f64(hash2(seed ^ 0xED6E, i as u64)) < noise.edge_hole_probability
+        })
+        .collect();
+    let mut rng = SplitMix64::new(seed ^ 0xB10B);
+    let scale = w as f64 / 640.0;
+    let expected = noise.blobs_per_frame * (w * h) as f64 / (640.0 * 480.0);
+    let count = (expected + rng.unit()).floor() as usize;
+    for _ in 0..count {
+        let (cr, cc) = (rng.range(0.0, h as f64), rng.range(0.0, w as f64));
+        let (ar, ac) = (rng.range(1.5, 6.0) * scale, rng.range(1.5, 6.0) * scale);
+        let (r0, r1) = (
+            (cr - ar).floor().max(0.0) as usize,
+            ((cr + ar).ceil() as usize).min(h),
+        );
+        let (c0, c1) = (
+            (cc - ac).floor().max(0.0) as usize,
+            ((cc + ac).ceil() as usize).min(w),
+        );
+        for r in r0..r1 {
+            for c in c0..c1 {
+                let (dr, dc) = ((r as f64 - cr) / ar, (c as f64 - cc) / ac);
+                if dr * dr + dc * dc <= 1.0 {
+                    holes[r * w + c] = true;
+                }
+            }
+        }
+    }
+    holes
+}

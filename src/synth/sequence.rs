@@ -1,0 +1,292 @@
+//! Writing a rendered sequence to disk in the 7-Scenes layout, atomically.
+
+use std::fmt;
+use std::fs;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use image::codecs::png::{CompressionType, FilterType, PngEncoder};
+use image::{ImageBuffer, Pixel, PixelWithColorType};
+use rayon::prelude::*;
+
+use super::render::{Intrinsics, SensorNoise};
+use super::rng::hash2;
+use super::scene::Scene;
+use crate::progress::Progress;
+
+/// What [`write_sequence`] renders.
+#[derive(Clone, Debug)]
+pub struct SynthConfig {
+    pub seed: u64,
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub intrinsics: Intrinsics,
+    /// `None` renders clean frames.
+    pub noise: Option<SensorNoise>,
+    /// Scene folder name under the output directory.
+    pub scene_name: String,
+    /// Replace an existing scene folder instead of refusing.
+    pub force: bool,
+    /// Draw a progress bar on stderr.
+    pub progress: bool,
+}
+
+impl SynthConfig {
+    /// 100 noisy 640×480 frames with the 7-Scenes intrinsics, scene folder `synth-<seed>`.
+    pub fn new(seed: u64) -> SynthConfig {
+        SynthConfig {
+            seed,
+            frames: 100,
+            width: 640,
+            height: 480,
+            intrinsics: Intrinsics::for_size(640, 480),
+            noise: Some(SensorNoise::default()),
+            scene_name: format!("synth-{seed}"),
+            force: false,
+            progress: false,
+        }
+    }
+}
+
+/// Where [`write_sequence`] put its output.
+#[derive(Clone, Debug)]
+pub struct SynthOutput {
+    /// `OUT/<scene>`, holding `camera-intrinsics.txt`.
+    pub scene_dir: PathBuf,
+    /// `OUT/<scene>/seq-01`, holding the frames.
+    pub sequence_dir: PathBuf,
+    pub frames: usize,
+}
+
+#[derive(Debug)]
+pub enum SynthError {
+    /// A configuration value is unusable (the message says which and why).
+    InvalidConfig(String),
+    /// The scene folder exists and `force` is off.
+    OutputExists(PathBuf),
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    Image {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+}
+
+impl fmt::Display for SynthError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SynthError::InvalidConfig(m) => write!(f, "invalid synth configuration: {m}"),
+            SynthError::OutputExists(p) => {
+                write!(
+                    f,
+                    "{}: already exists (use --force to replace it)",
+                    p.display()
+                )
+            }
+            SynthError::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            SynthError::Image { path, source } => write!(f, "{}: {source}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for SynthError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            SynthError::Io { source, .. } => Some(source),
+            SynthError::Image { source, .. } => Some(source),
+            _ => None,
+        }
+    }
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
+    move |source| SynthError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// A number as NumPy's `savetxt` default `%.18e` prints it (the format of the 7-Scenes files).
+fn format_e18(x: f64) -> String {
+    let s = format!("{x:.18e}");
+    let (mantissa, exp) = s.split_once('e').expect("`e` format has an exponent");
+    let exp: i32 = exp.parse().expect("`e` format exponent is an integer");
+    let sign = if exp < 0 { '-' } else { '+' };
+    format!("{mantissa}e{sign}{:02}", exp.abs())
+}
+
+/// Rows of a matrix in the 7-Scenes text format: space-separated `%.18e`, one line per row.
+pub fn format_matrix<const C: usize>(rows: &[[f64; C]]) -> String {
+    let mut out = String::new();
+    for row in rows {
+        let line: Vec<String> = row.iter().map(|&x| format_e18(x)).collect();
+        out.push_str(&line.join(" "));
+        out.push('\n');
+    }
+    out
+}
+
+fn write_text(path: &Path, text: &str) -> Result<(), SynthError> {
+    fs::write(path, text).map_err(io_err(path))
+}
+
+fn write_png<P>(path: &Path, image: &ImageBuffer<P, Vec<P::Subpixel>>) -> Result<(), SynthError>
+where
+    P: Pixel + PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
+    let file = fs::File::create(path).map_err(io_err(path))?;
+    let mut writer = BufWriter::new(file);
+    let encoder =
+        PngEncoder::new_with_quality(&mut writer, CompressionType::Fast, FilterType::Adaptive);
+    image
+        .write_with_encoder(encoder)
+        .map_err(|source| SynthError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?;
+    writer.flush().map_err(io_err(path))
+}
+
+fn validate(config: &SynthConfig) -> Result<(), SynthError> {
+    let bad = |m: String| Err(SynthError::InvalidConfig(m));
+    if config.frames == 0 {
+        return bad("frames must be at least 1".into());
+    }
+    if config.frames > 1_000_000 {
+        return bad(format!(
+            "frames = {} exceeds the 6-digit frame numbering",
+            config.frames
+        ));
+    }
+    if config.width == 0 || config.height == 0 || config.width > 8192 || config.height > 8192 {
+        return bad(format!(
+            "image size {}×{} must be within 1..=8192",
+            config.width, config.height
+        ));
+    }
+    let k = &config.intrinsics;
+    if !(k.fx > 0.0
+        && k.fy > 0.0
+        && k.fx.is_finite()
+        && k.fy.is_finite()
+        && k.cx.is_finite()
+        && k.cy.is_finite())
+    {
+        return bad(format!(
+            "intrinsics {:?} need positive finite focal lengths",
+            k.to_array()
+        ));
+    }
+    let name = &config.scene_name;
+    if name.is_empty() || name.starts_with('.') || name.contains(['/', '\\']) {
+        return bad(format!("scene name {name:?} must be a plain folder name"));
+    }
+    Ok(())
+}
+
+/// Renders the sequence of `config` into `out_dir/<scene_name>` (see the module docs for the
+/// layout) and returns where it went.
+///
+/// The frames are written into a hidden temporary folder beside the target and renamed into place
+/// at the end, so a failure or interruption never leaves a half-written scene under the final name.
+/// An existing `out_dir/<scene_name>` is an error unless `config.force` is set, in which case it is
+/// replaced. `out_dir` itself is created if needed and may hold other scenes.
+pub fn write_sequence(config: &SynthConfig, out_dir: &Path) -> Result<SynthOutput, SynthError> {
+    validate(config)?;
+    let scene_dir = out_dir.join(&config.scene_name);
+    if scene_dir.exists() && !config.force {
+        return Err(SynthError::OutputExists(scene_dir));
+    }
+    fs::create_dir_all(out_dir).map_err(io_err(out_dir))?;
+    let pid = std::process::id();
+    let tmp = out_dir.join(format!(".{}.partial-{pid}", config.scene_name));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    let result = render_into(config, &tmp);
+    if let Err(e) = result {
+        let _ = fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    if scene_dir.exists() {
+        if !config.force {
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(SynthError::OutputExists(scene_dir));
+        }
+        // Swap via a second rename so the old scene disappears only once the new one is complete.
+        let old = out_dir.join(format!(".{}.old-{pid}", config.scene_name));
+        fs::rename(&scene_dir, &old).map_err(io_err(&scene_dir))?;
+        fs::rename(&tmp, &scene_dir).map_err(io_err(&scene_dir))?;
+        fs::remove_dir_all(&old).map_err(io_err(&old))?;
+    } else {
+        fs::rename(&tmp, &scene_dir).map_err(io_err(&scene_dir))?;
+    }
+    Ok(SynthOutput {
+        sequence_dir: scene_dir.join("seq-01"),
+        scene_dir,
+        frames: config.frames,
+    })
+}
+
+fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError> {
+    let seq = scene_dir.join("seq-01");
+    fs::create_dir_all(&seq).map_err(io_err(&seq))?;
+    let k = &config.intrinsics;
+    write_text(
+        &scene_dir.join("camera-intrinsics.txt"),
+        &format_matrix(&[[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]),
+    )?;
+    let scene = Scene::generate(config.seed);
+    let poses = scene.camera_path(config.frames);
+    let progress = config
+        .progress
+        .then(|| Progress::new("synth", config.frames));
+    poses.par_iter().enumerate().try_for_each(|(i, pose)| {
+        let (rgb, depth) = match &config.noise {
+            Some(noise) => {
+                let noise_seed = hash2(config.seed ^ 0x5E75_0A15, i as u64);
+                scene.render_noisy(pose, k, config.width, config.height, noise, noise_seed)
+            }
+            None => scene.render(pose, k, config.width, config.height),
+        };
+        let stem = seq.join(format!("frame-{i:06}"));
+        write_png(&stem.with_extension("color.png"), &rgb)?;
+        write_png(&stem.with_extension("depth.png"), &depth)?;
+        let m = pose.to_homogeneous();
+        let rows: Vec<[f64; 4]> = (0..4)
+            .map(|r| [m[(r, 0)], m[(r, 1)], m[(r, 2)], m[(r, 3)]])
+            .collect();
+        write_text(&stem.with_extension("pose.txt"), &format_matrix(&rows))?;
+        if let Some(p) = &progress {
+            p.tick(1);
+        }
+        Ok::<(), SynthError>(())
+    })?;
+    if let Some(p) = &progress {
+        p.finish();
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn numbers_print_like_numpy_savetxt() {
+        // Reference strings: numpy.savetxt default fmt '%.18e' (as in the 7-Scenes pose files).
+        assert_eq!(format_e18(0.9093129), "9.093128999999999795e-01");
+        assert_eq!(format_e18(585.0), "5.850000000000000000e+02");
+        assert_eq!(format_e18(0.0), "0.000000000000000000e+00");
+        assert_eq!(format_e18(1.0), "1.000000000000000000e+00");
+        assert_eq!(
+            format_e18(-0.3404563400000000239),
+            "-3.404563400000000239e-01"
+        );
+        assert_eq!(format_e18(1.5e-120), "1.500000000000000054e-120");
+    }
+}
