@@ -84,7 +84,7 @@ struct RawFrame {
     cos_incidence: Vec<f32>,
 }
 
-const AMBIENT: f32 = 0.32;
+const AMBIENT: f32 = 0.42;
 const TILE: usize = 16;
 
 impl Scene {
@@ -271,8 +271,12 @@ impl Scene {
                     let lambert = (hit.normal.dot(&to_light) / dist2.sqrt()).max(0.0);
                     // Soft sky term (surfaces facing up are brighter) plus one point light.
                     let shade = AMBIENT * (0.85 + 0.15 * hit.normal.z as f32)
-                        + 0.85 * (lambert * 5.0 / (3.0 + dist2)) as f32;
-                    colour_row[col] = albedo.map(|a| (a * shade).min(1.0));
+                        + (lambert * 6.0 / (3.0 + dist2)) as f32;
+                    // A cheap gamma-like tone curve (between x and √x) brightens the shadows.
+                    colour_row[col] = albedo.map(|a| {
+                        let x = (a * shade).min(1.0);
+                        0.5 * (x + x.sqrt())
+                    });
                     z_row[col] = hit.t;
                     cos_row[col] = cos as f32;
                 }

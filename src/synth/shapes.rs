@@ -392,7 +392,7 @@ mod tests {
                 .iter()
                 .fold(V3::repeat(f64::NEG_INFINITY), |a, c| a.sup(c));
             let mut inside = 0;
-            for _ in 0..5000 {
+            for _ in 0..20000 {
                 let p = V3::new(
                     rng.range(-1.0, 1.5),
                     rng.range(-1.0, 1.0),

@@ -1,0 +1,431 @@
+//! `matr synth`: determinism, multi-view geometric consistency of the rendered depth, the written
+//! 7-Scenes files, the CLI's refusal to overwrite, and that frames are usable (valid depth, texture).
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use image::{ColorType, GenericImageView};
+use matr::synth::{write_sequence, DepthImage, Intrinsics, Scene, SensorNoise, SynthConfig};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
+};
+
+const W: u32 = 320;
+const H: u32 = 240;
+
+fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("matr-synth-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn same_seed_gives_the_same_bits_and_other_seeds_differ() {
+    let k = Intrinsics::for_size(W, H);
+    let a = Scene::generate(3);
+    let b = Scene::generate(3);
+    let pose = a.camera_path(5)[4];
+    assert_eq!(pose, b.camera_path(5)[4]);
+    let noise = SensorNoise::default();
+    let (rgb_a, depth_a) = a.render_noisy(&pose, &k, W, H, &noise, 17);
+    let (rgb_b, depth_b) = b.render_noisy(&pose, &k, W, H, &noise, 17);
+    assert_eq!(rgb_a.as_raw(), rgb_b.as_raw());
+    assert_eq!(depth_a.as_raw(), depth_b.as_raw());
+
+    let (_, depth_other_noise) = a.render_noisy(&pose, &k, W, H, &noise, 18);
+    assert_ne!(depth_a.as_raw(), depth_other_noise.as_raw());
+    let other = Scene::generate(4);
+    let (rgb_c, _) = other.render(&other.camera_path(5)[4], &k, W, H);
+    assert_ne!(rgb_a.as_raw(), rgb_c.as_raw());
+}
+
+fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Point3<f64> {
+    Point3::new(
+        (col as f64 - k.cx) * z / k.fx,
+        (row as f64 - k.cy) * z / k.fy,
+        z,
+    )
+}
+
+/// Depth (m) of the surface seen through the *sub-pixel* image point (u, v) of `pose`: a 1×1
+/// render whose principal point is shifted so its only pixel looks exactly there.
+fn depth_at_subpixel(scene: &Scene, pose: &Isometry3<f64>, k: &Intrinsics, u: f64, v: f64) -> f64 {
+    let shifted = Intrinsics {
+        cx: k.cx - u,
+        cy: k.cy - v,
+        ..*k
+    };
+    scene.render(pose, &shifted, 1, 1).1.get_pixel(0, 0).0[0] as f64 / 1000.0
+}
+
+enum Check {
+    Agrees(f64),
+    Occluded,
+    Skipped,
+}
+
+/// Moves depth pixel (row, col) of view i into view j and compares its depth with view j's depth
+/// map around the projection: on one smooth surface the depth at a sub-pixel point lies between
+/// the depths of the 2×2 pixels around it (1/Z is affine on a plane), widened by `tol`.
+fn compare_in_view_j(depth_j: &DepthImage, k: &Intrinsics, p_j: &Point3<f64>, tol: f64) -> Check {
+    if p_j.z < 0.2 {
+        return Check::Skipped;
+    }
+    let (u, v) = (k.fx * p_j.x / p_j.z + k.cx, k.fy * p_j.y / p_j.z + k.cy);
+    if u < 0.0 || v < 0.0 || u >= (W - 1) as f64 || v >= (H - 1) as f64 {
+        return Check::Skipped;
+    }
+    let (c, r) = (u.floor() as u32, v.floor() as u32);
+    let around = [(c, r), (c + 1, r), (c, r + 1), (c + 1, r + 1)]
+        .map(|(c, r)| depth_j.get_pixel(c, r).0[0] as f64 / 1000.0);
+    if around.iter().any(|&d| d == 0.0) {
+        return Check::Skipped;
+    }
+    let lo = around.iter().cloned().fold(f64::INFINITY, f64::min);
+    let hi = around.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    if hi - lo > 0.03 {
+        return Check::Skipped; // a depth edge: the 2×2 block spans two surfaces
+    }
+    if p_j.z > hi + 0.05 {
+        return Check::Occluded; // view j sees something in front of the point
+    }
+    Check::Agrees(if p_j.z < lo - tol {
+        lo - p_j.z
+    } else if p_j.z > hi + tol {
+        p_j.z - hi
+    } else {
+        0.0
+    })
+}
+
+#[test]
+fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
+    let scene = Scene::generate(1);
+    let k = Intrinsics::for_size(W, H);
+    let poses = scene.camera_path(25);
+    for (i, j) in [(0usize, 8usize), (3, 24)] {
+        let (_, depth_i) = scene.render(&poses[i], &k, W, H);
+        let (_, depth_j) = scene.render(&poses[j], &k, W, H);
+        let i_to_j = poses[j].inverse() * poses[i];
+        let (mut exact, mut exact_ok, mut bracket, mut bracket_ok, mut occluded) = (0, 0, 0, 0, 0);
+        let mut worst_exact = 0.0f64;
+        for row in (2..H - 2).step_by(5) {
+            for col in (2..W - 2).step_by(5) {
+                let z = depth_i.get_pixel(col, row).0[0] as f64 / 1000.0;
+                assert!(z > 0.0, "clean render has no holes");
+                let p_j = i_to_j * back_project(&k, row, col, z);
+                // Tolerance: 0.5 mm rounding in each view plus the 0.5 mm error of z_i carried
+                // through the change of view.
+                match compare_in_view_j(&depth_j, &k, &p_j, 1.5e-3) {
+                    Check::Agrees(err) => {
+                        bracket += 1;
+                        bracket_ok += (err == 0.0) as usize;
+                    }
+                    Check::Occluded => occluded += 1,
+                    Check::Skipped => continue,
+                }
+                // The same point through view j's exact sub-pixel ray.
+                let (u, v) = (k.fx * p_j.x / p_j.z + k.cx, k.fy * p_j.y / p_j.z + k.cy);
+                let d = depth_at_subpixel(&scene, &poses[j], &k, u, v);
+                if d < p_j.z - 0.02 {
+                    continue; // occluded in view j
+                }
+                exact += 1;
+                let err = (d - p_j.z).abs();
+                exact_ok += (err <= 1.5e-3) as usize;
+                worst_exact = worst_exact.max(err);
+            }
+        }
+        assert!(
+            bracket > 1000 && exact > 1000,
+            "frames {i}->{j}: too few overlapping samples ({bracket}, {exact})"
+        );
+        // A handful of samples sit on silhouettes, where the 0.5 mm shift of z_i moves the point
+        // off the object's edge; everything else must agree to the millimetre.
+        assert!(
+            bracket_ok as f64 >= 0.995 * bracket as f64,
+            "frames {i}->{j}: {bracket_ok}/{bracket} within the 2x2 depth range"
+        );
+        assert!(
+            exact_ok as f64 >= 0.995 * exact as f64,
+            "frames {i}->{j}: {exact_ok}/{exact} within 1.5 mm, worst {worst_exact}"
+        );
+        assert!(
+            occluded < bracket,
+            "frames {i}->{j}: mostly occluded? {occluded} vs {bracket}"
+        );
+    }
+}
+
+#[test]
+fn noisy_depth_agrees_across_views_within_the_noise() {
+    let scene = Scene::generate(2);
+    let k = Intrinsics::for_size(W, H);
+    let poses = scene.camera_path(12);
+    let noise = SensorNoise::default();
+    let (_, depth_i) = scene.render_noisy(&poses[0], &k, W, H, &noise, 100);
+    let (_, depth_j) = scene.render_noisy(&poses[11], &k, W, H, &noise, 111);
+    let i_to_j = poses[11].inverse() * poses[0];
+    let (mut n, mut ok, mut normalised) = (0, 0, Vec::new());
+    for row in (2..H - 2).step_by(4) {
+        for col in (2..W - 2).step_by(4) {
+            let z = depth_i.get_pixel(col, row).0[0] as f64 / 1000.0;
+            if z == 0.0 {
+                continue;
+            }
+            let p_j = i_to_j * back_project(&k, row, col, z);
+            // Per-view σ = 1.5e-3·z² plus disparity quantisation (step z²/351, uniform: /√12).
+            let per_view =
+                (1.5e-3f64.powi(2) + (1.0 / 351.0f64).powi(2) / 12.0).sqrt() * p_j.z * p_j.z;
+            let sigma = per_view * 2.0f64.sqrt();
+            if let Check::Agrees(err) = compare_in_view_j(&depth_j, &k, &p_j, 3.0 * sigma) {
+                n += 1;
+                ok += (err == 0.0) as usize;
+                normalised.push(err / sigma);
+            }
+        }
+    }
+    assert!(n > 1000, "{n} samples");
+    // Within 3σ (each 2×2 bracket also absorbs some noise): a Gaussian would leave 0.3 % out;
+    // allow for the silhouettes and the bracket test's own approximations.
+    assert!(ok as f64 >= 0.97 * n as f64, "{ok}/{n} within 3σ");
+}
+
+#[test]
+fn depth_is_measured_along_the_optical_axis() {
+    // Camera at the room centre looking straight at the +x wall: every pixel that sees that wall
+    // has the same Z (half the room's x size) however far off-axis it is, unlike the ray length.
+    let scene = Scene::generate(5);
+    let half_x = scene.room_size()[0] / 2.0;
+    let columns = Matrix3::from_columns(&[-Vector3::y(), -Vector3::z(), Vector3::x()]);
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(columns));
+    let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, 2.2), rotation);
+    let k = Intrinsics::for_size(W, H);
+    let (_, depth) = scene.render(&pose, &k, W, H);
+    let wall_mm = (half_x * 1000.0).round() as u16;
+    let on_wall = |c0: u32, c1: u32, r0: u32, r1: u32| {
+        (r0..r1)
+            .flat_map(|r| (c0..c1).map(move |c| (c, r)))
+            .filter(|&(c, r)| depth.get_pixel(c, r).0[0] == wall_mm)
+            .count()
+    };
+    // Pixels exactly at the wall depth in the centre and in both top corners (posters and tall
+    // furniture may hide parts, so only require some in each).
+    assert!(on_wall(W / 2 - 20, W / 2 + 20, 0, 40) > 100);
+    assert!(on_wall(0, 40, 0, 40) > 100, "top-left");
+    assert!(on_wall(W - 40, W, 0, 40) > 100, "top-right");
+}
+
+fn parse_matrix(path: &Path) -> Vec<Vec<f64>> {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .map(|line| {
+            line.split(' ')
+                .map(|tok| {
+                    // NumPy `%.18e`: sign, one digit, 18 decimals, `e`, sign, two or more digits.
+                    let (mantissa, exp) = tok.split_once('e').unwrap();
+                    let digits = mantissa.trim_start_matches('-');
+                    assert!(digits.len() == 20 && digits.as_bytes()[1] == b'.', "{tok}");
+                    assert!(
+                        exp.len() >= 3 && (exp.starts_with('+') || exp.starts_with('-')),
+                        "{tok}"
+                    );
+                    tok.parse::<f64>().unwrap()
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn written_sequence_parses_back() {
+    let out = temp_dir("write");
+    let mut config = SynthConfig::new(6);
+    config.frames = 3;
+    config.width = 160;
+    config.height = 120;
+    config.intrinsics = Intrinsics::for_size(160, 120);
+    config.noise = None;
+    let written = write_sequence(&config, &out).unwrap();
+    assert_eq!(written.scene_dir, out.join("synth-6"));
+    assert_eq!(written.sequence_dir, out.join("synth-6").join("seq-01"));
+    let listing: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(
+        listing,
+        vec!["synth-6".to_string()],
+        "no temporary folders left behind"
+    );
+
+    let k = parse_matrix(&written.scene_dir.join("camera-intrinsics.txt"));
+    assert_eq!(
+        k,
+        vec![
+            vec![146.25, 0.0, 80.0],
+            vec![0.0, 146.25, 60.0],
+            vec![0.0, 0.0, 1.0]
+        ]
+    );
+
+    let scene = Scene::generate(6);
+    let poses = scene.camera_path(3);
+    for (i, pose) in poses.iter().enumerate() {
+        let stem = written.sequence_dir.join(format!("frame-{i:06}"));
+        let m = parse_matrix(&stem.with_extension("pose.txt"));
+        let m = Matrix4::from_fn(|r, c| m[r][c]);
+        // `%.18e` keeps 19 significant digits, enough to round-trip every f64 exactly.
+        assert_eq!(m, pose.to_homogeneous());
+        let r = m.fixed_view::<3, 3>(0, 0);
+        assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-12);
+        assert!((r.determinant() - 1.0).abs() < 1e-12);
+        assert_eq!(
+            m.row(3).into_owned(),
+            nalgebra::RowVector4::new(0.0, 0.0, 0.0, 1.0)
+        );
+
+        let colour = image::open(stem.with_extension("color.png")).unwrap();
+        let depth = image::open(stem.with_extension("depth.png")).unwrap();
+        assert_eq!(colour.color(), ColorType::Rgb8);
+        assert_eq!(depth.color(), ColorType::L16);
+        assert_eq!(colour.dimensions(), (160, 120));
+        assert_eq!(depth.dimensions(), (160, 120));
+        let (rgb, d) = scene.render(pose, &config.intrinsics, 160, 120);
+        assert_eq!(colour.to_rgb8().as_raw(), rgb.as_raw());
+        assert_eq!(depth.to_luma16().as_raw(), d.as_raw());
+    }
+    assert!(!written.sequence_dir.join("frame-000003.pose.txt").exists());
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn write_sequence_rejects_bad_configs_without_touching_disk() {
+    let out = temp_dir("bad-config");
+    let mut config = SynthConfig::new(0);
+    config.frames = 0;
+    let err = write_sequence(&config, &out).unwrap_err().to_string();
+    assert!(err.contains("frames"), "{err}");
+    let mut config = SynthConfig::new(0);
+    config.scene_name = "../escape".into();
+    let err = write_sequence(&config, &out).unwrap_err().to_string();
+    assert!(err.contains("scene name"), "{err}");
+    assert!(!out.exists());
+}
+
+fn matr(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_matr"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn cli_refuses_to_overwrite_without_force() {
+    let out = temp_dir("cli");
+    let out_s = out.to_str().unwrap();
+    let args = [
+        "synth", "--out", out_s, "--frames", "2", "--width", "64", "--height", "48", "--seed", "9",
+    ];
+    let first = matr(&args);
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    let pose_file = out.join("synth-9/seq-01/frame-000001.pose.txt");
+    let before = std::fs::read(&pose_file).unwrap();
+
+    let again = matr(&args);
+    assert!(!again.status.success());
+    let stderr = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        stderr.contains("already exists") && stderr.contains("synth-9"),
+        "{stderr}"
+    );
+    assert_eq!(
+        stderr.trim().lines().count(),
+        1,
+        "one-line message: {stderr}"
+    );
+    assert_eq!(std::fs::read(&pose_file).unwrap(), before);
+
+    // --force replaces it, here with a different sequence length.
+    let forced = matr(&[
+        "synth", "--out", out_s, "--frames", "1", "--width", "64", "--height", "48", "--seed", "9",
+        "--force",
+    ]);
+    assert!(
+        forced.status.success(),
+        "{}",
+        String::from_utf8_lossy(&forced.stderr)
+    );
+    assert!(out.join("synth-9/seq-01/frame-000000.pose.txt").exists());
+    assert!(
+        !pose_file.exists(),
+        "the old scene was replaced, not merged"
+    );
+    let listing = std::fs::read_dir(&out).unwrap().count();
+    assert_eq!(listing, 1, "no temporary or backup folders left");
+
+    let bad = matr(&["synth", "--out", out_s, "--frames", "0", "--scene", "other"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("frames"));
+    assert!(!out.join("other").exists());
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+#[test]
+fn frames_have_mostly_valid_depth_and_rich_texture() {
+    let scene = Scene::generate(0);
+    let k = Intrinsics::for_size(W, H);
+    let noise = SensorNoise::default();
+    for (n, pose) in scene.camera_path(60).iter().enumerate().step_by(30) {
+        let (rgb, depth) = scene.render_noisy(pose, &k, W, H, &noise, n as u64);
+        let valid: Vec<f64> = depth
+            .as_raw()
+            .iter()
+            .filter(|&&d| d > 0)
+            .map(|&d| d as f64 / 1000.0)
+            .collect();
+        let fraction = valid.len() as f64 / (W * H) as f64;
+        assert!(
+            fraction > 0.85 && fraction < 0.999,
+            "frame {n}: valid depth fraction {fraction}"
+        );
+        let mean_depth = valid.iter().sum::<f64>() / valid.len() as f64;
+        assert!(
+            (1.0..4.0).contains(&mean_depth),
+            "frame {n}: mean depth {mean_depth}"
+        );
+
+        let grey: Vec<f64> = rgb
+            .pixels()
+            .map(|p| (p.0[0] as f64 + p.0[1] as f64 + p.0[2] as f64) / 3.0)
+            .collect();
+        let mean = grey.iter().sum::<f64>() / grey.len() as f64;
+        let std = (grey.iter().map(|g| (g - mean).powi(2)).sum::<f64>() / grey.len() as f64).sqrt();
+        assert!(std > 15.0, "frame {n}: grey std {std}");
+        // Texture everywhere, not just at a few edges: many 16×16 tiles have a mean horizontal
+        // gradient above 3 grey levels (beyond the 2-level colour noise). Real 7-Scenes
+        // redkitchen frames resized to 320×240 give 0.33–0.66 (frames 0, 200, 400); these give ~0.7.
+        let (tw, th) = (W as usize / 16, H as usize / 16);
+        let mut textured = 0;
+        for ty in 0..th {
+            for tx in 0..tw {
+                let mut grad = 0.0;
+                for r in ty * 16..ty * 16 + 16 {
+                    for c in tx * 16..tx * 16 + 15 {
+                        grad += (grey[r * W as usize + c + 1] - grey[r * W as usize + c]).abs();
+                    }
+                }
+                textured += (grad / (16.0 * 15.0) > 3.0) as usize;
+            }
+        }
+        assert!(
+            textured as f64 > 0.5 * (tw * th) as f64,
+            "frame {n}: {textured}/{} textured tiles",
+            tw * th
+        );
+    }
+}
