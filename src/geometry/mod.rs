@@ -1,1 +1,44 @@
 //! Point clouds, cameras, SE(3), grid subsampling, spatial search and the KPConv graph pyramid.
+//!
+//! Conventions: a point is `[f32; 3]` in metres (the network's precision); transforms and camera
+//! maths are f64. Pixels are (row, col). Indices into point arrays are `u32`.
+
+pub mod camera;
+pub mod depth;
+pub mod grid;
+pub mod se3;
+pub mod search;
+
+pub use camera::{BackProjection, CameraError, Intrinsics};
+pub use depth::{DepthError, DepthImage};
+pub use grid::{grid_subsample, GridError};
+pub use se3::{Rigid, Se3Error};
+pub use search::{Neighbor, NeighborTable, PointIndex, SearchError};
+
+/// A 3-D point in metres.
+pub type Point = [f32; 3];
+
+use std::io::Write;
+use std::path::Path;
+
+/// Writes `bytes` to a sibling temporary file, then renames it onto `path`, so readers never see
+/// a half-written file.
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let name = path
+        .file_name()
+        .ok_or_else(|| std::io::Error::other("path has no file name"))?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".tmp{}", std::process::id()));
+    let tmp = path.with_file_name(tmp_name);
+    let result = (|| {
+        let mut file = std::fs::File::create(&tmp)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        std::fs::rename(&tmp, path)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}

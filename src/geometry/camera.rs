@@ -1,0 +1,223 @@
+//! Pinhole camera: intrinsics, depth back-projection (SPEC §6.1) and point projection (SPEC §6.2).
+//!
+//! Pixels are (row, col); col = fx·X/Z + cx, row = fy·Y/Z + cy (CONTRACTS.md), no +0.5 offset.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use super::depth::DepthImage;
+use super::se3::Rigid;
+
+/// Depths above this many millimetres (6 m) are dropped, as in the reference model.
+pub const MAX_DEPTH_MM: u16 = 6000;
+/// Depth value 7-Scenes uses for "no measurement" (0 is the other invalid value).
+pub const INVALID_DEPTH_MM: u16 = 65535;
+/// Lower bound on Z in projection, so points on or behind the camera plane do not divide by 0.
+pub const MIN_PROJECTION_DEPTH: f64 = 1e-8;
+
+/// Pinhole intrinsics in pixels; always validated (finite, positive focal lengths).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+#[derive(Debug)]
+pub enum CameraError {
+    /// Focal lengths must be finite and > 0, centres finite.
+    InvalidIntrinsics { fx: f64, fy: f64, cx: f64, cy: f64 },
+    /// An intrinsics file could not be read.
+    Io { path: PathBuf, message: String },
+    /// An intrinsics file is not a 3×3 pinhole matrix.
+    BadFile { path: PathBuf, message: String },
+}
+
+impl fmt::Display for CameraError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            CameraError::InvalidIntrinsics { fx, fy, cx, cy } => write!(
+                f,
+                "invalid intrinsics fx={fx} fy={fy} cx={cx} cy={cy}: focal lengths must be finite and positive"
+            ),
+            CameraError::Io { path, message } => write!(f, "{}: {message}", path.display()),
+            CameraError::BadFile { path, message } => write!(
+                f,
+                "{}: not a 3×3 intrinsics matrix: {message}",
+                path.display()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for CameraError {}
+
+impl Intrinsics {
+    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Result<Self, CameraError> {
+        let ok = fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0;
+        if !ok || !cx.is_finite() || !cy.is_finite() {
+            return Err(CameraError::InvalidIntrinsics { fx, fy, cx, cy });
+        }
+        Ok(Intrinsics { fx, fy, cx, cy })
+    }
+
+    /// From `[fx, fy, cx, cy]` (the CONTRACTS.md order).
+    pub fn from_array(k: [f64; 4]) -> Result<Self, CameraError> {
+        Self::new(k[0], k[1], k[2], k[3])
+    }
+
+    pub fn to_array(&self) -> [f64; 4] {
+        [self.fx, self.fy, self.cx, self.cy]
+    }
+
+    /// The 7-Scenes depth camera: 585, 585, 320, 240.
+    pub fn seven_scenes() -> Self {
+        Intrinsics {
+            fx: 585.0,
+            fy: 585.0,
+            cx: 320.0,
+            cy: 240.0,
+        }
+    }
+
+    /// Reads a whitespace-separated 3×3 matrix `fx 0 cx / 0 fy cy / 0 0 1`
+    /// (`camera-intrinsics.txt`). Skew and the last row are checked, not silently ignored.
+    pub fn read_file(path: &Path) -> Result<Self, CameraError> {
+        let text = std::fs::read_to_string(path).map_err(|e| CameraError::Io {
+            path: path.to_path_buf(),
+            message: format!("cannot read: {e}"),
+        })?;
+        Self::parse_matrix(&text).map_err(|message| CameraError::BadFile {
+            path: path.to_path_buf(),
+            message,
+        })
+    }
+
+    fn parse_matrix(text: &str) -> Result<Self, String> {
+        let values: Vec<f64> = text
+            .split_whitespace()
+            .map(|t| {
+                t.parse::<f64>()
+                    .map_err(|_| format!("'{t}' is not a number"))
+            })
+            .collect::<Result<_, _>>()?;
+        if values.len() != 9 {
+            return Err(format!("expected 9 numbers, found {}", values.len()));
+        }
+        let zero_entries = [
+            (1, "K[0][1] (skew)"),
+            (3, "K[1][0]"),
+            (6, "K[2][0]"),
+            (7, "K[2][1]"),
+        ];
+        for (i, name) in zero_entries {
+            if values[i] != 0.0 {
+                return Err(format!("{name} is {}, expected 0", values[i]));
+            }
+        }
+        if values[8] != 1.0 {
+            return Err(format!("K[2][2] is {}, expected 1", values[8]));
+        }
+        Self::new(values[0], values[4], values[2], values[5]).map_err(|e| e.to_string())
+    }
+
+    /// Pixel (row, col) of a camera-frame point, as floats: no rounding and no bounds check;
+    /// Z is clamped to ≥ [`MIN_PROJECTION_DEPTH`], so points behind the camera land far away.
+    pub fn project(&self, p: &[f64; 3]) -> [f64; 2] {
+        let z = p[2].max(MIN_PROJECTION_DEPTH);
+        [self.fy * p[1] / z + self.cy, self.fx * p[0] / z + self.cx]
+    }
+
+    /// Camera-frame point of pixel (row, col) at depth `z` metres.
+    pub fn unproject(&self, row: f64, col: f64, z: f64) -> [f64; 3] {
+        [
+            (col - self.cx) * z / self.fx,
+            (row - self.cy) * z / self.fy,
+            z,
+        ]
+    }
+}
+
+/// Projects fragment-frame points through `cloud_to_camera` to (row, col) (SPEC §6.2).
+pub fn project_points(
+    k: &Intrinsics,
+    cloud_to_camera: &Rigid,
+    points: &[[f32; 3]],
+) -> Vec<[f32; 2]> {
+    points
+        .iter()
+        .map(|p| {
+            let cam = cloud_to_camera.apply(&[p[0] as f64, p[1] as f64, p[2] as f64]);
+            let [row, col] = k.project(&cam);
+            [row as f32, col as f32]
+        })
+        .collect()
+}
+
+/// The depth map as a dense point grid (SPEC §6.1): one entry per pixel, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BackProjection {
+    pub width: usize,
+    pub height: usize,
+    /// Camera-frame point of every pixel; (0, 0, 0) where invalid.
+    pub points: Vec<[f32; 3]>,
+    /// Pixel has a usable depth: not 0, not 65535, not beyond 6 m.
+    pub valid: Vec<bool>,
+}
+
+impl BackProjection {
+    /// (row, col) of flat pixel index `i`.
+    pub fn pixel(&self, i: usize) -> [u32; 2] {
+        [(i / self.width) as u32, (i % self.width) as u32]
+    }
+
+    pub fn valid_count(&self) -> usize {
+        self.valid.iter().filter(|&&v| v).count()
+    }
+
+    /// Only the valid pixels, in row-major order: their points and (row, col).
+    pub fn compact(&self) -> (Vec<[f32; 3]>, Vec<[u32; 2]>) {
+        let mut points = Vec::with_capacity(self.valid_count());
+        let mut pixels = Vec::with_capacity(points.capacity());
+        for (i, (&p, &v)) in self.points.iter().zip(&self.valid).enumerate() {
+            if v {
+                points.push(p);
+                pixels.push(self.pixel(i));
+            }
+        }
+        (points, pixels)
+    }
+}
+
+/// Whether a raw depth value is a measurement the model uses.
+pub fn depth_is_valid(mm: u16) -> bool {
+    mm != 0 && mm != INVALID_DEPTH_MM && mm <= MAX_DEPTH_MM
+}
+
+/// Back-projects every pixel: z = mm/1000, X = (col − cx)·z/fx, Y = (row − cy)·z/fy, using the
+/// correct integer row (SPEC §6.6 notes the reference's fractional-row quirk; we do not copy it).
+/// Computed in f64, stored as f32.
+pub fn back_project(depth: &DepthImage, k: &Intrinsics) -> BackProjection {
+    let mut points = Vec::with_capacity(depth.mm.len());
+    let mut valid = Vec::with_capacity(depth.mm.len());
+    for row in 0..depth.height {
+        for col in 0..depth.width {
+            let mm = depth.mm[row * depth.width + col];
+            if depth_is_valid(mm) {
+                let p = k.unproject(row as f64, col as f64, mm as f64 / 1000.0);
+                points.push([p[0] as f32, p[1] as f32, p[2] as f32]);
+                valid.push(true);
+            } else {
+                points.push([0.0; 3]);
+                valid.push(false);
+            }
+        }
+    }
+    BackProjection {
+        width: depth.width,
+        height: depth.height,
+        points,
+        valid,
+    }
+}

@@ -1,0 +1,349 @@
+//! Exact nearest-neighbour, k-nearest and radius search over a fixed set of support points
+//! (kiddo k-d tree, queries in parallel with rayon).
+//!
+//! **One metric, one tie rule.** Distances are squared Euclidean computed in f64 from the f32
+//! coordinates ([`dist2`]); results are ordered by (distance, support index), so equal distances
+//! go to the smaller index. kiddo (which works in f32) only proposes candidates: every query asks
+//! it for a slightly enlarged radius and the exact f64 rule then decides membership and order.
+//! The results are therefore exactly those of a brute-force search with the same rule, whatever
+//! the tree layout or thread count. Radius membership is inclusive: d ≤ r.
+
+use std::fmt;
+use std::num::NonZeroUsize;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+
+/// Relative enlargement of kiddo's f32 search radius; f32 rounding of a squared distance is
+/// ~1e-7 relative, so 1e-5 safely over-covers and the exact f64 test then filters.
+const CANDIDATE_MARGIN: f64 = 1e-5;
+
+/// Squared Euclidean distance in f64: the metric of every query in this module.
+#[inline]
+pub fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f64 {
+    let dx = a[0] as f64 - b[0] as f64;
+    let dy = a[1] as f64 - b[1] as f64;
+    let dz = a[2] as f64 - b[2] as f64;
+    dx * dx + dy * dy + dz * dz
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum SearchError {
+    /// An index needs at least one support point.
+    NoSupports,
+    /// Support point `index` has a NaN or infinite coordinate.
+    NonFiniteSupport { index: usize },
+    /// Query point `index` has a NaN or infinite coordinate.
+    NonFiniteQuery { index: usize },
+    /// Radius must be finite and ≥ 0.
+    BadRadius(f64),
+    /// More supports than a `u32` index can address.
+    TooManySupports(usize),
+}
+
+impl fmt::Display for SearchError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SearchError::NoSupports => write!(f, "cannot search an empty point set"),
+            SearchError::NonFiniteSupport { index } => {
+                write!(f, "support point {index} has a NaN or infinite coordinate")
+            }
+            SearchError::NonFiniteQuery { index } => {
+                write!(f, "query point {index} has a NaN or infinite coordinate")
+            }
+            SearchError::BadRadius(r) => write!(f, "search radius {r} must be finite and ≥ 0"),
+            SearchError::TooManySupports(n) => {
+                write!(f, "{n} support points exceed the u32 index range")
+            }
+        }
+    }
+}
+
+impl std::error::Error for SearchError {}
+
+/// One search result: a support index and its squared distance to the query.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Neighbor {
+    pub index: u32,
+    pub dist2: f64,
+}
+
+/// Sorts by (distance, index): the module's tie rule.
+fn sort_neighbors(list: &mut [Neighbor]) {
+    list.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+}
+
+/// An M × `width` table of support indices, row-major; row i holds the neighbours of query i in
+/// order, `counts[i]` of them, then the sentinel (= number of supports) as padding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NeighborTable {
+    pub rows: usize,
+    pub width: usize,
+    pub sentinel: u32,
+    pub indices: Vec<u32>,
+    pub counts: Vec<u32>,
+}
+
+impl NeighborTable {
+    /// Builds the table from per-query sorted lists; width = longest list.
+    fn from_lists(lists: Vec<Vec<Neighbor>>, sentinel: u32) -> Self {
+        let width = lists.iter().map(Vec::len).max().unwrap_or(0);
+        let mut indices = vec![sentinel; lists.len() * width];
+        for (i, list) in lists.iter().enumerate() {
+            for (slot, n) in indices[i * width..].iter_mut().zip(list) {
+                *slot = n.index;
+            }
+        }
+        let counts = lists.iter().map(|list| list.len() as u32).collect();
+        NeighborTable {
+            rows: lists.len(),
+            width,
+            sentinel,
+            indices,
+            counts,
+        }
+    }
+
+    /// Row `i` including padding.
+    pub fn row(&self, i: usize) -> &[u32] {
+        &self.indices[i * self.width..(i + 1) * self.width]
+    }
+
+    /// The real (non-sentinel) neighbours of query `i`.
+    pub fn neighbors(&self, i: usize) -> &[u32] {
+        &self.row(i)[..self.counts[i] as usize]
+    }
+}
+
+/// A k-d tree over support points; build once, query many times (`Sync`, queries in parallel).
+pub struct PointIndex {
+    tree: ImmutableKdTree<f32, 3>,
+    points: Vec<[f32; 3]>,
+}
+
+impl fmt::Debug for PointIndex {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "PointIndex({} points)", self.points.len())
+    }
+}
+
+fn check_queries(queries: &[[f32; 3]]) -> Result<(), SearchError> {
+    match queries
+        .iter()
+        .position(|q| q.iter().any(|c| !c.is_finite()))
+    {
+        Some(index) => Err(SearchError::NonFiniteQuery { index }),
+        None => Ok(()),
+    }
+}
+
+fn check_radius(radius: f64) -> Result<(), SearchError> {
+    if radius.is_finite() && radius >= 0.0 {
+        Ok(())
+    } else {
+        Err(SearchError::BadRadius(radius))
+    }
+}
+
+impl PointIndex {
+    /// Indexes `points` (copied); they must be finite and non-empty.
+    pub fn new(points: &[[f32; 3]]) -> Result<Self, SearchError> {
+        if points.is_empty() {
+            return Err(SearchError::NoSupports);
+        }
+        if points.len() >= u32::MAX as usize {
+            return Err(SearchError::TooManySupports(points.len()));
+        }
+        if let Some(index) = points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+            return Err(SearchError::NonFiniteSupport { index });
+        }
+        let tree = ImmutableKdTree::new_from_slice(points)
+            .map_err(|_| SearchError::TooManySupports(points.len()))?;
+        Ok(PointIndex {
+            tree,
+            points: points.to_vec(),
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Always false (an index is never empty); present for clippy's `len` convention.
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    pub fn points(&self) -> &[[f32; 3]] {
+        &self.points
+    }
+
+    /// The sentinel index used for padding: the number of supports.
+    pub fn sentinel(&self) -> u32 {
+        self.points.len() as u32
+    }
+
+    /// All supports with d² ≤ `r2`, unsorted (q must be finite).
+    fn collect_within(&self, q: &[f32; 3], r2: f64, out: &mut Vec<Neighbor>) {
+        let candidate_r2 = (r2 * (1.0 + CANDIDATE_MARGIN)) as f32 + f32::MIN_POSITIVE;
+        self.tree
+            .query(q)
+            .within::<SquaredEuclidean<f32>>(candidate_r2)
+            .unsorted()
+            .visit(|hit| {
+                let d2 = dist2(q, &self.points[hit.item as usize]);
+                if d2 <= r2 {
+                    out.push(Neighbor {
+                        index: hit.item,
+                        dist2: d2,
+                    });
+                }
+            });
+    }
+
+    fn nearest_unchecked(&self, q: &[f32; 3]) -> Neighbor {
+        let guess = self
+            .tree
+            .query(q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        // kiddo's f32 answer bounds the true nearest distance; rescan that ball exactly for ties
+        // and f32 rounding.
+        let bound = dist2(q, &self.points[guess.item as usize]);
+        let mut ball = Vec::new();
+        self.collect_within(q, bound, &mut ball);
+        ball.into_iter()
+            .min_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)))
+            .expect("the guessed point itself lies within its own distance")
+    }
+
+    fn knn_unchecked(&self, q: &[f32; 3], k: usize) -> Vec<Neighbor> {
+        let k = k.min(self.len());
+        let Some(k_nz) = NonZeroUsize::new(k) else {
+            return Vec::new();
+        };
+        let guesses = self
+            .tree
+            .query(q)
+            .nearest_n::<SquaredEuclidean<f32>>(k_nz)
+            .execute();
+        // The k-th guess bounds the true k-th distance from above (k real points lie within it).
+        let bound = guesses
+            .iter()
+            .map(|g| dist2(q, &self.points[g.item as usize]))
+            .fold(0.0, f64::max);
+        let mut ball = Vec::new();
+        self.collect_within(q, bound, &mut ball);
+        sort_neighbors(&mut ball);
+        ball.truncate(k);
+        ball
+    }
+
+    fn within_unchecked(&self, q: &[f32; 3], radius: f64, limit: usize) -> Vec<Neighbor> {
+        let mut found = Vec::new();
+        self.collect_within(q, radius * radius, &mut found);
+        sort_neighbors(&mut found);
+        found.truncate(limit);
+        found
+    }
+
+    fn any_within_unchecked(&self, q: &[f32; 3], r2: f64) -> bool {
+        let guess = self
+            .tree
+            .query(q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
+        let d2 = dist2(q, &self.points[guess.item as usize]);
+        if d2 <= r2 {
+            return true;
+        }
+        // kiddo ranks in f32; only when its nearest is within rounding of the radius can another
+        // support be exactly inside, so only then rescan exactly.
+        if d2 > r2 * (1.0 + CANDIDATE_MARGIN) + f64::from(f32::MIN_POSITIVE) {
+            return false;
+        }
+        let mut ball = Vec::new();
+        self.collect_within(q, r2, &mut ball);
+        !ball.is_empty()
+    }
+
+    /// Whether some support lies within `radius` of `q` (inclusive); no allocation in the
+    /// common case.
+    pub fn any_within(&self, q: &[f32; 3], radius: f64) -> Result<bool, SearchError> {
+        check_queries(std::slice::from_ref(q))?;
+        check_radius(radius)?;
+        Ok(self.any_within_unchecked(q, radius * radius))
+    }
+
+    /// How many queries have at least one support within `radius` (in parallel).
+    pub fn count_within(&self, queries: &[[f32; 3]], radius: f64) -> Result<usize, SearchError> {
+        check_queries(queries)?;
+        check_radius(radius)?;
+        let r2 = radius * radius;
+        Ok(queries
+            .par_iter()
+            .filter(|q| self.any_within_unchecked(q, r2))
+            .count())
+    }
+
+    /// The nearest support of `q` (smallest index on ties).
+    pub fn nearest(&self, q: &[f32; 3]) -> Result<Neighbor, SearchError> {
+        check_queries(std::slice::from_ref(q))?;
+        Ok(self.nearest_unchecked(q))
+    }
+
+    /// Nearest support of every query, in parallel.
+    pub fn nearest_all(&self, queries: &[[f32; 3]]) -> Result<Vec<Neighbor>, SearchError> {
+        check_queries(queries)?;
+        Ok(queries
+            .par_iter()
+            .map(|q| self.nearest_unchecked(q))
+            .collect())
+    }
+
+    /// The `k` nearest supports of `q` (fewer if there are fewer supports), sorted.
+    pub fn knn(&self, q: &[f32; 3], k: usize) -> Result<Vec<Neighbor>, SearchError> {
+        check_queries(std::slice::from_ref(q))?;
+        Ok(self.knn_unchecked(q, k))
+    }
+
+    /// k nearest supports of every query as a table of width min(k, supports).
+    pub fn knn_table(&self, queries: &[[f32; 3]], k: usize) -> Result<NeighborTable, SearchError> {
+        check_queries(queries)?;
+        let lists = queries
+            .par_iter()
+            .map(|q| self.knn_unchecked(q, k))
+            .collect();
+        Ok(NeighborTable::from_lists(lists, self.sentinel()))
+    }
+
+    /// Supports within `radius` of `q` (inclusive), sorted, the first `limit` kept.
+    pub fn within(
+        &self,
+        q: &[f32; 3],
+        radius: f64,
+        limit: usize,
+    ) -> Result<Vec<Neighbor>, SearchError> {
+        check_queries(std::slice::from_ref(q))?;
+        check_radius(radius)?;
+        Ok(self.within_unchecked(q, radius, limit))
+    }
+
+    /// The KPConv neighbour table (SPEC §3.1): for every query, supports within `radius` sorted
+    /// by distance, truncated to `limit`, padded with the sentinel; width = the longest row
+    /// (≤ `limit`). Queries and supports may be different sets.
+    pub fn radius_table(
+        &self,
+        queries: &[[f32; 3]],
+        radius: f64,
+        limit: usize,
+    ) -> Result<NeighborTable, SearchError> {
+        check_queries(queries)?;
+        check_radius(radius)?;
+        let lists = queries
+            .par_iter()
+            .map(|q| self.within_unchecked(q, radius, limit))
+            .collect();
+        Ok(NeighborTable::from_lists(lists, self.sentinel()))
+    }
+}
