@@ -4,12 +4,14 @@
 //! maths are f64. Pixels are (row, col). Indices into point arrays are `u32`.
 
 pub mod camera;
+pub mod cloud_io;
 pub mod depth;
 pub mod grid;
 pub mod se3;
 pub mod search;
 
 pub use camera::{BackProjection, CameraError, Intrinsics};
+pub use cloud_io::{read_cloud, CloudError};
 pub use depth::{DepthError, DepthImage};
 pub use grid::{grid_subsample, GridError};
 pub use se3::{Rigid, Se3Error};
