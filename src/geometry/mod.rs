@@ -7,6 +7,7 @@ pub mod camera;
 pub mod cloud_io;
 pub mod depth;
 pub mod grid;
+pub mod pyramid;
 pub mod se3;
 pub mod search;
 
@@ -14,6 +15,10 @@ pub use camera::{BackProjection, CameraError, Intrinsics};
 pub use cloud_io::{read_cloud, CloudError};
 pub use depth::{DepthError, DepthImage};
 pub use grid::{grid_subsample, GridError};
+pub use pyramid::{
+    build_pyramid, calibrate_neighbor_limits, partition_points, PointPatches, Pyramid,
+    PyramidConfig, PyramidError,
+};
 pub use se3::{Rigid, Se3Error};
 pub use search::{Neighbor, NeighborTable, PointIndex, SearchError};
 
