@@ -1,0 +1,380 @@
+//! Prepared folder → training / evaluation samples (SPEC.md §1.2, §6.6).
+//!
+//! A [`PreparedDataset`] is the list of pair records of a folder (optionally one split of it).
+//! [`load_sample`] turns record `i` into a [`Sample`]: grayscale image with its mean removed,
+//! depth, intrinsics, cloud (capped at `max_points` by a seeded random permutation), ground truth,
+//! the training-time augmentation, and the pixel–point ground-truth correspondences.
+//! [`BackgroundLoader`] does the same one sample ahead on a thread.
+//!
+//! Determinism: every random choice of sample `i` in epoch `e` comes from a generator seeded by
+//! (seed, e, i) alone, and the epoch's order from (seed, e); so the samples do not depend on timing,
+//! threads or which samples were loaded before.
+
+use super::colour::{grayscale, remove_mean};
+use super::metadata::{read_metadata, PairRecord};
+use super::rng::SplitMix64;
+use super::splits::Split;
+use super::DataError;
+use crate::geometry::camera::back_project;
+use crate::geometry::{DepthImage, Intrinsics, PointIndex, Rigid};
+use nalgebra::{Matrix3, Vector3};
+use std::path::{Path, PathBuf};
+use std::sync::mpsc::{sync_channel, Receiver};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+
+/// The records of a prepared folder; paths in them are relative to `root`.
+#[derive(Clone, Debug)]
+pub struct PreparedDataset {
+    pub root: PathBuf,
+    pub records: Vec<PairRecord>,
+}
+
+impl PreparedDataset {
+    /// Every pair of `root/metadata.jsonl`.
+    pub fn open(root: &Path) -> Result<Self, DataError> {
+        let records = read_metadata(&root.join("metadata.jsonl"))?;
+        Ok(PreparedDataset {
+            root: root.to_path_buf(),
+            records,
+        })
+    }
+
+    /// The pairs listed in `root/splits/<split>.txt`, in metadata order. An id in the split file
+    /// that the metadata lacks is an error.
+    pub fn open_split(root: &Path, split: Split) -> Result<Self, DataError> {
+        let mut dataset = Self::open(root)?;
+        let path = root.join("splits").join(format!("{}.txt", split.name()));
+        let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
+        let ids: std::collections::HashSet<&str> = text
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .collect();
+        for id in &ids {
+            if !dataset.records.iter().any(|r| r.id == *id) {
+                return Err(DataError::format(
+                    &path,
+                    format!("id {id} is not in metadata.jsonl"),
+                ));
+            }
+        }
+        dataset.records.retain(|r| ids.contains(r.id.as_str()));
+        Ok(dataset)
+    }
+
+    /// Keeps the pairs with overlap ≥ `min_overlap` (the 7-Scenes loader's filter, SPEC.md §0).
+    pub fn filter_min_overlap(&mut self, min_overlap: f64) {
+        self.records.retain(|r| r.overlap >= min_overlap);
+    }
+
+    pub fn len(&self) -> usize {
+        self.records.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.records.is_empty()
+    }
+}
+
+/// How samples are made.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoaderConfig {
+    /// Random subset of at most this many cloud points (training: 30000; SPEC.md §0).
+    pub max_points: Option<usize>,
+    /// Apply the training-time rigid augmentation and noise (SPEC.md §1.2 step 6).
+    pub augment: bool,
+    /// Shuffle the order every epoch.
+    pub shuffle: bool,
+    pub seed: u64,
+    /// Ground-truth correspondence radii (SPEC.md §0: 0.0375 m, 8 px).
+    pub matching_radius_3d: f64,
+    pub matching_radius_2d: f64,
+}
+
+/// The global seed of the reference configuration.
+pub const DEFAULT_SEED: u64 = 7351;
+
+impl LoaderConfig {
+    /// Training: 30000 points, augmentation, shuffled.
+    pub fn training(seed: u64) -> Self {
+        LoaderConfig {
+            max_points: Some(30_000),
+            augment: true,
+            shuffle: true,
+            seed,
+            matching_radius_3d: 0.0375,
+            matching_radius_2d: 8.0,
+        }
+    }
+
+    /// Validation / test: no augmentation, file order, `max_points` as the preset says.
+    pub fn evaluation(max_points: Option<usize>) -> Self {
+        LoaderConfig {
+            max_points,
+            augment: false,
+            shuffle: false,
+            seed: DEFAULT_SEED,
+            matching_radius_3d: 0.0375,
+            matching_radius_2d: 8.0,
+        }
+    }
+}
+
+/// Pixel–point ground-truth correspondences (SPEC.md §6.6), ordered by pixel.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GtCorrespondences {
+    /// (row, col) of each pixel.
+    pub pixels: Vec<[u32; 2]>,
+    /// Index into [`Sample::points`].
+    pub point_indices: Vec<u32>,
+    /// row·W + col.
+    pub flat_pixels: Vec<u32>,
+}
+
+/// One training / evaluation sample.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sample {
+    pub id: String,
+    /// Index of the record in the dataset.
+    pub index: usize,
+    pub height: usize,
+    pub width: usize,
+    /// Grayscale in [0, 1] minus its mean, row-major H·W.
+    pub image: Vec<f32>,
+    /// Raw depth in millimetres, row-major H·W (0 / 65535 invalid, as in the file).
+    pub depth: Vec<f32>,
+    pub intrinsics: Intrinsics,
+    /// Fragment points after the cap and (training) augmentation.
+    pub points: Vec<[f32; 3]>,
+    /// Fragment frame → camera, consistent with `points` (up to the augmentation noise).
+    pub transform: Rigid,
+    pub correspondences: GtCorrespondences,
+    pub overlap: f64,
+}
+
+/// The augmentation's rigid motion A (SPEC.md §1.2 step 6) about `centroid`:
+/// axis from φ ~ U(0, 2π), θ ~ U(0, π) (not area-uniform, as in the reference), angle
+/// α ~ U(0, 1)·0.1π/√3, translation N(0, (0.1/√3)²) per axis; p ↦ R(p − c) + c + t.
+pub fn random_rigid_motion(rng: &mut SplitMix64, centroid: [f64; 3]) -> Rigid {
+    let phi = rng.uniform_in(0.0, std::f64::consts::TAU);
+    let theta = rng.uniform_in(0.0, std::f64::consts::PI);
+    let axis = Vector3::new(
+        theta.sin() * phi.cos(),
+        theta.sin() * phi.sin(),
+        theta.cos(),
+    );
+    let angle = rng.uniform() * 0.1 * std::f64::consts::PI / 3f64.sqrt();
+    let k = Matrix3::new(
+        0.0, -axis.z, axis.y, axis.z, 0.0, -axis.x, -axis.y, axis.x, 0.0,
+    );
+    let rotation = Matrix3::identity() + k * angle.sin() + k * k * (1.0 - angle.cos());
+    let sigma = 0.1 / 3f64.sqrt();
+    let shift = Vector3::new(
+        rng.normal() * sigma,
+        rng.normal() * sigma,
+        rng.normal() * sigma,
+    );
+    let c = Vector3::from(centroid);
+    Rigid {
+        rotation,
+        translation: c - rotation * c + shift,
+    }
+}
+
+/// Half-width of the per-coordinate uniform noise added after the augmentation, metres.
+pub const AUGMENTATION_NOISE: f64 = 0.0025;
+
+/// Applies the augmentation in place: moves the points by a random A, sets T ← T ∘ A⁻¹, then adds
+/// U(±0.0025) noise to every coordinate (not compensated in T). Returns A.
+pub fn augment(points: &mut [[f32; 3]], transform: &mut Rigid, rng: &mut SplitMix64) -> Rigid {
+    let n = points.len().max(1) as f64;
+    let mut centroid = [0f64; 3];
+    for p in points.iter() {
+        for a in 0..3 {
+            centroid[a] += p[a] as f64 / n;
+        }
+    }
+    let motion = random_rigid_motion(rng, centroid);
+    *transform = transform.compose(&motion.inverse());
+    for p in points.iter_mut() {
+        let q = motion.apply(&[p[0] as f64, p[1] as f64, p[2] as f64]);
+        *p = std::array::from_fn(|a| {
+            (q[a] + rng.uniform_in(-AUGMENTATION_NOISE, AUGMENTATION_NOISE)) as f32
+        });
+    }
+    motion
+}
+
+/// Ground-truth correspondences (SPEC.md §6.6): mutual nearest neighbours in 3D between the
+/// valid-pixel points and the points moved to the camera by `transform`, kept when closer than
+/// `radius_3d` and when the pixel is within `radius_2d` of the point's projection truncated toward
+/// zero. Both tests are strict (<).
+pub fn ground_truth_correspondences(
+    depth: &DepthImage,
+    k: &Intrinsics,
+    points: &[[f32; 3]],
+    transform: &Rigid,
+    radius_3d: f64,
+    radius_2d: f64,
+) -> Result<GtCorrespondences, crate::geometry::SearchError> {
+    let (pixel_points, pixels) = back_project(depth, k).compact();
+    if pixel_points.is_empty() || points.is_empty() {
+        return Ok(GtCorrespondences::default());
+    }
+    let camera_points = transform.apply_points(points);
+    let pixel_to_point = PointIndex::new(&camera_points)?.nearest_all(&pixel_points)?;
+    let point_to_pixel = PointIndex::new(&pixel_points)?.nearest_all(&camera_points)?;
+    let mut gt = GtCorrespondences::default();
+    for (i, nn) in pixel_to_point.iter().enumerate() {
+        let j = nn.index as usize;
+        if point_to_pixel[j].index as usize != i || nn.dist2.sqrt() >= radius_3d {
+            continue;
+        }
+        let p = camera_points[j];
+        let [row, col] = k.project(&[p[0] as f64, p[1] as f64, p[2] as f64]);
+        let [pr, pc] = pixels[i];
+        let (dr, dc) = (pr as f64 - row.trunc(), pc as f64 - col.trunc());
+        if (dr * dr + dc * dc).sqrt() < radius_2d {
+            gt.pixels.push(pixels[i]);
+            gt.point_indices.push(j as u32);
+            gt.flat_pixels.push(pr * depth.width as u32 + pc);
+        }
+    }
+    Ok(gt)
+}
+
+/// Loads record `index` of `dataset` as it is seen in `epoch`.
+pub fn load_sample(
+    dataset: &PreparedDataset,
+    index: usize,
+    config: &LoaderConfig,
+    epoch: u64,
+) -> Result<Sample, DataError> {
+    let record = &dataset.records[index];
+    let mut rng = SplitMix64::for_item(config.seed, epoch, index as u64);
+    let image_path = dataset.root.join(&record.image);
+    let depth_path = dataset.root.join(&record.depth);
+    let cloud_path = dataset.root.join(&record.cloud);
+
+    let intrinsics = Intrinsics::from_array(record.intrinsics).map_err(|e| {
+        DataError::format(
+            &dataset.root.join("metadata.jsonl"),
+            format!("{}: {e}", record.id),
+        )
+    })?;
+    let mut transform =
+        Rigid::from_rows(&record.cloud_to_image).map_err(|e| DataError::NotRigid {
+            path: dataset.root.join("metadata.jsonl"),
+            problem: format!("{}: {e}", record.id),
+        })?;
+
+    let depth = DepthImage::read_png(&depth_path).map_err(|e| DataError::about(&depth_path, e))?;
+    let decoded = image::open(&image_path)
+        .map_err(|e| DataError::format(&image_path, format!("cannot read image: {e}")))?;
+    let found = (decoded.width(), decoded.height());
+    let expected = (depth.width as u32, depth.height as u32);
+    if found != expected {
+        return Err(DataError::SizeMismatch {
+            path: image_path,
+            expected,
+            found,
+        });
+    }
+    let mut image = grayscale(&decoded);
+
+    let mut points = crate::geometry::cloud_io::read_npy(&cloud_path)
+        .map_err(|e| DataError::about(&cloud_path, e))?;
+    if let Some(cap) = config.max_points {
+        if points.len() > cap {
+            let order = rng.permutation(points.len());
+            points = order[..cap].iter().map(|&i| points[i]).collect();
+        }
+    }
+    if config.augment {
+        augment(&mut points, &mut transform, &mut rng);
+    }
+    remove_mean(&mut image);
+    let correspondences = ground_truth_correspondences(
+        &depth,
+        &intrinsics,
+        &points,
+        &transform,
+        config.matching_radius_3d,
+        config.matching_radius_2d,
+    )
+    .map_err(|e| DataError::format(&cloud_path, format!("ground truth: {e}")))?;
+    Ok(Sample {
+        id: record.id.clone(),
+        index,
+        height: depth.height,
+        width: depth.width,
+        image,
+        depth: depth.mm.iter().map(|&d| d as f32).collect(),
+        intrinsics,
+        points,
+        transform,
+        correspondences,
+        overlap: record.overlap,
+    })
+}
+
+/// The order of the records in `epoch`: a seeded shuffle, or file order.
+pub fn epoch_order(len: usize, config: &LoaderConfig, epoch: u64) -> Vec<usize> {
+    if config.shuffle {
+        SplitMix64::for_item(config.seed, epoch, u64::MAX).permutation(len)
+    } else {
+        (0..len).collect()
+    }
+}
+
+/// Loads the samples of one epoch on a background thread, `capacity` ahead of the consumer
+/// (bounded channel). Yields exactly what sequential [`load_sample`] calls in [`epoch_order`] give.
+/// Dropping it stops the thread.
+pub struct BackgroundLoader {
+    receiver: Option<Receiver<Result<Sample, DataError>>>,
+    worker: Option<JoinHandle<()>>,
+}
+
+impl BackgroundLoader {
+    pub fn new(
+        dataset: Arc<PreparedDataset>,
+        config: LoaderConfig,
+        epoch: u64,
+        capacity: usize,
+    ) -> Self {
+        let (sender, receiver) = sync_channel(capacity.max(1));
+        let worker = std::thread::spawn(move || {
+            for index in epoch_order(dataset.len(), &config, epoch) {
+                let sample = load_sample(&dataset, index, &config, epoch);
+                let failed = sample.is_err();
+                // The consumer hung up, or the epoch cannot continue: stop.
+                if sender.send(sample).is_err() || failed {
+                    return;
+                }
+            }
+        });
+        BackgroundLoader {
+            receiver: Some(receiver),
+            worker: Some(worker),
+        }
+    }
+}
+
+impl Iterator for BackgroundLoader {
+    type Item = Result<Sample, DataError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        self.receiver.as_ref()?.recv().ok()
+    }
+}
+
+impl Drop for BackgroundLoader {
+    fn drop(&mut self) {
+        // Closing the channel first makes a blocked `send` fail, so the join cannot hang.
+        drop(self.receiver.take());
+        if let Some(worker) = self.worker.take() {
+            let _ = worker.join();
+        }
+    }
+}

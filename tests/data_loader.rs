@@ -1,0 +1,299 @@
+//! The sample loader on a prepared synthetic folder: image, cap, augmentation, ground-truth
+//! correspondences (against a brute-force mutual nearest neighbour) and the background thread.
+
+mod data_support;
+
+use data_support::*;
+use matr::data::loader::{
+    epoch_order, load_sample, random_rigid_motion, BackgroundLoader, LoaderConfig, PreparedDataset,
+};
+use matr::data::rng::SplitMix64;
+use matr::data::splits::Split;
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+
+/// One prepared synthetic folder shared by the tests of this file (built once).
+fn dataset() -> &'static PreparedDataset {
+    static DIR: OnceLock<(TempDir, PreparedDataset)> = OnceLock::new();
+    &DIR.get_or_init(|| {
+        let tmp = TempDir::new("loader");
+        write_seven_scenes(tmp.path(), "room", "seq-01", 50);
+        let out = tmp.path().join("out");
+        prepare(
+            &tmp.path().join("room"),
+            &out,
+            &[
+                "--dataset",
+                "7scenes",
+                "--image-stride",
+                "10",
+                "--min-overlap",
+                "0.3",
+            ],
+        );
+        let ds = PreparedDataset::open(&out).unwrap();
+        assert!(ds.len() >= 4, "{} pairs", ds.len());
+        (tmp, ds)
+    })
+    .1
+}
+
+fn plain() -> LoaderConfig {
+    LoaderConfig::evaluation(None)
+}
+
+#[test]
+fn image_depth_and_label_as_in_the_files() {
+    let ds = dataset();
+    let s = load_sample(ds, 1, &plain(), 0).unwrap();
+    let r = &ds.records[1];
+    assert_eq!((s.height, s.width), (HEIGHT as usize, WIDTH as usize));
+    // Grayscale: skimage weights on [0, 1] values, then the mean removed (f64 reference).
+    let rgb = image::open(ds.root.join(&r.image)).unwrap().into_rgb8();
+    let gray: Vec<f64> = rgb
+        .pixels()
+        .map(|p| (0.2125 * p[0] as f64 + 0.7154 * p[1] as f64 + 0.0721 * p[2] as f64) / 255.0)
+        .collect();
+    let mean = gray.iter().sum::<f64>() / gray.len() as f64;
+    for (got, g) in s.image.iter().zip(&gray) {
+        assert!((*got as f64 - (g - mean)).abs() < 1e-6);
+    }
+    let (_, _, mm) = read_depth_mm(&ds.root.join(&r.depth));
+    assert!(s.depth.iter().zip(&mm).all(|(a, b)| *a == *b as f32));
+    assert_eq!(s.points, read_cloud(&ds.root.join(&r.cloud)));
+    assert_eq!(s.transform.to_rows(), r.cloud_to_image);
+    assert_eq!(s.intrinsics.to_array(), K);
+}
+
+#[test]
+fn max_points_takes_a_seeded_random_subset() {
+    let ds = dataset();
+    let all = read_cloud(&ds.root.join(&ds.records[0].cloud));
+    let cap = LoaderConfig {
+        max_points: Some(500),
+        ..plain()
+    };
+    let a = load_sample(ds, 0, &cap, 0).unwrap();
+    let b = load_sample(ds, 0, &cap, 0).unwrap();
+    let c = load_sample(
+        ds,
+        0,
+        &LoaderConfig {
+            seed: 1,
+            ..cap.clone()
+        },
+        0,
+    )
+    .unwrap();
+    assert_eq!(a.points.len(), 500);
+    assert_eq!(a, b);
+    assert_ne!(a.points, c.points);
+    let mut bits: Vec<[u32; 3]> = a.points.iter().map(|p| p.map(f32::to_bits)).collect();
+    bits.sort();
+    bits.dedup();
+    assert_eq!(bits.len(), 500, "a subset has no repeats");
+    assert!(a.points.iter().all(|p| all.contains(p)));
+}
+
+#[test]
+fn augmentation_keeps_the_label_consistent() {
+    let ds = dataset();
+    let base = load_sample(ds, 2, &plain(), 0).unwrap();
+    let aug_config = LoaderConfig {
+        augment: true,
+        ..plain()
+    };
+    let aug = load_sample(ds, 2, &aug_config, 0).unwrap();
+    assert_eq!(base.points.len(), aug.points.len());
+    let (mut max_err, mut max_move) = (0f64, 0f64);
+    for (p, q) in base.points.iter().zip(&aug.points) {
+        let a = base.transform.apply_f32(p);
+        let b = aug.transform.apply_f32(q);
+        max_err = max_err.max(
+            (0..3)
+                .map(|i| (a[i] - b[i]).abs() as f64)
+                .fold(0.0, f64::max),
+        );
+        max_move = max_move.max(
+            (0..3)
+                .map(|i| (p[i] - q[i]).abs() as f64)
+                .fold(0.0, f64::max),
+        );
+    }
+    // T_aug·p_aug = T·p + R·noise, |noise_i| ≤ 0.0025: each coordinate within √3·0.0025 (+ f32 rounding).
+    assert!(
+        max_err <= 3f64.sqrt() * 0.0025 + 1e-5,
+        "label error {max_err}"
+    );
+    assert!(max_err > 0.001, "noise must be present ({max_err})");
+    assert!(
+        max_move > 0.01,
+        "augmentation must move the points ({max_move})"
+    );
+    // Another epoch, another motion; the image is never augmented.
+    let aug1 = load_sample(ds, 2, &aug_config, 1).unwrap();
+    assert_ne!(aug1.points, aug.points);
+    assert_eq!(aug.image, base.image);
+}
+
+#[test]
+fn augmentation_draws_the_spec_distributions() {
+    let mut rng = SplitMix64::new(3);
+    let n = 20_000;
+    let max_angle = 0.1 * std::f64::consts::PI / 3f64.sqrt();
+    let (mut angle_sum, mut t2, mut t_sum) = (0.0, [0.0; 3], [0.0; 3]);
+    for _ in 0..n {
+        let m = random_rigid_motion(&mut rng, [0.0; 3]);
+        let angle = m.rotation_angle();
+        assert!(angle <= max_angle + 1e-12);
+        angle_sum += angle;
+        for a in 0..3 {
+            t_sum[a] += m.translation[a];
+            t2[a] += m.translation[a] * m.translation[a];
+        }
+    }
+    // About the centroid: c only moves by the random shift (same draws with c = 0 give the shift).
+    let c = [0.3, -0.2, 1.0];
+    let about_c = random_rigid_motion(&mut SplitMix64::new(9), c);
+    let shift = random_rigid_motion(&mut SplitMix64::new(9), [0.0; 3]).translation;
+    let moved = about_c.apply(&c);
+    for a in 0..3 {
+        assert!((moved[a] - c[a] - shift[a]).abs() < 1e-12);
+    }
+    // α ~ U(0, max): mean max/2 (σ of the mean 0.0004). t ~ N(0, 0.1²/3) per axis.
+    assert!((angle_sum / n as f64 - max_angle / 2.0).abs() < 0.002);
+    let sigma = 0.1 / 3f64.sqrt();
+    for a in 0..3 {
+        let std = (t2[a] / n as f64).sqrt();
+        assert!((std - sigma).abs() < 0.03 * sigma, "axis {a}: std {std}");
+        assert!((t_sum[a] / n as f64).abs() < 0.003);
+    }
+}
+
+/// Brute-force mutual nearest neighbour (f64, ties to the smaller index) as SPEC.md §6.6 states it.
+#[test]
+fn ground_truth_correspondences_match_brute_force() {
+    let ds = dataset();
+    let config = LoaderConfig {
+        max_points: Some(3000),
+        augment: true,
+        ..plain()
+    };
+    for index in [0, 3] {
+        let s = load_sample(ds, index, &config, 0).unwrap();
+        let r = &ds.records[index];
+        let (w, h, mm) = read_depth_mm(&ds.root.join(&r.depth));
+        let pixels = back_project_brute(w, h, &mm, K);
+        let t = s.transform.to_matrix();
+        let cam: Vec<[f64; 3]> = s
+            .points
+            .iter()
+            .map(|p| apply(&t, [p[0] as f64, p[1] as f64, p[2] as f64]))
+            .collect();
+        // Pixel points in f32 as the library stores them.
+        let px: Vec<[f64; 3]> = pixels
+            .iter()
+            .map(|x| x.2.map(|c| c as f32 as f64))
+            .collect();
+        let cam32: Vec<[f64; 3]> = cam.iter().map(|p| p.map(|c| c as f32 as f64)).collect();
+        let d2 = |a: &[f64; 3], b: &[f64; 3]| (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>();
+        let nearest = |q: &[f64; 3], set: &[[f64; 3]]| {
+            let mut best = (f64::INFINITY, 0);
+            for (j, p) in set.iter().enumerate() {
+                let d = d2(q, p);
+                if d < best.0 {
+                    best = (d, j);
+                }
+            }
+            best
+        };
+        let point_to_pixel: Vec<usize> = cam32.iter().map(|p| nearest(p, &px).1).collect();
+        let mut expected = Vec::new();
+        for (i, q) in px.iter().enumerate() {
+            let (d, j) = nearest(q, &cam32);
+            if point_to_pixel[j] != i || d.sqrt() >= 0.0375 {
+                continue;
+            }
+            let p = cam32[j];
+            let col = (K[0] * p[0] / p[2] + K[2]).trunc();
+            let row = (K[1] * p[1] / p[2] + K[3]).trunc();
+            let (pr, pc) = (pixels[i].0 as f64, pixels[i].1 as f64);
+            if ((pr - row).powi(2) + (pc - col).powi(2)).sqrt() < 8.0 {
+                expected.push((pixels[i].0, pixels[i].1, j as u32));
+            }
+        }
+        let got: Vec<(u32, u32, u32)> = s
+            .correspondences
+            .pixels
+            .iter()
+            .zip(&s.correspondences.point_indices)
+            .map(|(p, &j)| (p[0], p[1], j))
+            .collect();
+        assert!(
+            expected.len() > 100,
+            "only {} correspondences",
+            expected.len()
+        );
+        assert_eq!(got, expected, "sample {index}");
+        for (p, &f) in s
+            .correspondences
+            .pixels
+            .iter()
+            .zip(&s.correspondences.flat_pixels)
+        {
+            assert_eq!(f, p[0] * WIDTH + p[1]);
+        }
+    }
+}
+
+#[test]
+fn background_loader_yields_the_sequential_samples() {
+    let ds = Arc::new(dataset().clone());
+    let config = LoaderConfig {
+        max_points: Some(800),
+        ..LoaderConfig::training(11)
+    };
+    for epoch in [0, 1] {
+        let order = epoch_order(ds.len(), &config, epoch);
+        let mut sorted = order.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..ds.len()).collect::<Vec<_>>());
+        let sequential: Vec<_> = order
+            .iter()
+            .map(|&i| load_sample(&ds, i, &config, epoch).unwrap())
+            .collect();
+        let background: Vec<_> = BackgroundLoader::new(ds.clone(), config.clone(), epoch, 2)
+            .map(Result::unwrap)
+            .collect();
+        assert_eq!(background, sequential, "epoch {epoch}");
+    }
+    assert_ne!(
+        epoch_order(ds.len(), &config, 0),
+        epoch_order(ds.len(), &config, 1)
+    );
+    // Dropping a loader mid-epoch stops its thread (this would hang otherwise).
+    let mut early = BackgroundLoader::new(ds.clone(), config, 0, 1);
+    assert!(early.next().unwrap().is_ok());
+    drop(early);
+}
+
+#[test]
+fn splits_and_missing_files() {
+    let ds = dataset();
+    let train = PreparedDataset::open_split(&ds.root, Split::Train).unwrap();
+    let val = PreparedDataset::open_split(&ds.root, Split::Val).unwrap();
+    assert_eq!(train.len() + val.len(), ds.len());
+    let mut filtered = ds.clone();
+    filtered.filter_min_overlap(0.9);
+    assert!(filtered.records.iter().all(|r| r.overlap >= 0.9));
+    let mut broken = ds.clone();
+    broken.records[0].cloud = "nope.npy".into();
+    let err = load_sample(&broken, 0, &plain(), 0)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("nope.npy"), "{err}");
+    let err = PreparedDataset::open(Path::new("/nonexistent-matr"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("metadata.jsonl"), "{err}");
+}

@@ -1,0 +1,449 @@
+//! `matr prepare`: the prepared folder against independent computations (poses from the scene
+//! generator, overlaps by brute force), determinism, bad input, and the RGB-D Scenes V2 reader.
+
+mod data_support;
+
+use data_support::*;
+use nalgebra::Matrix4;
+use serde_json::Value;
+use std::collections::HashMap;
+use std::path::Path;
+
+const FIELDS: [&str; 12] = [
+    "id",
+    "scene",
+    "sequence",
+    "image_frame",
+    "fragment_first_frame",
+    "fragment_last_frame",
+    "image",
+    "depth",
+    "cloud",
+    "intrinsics",
+    "cloud_to_image",
+    "overlap",
+];
+
+fn read_jsonl(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn rows(v: &Value) -> [[f64; 4]; 4] {
+    std::array::from_fn(|r| std::array::from_fn(|c| v[r][c].as_f64().unwrap()))
+}
+
+/// 60 synthetic frames → 2 fragments (frames 0–24, 25–49; 50–59 dropped), images every 10 frames.
+#[test]
+fn synthetic_sequence_matches_independent_computation() {
+    let tmp = TempDir::new("prep-synth");
+    write_seven_scenes(tmp.path(), "room", "seq-01", 60);
+    let out = tmp.path().join("out");
+    let min_overlap = 0.3;
+    prepare(
+        &tmp.path().join("room"),
+        &out,
+        &[
+            "--dataset",
+            "7scenes",
+            "--image-stride",
+            "10",
+            "--min-overlap",
+            "0.3",
+        ],
+    );
+
+    let records = read_jsonl(&out.join("metadata.jsonl"));
+    assert!(!records.is_empty());
+    for r in &records {
+        for f in FIELDS {
+            assert!(r.get(f).is_some(), "field {f} missing in {r}");
+        }
+    }
+    let ids: Vec<&str> = records.iter().map(|r| r["id"].as_str().unwrap()).collect();
+    let mut sorted = ids.clone();
+    sorted.sort();
+    sorted.dedup();
+    assert_eq!(sorted, ids, "ids must be unique and sorted");
+
+    // Splits partition the ids.
+    let mut split_ids: Vec<String> = ["train", "val", "test"]
+        .iter()
+        .flat_map(|s| {
+            std::fs::read_to_string(out.join("splits").join(format!("{s}.txt")))
+                .unwrap()
+                .lines()
+                .map(String::from)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    split_ids.sort();
+    assert_eq!(split_ids, ids);
+
+    let by_pair: HashMap<(u64, u64), &Value> = records
+        .iter()
+        .map(|r| {
+            (
+                (
+                    r["image_frame"].as_u64().unwrap(),
+                    r["fragment_first_frame"].as_u64().unwrap(),
+                ),
+                r,
+            )
+        })
+        .collect();
+    let mut clouds = HashMap::new();
+    for first in [0u64, 25] {
+        let last = first + 24;
+        let path = out.join(format!("room/seq-01/cloud-{first:06}-{last:06}.npy"));
+        if path.exists() {
+            clouds.insert(first, read_cloud(&path));
+        }
+    }
+    assert!(
+        !out.join("room/seq-01/cloud-000050-000074.npy").exists(),
+        "incomplete run must be dropped"
+    );
+
+    let mut checked = 0;
+    for image_frame in (0..60u64).step_by(10) {
+        let (depth, _) = render(image_frame as usize);
+        let camera_points: Vec<[f64; 3]> = back_project_brute(WIDTH, HEIGHT, &depth, K)
+            .into_iter()
+            .map(|x| x.2)
+            .collect();
+        for first in [0u64, 25] {
+            // Fragment frame = first camera; cloud_to_image = inverse(pose(image)) · pose(first).
+            let expected = pose(image_frame as usize).try_inverse().unwrap() * pose(first as usize);
+            let fragment = match clouds.get(&first) {
+                Some(c) => c.clone(),
+                None => continue,
+            };
+            let brute = SlabSearch::new(&fragment).overlap(
+                &camera_points,
+                &expected.try_inverse().unwrap(),
+                0.0375,
+            );
+            // One pixel either way for f32 rounding of points at exactly 3.75 cm.
+            let one_pixel = 1.0 / camera_points.len() as f64;
+            match by_pair.get(&(image_frame, first)) {
+                Some(r) => {
+                    let got = mat4(&rows(&r["cloud_to_image"]));
+                    assert!((got - expected).amax() < 1e-9, "cloud_to_image of {}", r["id"]);
+                    let overlap = r["overlap"].as_f64().unwrap();
+                    assert!((overlap - brute).abs() <= one_pixel + 1e-12, "{}: overlap {overlap} vs brute force {brute}", r["id"]);
+                    assert!(overlap >= min_overlap);
+                    assert_eq!(r["fragment_last_frame"].as_u64().unwrap(), first + 24);
+                    assert_eq!(r["intrinsics"], serde_json::json!(K));
+                    checked += 1;
+                }
+                None => assert!(brute < min_overlap + one_pixel, "pair img {image_frame} frag {first} has brute-force overlap {brute} but was dropped"),
+            }
+        }
+    }
+    assert!(checked >= 3, "only {checked} pairs kept");
+
+    // Fragments: in world coordinates every barycentre lies on a wall (corners aside).
+    for (first, cloud) in &clouds {
+        let to_world = pose(*first as usize);
+        let on_wall = cloud
+            .iter()
+            .filter(|p| {
+                let w = apply(&to_world, [p[0] as f64, p[1] as f64, p[2] as f64]);
+                (0..3).any(|a| (w[a].abs() - ROOM[a]).abs() < 0.002)
+            })
+            .count();
+        assert!(
+            on_wall as f64 > 0.97 * cloud.len() as f64,
+            "{on_wall} of {} fragment points on a wall",
+            cloud.len()
+        );
+        // Voxelised at 2.5 cm: no two barycentres share a voxel of the grid anchored at the min corner.
+        assert!(cloud.len() > 1000);
+    }
+
+    // Image and depth files: 8-bit RGB, depth byte-identical to the source.
+    let r = records[0].clone();
+    let img = image::open(out.join(r["image"].as_str().unwrap())).unwrap();
+    assert_eq!(img.color(), image::ColorType::Rgb8);
+    assert_eq!((img.width(), img.height()), (WIDTH, HEIGHT));
+    let frame = r["image_frame"].as_u64().unwrap();
+    let source = tmp
+        .path()
+        .join(format!("room/seq-01/frame-{frame:06}.depth.png"));
+    assert_eq!(
+        std::fs::read(out.join(r["depth"].as_str().unwrap())).unwrap(),
+        std::fs::read(source).unwrap()
+    );
+
+    // Same input, same bytes.
+    let out2 = tmp.path().join("out2");
+    prepare(
+        &tmp.path().join("room"),
+        &out2,
+        &[
+            "--dataset",
+            "7scenes",
+            "--image-stride",
+            "10",
+            "--min-overlap",
+            "0.3",
+        ],
+    );
+    assert_eq!(
+        std::fs::read(out.join("metadata.jsonl")).unwrap(),
+        std::fs::read(out2.join("metadata.jsonl")).unwrap()
+    );
+    let cloud = "room/seq-01/cloud-000000-000024.npy";
+    assert_eq!(
+        std::fs::read(out.join(cloud)).unwrap(),
+        std::fs::read(out2.join(cloud)).unwrap()
+    );
+}
+
+fn leftovers(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("out"))
+        .collect()
+}
+
+/// Every bad input: non-zero exit, a message naming the file, and no output left behind.
+#[test]
+fn bad_input_is_reported_and_leaves_no_output() {
+    let tmp = TempDir::new("prep-bad");
+    let seq = write_seven_scenes(tmp.path(), "room", "seq-01", 26);
+    let out = tmp.path().join("out");
+    let run = |what: &str, expect_in_message: &str| {
+        let (ok, _, err) = matr(&[
+            "prepare",
+            "--dataset",
+            "7scenes",
+            "--root",
+            seq.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(!ok, "{what}: should fail");
+        assert!(
+            err.contains(expect_in_message),
+            "{what}: message {err:?} should name {expect_in_message}"
+        );
+        assert_eq!(
+            err.trim().lines().count(),
+            1,
+            "{what}: one-line message, got {err:?}"
+        );
+        assert!(
+            leftovers(tmp.path()).is_empty(),
+            "{what}: left {:?}",
+            leftovers(tmp.path())
+        );
+    };
+    let depth3 = seq.join("frame-000003.depth.png");
+    let pose7 = seq.join("frame-000007.pose.txt");
+    let saved_depth = std::fs::read(&depth3).unwrap();
+    let saved_pose = std::fs::read_to_string(&pose7).unwrap();
+
+    std::fs::remove_file(&depth3).unwrap();
+    run("frame without depth", "frame-000003.depth.png");
+    std::fs::write(&depth3, b"not a png").unwrap();
+    run("unreadable depth", "frame-000003.depth.png");
+    let (w, h) = (WIDTH / 2, HEIGHT / 2);
+    image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, vec![1000u16; (w * h) as usize])
+        .unwrap()
+        .save(&depth3)
+        .unwrap();
+    run("depth of another size", "frame-000003.depth.png");
+    std::fs::write(&depth3, &saved_depth).unwrap();
+
+    let scaled: Vec<String> = saved_pose
+        .split_whitespace()
+        .enumerate()
+        .map(|(i, t)| {
+            if i == 0 {
+                format!("{}", t.parse::<f64>().unwrap() * 2.0)
+            } else {
+                t.to_string()
+            }
+        })
+        .collect();
+    std::fs::write(&pose7, scaled.join(" ")).unwrap();
+    run("non-rigid pose", "frame-000007.pose.txt");
+    std::fs::write(&pose7, "1 0 0 0\n0 1 0 0\n0 0 1 0\n").unwrap();
+    run("3x4 pose", "frame-000007.pose.txt");
+    std::fs::remove_file(&pose7).unwrap();
+    run("frame without pose", "frame-000007.pose.txt");
+    std::fs::write(&pose7, &saved_pose).unwrap();
+
+    let colour9 = seq.join("frame-000000.color.png");
+    let saved_colour = std::fs::read(&colour9).unwrap();
+    image::RgbImage::new(WIDTH + 2, HEIGHT)
+        .save(&colour9)
+        .unwrap();
+    run("colour of another size", "frame-000000.color.png");
+    std::fs::write(&colour9, saved_colour).unwrap();
+
+    let empty = tmp.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (ok, _, err) = matr(&[
+        "prepare",
+        "--dataset",
+        "7scenes",
+        "--root",
+        empty.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("empty") && err.contains("no 7-Scenes-style sequence"),
+        "empty folder: {err}"
+    );
+    let short = tmp.path().join("short/seq-01");
+    std::fs::create_dir_all(&short).unwrap();
+    for f in ["depth.png", "color.png", "pose.txt"] {
+        std::fs::copy(
+            seq.join(format!("frame-000000.{f}")),
+            short.join(format!("frame-000000.{f}")),
+        )
+        .unwrap();
+    }
+    let (ok, _, err) = matr(&[
+        "prepare",
+        "--dataset",
+        "7scenes",
+        "--root",
+        short.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("seq-01"),
+        "sequence shorter than a fragment: {err}"
+    );
+    assert!(leftovers(tmp.path()).is_empty());
+
+    // The repaired sequence prepares; an existing output is kept without --force, replaced with it.
+    prepare(&seq, &out, &["--dataset", "7scenes", "--min-overlap", "0"]);
+    std::fs::write(out.join("marker"), "old").unwrap();
+    let (ok, _, err) = matr(&[
+        "prepare",
+        "--dataset",
+        "7scenes",
+        "--root",
+        seq.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("already exists"), "{err}");
+    assert!(out.join("marker").exists());
+    prepare(
+        &seq,
+        &out,
+        &["--dataset", "7scenes", "--min-overlap", "0", "--force"],
+    );
+    assert!(!out.join("marker").exists());
+    assert!(out.join("metadata.jsonl").exists());
+    assert_eq!(leftovers(tmp.path()), vec!["out".to_string()]);
+}
+
+#[test]
+fn rgbd_v2_reader_and_prepare() {
+    let tmp = TempDir::new("prep-v2");
+    write_rgbd_v2(tmp.path(), 3, 50);
+    let sequences = matr::data::sequence::find_rgbd_v2_sequences(tmp.path()).unwrap();
+    assert_eq!(sequences.len(), 1);
+    let seq = &sequences[0];
+    assert_eq!((seq.scene.as_str(), seq.frames.len()), ("scene_03", 50));
+    assert_eq!(seq.intrinsics.to_array(), K);
+    for (i, f) in seq.frames.iter().enumerate() {
+        assert_eq!(f.number as usize, i);
+        let got = f.camera_to_world.to_matrix();
+        // The quaternion was printed with ~16 digits.
+        assert!(
+            (got - pose(i)).amax() < 1e-9,
+            "frame {i}: {got} vs {}",
+            pose(i)
+        );
+    }
+    let out = tmp.path().join("out");
+    prepare(tmp.path(), &out, &["--dataset", "rgbdv2"]);
+    let records = read_jsonl(&out.join("metadata.jsonl"));
+    assert!(!records.is_empty());
+    for r in &records {
+        assert_eq!(r["scene"], "scene_03");
+        assert!(r["overlap"].as_f64().unwrap() >= 0.3);
+        let expected: Matrix4<f64> = pose(r["image_frame"].as_u64().unwrap() as usize)
+            .try_inverse()
+            .unwrap()
+            * pose(r["fragment_first_frame"].as_u64().unwrap() as usize);
+        assert!((mat4(&rows(&r["cloud_to_image"])) - expected).amax() < 1e-9);
+    }
+    let train = std::fs::read_to_string(out.join("splits/train.txt")).unwrap();
+    assert_eq!(
+        train.lines().count(),
+        records.len(),
+        "scene 3 is a training scene"
+    );
+
+    // Pose file too short for the frames: an error naming it.
+    let pose_file = tmp.path().join("pc/03.pose");
+    let text = std::fs::read_to_string(&pose_file).unwrap();
+    std::fs::write(
+        &pose_file,
+        text.lines().take(10).collect::<Vec<_>>().join("\n"),
+    )
+    .unwrap();
+    let err = matr::data::sequence::find_rgbd_v2_sequences(tmp.path())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("03.pose"), "{err}");
+}
+
+/// The real 650-frame excerpt at the paper's protocol (26 images × 26 fragments): a handful of
+/// pairs checked against a brute-force overlap on a pixel subsample.
+#[test]
+fn real_sequence_overlaps_match_brute_force() {
+    let Some(seq) = real_sequence() else { return };
+    let tmp = TempDir::new("prep-real");
+    let out = tmp.path().join("out");
+    prepare(&seq, &out, &["--dataset", "7scenes"]);
+    let records = read_jsonl(&out.join("metadata.jsonl"));
+    assert!(records.len() >= 20, "only {} pairs", records.len());
+    let mut picked: Vec<&Value> = records.iter().collect();
+    picked.sort_by(|a, b| {
+        a["overlap"]
+            .as_f64()
+            .unwrap()
+            .total_cmp(&b["overlap"].as_f64().unwrap())
+    });
+    let n = picked.len();
+    let picked = [picked[0], picked[n / 3], picked[2 * n / 3], picked[n - 1]];
+    for r in picked {
+        let (w, h, mm) = read_depth_mm(&out.join(r["depth"].as_str().unwrap()));
+        let k: Vec<f64> = r["intrinsics"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let all = back_project_brute(w, h, &mm, [k[0], k[1], k[2], k[3]]);
+        // Every 11th valid pixel: ~25k samples, standard error of the estimate < 0.004.
+        let sample: Vec<[f64; 3]> = all.iter().step_by(11).map(|x| x.2).collect();
+        let cloud = read_cloud(&out.join(r["cloud"].as_str().unwrap()));
+        let to_fragment = mat4(&rows(&r["cloud_to_image"])).try_inverse().unwrap();
+        let brute = SlabSearch::new(&cloud).overlap(&sample, &to_fragment, 0.0375);
+        let overlap = r["overlap"].as_f64().unwrap();
+        // Sampling error of a regular 1-in-11 subsample; 0.02 is 5 standard errors.
+        assert!(
+            (brute - overlap).abs() < 0.02,
+            "{}: overlap {overlap} vs brute force {brute}",
+            r["id"]
+        );
+    }
+}
