@@ -126,7 +126,7 @@ fn run_opencv(
         let pose = v["transform"].as_array().map(|rows| {
             let m = |i: usize, j: usize| rows[i][j].as_f64().unwrap_or(f64::NAN);
             Pose::new(
-                Matrix3::from_fn(|i, j| m(i, j)),
+                Matrix3::from_fn(&m),
                 Vector3::new(m(0, 3), m(1, 3), m(2, 3)),
             )
         });

@@ -78,8 +78,11 @@ fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
     Ok(k)
 }
 
+/// 3D points and their (row, col) pixels.
+type Correspondences = (Vec<Vector3<f64>>, Vec<[f64; 2]>);
+
 /// Reads the (M, 5) array; every problem is reported with the file name.
-pub fn read_correspondences(path: &Path) -> Result<(Vec<Vector3<f64>>, Vec<[f64; 2]>), CliError> {
+fn read_correspondences(path: &Path) -> Result<Correspondences, CliError> {
     let fail = |what: String| -> CliError { format!("{}: {what}", path.display()).into() };
     let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
     let npy =

@@ -8,6 +8,9 @@
 //! The solvers ([`p3p`], [`epnp`], [`refine_lm`]) work in *normalised* image coordinates
 //! ((x − cx)/fx, (y − cy)/fy); [`solve_pnp_ransac`] is the entry point that takes pixels.
 
+// `!(x > 0.0)` is used on purpose throughout: it is also true for NaN, which must fail the test.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 mod epnp;
 mod p3p;
 mod ransac;
