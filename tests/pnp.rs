@@ -3,7 +3,7 @@
 mod pnp_support;
 
 use matr::pnp::{
-    epnp, p3p, refine_lm, solve_pnp_ransac, Intrinsics, NoPose, PnpError, Pose, RansacMode,
+    epnp, p3p, refine_lm, solve_pnp_ransac, Intrinsics, Loss, NoPose, PnpError, Pose, RansacMode,
     RansacParams,
 };
 use matr::rng::SplitMix64;
@@ -151,7 +151,7 @@ fn lm_lowers_the_reprojection_error() {
             small * s.truth.rotation,
             s.truth.translation + delta.translation * 0.03,
         );
-        let refined = refine_lm(&s.points, &xn, s.k.fx, s.k.fy, &start, 20);
+        let refined = refine_lm(&s.points, &xn, s.k.fx, s.k.fy, &start, Loss::Squared, 20);
         let (before, after) = (
             sum_sq_reprojection(&start, &s),
             sum_sq_reprojection(&refined, &s),
@@ -165,7 +165,7 @@ fn lm_lowers_the_reprojection_error() {
         assert!(r < 0.5 && t < 0.05, "seed {seed}: {r}° {t} m");
         // From EPnP too (already close): LM must not make it worse.
         let e = epnp(&s.points, &xn).unwrap();
-        let e_refined = refine_lm(&s.points, &xn, s.k.fx, s.k.fy, &e, 20);
+        let e_refined = refine_lm(&s.points, &xn, s.k.fx, s.k.fy, &e, Loss::Squared, 20);
         assert!(sum_sq_reprojection(&e_refined, &s) <= sum_sq_reprojection(&e, &s));
     }
 }
@@ -207,6 +207,27 @@ fn ransac_recovers_the_pose_at_50_30_and_10_percent_inliers() {
                 assert!(result.iterations >= 1 && result.iterations <= params.max_iterations);
             }
         }
+    }
+}
+
+#[test]
+fn lo_ransac_reaches_the_least_squares_fit_to_the_true_inliers() {
+    // Oracle: LM from the ground truth on exactly the true inliers, i.e. what a perfect outlier
+    // classifier followed by least squares would return. LO-RANSAC must land next to it; the
+    // tolerance (0.03°, 2 mm) is ~1/3 of that fit's own error against the truth at 1 px noise.
+    for (ratio, seed) in [(0.3, 1u64), (0.3, 2), (0.1, 10_101), (0.1, 10_103)] {
+        let s = scene(seed, 1000, ratio, 1.0, false);
+        let (w, x): (Vec<_>, Vec<_>) = (0..s.points.len())
+            .filter(|&i| s.inlier[i])
+            .map(|i| (s.points[i], s.k.normalise(s.pixels[i])))
+            .unzip();
+        let oracle = refine_lm(&w, &x, s.k.fx, s.k.fy, &s.truth, Loss::Squared, 50);
+        let lo = ransac(&s, &RansacParams::default()).pose.unwrap();
+        let (r, t) = pose_errors(&lo, &oracle);
+        assert!(
+            r < 0.03 && t < 0.002,
+            "ratio {ratio} seed {seed}: {r}° {t} m from the oracle"
+        );
     }
 }
 

@@ -19,7 +19,7 @@ mod refine;
 pub use epnp::epnp;
 pub use p3p::{p3p, P3pSolutions};
 pub use ransac::{solve_pnp_ransac, NoPose, PnpResult, RansacMode, RansacParams};
-pub use refine::refine_lm;
+pub use refine::{refine_lm, Loss};
 
 use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
 use std::fmt;

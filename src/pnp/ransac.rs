@@ -20,12 +20,15 @@
 //!      every new best is re-fitted by Levenberg–Marquardt on its inliers until the inlier set
 //!      stops growing, so the inlier-ratio estimate (hence the adaptive stop) reaches the true
 //!      ratio after the first good sample; a final LM refinement on the inliers gives the pose.
+//!      Both use a Cauchy loss (scale τ/2), so outliers that fall just under the threshold τ
+//!      barely move the pose: it ends within a few thousandths of a degree of the
+//!      least-squares fit to the true inliers (tests/pnp.rs).
 //!
 //!   Inliers must also lie in front of the camera (cheirality).
 
 use super::epnp::{epnp, principal_axes};
 use super::p3p::p3p;
-use super::refine::refine_lm;
+use super::refine::{refine_lm, Loss};
 use super::{Intrinsics, PnpError, Pose};
 use crate::rng::SplitMix64;
 use nalgebra::{Matrix4, Vector2, Vector3};
@@ -286,9 +289,14 @@ impl Problem<'_> {
         )
     }
 
+    /// Robust LM on the masked correspondences. Cauchy with s = τ/2: an outlier that happens
+    /// to fall just inside the threshold τ gets a fifth of an inlier's weight.
     fn refine(&self, pose: &Pose, mask: &[bool], iterations: usize) -> Pose {
         let (w, x) = self.subset(mask);
-        refine_lm(&w, &x, self.fx, self.fy, pose, iterations)
+        let loss = Loss::Cauchy {
+            scale_px: 0.5 * self.threshold_sq.sqrt(),
+        };
+        refine_lm(&w, &x, self.fx, self.fy, pose, loss, iterations)
     }
 }
 
@@ -504,17 +512,18 @@ fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
             budget = budget.min(samples_needed(params.confidence, good));
         }
     }
-    let Some((pose, count)) = best else {
+    let Some((pose, _)) = best else {
         return PnpResult::failed(n, iterations, NoPose::NoConsensus);
     };
-    let mask = problem.inlier_mask(&pose, true);
-    let refined = problem.refine(&pose, &mask, 20);
-    let refined_mask = problem.inlier_mask(&refined, true);
-    if refined_mask.iter().filter(|&&m| m).count() >= count {
-        finish(problem, refined, refined_mask, iterations)
-    } else {
-        finish(problem, pose, mask, iterations)
-    }
+    // The refined pose wins even if a boundary point or two leaves the inlier set: it is the
+    // robust fit to the consensus set, the sample-based pose is not.
+    let refined = problem.refine(&pose, &problem.inlier_mask(&pose, true), 20);
+    finish(
+        problem,
+        refined,
+        problem.inlier_mask(&refined, true),
+        iterations,
+    )
 }
 
 /// Samples needed to draw a good one with probability `confidence` when each is good with
@@ -557,7 +566,8 @@ fn evaluate(
     Verdict::Counted(inliers)
 }
 
-/// LM on the inliers, repeated while the inlier set grows.
+/// Robust LM on the inliers, repeated while the inlier set grows. A re-fit that keeps the
+/// count is still taken (it fits the same consensus better than the minimal sample did).
 fn local_optimisation(problem: &Problem, pose: Pose, count: usize) -> (Pose, usize) {
     let (mut best, mut best_count) = (pose, count);
     for _ in 0..4 {
@@ -568,11 +578,15 @@ fn local_optimisation(problem: &Problem, pose: Pose, count: usize) -> (Pose, usi
             .iter()
             .filter(|&&m| m)
             .count();
-        if c <= best_count {
+        if c < best_count {
             break;
         }
+        let grew = c > best_count;
         best = candidate;
         best_count = c;
+        if !grew {
+            break;
+        }
     }
     (best, best_count)
 }

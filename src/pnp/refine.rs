@@ -3,13 +3,44 @@
 //! Parameters: a rotation increment ω ∈ so(3) applied on the left, R ← exp(ω)·R, and a
 //! translation increment δt, t ← t + δt. With c = R·X + t, ∂c/∂ω = −[R·X]ₓ and ∂c/∂δt = I; the
 //! residual (fx(cₓ/c_z − x), fy(c_y/c_z − y)) has ∂r/∂c = [fx/c_z, 0, −fx·cₓ/c_z²; 0, fy/c_z,
-//! −fy·c_y/c_z²]. The damped normal equations (JᵀJ + μ·diag(JᵀJ))δ = −Jᵀr are solved in 6×6.
+//! −fy·c_y/c_z²]. The damped normal equations (JᵀWJ + μ·diag(JᵀWJ))δ = −JᵀWr are solved in 6×6,
+//! with W = I for the squared loss and the IRLS weights ρ'(e²) = 1/(1 + e²/s²) for Cauchy.
 
 use super::Pose;
 use nalgebra::{Matrix3, Matrix6, Rotation3, Vector2, Vector3, Vector6};
 
-/// Refines `pose` for at most `max_iterations` LM steps and returns a pose whose summed squared
-/// reprojection error (pixels, `fx`/`fy` scaling) is never larger than the start's. Points
+/// The loss ρ(e²) applied to each squared pixel reprojection error e².
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Loss {
+    /// ρ = e²: least squares, for clean data.
+    Squared,
+    /// ρ = s²·ln(1 + e²/s²): residuals beyond the scale s (pixels) weigh less and less, so a few
+    /// outliers that slipped under an inlier threshold barely pull the pose.
+    Cauchy { scale_px: f64 },
+}
+
+impl Loss {
+    fn rho(&self, e2: f64) -> f64 {
+        match *self {
+            Loss::Squared => e2,
+            Loss::Cauchy { scale_px } => {
+                let s2 = scale_px * scale_px;
+                s2 * (e2 / s2).ln_1p()
+            }
+        }
+    }
+
+    /// dρ/d(e²), the IRLS weight.
+    fn weight(&self, e2: f64) -> f64 {
+        match *self {
+            Loss::Squared => 1.0,
+            Loss::Cauchy { scale_px } => 1.0 / (1.0 + e2 / (scale_px * scale_px)),
+        }
+    }
+}
+
+/// Refines `pose` for at most `max_iterations` LM steps and returns a pose whose summed loss of
+/// the pixel reprojection errors (`fx`/`fy` scaling) is never larger than the start's. Points
 /// behind the camera are left out of the cost; a step that moves a point behind is refused.
 pub fn refine_lm(
     world: &[Vector3<f64>],
@@ -17,6 +48,7 @@ pub fn refine_lm(
     fx: f64,
     fy: f64,
     pose: &Pose,
+    loss: Loss,
     max_iterations: usize,
 ) -> Pose {
     let cost_of = |p: &Pose| -> (f64, usize) {
@@ -25,7 +57,7 @@ pub fn refine_lm(
         for (w, uv) in world.iter().zip(normalised) {
             let e = p.sq_error_in_front(w, uv, fx, fy);
             if e.is_finite() {
-                cost += e;
+                cost += loss.rho(e);
                 in_front += 1;
             }
         }
@@ -66,8 +98,9 @@ pub fn refine_lm(
                 dy.y,
                 dy.z,
             );
-            jtj += jx * jx.transpose() + jy * jy.transpose();
-            jtr += jx * r.x + jy * r.y;
+            let weight = loss.weight(r.norm_squared());
+            jtj += (jx * jx.transpose() + jy * jy.transpose()) * weight;
+            jtr += (jx * r.x + jy * r.y) * weight;
         }
         let mut improved = false;
         // Raise the damping until a step lowers the cost (or give up).
