@@ -6,6 +6,8 @@
 //! rotation error < 2° and translation error < 5 cm. OpenCV runs when `.venv/bin/python` exists
 //! at the workspace root (through `benches/pnp_opencv.py`, on the problems written as .npy).
 //!
+//! Each cell: successes, median time per call and (matr) median number of samples drawn.
+//!
 //! Run: `cargo bench --bench pnp`
 
 #[path = "../tests/pnp_support/mod.rs"]
@@ -47,6 +49,8 @@ fn success(pose: Option<&Pose>, truth: &Pose) -> bool {
 struct Tally {
     ok: usize,
     seconds: Vec<f64>,
+    /// Samples drawn per call (matr only).
+    iterations: Vec<usize>,
 }
 
 impl Tally {
@@ -69,6 +73,7 @@ fn run_matr(s: &Synthetic, params: &RansacParams, tally: &mut Tally) {
     let result =
         solve_pnp_ransac(&s.points, &s.pixels, &s.k, params).expect("valid synthetic input");
     tally.seconds.push(start.elapsed().as_secs_f64());
+    tally.iterations.push(result.iterations);
     tally.ok += success(result.pose.as_ref(), &s.truth) as usize;
 }
 
@@ -147,7 +152,7 @@ fn main() {
 
     println!("PnP-RANSAC, {N} correspondences, 1 px noise, {SEEDS} seeds per ratio; success = rot < 2° and trans < 5 cm");
     println!(
-        "{:>6} | {:>22} | {:>22} | {:>22} | {:>14}",
+        "{:>6} | {:>27} | {:>27} | {:>22} | {:>12}",
         "ratio", "matr LO-RANSAC", "matr reference", "OpenCV P3P-RANSAC", "OpenCV / LO"
     );
     for &ratio in &RATIOS {
@@ -178,7 +183,12 @@ fn main() {
         }
         let cell = |t: &mut Tally| {
             let ms = t.median_ms();
-            format!("{:>2}/{SEEDS} {ms:>10.2} ms", t.ok)
+            t.iterations.sort_unstable();
+            let samples = t
+                .iterations
+                .get(t.iterations.len() / 2)
+                .map_or(String::new(), |k| format!(" {k:>6} it"));
+            format!("{:>2}/{SEEDS} {ms:>9.2} ms{samples}", t.ok)
         };
         let lo_ms = lo.median_ms();
         let (lo_cell, ref_cell) = (cell(&mut lo), cell(&mut reference));
@@ -188,6 +198,6 @@ fn main() {
             let cv_ms = cv.median_ms();
             (cell(&mut cv), format!("{:.1}×", cv_ms / lo_ms))
         };
-        println!("{ratio:>6} | {lo_cell:>22} | {ref_cell:>22} | {cv_cell:>22} | {ratio_cell:>14}");
+        println!("{ratio:>6} | {lo_cell:>27} | {ref_cell:>27} | {cv_cell:>22} | {ratio_cell:>12}");
     }
 }
