@@ -211,6 +211,20 @@ fn ransac_recovers_the_pose_at_50_30_and_10_percent_inliers() {
 }
 
 #[test]
+fn ransac_handles_planar_scenes() {
+    // A wall seen at an angle: P3P hypotheses are fine, the reference mode's final EPnP must
+    // use its planar (three control point) branch.
+    for params in [RansacParams::default(), RansacParams::reference()] {
+        for seed in 30..33 {
+            let s = scene(seed, 400, 0.3, 1.0, true);
+            let pose = ransac(&s, &RansacParams { seed, ..params }).pose.unwrap();
+            let (r, t) = pose_errors(&pose, &s.truth);
+            assert!(r < 2.0 && t < 0.05, "{:?} seed {seed}: {r}° {t} m", params.mode);
+        }
+    }
+}
+
+#[test]
 fn lo_ransac_reaches_the_least_squares_fit_to_the_true_inliers() {
     // Oracle: LM from the ground truth on exactly the true inliers, i.e. what a perfect outlier
     // classifier followed by least squares would return. LO-RANSAC must land next to it; the
@@ -314,6 +328,9 @@ fn ransac_reports_geometric_failures_as_null_with_a_reason() {
         .map(|i| Vector3::new(0.1 * i as f64, -0.05 * i as f64, 3.0))
         .collect();
     assert_eq!(run(&line, &s.pixels), [NoPose::DegeneratePoints; 2]);
+    // Coordinates whose squares overflow: no pose, no hang, no panic.
+    let huge: Vec<_> = s.points.iter().map(|p| p * 1e200).collect();
+    assert_eq!(run(&huge, &s.pixels), [NoPose::DegeneratePoints; 2]);
     let same = vec![Vector3::new(0.3, 0.2, 4.0); 50];
     assert_eq!(run(&same, &s.pixels), [NoPose::DegeneratePoints; 2]);
     assert_eq!(

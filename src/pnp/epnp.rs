@@ -80,7 +80,9 @@ pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose,
         mtm.ger(1.0, &row_u, &row_u, 1.0);
         mtm.ger(1.0, &row_v, &row_v, 1.0);
     }
-    let eig = SymmetricEigen::new(mtm);
+    // Bounded iterations: coordinates near f64's range can overflow into inf/NaN, on which an
+    // unbounded eigen-solver would never converge.
+    let eig = SymmetricEigen::try_new(mtm, f64::EPSILON, 1000).ok_or(PnpError::DegeneratePoints)?;
     let mut order: Vec<usize> = (0..dim).collect();
     order.sort_by(|&i, &j| eig.eigenvalues[i].total_cmp(&eig.eigenvalues[j]));
     let null_vectors: Vec<Vec<Vector3<f64>>> = order
@@ -185,7 +187,10 @@ pub(crate) fn principal_axes(points: &[Vector3<f64>]) -> Option<PrincipalAxes> {
         cov += d * d.transpose();
     }
     cov /= n;
-    let eig = SymmetricEigen::new(cov);
+    if !cov.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let eig = SymmetricEigen::try_new(cov, f64::EPSILON, 1000)?;
     let mut idx = [0, 1, 2];
     idx.sort_by(|&i, &j| eig.eigenvalues[j].total_cmp(&eig.eigenvalues[i]));
     let variances = idx.map(|i| eig.eigenvalues[i].max(0.0));
