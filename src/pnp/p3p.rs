@@ -149,6 +149,9 @@ pub fn p3p(world: &[Vector3<f64>; 3], bearings: &[Vector3<f64>; 3]) -> P3pSoluti
 
     let norm_terms = a12 + a13 + a23;
     for sign in [1.0, -1.0] {
+        if s == 0.0 && sign < 0.0 {
+            break; // both planes coincide (semidefinite D₀): do not report solutions twice
+        }
         // Step 5: rays on the plane n·λ = 0.
         let n = u_p - u_n * (sign * s);
         let Some((e, f)) = plane_basis(&n) else {
