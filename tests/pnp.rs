@@ -219,7 +219,11 @@ fn ransac_handles_planar_scenes() {
             let s = scene(seed, 400, 0.3, 1.0, true);
             let pose = ransac(&s, &RansacParams { seed, ..params }).pose.unwrap();
             let (r, t) = pose_errors(&pose, &s.truth);
-            assert!(r < 2.0 && t < 0.05, "{:?} seed {seed}: {r}° {t} m", params.mode);
+            assert!(
+                r < 2.0 && t < 0.05,
+                "{:?} seed {seed}: {r}° {t} m",
+                params.mode
+            );
         }
     }
 }
