@@ -51,6 +51,13 @@ fn parse(out: &Output) -> serde_json::Value {
     );
     let text = String::from_utf8(out.stdout.clone()).unwrap();
     assert_eq!(text.lines().count(), 1, "{text}");
+    // Key order as in CONTRACTS.md.
+    let (t, i, k) = (
+        text.find("\"transform\""),
+        text.find("\"inliers\""),
+        text.find("\"iterations\""),
+    );
+    assert!(t < i && i < k && t == Some(1), "{text}");
     serde_json::from_str(&text).unwrap()
 }
 

@@ -55,13 +55,21 @@ pub fn run(args: &PnpArgs) -> Result<(), CliError> {
             .map(|i| (0..4).map(|j| m[(i, j)]).collect::<Vec<f64>>())
             .collect::<Vec<_>>()
     });
-    let json = serde_json::json!({
-        "transform": transform,
-        "inliers": result.inliers,
-        "iterations": result.iterations,
-    });
+    // A struct, not json!{}, so that the keys keep the contract's order.
+    let json = serde_json::to_string(&PnpOutput {
+        transform,
+        inliers: result.inliers,
+        iterations: result.iterations,
+    })?;
     println!("{json}");
     Ok(())
+}
+
+#[derive(serde::Serialize)]
+struct PnpOutput {
+    transform: Option<Vec<Vec<f64>>>,
+    inliers: usize,
+    iterations: usize,
 }
 
 fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
