@@ -51,6 +51,13 @@ fn parse(out: &Output) -> serde_json::Value {
     );
     let text = String::from_utf8(out.stdout.clone()).unwrap();
     assert_eq!(text.lines().count(), 1, "{text}");
+    // Key order as in CONTRACTS.md.
+    let (t, i, k) = (
+        text.find("\"transform\""),
+        text.find("\"inliers\""),
+        text.find("\"iterations\""),
+    );
+    assert!(t < i && i < k && t == Some(1), "{text}");
     serde_json::from_str(&text).unwrap()
 }
 
@@ -81,7 +88,7 @@ fn prints_the_pose_as_json_for_f64_and_f32_input() {
         let m = |i: usize, j: usize| t[i][j].as_f64().unwrap();
         assert_eq!((m(3, 0), m(3, 1), m(3, 2), m(3, 3)), (0.0, 0.0, 0.0, 1.0));
         let pose = matr::pnp::Pose::new(
-            nalgebra::Matrix3::from_fn(|i, j| m(i, j)),
+            nalgebra::Matrix3::from_fn(&m),
             nalgebra::Vector3::new(m(0, 3), m(1, 3), m(2, 3)),
         );
         let (r, tr) = pose_errors(&pose, &s.truth);

@@ -55,13 +55,21 @@ pub fn run(args: &PnpArgs) -> Result<(), CliError> {
             .map(|i| (0..4).map(|j| m[(i, j)]).collect::<Vec<f64>>())
             .collect::<Vec<_>>()
     });
-    let json = serde_json::json!({
-        "transform": transform,
-        "inliers": result.inliers,
-        "iterations": result.iterations,
-    });
+    // A struct, not json!{}, so that the keys keep the contract's order.
+    let json = serde_json::to_string(&PnpOutput {
+        transform,
+        inliers: result.inliers,
+        iterations: result.iterations,
+    })?;
     println!("{json}");
     Ok(())
+}
+
+#[derive(serde::Serialize)]
+struct PnpOutput {
+    transform: Option<Vec<Vec<f64>>>,
+    inliers: usize,
+    iterations: usize,
 }
 
 fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
@@ -78,8 +86,11 @@ fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
     Ok(k)
 }
 
+/// 3D points and their (row, col) pixels.
+type Correspondences = (Vec<Vector3<f64>>, Vec<[f64; 2]>);
+
 /// Reads the (M, 5) array; every problem is reported with the file name.
-pub fn read_correspondences(path: &Path) -> Result<(Vec<Vector3<f64>>, Vec<[f64; 2]>), CliError> {
+fn read_correspondences(path: &Path) -> Result<Correspondences, CliError> {
     let fail = |what: String| -> CliError { format!("{}: {what}", path.display()).into() };
     let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
     let npy =

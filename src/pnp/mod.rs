@@ -8,6 +8,9 @@
 //! The solvers ([`p3p`], [`epnp`], [`refine_lm`]) work in *normalised* image coordinates
 //! ((x − cx)/fx, (y − cy)/fy); [`solve_pnp_ransac`] is the entry point that takes pixels.
 
+// `!(x > 0.0)` is used on purpose throughout: it is also true for NaN, which must fail the test.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 mod epnp;
 mod p3p;
 mod ransac;
@@ -16,7 +19,7 @@ mod refine;
 pub use epnp::epnp;
 pub use p3p::{p3p, P3pSolutions};
 pub use ransac::{solve_pnp_ransac, NoPose, PnpResult, RansacMode, RansacParams};
-pub use refine::refine_lm;
+pub use refine::{refine_lm, Loss};
 
 use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
 use std::fmt;
