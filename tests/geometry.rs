@@ -1,5 +1,6 @@
 //! Geometry basics: SE(3), camera, depth PNG, grid subsampling, against closed forms and
 //! brute force.
+#![allow(clippy::needless_range_loop)] // index loops mirror the formulas being checked
 
 use matr::geometry::camera::{back_project, depth_is_valid, project_points};
 use matr::geometry::{
@@ -76,7 +77,7 @@ fn rigidity_check_names_the_defect() {
     m[3] = [0.0, 0.0, 0.1, 1.0];
     assert!(matches!(Rigid::from_rows(&m), Err(Se3Error::BadLastRow(_))));
     let mut m = Rigid::identity().to_rows();
-    m[0][0] = 1.01;
+    m[0][0] = 1.002;
     assert!(matches!(
         Rigid::from_rows(&m),
         Err(Se3Error::NotOrthonormal { .. })
@@ -90,10 +91,21 @@ fn rigidity_check_names_the_defect() {
     let mut m = Rigid::identity().to_rows();
     m[1][3] = f64::NAN;
     assert_eq!(Rigid::from_rows(&m), Err(Se3Error::NotFinite));
-    // Within tolerance is accepted: JSON round-offs must not be rejected.
+    // Within tolerance is accepted: recorded poses drift (7-Scenes: up to 2.8e-4) and JSON
+    // round-offs must not be rejected.
     let mut m = Rigid::identity().to_rows();
-    m[0][1] = 2e-5;
-    assert!(Rigid::from_rows(&m).is_ok());
+    m[0][1] = 3e-4;
+    m[2][2] = 1.0 - 4e-4;
+    let drifted = Rigid::from_rows(&m).unwrap();
+    let clean = drifted.orthonormalized();
+    let r = clean.rotation;
+    assert!((r.transpose() * r - Matrix3::identity()).amax() < 1e-12);
+    assert!((r.determinant() - 1.0).abs() < 1e-12);
+    assert!((r - drifted.rotation).amax() < 1e-3);
+    assert_eq!(clean.translation, drifted.translation);
+    // An exact rotation is a fixed point (up to rounding).
+    let exact = Rng(3).rigid();
+    assert!((exact.orthonormalized().rotation - exact.rotation).amax() < 1e-12);
     assert!(Rigid::from_parts(Matrix3::identity() * 2.0, Vector3::zeros()).is_err());
 }
 
@@ -160,14 +172,13 @@ fn back_projection_inverts_projection_and_drops_invalid_depth() {
         assert!((uv[0] - px[0] as f32).abs() < 1e-3, "{uv:?} {px:?}");
         assert!((uv[1] - px[1] as f32).abs() < 1e-3);
     }
-    // Closed form for one pixel: row 2, col 5.
-    let i = 2 * w + 5;
-    if bp.valid[i] {
-        let z = mm[i] as f64 / 1000.0;
-        let expected = [(5.0 - 321.5) * z / 585.0, (2.0 - 239.0) * z / 580.0, z];
-        for a in 0..3 {
-            assert!((bp.points[i][a] as f64 - expected[a]).abs() < 1e-6);
-        }
+    // Closed form for one pixel: row 2, col 7 (flat index 39, a valid depth by construction).
+    let i = 2 * w + 7;
+    assert!(bp.valid[i]);
+    let z = mm[i] as f64 / 1000.0;
+    let expected = [(7.0 - 321.5) * z / 585.0, (2.0 - 239.0) * z / 580.0, z];
+    for (got, want) in bp.points[i].iter().zip(expected) {
+        assert!((*got as f64 - want).abs() < 1e-6);
     }
     // Behind the camera: Z clamps at 1e-8, giving huge coordinates rather than NaN.
     let behind = k.project(&[0.1, 0.1, -1.0]);

@@ -165,8 +165,8 @@ fn pyramid_and_partition_match_reference() {
         assert_eq!(patches.row(ours), &row[..], "node {n}");
         assert_eq!(patches.sizes[ours] as i64, sizes[n]);
         assert_eq!(patches.node_valid[ours], sizes[n] > 5);
-        for k in 0..width {
-            assert_eq!(patches.mask[ours * width + k], row[k] != cloud.len() as u32);
+        for (k, &member) in row.iter().enumerate() {
+            assert_eq!(patches.mask[ours * width + k], member != cloud.len() as u32);
         }
     }
     for (i, &node) in patches.point_to_node.iter().enumerate() {

@@ -5,6 +5,8 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
+use rayon::prelude::*;
+
 use super::depth::DepthImage;
 use super::se3::Rigid;
 
@@ -146,7 +148,7 @@ pub fn project_points(
     points: &[[f32; 3]],
 ) -> Vec<[f32; 2]> {
     points
-        .iter()
+        .par_iter()
         .map(|p| {
             let cam = cloud_to_camera.apply(&[p[0] as f64, p[1] as f64, p[2] as f64]);
             let [row, col] = k.project(&cam);
@@ -199,25 +201,24 @@ pub fn depth_is_valid(mm: u16) -> bool {
 /// correct integer row (SPEC §6.6 notes the reference's fractional-row quirk; we do not copy it).
 /// Computed in f64, stored as f32.
 pub fn back_project(depth: &DepthImage, k: &Intrinsics) -> BackProjection {
-    let mut points = Vec::with_capacity(depth.mm.len());
-    let mut valid = Vec::with_capacity(depth.mm.len());
-    for row in 0..depth.height {
-        for col in 0..depth.width {
-            let mm = depth.mm[row * depth.width + col];
+    let width = depth.width;
+    let points = depth
+        .mm
+        .par_iter()
+        .enumerate()
+        .map(|(i, &mm)| {
             if depth_is_valid(mm) {
-                let p = k.unproject(row as f64, col as f64, mm as f64 / 1000.0);
-                points.push([p[0] as f32, p[1] as f32, p[2] as f32]);
-                valid.push(true);
+                let p = k.unproject((i / width) as f64, (i % width) as f64, mm as f64 / 1000.0);
+                [p[0] as f32, p[1] as f32, p[2] as f32]
             } else {
-                points.push([0.0; 3]);
-                valid.push(false);
+                [0.0; 3]
             }
-        }
-    }
+        })
+        .collect();
     BackProjection {
-        width: depth.width,
+        width,
         height: depth.height,
         points,
-        valid,
+        valid: depth.mm.iter().map(|&mm| depth_is_valid(mm)).collect(),
     }
 }

@@ -2,10 +2,33 @@
 
 use std::fmt;
 
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
 use rayon::prelude::*;
 
 /// Bits per axis of the packed voxel key; 2²¹ voxels per axis (52 km at 2.5 cm) is plenty indoors.
 const KEY_BITS: u32 = 21;
+
+/// Multiplicative hash for the packed voxel keys (SipHash is needlessly slow for trusted u64s).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u64(&mut self, key: u64) {
+        self.0 = (self.0 ^ key)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .rotate_left(29);
+    }
+}
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum GridError {
@@ -64,10 +87,9 @@ pub fn grid_subsample(points: &[[f32; 3]], voxel: f32) -> Result<Vec<[f32; 3]>, 
     let voxel_coord = |p: &[f32; 3], a: usize| ((p[a] - origin[a]) / voxel).floor();
 
     let limit = (1u64 << KEY_BITS) as f32;
-    let mut keyed: Vec<(u64, u32)> = points
+    let keys: Vec<u64> = points
         .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
+        .map(|p| {
             let mut key = 0u64;
             for a in 0..3 {
                 // min ≥ origin, so coordinates are ≥ 0 up to rounding; clamp the rounding away.
@@ -77,27 +99,28 @@ pub fn grid_subsample(points: &[[f32; 3]], voxel: f32) -> Result<Vec<[f32; 3]>, 
                 }
                 key = (key << KEY_BITS) | c as u64;
             }
-            Ok((key, i as u32))
+            Ok(key)
         })
         .collect::<Result<_, _>>()?;
-    keyed.par_sort_unstable();
 
-    let mut out = Vec::new();
-    let mut start = 0;
-    while start < keyed.len() {
-        let key = keyed[start].0;
-        let mut end = start;
-        let mut sum = [0f64; 3];
-        while end < keyed.len() && keyed[end].0 == key {
-            let p = &points[keyed[end].1 as usize];
-            for a in 0..3 {
-                sum[a] += p[a] as f64;
-            }
-            end += 1;
+    // One sequential pass: each voxel's sum runs in input order (deterministic, and the same
+    // order as NumPy's `add.at` in the reference fixtures). The map stays small (one entry per
+    // occupied voxel), so this is much faster than sorting all points.
+    let mut voxels: HashMap<u64, ([f64; 3], u32), BuildHasherDefault<KeyHasher>> =
+        HashMap::default();
+    for (p, &key) in points.iter().zip(&keys) {
+        let entry = voxels.entry(key).or_insert(([0.0; 3], 0));
+        for (sum, &c) in entry.0.iter_mut().zip(p) {
+            *sum += c as f64;
         }
-        let n = (end - start) as f64;
-        out.push(sum.map(|s| (s / n) as f32));
-        start = end;
+        entry.1 += 1;
     }
+    let mut occupied: Vec<(u64, [f64; 3], u32)> =
+        voxels.into_iter().map(|(k, (s, n))| (k, s, n)).collect();
+    occupied.par_sort_unstable_by_key(|v| v.0);
+    let out = occupied
+        .into_iter()
+        .map(|(_, sum, n)| sum.map(|s| (s / n as f64) as f32))
+        .collect();
     Ok(out)
 }

@@ -8,10 +8,14 @@
 use std::fmt;
 use std::ops::Mul;
 
+use rayon::prelude::*;
+
 use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
 
 /// Tolerance of [`Rigid::from_rows`] and friends: max |RᵀR − I| entry, |det R − 1| and the last row.
-pub const RIGIDITY_TOLERANCE: f64 = 1e-4;
+/// 1e-3, not tighter: every 7-Scenes redkitchen seq-01 pose deviates by 1.1e-4 to 2.8e-4
+/// (det ≈ 0.9996) and must still load; use [`Rigid::orthonormalized`] to clean such input up.
+pub const RIGIDITY_TOLERANCE: f64 = 1e-3;
 
 /// Why a 4×4 matrix is not a rigid transform.
 #[derive(Debug, Clone, PartialEq)]
@@ -115,6 +119,29 @@ impl Rigid {
         Self::from_parts(rotation, translation)
     }
 
+    /// The same transform with R replaced by the nearest rotation (Frobenius norm, via SVD:
+    /// R = UΣVᵀ ↦ UVᵀ). Removes the small drift of recorded poses before they are composed and
+    /// inverted (the inverse uses Rᵀ, exact only for an orthonormal R).
+    pub fn orthonormalized(&self) -> Rigid {
+        let svd = self.rotation.svd(true, true);
+        let (u, v_t) = (
+            svd.u.expect("SVD computed with U"),
+            svd.v_t.expect("SVD computed with Vᵀ"),
+        );
+        let mut rotation = u * v_t;
+        if rotation.determinant() < 0.0 {
+            // Only reachable for a reflection, which `from_parts` already rejects; kept so the
+            // result is always a rotation.
+            let mut u = u;
+            u.column_mut(2).neg_mut();
+            rotation = u * v_t;
+        }
+        Rigid {
+            rotation,
+            translation: self.translation,
+        }
+    }
+
     /// Row-major 4×4 with last row exactly (0, 0, 0, 1).
     pub fn to_rows(&self) -> [[f64; 4]; 4] {
         let m = self.to_matrix();
@@ -171,9 +198,9 @@ impl Rigid {
         [q[0] as f32, q[1] as f32, q[2] as f32]
     }
 
-    /// Transforms every point (f64 arithmetic, f32 result).
+    /// Transforms every point (f64 arithmetic, f32 result; in parallel).
     pub fn apply_points(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
-        points.iter().map(|p| self.apply_f32(p)).collect()
+        points.par_iter().map(|p| self.apply_f32(p)).collect()
     }
 
     /// Rotation angle in radians, in [0, π] (from the trace, clamped against rounding).

@@ -68,9 +68,10 @@ pub struct Neighbor {
     pub dist2: f64,
 }
 
-/// Sorts by (distance, index): the module's tie rule.
+/// Sorts by (distance, index): the module's tie rule. (Distances are ≥ 0, where the f64 bit
+/// pattern orders like the value, so the key is a cheap integer pair.)
 fn sort_neighbors(list: &mut [Neighbor]) {
-    list.sort_unstable_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)));
+    list.sort_unstable_by_key(|n| (n.dist2.to_bits(), n.index));
 }
 
 /// An M × `width` table of support indices, row-major; row i holds the neighbours of query i in
@@ -85,14 +86,12 @@ pub struct NeighborTable {
 }
 
 impl NeighborTable {
-    /// Builds the table from per-query sorted lists; width = longest list.
-    fn from_lists(lists: Vec<Vec<Neighbor>>, sentinel: u32) -> Self {
+    /// Builds the table from per-query sorted index lists; width = longest list.
+    fn from_lists(lists: Vec<Vec<u32>>, sentinel: u32) -> Self {
         let width = lists.iter().map(Vec::len).max().unwrap_or(0);
         let mut indices = vec![sentinel; lists.len() * width];
         for (i, list) in lists.iter().enumerate() {
-            for (slot, n) in indices[i * width..].iter_mut().zip(list) {
-                *slot = n.index;
-            }
+            indices[i * width..i * width + list.len()].copy_from_slice(list);
         }
         let counts = lists.iter().map(|list| list.len() as u32).collect();
         NeighborTable {
@@ -183,8 +182,8 @@ impl PointIndex {
         self.points.len() as u32
     }
 
-    /// All supports with d² ≤ `r2`, unsorted (q must be finite).
-    fn collect_within(&self, q: &[f32; 3], r2: f64, out: &mut Vec<Neighbor>) {
+    /// Calls `found` for every support with d² ≤ `r2`, in no particular order (q finite).
+    fn visit_within(&self, q: &[f32; 3], r2: f64, mut found: impl FnMut(Neighbor)) {
         let candidate_r2 = (r2 * (1.0 + CANDIDATE_MARGIN)) as f32 + f32::MIN_POSITIVE;
         self.tree
             .query(q)
@@ -193,12 +192,16 @@ impl PointIndex {
             .visit(|hit| {
                 let d2 = dist2(q, &self.points[hit.item as usize]);
                 if d2 <= r2 {
-                    out.push(Neighbor {
+                    found(Neighbor {
                         index: hit.item,
                         dist2: d2,
                     });
                 }
             });
+    }
+
+    fn collect_within(&self, q: &[f32; 3], r2: f64, out: &mut Vec<Neighbor>) {
+        self.visit_within(q, r2, |n| out.push(n));
     }
 
     fn nearest_unchecked(&self, q: &[f32; 3]) -> Neighbor {
@@ -209,12 +212,16 @@ impl PointIndex {
             .execute();
         // kiddo's f32 answer bounds the true nearest distance; rescan that ball exactly for ties
         // and f32 rounding.
-        let bound = dist2(q, &self.points[guess.item as usize]);
-        let mut ball = Vec::new();
-        self.collect_within(q, bound, &mut ball);
-        ball.into_iter()
-            .min_by(|a, b| a.dist2.total_cmp(&b.dist2).then(a.index.cmp(&b.index)))
-            .expect("the guessed point itself lies within its own distance")
+        let mut best = Neighbor {
+            index: guess.item,
+            dist2: dist2(q, &self.points[guess.item as usize]),
+        };
+        self.visit_within(q, best.dist2, |n| {
+            if (n.dist2, n.index) < (best.dist2, best.index) {
+                best = n;
+            }
+        });
+        best
     }
 
     fn knn_unchecked(&self, q: &[f32; 3], k: usize) -> Vec<Neighbor> {
@@ -239,12 +246,12 @@ impl PointIndex {
         ball
     }
 
-    fn within_unchecked(&self, q: &[f32; 3], radius: f64, limit: usize) -> Vec<Neighbor> {
-        let mut found = Vec::new();
-        self.collect_within(q, radius * radius, &mut found);
-        sort_neighbors(&mut found);
-        found.truncate(limit);
-        found
+    /// Sorted neighbours within `radius`, truncated to `limit`, using `scratch` as work space.
+    fn within_into(&self, q: &[f32; 3], radius: f64, limit: usize, scratch: &mut Vec<Neighbor>) {
+        scratch.clear();
+        self.collect_within(q, radius * radius, scratch);
+        sort_neighbors(scratch);
+        scratch.truncate(limit);
     }
 
     fn any_within_unchecked(&self, q: &[f32; 3], r2: f64) -> bool {
@@ -258,13 +265,13 @@ impl PointIndex {
             return true;
         }
         // kiddo ranks in f32; only when its nearest is within rounding of the radius can another
-        // support be exactly inside, so only then rescan exactly.
+        // support be exactly inside, so only then rescan (exactly, without allocating).
         if d2 > r2 * (1.0 + CANDIDATE_MARGIN) + f64::from(f32::MIN_POSITIVE) {
             return false;
         }
-        let mut ball = Vec::new();
-        self.collect_within(q, r2, &mut ball);
-        !ball.is_empty()
+        let mut any = false;
+        self.visit_within(q, r2, |_| any = true);
+        any
     }
 
     /// Whether some support lies within `radius` of `q` (inclusive); no allocation in the
@@ -312,7 +319,7 @@ impl PointIndex {
         check_queries(queries)?;
         let lists = queries
             .par_iter()
-            .map(|q| self.knn_unchecked(q, k))
+            .map(|q| self.knn_unchecked(q, k).iter().map(|n| n.index).collect())
             .collect();
         Ok(NeighborTable::from_lists(lists, self.sentinel()))
     }
@@ -326,7 +333,9 @@ impl PointIndex {
     ) -> Result<Vec<Neighbor>, SearchError> {
         check_queries(std::slice::from_ref(q))?;
         check_radius(radius)?;
-        Ok(self.within_unchecked(q, radius, limit))
+        let mut found = Vec::new();
+        self.within_into(q, radius, limit, &mut found);
+        Ok(found)
     }
 
     /// The KPConv neighbour table (SPEC §3.1): for every query, supports within `radius` sorted
@@ -342,7 +351,10 @@ impl PointIndex {
         check_radius(radius)?;
         let lists = queries
             .par_iter()
-            .map(|q| self.within_unchecked(q, radius, limit))
+            .map_init(Vec::new, |scratch, q| {
+                self.within_into(q, radius, limit, scratch);
+                scratch.iter().map(|n| n.index).collect()
+            })
             .collect();
         Ok(NeighborTable::from_lists(lists, self.sentinel()))
     }
