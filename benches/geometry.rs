@@ -32,12 +32,15 @@ fn time_ms<T>(runs: usize, mut f: impl FnMut() -> T) -> (f64, T) {
 }
 
 fn data_root() -> Option<PathBuf> {
-    let candidates = [
-        std::env::var_os("MATR_DATA").map(PathBuf::from),
-        Some(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data")),
-        Some(PathBuf::from("/work/shared/data")),
-    ];
-    candidates.into_iter().flatten().find(|p| p.is_dir())
+    // MATR_DATA, when set, replaces the default locations rather than adding to them.
+    let candidates = match std::env::var_os("MATR_DATA") {
+        Some(dir) => vec![PathBuf::from(dir)],
+        None => vec![
+            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
+            PathBuf::from("/work/shared/data"),
+        ],
+    };
+    candidates.into_iter().find(|p| p.is_dir())
 }
 
 fn read_pose(path: &std::path::Path) -> Result<Rigid, String> {

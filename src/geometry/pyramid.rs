@@ -97,6 +97,19 @@ pub struct Pyramid {
     pub upsampling: Vec<NeighborTable>,
 }
 
+/// Level 0 = `points`, level l = level l−1 grid-subsampled at `config.voxel(l)`.
+fn subsample_levels(
+    points: &[[f32; 3]],
+    config: &PyramidConfig,
+) -> Result<Vec<Vec<[f32; 3]>>, PyramidError> {
+    let mut levels = vec![points.to_vec()];
+    for l in 1..config.num_levels {
+        let coarser = grid_subsample(&levels[l - 1], config.voxel(l))?;
+        levels.push(coarser);
+    }
+    Ok(levels)
+}
+
 /// Builds the pyramid of `points` (each level searched with one k-d tree, queries in parallel).
 pub fn build_pyramid(points: &[[f32; 3]], config: &PyramidConfig) -> Result<Pyramid, PyramidError> {
     let levels = config.num_levels;
@@ -109,11 +122,7 @@ pub fn build_pyramid(points: &[[f32; 3]], config: &PyramidConfig) -> Result<Pyra
     if points.is_empty() {
         return Err(PyramidError::EmptyCloud);
     }
-    let mut level_points = vec![points.to_vec()];
-    for l in 1..levels {
-        let coarser = grid_subsample(&level_points[l - 1], config.voxel(l))?;
-        level_points.push(coarser);
-    }
+    let level_points = subsample_levels(points, config)?;
     let indexes: Vec<PointIndex> = level_points
         .iter()
         .map(|p| PointIndex::new(p))
@@ -172,12 +181,20 @@ impl NeighborHistogram {
         }
     }
 
-    /// Builds the cloud's pyramid with every limit = histogram size and counts each point's
-    /// neighbours; a count equal to the histogram size falls outside and is dropped (reference
-    /// behaviour).
+    /// Subsamples the cloud like [`build_pyramid`] and counts each point's same-level neighbours
+    /// with every limit = histogram size; a count equal to the histogram size falls outside and
+    /// is dropped (reference behaviour). Only the `neighbors` tables are needed here.
     pub fn add(&mut self, cloud: &[[f32; 3]]) -> Result<(), PyramidError> {
-        let pyramid = build_pyramid(cloud, &self.config)?;
-        for (hist, table) in self.counts.iter_mut().zip(&pyramid.neighbors) {
+        if cloud.is_empty() {
+            return Err(PyramidError::EmptyCloud);
+        }
+        let levels = subsample_levels(cloud, &self.config)?;
+        for (l, (hist, points)) in self.counts.iter_mut().zip(&levels).enumerate() {
+            let table = PointIndex::new(points)?.radius_table(
+                points,
+                self.config.radius(l),
+                self.config.neighbor_limits[l],
+            )?;
             for &c in &table.counts {
                 if let Some(bin) = hist.get_mut(c as usize) {
                     *bin += 1;
