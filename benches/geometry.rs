@@ -140,7 +140,8 @@ fn cap(mut cloud: Vec<[f32; 3]>) -> Vec<[f32; 3]> {
     cloud
 }
 
-fn scipy_ms(cloud: &[[f32; 3]]) -> Option<String> {
+/// scipy cKDTree build + unsorted `query_ball_point` in ms: (1 thread, all threads).
+fn scipy_ms(cloud: &[[f32; 3]]) -> Option<(f64, f64)> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let python = root.join(".venv/bin/python");
     if !python.exists() {
@@ -155,9 +156,12 @@ fn scipy_ms(cloud: &[[f32; 3]]) -> Option<String> {
         .output()
         .ok()?;
     let _ = std::fs::remove_file(&path);
-    out.status
-        .success()
-        .then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+    if !out.status.success() {
+        return None;
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut times = text.split_whitespace().map(|t| t.parse::<f64>().ok());
+    Some((times.next()??, times.next()??))
 }
 
 fn main() {
@@ -215,7 +219,15 @@ fn main() {
     );
     println!("  PointIndex::radius_table, cap 40  {capped_ms:8.1} ms");
     match scipy_ms(&cloud) {
-        Some(s) => println!("  scipy cKDTree: {s}  (ratio to ours, sorted: see ms above)"),
+        Some((one, all)) => {
+            let ours = build_ms + full_ms;
+            println!("  scipy cKDTree build + query_ball_point (unsorted, f64):");
+            println!(
+                "    1 thread {one:8.1} ms, all threads {all:8.1} ms; \
+                 ours (build + sorted table) {ours:.1} ms = {:.2}x faster than scipy's best",
+                one.min(all) / ours
+            );
+        }
         None => println!("  scipy cKDTree: not measured (no .venv or scipy failed)"),
     }
 

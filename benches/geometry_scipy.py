@@ -7,7 +7,7 @@ from scipy.spatial import cKDTree
 
 points = np.load(sys.argv[1]).astype(np.float64)
 radius = float(sys.argv[2])
-results = []
+results = []  # median ms of build + query, 1 thread then all threads
 for workers in (1, -1):
     times = []
     for _ in range(3):
@@ -15,5 +15,5 @@ for workers in (1, -1):
         tree = cKDTree(points)
         tree.query_ball_point(points, radius, workers=workers, return_sorted=False)
         times.append((time.perf_counter() - start) * 1e3)
-    results.append(f"{sorted(times)[1]:.1f} ms ({'1 thread' if workers == 1 else 'all threads'})")
-print("build + query_ball_point unsorted: " + ", ".join(results))
+    results.append(sorted(times)[1])
+print(" ".join(f"{t:.3f}" for t in results))

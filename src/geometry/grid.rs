@@ -78,30 +78,33 @@ pub fn grid_subsample(points: &[[f32; 3]], voxel: f32) -> Result<Vec<[f32; 3]>, 
         return Ok(Vec::new());
     }
     let mut min = [f32::INFINITY; 3];
+    let mut max = [f32::NEG_INFINITY; 3];
     for p in points {
         for a in 0..3 {
             min[a] = min[a].min(p[a]);
+            max[a] = max[a].max(p[a]);
         }
     }
     let origin = min.map(|m| (m / voxel).floor() * voxel);
     let voxel_coord = |p: &[f32; 3], a: usize| ((p[a] - origin[a]) / voxel).floor();
-
+    // The largest voxel coordinate is the max corner's (floor is monotone), so one check
+    // up front keeps the per-point key computation infallible (and a fast indexed collect).
     let limit = (1u64 << KEY_BITS) as f32;
+    for a in 0..3 {
+        let c = voxel_coord(&max, a);
+        if c >= limit {
+            return Err(GridError::ExtentTooLarge { voxels: c as f64 });
+        }
+    }
     let keys: Vec<u64> = points
         .par_iter()
         .map(|p| {
-            let mut key = 0u64;
-            for a in 0..3 {
+            (0..3).fold(0u64, |key, a| {
                 // min ≥ origin, so coordinates are ≥ 0 up to rounding; clamp the rounding away.
-                let c = voxel_coord(p, a).max(0.0);
-                if c >= limit {
-                    return Err(GridError::ExtentTooLarge { voxels: c as f64 });
-                }
-                key = (key << KEY_BITS) | c as u64;
-            }
-            Ok(key)
+                (key << KEY_BITS) | voxel_coord(p, a).max(0.0) as u64
+            })
         })
-        .collect::<Result<_, _>>()?;
+        .collect();
 
     // One sequential pass: each voxel's sum runs in input order (deterministic, and the same
     // order as NumPy's `add.at` in the reference fixtures). The map stays small (one entry per
