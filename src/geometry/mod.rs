@@ -1,7 +1,18 @@
 //! Point clouds, cameras, SE(3), grid subsampling, spatial search and the KPConv graph pyramid.
 //!
 //! Conventions: a point is `[f32; 3]` in metres (the network's precision); transforms and camera
-//! maths are f64. Pixels are (row, col). Indices into point arrays are `u32`.
+//! maths are f64. Pixels are (row, col). Indices into point arrays are `u32`; padded tables use
+//! the number of support points as sentinel. Every function returns a typed error on bad input.
+//!
+//! - [`se3`]: [`Rigid`] (R, t) from/to row-major 4×4, validated; compose (`*`), inverse, apply.
+//! - [`camera`]: [`Intrinsics`] (`camera-intrinsics.txt`), depth back-projection (SPEC §6.1)
+//!   and projection (SPEC §6.2).
+//! - [`depth`]: 16-bit millimetre depth PNGs ([`DepthImage`]).
+//! - [`cloud_io`]: PLY / `.npy` / ascii PCD readers ([`read_cloud`]), PLY and `.npy` writers.
+//! - [`grid`]: voxel barycentres ([`grid_subsample`]) in a deterministic voxel order.
+//! - [`search`]: [`PointIndex`], exact nearest / kNN / radius search (ties by index) on kiddo.
+//! - [`pyramid`]: the KPFCNN pyramid (SPEC §3.1), neighbour-limit calibration and the
+//!   point-to-node partition (SPEC §6.4).
 
 pub mod camera;
 pub mod cloud_io;
@@ -21,9 +32,6 @@ pub use pyramid::{
 };
 pub use se3::{Rigid, Se3Error};
 pub use search::{Neighbor, NeighborTable, PointIndex, SearchError};
-
-/// A 3-D point in metres.
-pub type Point = [f32; 3];
 
 use std::io::Write;
 use std::path::Path;

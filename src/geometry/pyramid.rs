@@ -89,11 +89,11 @@ impl From<SearchError> for PyramidError {
 pub struct Pyramid {
     /// `points[l]`; level 0 is the input in its order, levels ≥ 1 in grid-subsample order.
     pub points: Vec<Vec<[f32; 3]>>,
-    /// `neighbors[l]`: level l → level l, radius r_l, limit nl[l].
+    /// `neighbors[l]`: level l → level l, radius r_l, limit `nl[l]`.
     pub neighbors: Vec<NeighborTable>,
-    /// `subsampling[l]`: level l+1 → level l, radius r_l, limit nl[l].
+    /// `subsampling[l]`: level l+1 → level l, radius r_l, limit `nl[l]`.
     pub subsampling: Vec<NeighborTable>,
-    /// `upsampling[l]`: level l → level l+1, radius 2·r_l, limit nl[l+1].
+    /// `upsampling[l]`: level l → level l+1, radius 2·r_l, limit `nl[l+1]`.
     pub upsampling: Vec<NeighborTable>,
 }
 
