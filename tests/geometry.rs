@@ -180,6 +180,16 @@ fn back_projection_inverts_projection_and_drops_invalid_depth() {
     for (got, want) in bp.points[i].iter().zip(expected) {
         assert!((*got as f64 - want).abs() < 1e-6);
     }
+    // Through a transform: points moved into a "fragment" frame by T⁻¹ project back with T.
+    let cloud_to_camera = Rng(11).rigid();
+    let fragment = cloud_to_camera.inverse().apply_points(&points);
+    let reprojected = project_points(&k, &cloud_to_camera, &fragment);
+    for (uv, px) in reprojected.iter().zip(&pixels) {
+        // f32 storage of the fragment coordinates (|x| up to ~8 m) costs ~1e-6 m, which is
+        // 585 px · 1e-6 m / 0.3 m ≈ 2e-3 px at the nearest depth used here.
+        assert!((uv[0] - px[0] as f32).abs() < 5e-3, "{uv:?} {px:?}");
+        assert!((uv[1] - px[1] as f32).abs() < 5e-3);
+    }
     // Behind the camera: Z clamps at 1e-8, giving huge coordinates rather than NaN.
     let behind = k.project(&[0.1, 0.1, -1.0]);
     assert!(behind.iter().all(|v| v.is_finite() && v.abs() > 1e6));
