@@ -2,10 +2,33 @@
 
 use std::fmt;
 
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
 use rayon::prelude::*;
 
 /// Bits per axis of the packed voxel key; 2²¹ voxels per axis (52 km at 2.5 cm) is plenty indoors.
 const KEY_BITS: u32 = 21;
+
+/// Multiplicative hash for the packed voxel keys (SipHash is needlessly slow for trusted u64s).
+#[derive(Default)]
+struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u64(&mut self, key: u64) {
+        self.0 = (self.0 ^ key)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .rotate_left(29);
+    }
+}
 
 #[derive(Debug, Clone, PartialEq)]
 pub enum GridError {
@@ -55,49 +78,52 @@ pub fn grid_subsample(points: &[[f32; 3]], voxel: f32) -> Result<Vec<[f32; 3]>, 
         return Ok(Vec::new());
     }
     let mut min = [f32::INFINITY; 3];
+    let mut max = [f32::NEG_INFINITY; 3];
     for p in points {
         for a in 0..3 {
             min[a] = min[a].min(p[a]);
+            max[a] = max[a].max(p[a]);
         }
     }
     let origin = min.map(|m| (m / voxel).floor() * voxel);
     let voxel_coord = |p: &[f32; 3], a: usize| ((p[a] - origin[a]) / voxel).floor();
-
+    // The largest voxel coordinate is the max corner's (floor is monotone), so one check
+    // up front keeps the per-point key computation infallible (and a fast indexed collect).
     let limit = (1u64 << KEY_BITS) as f32;
-    let mut keyed: Vec<(u64, u32)> = points
-        .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let mut key = 0u64;
-            for a in 0..3 {
-                // min ≥ origin, so coordinates are ≥ 0 up to rounding; clamp the rounding away.
-                let c = voxel_coord(p, a).max(0.0);
-                if c >= limit {
-                    return Err(GridError::ExtentTooLarge { voxels: c as f64 });
-                }
-                key = (key << KEY_BITS) | c as u64;
-            }
-            Ok((key, i as u32))
-        })
-        .collect::<Result<_, _>>()?;
-    keyed.par_sort_unstable();
-
-    let mut out = Vec::new();
-    let mut start = 0;
-    while start < keyed.len() {
-        let key = keyed[start].0;
-        let mut end = start;
-        let mut sum = [0f64; 3];
-        while end < keyed.len() && keyed[end].0 == key {
-            let p = &points[keyed[end].1 as usize];
-            for a in 0..3 {
-                sum[a] += p[a] as f64;
-            }
-            end += 1;
+    for a in 0..3 {
+        let c = voxel_coord(&max, a);
+        if c >= limit {
+            return Err(GridError::ExtentTooLarge { voxels: c as f64 });
         }
-        let n = (end - start) as f64;
-        out.push(sum.map(|s| (s / n) as f32));
-        start = end;
     }
+    let keys: Vec<u64> = points
+        .par_iter()
+        .map(|p| {
+            (0..3).fold(0u64, |key, a| {
+                // min ≥ origin, so coordinates are ≥ 0 up to rounding; clamp the rounding away.
+                (key << KEY_BITS) | voxel_coord(p, a).max(0.0) as u64
+            })
+        })
+        .collect();
+
+    // One sequential pass: each voxel's sum runs in input order (deterministic, and the same
+    // order as NumPy's `add.at` in the reference fixtures). The map stays small (one entry per
+    // occupied voxel), so this is much faster than sorting all points.
+    let mut voxels: HashMap<u64, ([f64; 3], u32), BuildHasherDefault<KeyHasher>> =
+        HashMap::default();
+    for (p, &key) in points.iter().zip(&keys) {
+        let entry = voxels.entry(key).or_insert(([0.0; 3], 0));
+        for (sum, &c) in entry.0.iter_mut().zip(p) {
+            *sum += c as f64;
+        }
+        entry.1 += 1;
+    }
+    let mut occupied: Vec<(u64, [f64; 3], u32)> =
+        voxels.into_iter().map(|(k, (s, n))| (k, s, n)).collect();
+    occupied.par_sort_unstable_by_key(|v| v.0);
+    let out = occupied
+        .into_iter()
+        .map(|(_, sum, n)| sum.map(|s| (s / n as f64) as f32))
+        .collect();
     Ok(out)
 }
