@@ -1,0 +1,319 @@
+//! Matrix products on faer's GEMM: plain/batched `matmul` with transposes as strided views (no
+//! copies), `linear` in PyTorch's layout, and the parallelism policy shared with `conv`.
+
+use crate::{Error, Tensor};
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// Products with fewer multiply-adds than this run on one thread.
+/// Measured on this machine (2 cores, AVX-512, faer 0.24): `Par::rayon(2)` loses to `Par::Seq`
+/// up to about 128×128×128 (2.1 M MACs: 34 µs seq vs 38 µs par) and wins from 192³ on
+/// (7.1 M MACs: 66 µs seq vs 52 µs par), so the switch sits between them.
+pub const PAR_MIN_MACS: usize = 4 << 20;
+
+/// The parallelism faer should use for an m×n×k product.
+pub fn gemm_par(m: usize, n: usize, k: usize) -> Par {
+    if m * n * k >= PAR_MIN_MACS && rayon::current_num_threads() > 1 {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    }
+}
+
+/// A row-major `rows × cols` buffer as a faer view, transposed (a stride swap) if `trans`.
+pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f32> {
+    let m = MatRef::from_row_major_slice(data, rows, cols);
+    if trans {
+        m.transpose()
+    } else {
+        m
+    }
+}
+
+/// `dst (+)= a · b` with an explicit parallelism.
+pub fn gemm_with(dst: MatMut<'_, f32>, accumulate: bool, a: MatRef<'_, f32>, b: MatRef<'_, f32>, par: Par) {
+    let beta = if accumulate { Accum::Add } else { Accum::Replace };
+    faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par);
+}
+
+/// `dst (+)= a · b`, parallel when large enough.
+pub fn gemm(dst: MatMut<'_, f32>, accumulate: bool, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let par = gemm_par(a.nrows(), b.ncols(), a.ncols());
+    gemm_with(dst, accumulate, a, b, par);
+}
+
+/// Shapes of a (batched) product: batch dims, stored (rows, cols) of a and b, and (m, k, n).
+struct MatmulDims {
+    batch: Vec<usize>,
+    a_rc: (usize, usize),
+    b_rc: (usize, usize),
+    m: usize,
+    k: usize,
+    n: usize,
+}
+
+fn dims(a: &[usize], b: &[usize], trans_a: bool, trans_b: bool) -> Result<MatmulDims, Error> {
+    let bad = |why: &str| Error::Shape {
+        op: "matmul",
+        detail: format!("a {a:?} (trans {trans_a}) and b {b:?} (trans {trans_b}): {why}"),
+    };
+    if a.len() < 2 || a.len() != b.len() {
+        return Err(bad("need two 2-D, or two equally ranked batched, operands"));
+    }
+    let r = a.len();
+    if a[..r - 2] != b[..r - 2] {
+        return Err(bad("batch axes differ"));
+    }
+    let a_rc = (a[r - 2], a[r - 1]);
+    let b_rc = (b[r - 2], b[r - 1]);
+    let (m, k) = if trans_a { (a_rc.1, a_rc.0) } else { a_rc };
+    let (k2, n) = if trans_b { (b_rc.1, b_rc.0) } else { b_rc };
+    if k != k2 {
+        return Err(bad("inner dimensions differ"));
+    }
+    Ok(MatmulDims { batch: a[..r - 2].to_vec(), a_rc, b_rc, m, k, n })
+}
+
+/// Runs `job(batch_index, dst_chunk)` over equal chunks of `out`, in parallel across batches
+/// when each product is too small to parallelise inside.
+fn per_batch(out: &mut [f32], chunk: usize, macs: usize, job: impl Fn(usize, &mut [f32]) + Sync) {
+    if chunk == 0 {
+        return;
+    }
+    if macs < PAR_MIN_MACS && out.len() > chunk {
+        out.par_chunks_mut(chunk).enumerate().for_each(|(i, c)| job(i, c));
+    } else {
+        out.chunks_mut(chunk).enumerate().for_each(|(i, c)| job(i, c));
+    }
+}
+
+/// `op(a) · op(b)` over the last two axes.
+pub fn matmul(a: &Tensor, b: &Tensor, trans_a: bool, trans_b: bool) -> Result<Tensor, Error> {
+    let d = dims(a.shape(), b.shape(), trans_a, trans_b)?;
+    let mut shape = d.batch.clone();
+    shape.extend([d.m, d.n]);
+    let mut out = vec![0.0; shape.iter().product()];
+    let (asz, bsz) = (d.a_rc.0 * d.a_rc.1, d.b_rc.0 * d.b_rc.1);
+    let par_inner = d.batch.iter().product::<usize>() == 1;
+    per_batch(&mut out, d.m * d.n, d.m * d.n * d.k, |i, dst| {
+        let av = view(&a.data()[i * asz..(i + 1) * asz], d.a_rc.0, d.a_rc.1, trans_a);
+        let bv = view(&b.data()[i * bsz..(i + 1) * bsz], d.b_rc.0, d.b_rc.1, trans_b);
+        let dst = MatMut::from_row_major_slice_mut(dst, d.m, d.n);
+        let par = if par_inner { gemm_par(d.m, d.n, d.k) } else { Par::Seq };
+        gemm_with(dst, false, av, bv, par);
+    });
+    Ok(Tensor::from_parts(shape, out))
+}
+
+/// Gradients of `matmul` for the operands that need one, as GEMMs on transposed views:
+/// with G = dC, d op(a) = G·op(b)ᵀ and d op(b) = op(a)ᵀ·G, transposed back when the operand was
+/// used transposed.
+pub(crate) fn matmul_backward(
+    a: &Tensor,
+    b: &Tensor,
+    g: &Tensor,
+    trans_a: bool,
+    trans_b: bool,
+    need_a: bool,
+    need_b: bool,
+) -> (Option<Tensor>, Option<Tensor>) {
+    let d = dims(a.shape(), b.shape(), trans_a, trans_b).expect("shapes were checked in forward");
+    let (asz, bsz, gsz) = (d.a_rc.0 * d.a_rc.1, d.b_rc.0 * d.b_rc.1, d.m * d.n);
+    let (ar, ac) = d.a_rc;
+    let (br, bc) = d.b_rc;
+    let macs = d.m * d.n * d.k;
+    let par_inner = d.batch.iter().product::<usize>() == 1;
+    let par = |m, n, k| if par_inner { gemm_par(m, n, k) } else { Par::Seq };
+    let da = need_a.then(|| {
+        let mut out = vec![0.0; a.numel()];
+        per_batch(&mut out, asz, macs, |i, dst| {
+            let gi = &g.data()[i * gsz..(i + 1) * gsz];
+            let bi = &b.data()[i * bsz..(i + 1) * bsz];
+            let dst = MatMut::from_row_major_slice_mut(dst, ar, ac);
+            if trans_a {
+                gemm_with(dst, false, view(bi, br, bc, trans_b), view(gi, d.m, d.n, true), par(d.k, d.m, d.n));
+            } else {
+                gemm_with(dst, false, view(gi, d.m, d.n, false), view(bi, br, bc, !trans_b), par(d.m, d.k, d.n));
+            }
+        });
+        Tensor::from_parts(a.shape().to_vec(), out)
+    });
+    let db = need_b.then(|| {
+        let mut out = vec![0.0; b.numel()];
+        per_batch(&mut out, bsz, macs, |i, dst| {
+            let gi = &g.data()[i * gsz..(i + 1) * gsz];
+            let ai = &a.data()[i * asz..(i + 1) * asz];
+            let dst = MatMut::from_row_major_slice_mut(dst, br, bc);
+            if trans_b {
+                gemm_with(dst, false, view(gi, d.m, d.n, true), view(ai, ar, ac, trans_a), par(d.n, d.k, d.m));
+            } else {
+                gemm_with(dst, false, view(ai, ar, ac, !trans_a), view(gi, d.m, d.n, false), par(d.k, d.n, d.m));
+            }
+        });
+        Tensor::from_parts(b.shape().to_vec(), out)
+    });
+    (da, db)
+}
+
+/// Row count and feature sizes of `linear`, checking x `[.., in]`, w `[out, in]`, b `[out]`.
+fn linear_dims(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<(usize, usize, usize), Error> {
+    let bad = || Error::Shape {
+        op: "linear",
+        detail: format!(
+            "x {:?}, w {:?}, b {:?}: need x [.., in], w [out, in], b [out]",
+            x.shape(),
+            w.shape(),
+            b.map(|b| b.shape().to_vec())
+        ),
+    };
+    if x.ndim() == 0 || w.ndim() != 2 || w.shape()[1] != x.shape()[x.ndim() - 1] {
+        return Err(bad());
+    }
+    let (out, inp) = (w.shape()[0], w.shape()[1]);
+    if b.is_some_and(|b| b.shape() != [out]) {
+        return Err(bad());
+    }
+    Ok((x.numel() / inp.max(1), inp, out))
+}
+
+/// `x · wᵀ + b` over the last axis of x.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor, Error> {
+    let (rows, inp, outf) = linear_dims(x, w, b)?;
+    let mut out = vec![0.0; rows * outf];
+    if let Some(b) = b {
+        for row in out.chunks_mut(outf.max(1)) {
+            row.copy_from_slice(b.data());
+        }
+    }
+    let dst = MatMut::from_row_major_slice_mut(&mut out, rows, outf);
+    gemm(dst, b.is_some(), view(x.data(), rows, inp, false), view(w.data(), outf, inp, true));
+    let mut shape = x.shape().to_vec();
+    *shape.last_mut().expect("x has rank ≥ 1") = outf;
+    Ok(Tensor::from_parts(shape, out))
+}
+
+/// Gradients of `linear`: dx = G·w, dw = Gᵀ·x, db = column sums of G.
+pub(crate) fn linear_backward(
+    x: &Tensor,
+    w: &Tensor,
+    g: &Tensor,
+    need: [bool; 3],
+) -> (Option<Tensor>, Option<Tensor>, Option<Tensor>) {
+    let (outf, inp) = (w.shape()[0], w.shape()[1]);
+    let rows = x.numel() / inp.max(1);
+    let gv = view(g.data(), rows, outf, false);
+    let dx = need[0].then(|| {
+        let mut d = vec![0.0; x.numel()];
+        gemm(MatMut::from_row_major_slice_mut(&mut d, rows, inp), false, gv, view(w.data(), outf, inp, false));
+        Tensor::from_parts(x.shape().to_vec(), d)
+    });
+    let dw = need[1].then(|| {
+        let mut d = vec![0.0; w.numel()];
+        gemm(
+            MatMut::from_row_major_slice_mut(&mut d, outf, inp),
+            false,
+            view(g.data(), rows, outf, true),
+            view(x.data(), rows, inp, false),
+        );
+        Tensor::from_parts(w.shape().to_vec(), d)
+    });
+    let db = need[2].then(|| {
+        let mut acc = vec![0.0f64; outf];
+        for row in g.data().chunks(outf.max(1)) {
+            acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v as f64);
+        }
+        Tensor::from_parts(vec![outf], acc.into_iter().map(|v| v as f32).collect())
+    });
+    (dx, dw, db)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn rand(shape: &[usize], rng: &mut SplitMix64) -> Tensor {
+        let n = shape.iter().product();
+        Tensor::new(shape, rng.uniform_vec(n, -1.0, 1.0)).unwrap()
+    }
+
+    /// Naive triple loop on stored layouts: the oracle for every transpose combination.
+    fn naive(a: &Tensor, b: &Tensor, ta: bool, tb: bool) -> Vec<f32> {
+        let r = a.ndim();
+        let (ar, ac) = (a.shape()[r - 2], a.shape()[r - 1]);
+        let (br, bc) = (b.shape()[r - 2], b.shape()[r - 1]);
+        let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
+        let n = if tb { br } else { bc };
+        let batches = a.numel() / (ar * ac);
+        let mut out = Vec::new();
+        for bi in 0..batches {
+            let ad = &a.data()[bi * ar * ac..];
+            let bd = &b.data()[bi * br * bc..];
+            for i in 0..m {
+                for j in 0..n {
+                    let mut s = 0.0f64;
+                    for p in 0..k {
+                        let av = if ta { ad[p * ac + i] } else { ad[i * ac + p] };
+                        let bv = if tb { bd[j * bc + p] } else { bd[p * bc + j] };
+                        s += av as f64 * bv as f64;
+                    }
+                    out.push(s as f32);
+                }
+            }
+        }
+        out
+    }
+
+    fn assert_close(got: &[f32], want: &[f32], tol: f32) {
+        assert_eq!(got.len(), want.len());
+        for (i, (g, w)) in got.iter().zip(want).enumerate() {
+            assert!((g - w).abs() <= tol * (1.0 + w.abs()), "element {i}: {g} vs {w}");
+        }
+    }
+
+    #[test]
+    fn matmul_all_layouts_match_naive() {
+        let mut rng = SplitMix64::new(1);
+        // Sizes on both sides of the parallel threshold, batched and not.
+        for &(batch, m, k, n) in &[(1usize, 3usize, 4usize, 5usize), (1, 200, 170, 190), (3, 7, 9, 11), (2, 160, 170, 180)] {
+            for ta in [false, true] {
+                for tb in [false, true] {
+                    let a_shape = if ta { [batch, k, m] } else { [batch, m, k] };
+                    let b_shape = if tb { [batch, n, k] } else { [batch, k, n] };
+                    let (a_shape, b_shape): (&[usize], &[usize]) =
+                        if batch == 1 { (&a_shape[1..], &b_shape[1..]) } else { (&a_shape, &b_shape) };
+                    let a = rand(a_shape, &mut rng);
+                    let b = rand(b_shape, &mut rng);
+                    let c = matmul(&a, &b, ta, tb).unwrap();
+                    assert_close(c.data(), &naive(&a, &b, ta, tb), 1e-5);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn matmul_rejects_bad_shapes() {
+        let a = Tensor::zeros(&[2, 3]);
+        let e = matmul(&a, &Tensor::zeros(&[2, 3]), false, false).unwrap_err();
+        assert!(e.to_string().contains("[2, 3]"), "{e}");
+        assert!(matmul(&a, &Tensor::zeros(&[2, 3]), false, true).is_ok());
+        assert!(matmul(&Tensor::zeros(&[2, 2, 3]), &Tensor::zeros(&[3, 3, 4]), false, false).is_err());
+    }
+
+    #[test]
+    fn linear_matches_naive() {
+        let mut rng = SplitMix64::new(2);
+        let x = rand(&[5, 2, 7], &mut rng);
+        let w = rand(&[3, 7], &mut rng);
+        let b = rand(&[3], &mut rng);
+        let y = linear(&x, &w, Some(&b)).unwrap();
+        assert_eq!(y.shape(), &[5, 2, 3]);
+        let x2 = x.clone().reshaped(&[10, 7]).unwrap();
+        let mut want = naive(&x2, &w, false, true);
+        for (i, v) in want.iter_mut().enumerate() {
+            *v += b.data()[i % 3];
+        }
+        assert_close(y.data(), &want, 1e-5);
+        assert!(linear(&x, &Tensor::zeros(&[3, 6]), None).is_err());
+    }
+}

@@ -1,0 +1,275 @@
+//! Reductions (sum/mean over several axes, max, log-sum-exp, softmax and L2 normalisation along
+//! one axis) and the axis-wise loops of their derivatives.
+
+use super::{check_axis, split_axis, Offsets};
+use crate::ops::elementwise::broadcast_strides;
+use crate::{Error, Tensor};
+
+/// Output shape after reducing `axes`, with and without the kept unit axes.
+fn reduced_shapes(shape: &[usize], axes: &[usize], keepdim: bool) -> (Vec<usize>, Vec<usize>) {
+    let keep: Vec<usize> = shape.iter().enumerate().map(|(i, &d)| if axes.contains(&i) { 1 } else { d }).collect();
+    let out = if keepdim {
+        keep.clone()
+    } else {
+        shape.iter().enumerate().filter(|(i, _)| !axes.contains(i)).map(|(_, &d)| d).collect()
+    };
+    (out, keep)
+}
+
+/// Sum over `axes` (empty = all), accumulated in f64. Returns the result, the keep-dim shape
+/// (for the gradient) and the number of elements summed into each output.
+pub(crate) fn sum(
+    x: &Tensor,
+    axes: &[usize],
+    keepdim: bool,
+    op: &'static str,
+) -> Result<(Tensor, Vec<usize>, usize), Error> {
+    let all: Vec<usize>;
+    let axes = if axes.is_empty() {
+        all = (0..x.ndim()).collect();
+        &all[..]
+    } else {
+        axes
+    };
+    for (i, &a) in axes.iter().enumerate() {
+        check_axis(op, a, x.ndim())?;
+        if axes[..i].contains(&a) {
+            return Err(Error::Invalid { op, detail: format!("axis {a} repeated in {axes:?}") });
+        }
+    }
+    let (out_shape, keep) = reduced_shapes(x.shape(), axes, keepdim);
+    let count = axes.iter().map(|&a| x.shape()[a]).product();
+    let mut acc = vec![0.0f64; keep.iter().product()];
+    for (o, &v) in Offsets::new(x.shape(), &broadcast_strides(&keep, x.shape())).zip(x.data()) {
+        acc[o] += v as f64;
+    }
+    let y = Tensor::from_parts(out_shape, acc.into_iter().map(|v| v as f32).collect());
+    Ok((y, keep, count))
+}
+
+/// Broadcasts `g` (with the keep-dim shape `keep`) back to `shape`, times `scale`: the
+/// gradient of sum/mean.
+pub(crate) fn expand(g: &Tensor, keep: &[usize], shape: &[usize], scale: f32) -> Tensor {
+    let gd = g.data();
+    let data = Offsets::new(shape, &broadcast_strides(keep, shape)).map(|o| gd[o] * scale).collect();
+    Tensor::from_parts(shape.to_vec(), data)
+}
+
+fn axis_output_shape(shape: &[usize], axis: usize, keepdim: bool) -> Vec<usize> {
+    reduced_shapes(shape, &[axis], keepdim).0
+}
+
+/// Maximum along `axis` and, per output element, the flat index of the first maximum.
+pub(crate) fn max(x: &Tensor, axis: usize, keepdim: bool) -> Result<(Tensor, Vec<usize>), Error> {
+    check_axis("max", axis, x.ndim())?;
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    if n == 0 {
+        return Err(Error::Shape { op: "max", detail: format!("empty axis {axis} of {:?}", x.shape()) });
+    }
+    let d = x.data();
+    let mut vals = Vec::with_capacity(outer * inner);
+    let mut arg = Vec::with_capacity(outer * inner);
+    for o in 0..outer {
+        for i in 0..inner {
+            let base = o * n * inner + i;
+            let mut best = base;
+            for k in 1..n {
+                let at = base + k * inner;
+                if d[at] > d[best] {
+                    best = at;
+                }
+            }
+            vals.push(d[best]);
+            arg.push(best);
+        }
+    }
+    Ok((Tensor::from_parts(axis_output_shape(x.shape(), axis, keepdim), vals), arg))
+}
+
+/// `log Σ exp` along `axis`: m + log Σ exp(x − m) with m the maximum; −inf rows stay −inf.
+pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor, Error> {
+    check_axis("logsumexp", axis, x.ndim())?;
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let d = x.data();
+    let mut out = Vec::with_capacity(outer * inner);
+    for o in 0..outer {
+        for i in 0..inner {
+            let base = o * n * inner + i;
+            let m = (0..n).map(|k| d[base + k * inner]).fold(f32::NEG_INFINITY, f32::max);
+            if m == f32::NEG_INFINITY {
+                out.push(m);
+                continue;
+            }
+            let s: f64 = (0..n).map(|k| ((d[base + k * inner] - m) as f64).exp()).sum();
+            out.push(m + s.ln() as f32);
+        }
+    }
+    Ok(Tensor::from_parts(axis_output_shape(x.shape(), axis, keepdim), out))
+}
+
+/// d logsumexp: g · exp(x − lse), broadcast along `axis`.
+pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usize) -> Tensor {
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let (d, l, gd) = (x.data(), lse.data(), g.data());
+    let mut dx = vec![0.0; x.numel()];
+    for o in 0..outer {
+        for i in 0..inner {
+            let r = o * inner + i;
+            if l[r] == f32::NEG_INFINITY {
+                continue;
+            }
+            for k in 0..n {
+                let at = o * n * inner + k * inner + i;
+                dx[at] = gd[r] * (d[at] - l[r]).exp();
+            }
+        }
+    }
+    Tensor::from_parts(x.shape().to_vec(), dx)
+}
+
+/// Softmax along `axis`.
+pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
+    check_axis("softmax", axis, x.ndim())?;
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let d = x.data();
+    let mut y = vec![0.0; x.numel()];
+    for o in 0..outer {
+        for i in 0..inner {
+            let at = |k: usize| o * n * inner + k * inner + i;
+            let m = (0..n).map(|k| d[at(k)]).fold(f32::NEG_INFINITY, f32::max);
+            let mut s = 0.0f32;
+            for k in 0..n {
+                let e = (d[at(k)] - m).exp();
+                y[at(k)] = e;
+                s += e;
+            }
+            let inv = 1.0 / s;
+            for k in 0..n {
+                y[at(k)] *= inv;
+            }
+        }
+    }
+    Ok(Tensor::from_parts(x.shape().to_vec(), y))
+}
+
+/// d softmax: y ⊙ (g − Σ g⊙y) along `axis`.
+pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
+    let (outer, n, inner) = split_axis(y.shape(), axis);
+    let (yd, gd) = (y.data(), g.data());
+    let mut dx = vec![0.0; y.numel()];
+    for o in 0..outer {
+        for i in 0..inner {
+            let at = |k: usize| o * n * inner + k * inner + i;
+            let dot: f32 = (0..n).map(|k| gd[at(k)] * yd[at(k)]).sum();
+            for k in 0..n {
+                dx[at(k)] = yd[at(k)] * (gd[at(k)] - dot);
+            }
+        }
+    }
+    Tensor::from_parts(y.shape().to_vec(), dx)
+}
+
+/// Per-slice Euclidean norms along `axis`, laid out as (outer, inner).
+fn norms(x: &Tensor, axis: usize) -> Vec<f32> {
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let d = x.data();
+    let mut out = Vec::with_capacity(outer * inner);
+    for o in 0..outer {
+        for i in 0..inner {
+            let s: f64 = (0..n).map(|k| (d[o * n * inner + k * inner + i] as f64).powi(2)).sum();
+            out.push(s.sqrt() as f32);
+        }
+    }
+    out
+}
+
+/// `x / max(‖x‖, eps)` along `axis`.
+pub(crate) fn l2_normalize(x: &Tensor, axis: usize, eps: f32) -> Result<Tensor, Error> {
+    check_axis("l2_normalize", axis, x.ndim())?;
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let nrm = norms(x, axis);
+    let mut y = x.data().to_vec();
+    for o in 0..outer {
+        for i in 0..inner {
+            let inv = 1.0 / nrm[o * inner + i].max(eps);
+            for k in 0..n {
+                y[o * n * inner + k * inner + i] *= inv;
+            }
+        }
+    }
+    Ok(Tensor::from_parts(x.shape().to_vec(), y))
+}
+
+/// d normalize: (g − y·⟨y, g⟩)/‖x‖ where ‖x‖ > eps, else g/eps (the clamp is constant there).
+pub(crate) fn l2_normalize_backward(x: &Tensor, y: &Tensor, g: &Tensor, axis: usize, eps: f32) -> Tensor {
+    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let nrm = norms(x, axis);
+    let (yd, gd) = (y.data(), g.data());
+    let mut dx = vec![0.0; x.numel()];
+    for o in 0..outer {
+        for i in 0..inner {
+            let at = |k: usize| o * n * inner + k * inner + i;
+            let r = nrm[o * inner + i];
+            if r > eps {
+                let dot: f32 = (0..n).map(|k| yd[at(k)] * gd[at(k)]).sum();
+                for k in 0..n {
+                    dx[at(k)] = (gd[at(k)] - yd[at(k)] * dot) / r;
+                }
+            } else {
+                for k in 0..n {
+                    dx[at(k)] = gd[at(k)] / eps;
+                }
+            }
+        }
+    }
+    Tensor::from_parts(x.shape().to_vec(), dx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn t(shape: &[usize], v: &[f32]) -> Tensor {
+        Tensor::new(shape, v.to_vec()).unwrap()
+    }
+
+    #[test]
+    fn sum_over_axes_and_keepdim() {
+        let x = t(&[2, 3], &[1., 2., 3., 4., 5., 6.]);
+        let (y, keep, n) = sum(&x, &[1], false, "sum").unwrap();
+        assert_eq!((y.shape(), y.data(), &keep[..], n), (&[2][..], &[6., 15.][..], &[2, 1][..], 3));
+        let (y, _, _) = sum(&x, &[0], true, "sum").unwrap();
+        assert_eq!((y.shape(), y.data()), (&[1, 3][..], &[5., 7., 9.][..]));
+        let (y, _, n) = sum(&x, &[], false, "sum").unwrap();
+        assert_eq!((y.shape(), y.data(), n), (&[][..], &[21.][..], 6));
+        assert!(sum(&x, &[2], false, "sum").is_err());
+        assert!(sum(&x, &[1, 1], false, "sum").is_err());
+    }
+
+    #[test]
+    fn max_takes_first_argmax() {
+        let x = t(&[2, 3], &[1., 7., 7., 2., 0., 2.]);
+        let (y, arg) = max(&x, 1, false).unwrap();
+        assert_eq!((y.data(), &arg[..]), (&[7., 2.][..], &[1, 3][..]));
+        let (y, arg) = max(&x, 0, true).unwrap();
+        assert_eq!((y.shape(), y.data(), &arg[..]), (&[1, 3][..], &[2., 7., 7.][..], &[3, 1, 2][..]));
+    }
+
+    #[test]
+    fn logsumexp_and_softmax_are_stable() {
+        let x = t(&[1, 3], &[1000., 1000., f32::NEG_INFINITY]);
+        let l = logsumexp(&x, 1, false).unwrap();
+        assert!((l.data()[0] - (1000. + 2f32.ln())).abs() < 1e-3);
+        let s = softmax(&x, 1).unwrap();
+        assert_eq!(s.data(), &[0.5, 0.5, 0.0]);
+        let ninf = t(&[2], &[f32::NEG_INFINITY; 2]);
+        assert_eq!(logsumexp(&ninf, 0, false).unwrap().data(), &[f32::NEG_INFINITY]);
+    }
+
+    #[test]
+    fn l2_normalize_clamps_small_norms() {
+        let x = t(&[2, 2], &[3., 4., 0., 0.]);
+        let y = l2_normalize(&x, 1, 1e-12).unwrap();
+        assert_eq!(y.data(), &[0.6, 0.8, 0., 0.]);
+    }
+}

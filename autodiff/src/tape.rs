@@ -1,0 +1,577 @@
+//! The tape: an arena of nodes in creation order (so creation order is a topological order and
+//! backward is one reverse walk), each holding its value and the op that produced it.
+//!
+//! Every op is a method returning `Result<Var, Error>`; its forward kernel lives in `ops/*`,
+//! its derivative in `backward.rs`.
+
+use crate::ops::{conv, elementwise as ew, index, matmul, norm, reduce, resize, shape};
+use crate::{Error, ParamId, ParamStore, Tensor};
+
+/// A node of a [`Tape`]; only meaningful on the tape that created it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Var(pub(crate) u32);
+
+impl Var {
+    /// Position on the tape (creation order).
+    pub fn index(self) -> usize {
+        self.0 as usize
+    }
+}
+
+/// Convolution geometry (square stride/padding/dilation on both spatial axes, as in SPEC §2).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2d {
+    pub stride: usize,
+    pub padding: usize,
+    pub dilation: usize,
+}
+
+impl Default for Conv2d {
+    fn default() -> Self {
+        Conv2d { stride: 1, padding: 0, dilation: 1 }
+    }
+}
+
+impl Conv2d {
+    pub fn new(stride: usize, padding: usize, dilation: usize) -> Self {
+        Conv2d { stride, padding, dilation }
+    }
+}
+
+/// Where the channel axis sits for group normalisation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum GroupLayout {
+    /// `[N, C, spatial...]`: each of the N samples normalised separately.
+    Nchw,
+    /// `[N, C]` point features: the whole set is one sample (SPEC §3.4).
+    Points,
+}
+
+/// The recorded operation of a node: its inputs and whatever its derivative needs besides the
+/// input and output values.
+#[derive(Clone, Debug)]
+pub(crate) enum Op {
+    /// No gradient flows through (constants, `stop_gradient`, anything on an inference tape).
+    Constant,
+    /// A leaf whose gradient is returned in [`Grads`].
+    Input,
+    /// A leaf whose gradient is added to the parameter store.
+    Param(ParamId),
+    MatMul { a: Var, b: Var, trans_a: bool, trans_b: bool },
+    Linear { x: Var, w: Var, b: Option<Var> },
+    Conv2d { x: Var, w: Var, b: Option<Var>, cfg: Conv2d },
+    ResizeBilinear { x: Var },
+    Add { a: Var, b: Var },
+    Sub { a: Var, b: Var },
+    Mul { a: Var, b: Var },
+    Div { a: Var, b: Var },
+    Scale { x: Var, factor: f32 },
+    AddScalar { x: Var },
+    /// Sum (and mean, with `scale` = 1/count) over `axes`; `keep_shape` is the output shape
+    /// with reduced axes kept as 1.
+    Sum { x: Var, keep_shape: Vec<usize>, scale: f32 },
+    /// `argmax[o]` = flat input index chosen for output element `o`.
+    Max { x: Var, argmax: Vec<usize> },
+    Relu { x: Var },
+    LeakyRelu { x: Var, slope: f32 },
+    Exp { x: Var },
+    Log { x: Var },
+    Sqrt { x: Var },
+    Softplus { x: Var },
+    LogSumExp { x: Var, axis: usize },
+    Softmax { x: Var, axis: usize },
+    LayerNorm { x: Var, w: Var, b: Var, mean: Vec<f32>, rstd: Vec<f32> },
+    GroupNorm { x: Var, w: Var, b: Var, layout: GroupLayout, groups: usize, mean: Vec<f32>, rstd: Vec<f32> },
+    Concat { xs: Vec<Var>, axis: usize },
+    Slice { x: Var, axis: usize, start: usize },
+    Reshape { x: Var },
+    Permute { x: Var, perm: Vec<usize> },
+    /// Row gather; `idx[i] == rows` selects a zero row (sentinel).
+    GatherRows { x: Var, idx: Vec<usize> },
+    /// `argmax[m·C + c]` = source row, or `usize::MAX` when a sentinel's zero won.
+    GatherMax { x: Var, argmax: Vec<usize> },
+    L2Normalize { x: Var, axis: usize, eps: f32 },
+    Clamp { x: Var, min: f32, max: f32 },
+    MaskedFill { x: Var, mask: Vec<bool> },
+    Where { mask: Vec<bool>, a: Var, b: Var },
+}
+
+impl Op {
+    /// The variables this op reads (the ones gradients flow back to).
+    pub(crate) fn inputs(&self) -> Vec<Var> {
+        use Op::*;
+        match self {
+            Constant | Input | Param(_) => vec![],
+            MatMul { a, b, .. } | Add { a, b } | Sub { a, b } | Mul { a, b } | Div { a, b } => vec![*a, *b],
+            Where { a, b, .. } => vec![*a, *b],
+            Linear { x, w, b } | Conv2d { x, w, b, .. } => {
+                let mut v = vec![*x, *w];
+                v.extend(b);
+                v
+            }
+            LayerNorm { x, w, b, .. } | GroupNorm { x, w, b, .. } => vec![*x, *w, *b],
+            Concat { xs, .. } => xs.clone(),
+            ResizeBilinear { x }
+            | Scale { x, .. }
+            | AddScalar { x }
+            | Sum { x, .. }
+            | Max { x, .. }
+            | Relu { x }
+            | LeakyRelu { x, .. }
+            | Exp { x }
+            | Log { x }
+            | Sqrt { x }
+            | Softplus { x }
+            | LogSumExp { x, .. }
+            | Softmax { x, .. }
+            | Slice { x, .. }
+            | Reshape { x }
+            | Permute { x, .. }
+            | GatherRows { x, .. }
+            | GatherMax { x, .. }
+            | L2Normalize { x, .. }
+            | Clamp { x, .. }
+            | MaskedFill { x, .. } => vec![*x],
+        }
+    }
+}
+
+pub(crate) struct Node {
+    pub(crate) op: Op,
+    /// `None` once released (inference) or consumed by backward.
+    pub(crate) value: Option<Tensor>,
+    /// Whether some gradient-carrying leaf (input or param) is upstream of this node.
+    pub(crate) needs_grad: bool,
+}
+
+/// A recording of one forward pass.
+///
+/// * [`Tape::new`] (training): every op is recorded with what its derivative needs, and all
+///   values stay alive until [`Tape::backward`], which frees each value as soon as the reverse
+///   walk has passed it and leaves the tape empty (read the loss before calling it).
+/// * [`Tape::inference`]: nothing is recorded for backward (every result is a constant, no
+///   saved statistics are kept for gradients) and the caller frees intermediates as early as it
+///   likes with [`Tape::release`] (or moves them out with [`Tape::take`]); using a released
+///   variable afterwards is an `Error::Released`.
+pub struct Tape {
+    pub(crate) nodes: Vec<Node>,
+    training: bool,
+}
+
+/// Gradients of one backward pass with respect to the tape's `input` leaves.
+#[derive(Debug, Default)]
+pub struct Grads {
+    pub(crate) grads: Vec<Option<Tensor>>,
+}
+
+impl Grads {
+    /// The gradient of an `input` leaf; `None` for constants, params (their gradient is in the
+    /// store), intermediates, and inputs the output does not depend on.
+    pub fn wrt(&self, v: Var) -> Option<&Tensor> {
+        self.grads.get(v.index()).and_then(Option::as_ref)
+    }
+
+    /// Moves a gradient out.
+    pub fn take(&mut self, v: Var) -> Option<Tensor> {
+        self.grads.get_mut(v.index()).and_then(Option::take)
+    }
+}
+
+impl Default for Tape {
+    fn default() -> Self {
+        Tape::new()
+    }
+}
+
+impl Tape {
+    /// A training tape: ops are recorded for [`Tape::backward`].
+    pub fn new() -> Tape {
+        Tape { nodes: Vec::new(), training: true }
+    }
+
+    /// An inference tape: nothing recorded for backward; free intermediates with `release`.
+    pub fn inference() -> Tape {
+        Tape { nodes: Vec::new(), training: false }
+    }
+
+    pub fn is_training(&self) -> bool {
+        self.training
+    }
+
+    /// Number of nodes recorded so far.
+    pub fn len(&self) -> usize {
+        self.nodes.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+
+    fn leaf(&mut self, t: Tensor, op: Op, needs_grad: bool) -> Var {
+        self.nodes.push(Node { op, value: Some(t), needs_grad: needs_grad && self.training });
+        Var((self.nodes.len() - 1) as u32)
+    }
+
+    /// A leaf no gradient flows into.
+    pub fn constant(&mut self, t: Tensor) -> Var {
+        self.leaf(t, Op::Constant, false)
+    }
+
+    /// A leaf whose gradient [`Tape::backward`] returns in [`Grads`].
+    pub fn input(&mut self, t: Tensor) -> Var {
+        self.leaf(t, Op::Input, true)
+    }
+
+    /// A copy of parameter `id` whose gradient `backward` adds into `store`. Using the same
+    /// parameter several times (weight sharing) accumulates all contributions.
+    pub fn param(&mut self, store: &ParamStore, id: ParamId) -> Var {
+        self.leaf(store.value(id).clone(), Op::Param(id), true)
+    }
+
+    /// The value of `v`. Panics if `v` was released or consumed by backward (a programming
+    /// error; ops report it as `Error::Released` instead).
+    pub fn value(&self, v: Var) -> &Tensor {
+        self.get(v, "Tape::value").unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// The value of `v`, or an error naming `op` if it is gone.
+    pub fn get(&self, v: Var, op: &'static str) -> Result<&Tensor, Error> {
+        self.nodes
+            .get(v.index())
+            .and_then(|n| n.value.as_ref())
+            .ok_or(Error::Released { op, var: v.0 })
+    }
+
+    /// Frees the value of `v` (useful on inference tapes). On a training tape this is only safe
+    /// for values no recorded derivative reads; backward reports `Error::Released` otherwise.
+    pub fn release(&mut self, v: Var) {
+        if let Some(n) = self.nodes.get_mut(v.index()) {
+            n.value = None;
+        }
+    }
+
+    /// Moves the value of `v` out of the tape (same caveats as [`Tape::release`]).
+    pub fn take(&mut self, v: Var) -> Result<Tensor, Error> {
+        self.nodes
+            .get_mut(v.index())
+            .and_then(|n| n.value.take())
+            .ok_or(Error::Released { op: "Tape::take", var: v.0 })
+    }
+
+    /// Appends a computed node, recording `op` only when a gradient can flow through it.
+    fn push(&mut self, value: Tensor, op: Op) -> Var {
+        let needs_grad = self.training && op.inputs().iter().any(|v| self.nodes[v.index()].needs_grad);
+        let op = if needs_grad { op } else { Op::Constant };
+        self.nodes.push(Node { op, value: Some(value), needs_grad });
+        Var((self.nodes.len() - 1) as u32)
+    }
+
+    /// Backpropagates from a one-element `loss` (seed 1). See [`Tape::backward_with`].
+    pub fn backward(&mut self, loss: Var, store: &mut ParamStore) -> Result<Grads, Error> {
+        let v = self.get(loss, "backward")?;
+        if v.numel() != 1 {
+            return Err(Error::NotScalar { op: "backward", shape: v.shape().to_vec() });
+        }
+        let seed = Tensor::full(v.shape(), 1.0);
+        self.backward_with(loss, seed, store)
+    }
+
+    /// Backpropagates the gradient `upstream` (same shape as `out`) to every input and param.
+    /// Param gradients are added into `store`; input gradients are returned. The walk frees
+    /// every value once passed, so the tape is empty afterwards.
+    pub fn backward_with(&mut self, out: Var, upstream: Tensor, store: &mut ParamStore) -> Result<Grads, Error> {
+        crate::backward::run(self, out, upstream, store)
+    }
+
+    // ------------------------------------------------------------------ matmul family
+
+    /// `op(a) · op(b)` where `op` transposes the last two axes when its flag is set (a faer view,
+    /// no copy). 2-D, or ≥3-D with equal leading (batch) axes.
+    pub fn matmul(&mut self, a: Var, b: Var, trans_a: bool, trans_b: bool) -> Result<Var, Error> {
+        let y = matmul::matmul(self.get(a, "matmul")?, self.get(b, "matmul")?, trans_a, trans_b)?;
+        Ok(self.push(y, Op::MatMul { a, b, trans_a, trans_b }))
+    }
+
+    /// `x · wᵀ + b` with PyTorch's layout: x `[N, in]`, w `[out, in]`, b `[out]`.
+    pub fn linear(&mut self, x: Var, w: Var, b: Option<Var>) -> Result<Var, Error> {
+        let bias = match b {
+            Some(b) => Some(self.get(b, "linear")?),
+            None => None,
+        };
+        let y = matmul::linear(self.get(x, "linear")?, self.get(w, "linear")?, bias)?;
+        Ok(self.push(y, Op::Linear { x, w, b }))
+    }
+
+    /// 2-D convolution (cross-correlation, as PyTorch): x `[N, C, H, W]`, w `[O, C, kh, kw]`,
+    /// b `[O]`.
+    pub fn conv2d(&mut self, x: Var, w: Var, b: Option<Var>, cfg: Conv2d) -> Result<Var, Error> {
+        let bias = match b {
+            Some(b) => Some(self.get(b, "conv2d")?),
+            None => None,
+        };
+        let y = conv::conv2d(self.get(x, "conv2d")?, self.get(w, "conv2d")?, bias, cfg)?;
+        Ok(self.push(y, Op::Conv2d { x, w, b, cfg }))
+    }
+
+    /// Bilinear resize of `[N, C, H, W]` to `[N, C, out_h, out_w]`, align_corners = true
+    /// (SPEC §2.1: source coordinate i·(n_in − 1)/(n_out − 1)).
+    pub fn resize_bilinear(&mut self, x: Var, out_h: usize, out_w: usize) -> Result<Var, Error> {
+        let y = resize::resize_bilinear(self.get(x, "resize_bilinear")?, out_h, out_w)?;
+        Ok(self.push(y, Op::ResizeBilinear { x }))
+    }
+
+    // ------------------------------------------------------------------ element-wise
+
+    /// `a + b` with NumPy broadcasting.
+    pub fn add(&mut self, a: Var, b: Var) -> Result<Var, Error> {
+        let y = ew::binary("add", self.get(a, "add")?, self.get(b, "add")?, |p, q| p + q)?;
+        Ok(self.push(y, Op::Add { a, b }))
+    }
+
+    /// `a − b` with NumPy broadcasting.
+    pub fn sub(&mut self, a: Var, b: Var) -> Result<Var, Error> {
+        let y = ew::binary("sub", self.get(a, "sub")?, self.get(b, "sub")?, |p, q| p - q)?;
+        Ok(self.push(y, Op::Sub { a, b }))
+    }
+
+    /// `a · b` with NumPy broadcasting.
+    pub fn mul(&mut self, a: Var, b: Var) -> Result<Var, Error> {
+        let y = ew::binary("mul", self.get(a, "mul")?, self.get(b, "mul")?, |p, q| p * q)?;
+        Ok(self.push(y, Op::Mul { a, b }))
+    }
+
+    /// `a / b` with NumPy broadcasting.
+    pub fn div(&mut self, a: Var, b: Var) -> Result<Var, Error> {
+        let y = ew::binary("div", self.get(a, "div")?, self.get(b, "div")?, |p, q| p / q)?;
+        Ok(self.push(y, Op::Div { a, b }))
+    }
+
+    /// `factor · x`.
+    pub fn scale(&mut self, x: Var, factor: f32) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "scale")?, |v| v * factor);
+        Ok(self.push(y, Op::Scale { x, factor }))
+    }
+
+    /// `x + c`.
+    pub fn add_scalar(&mut self, x: Var, c: f32) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "add_scalar")?, |v| v + c);
+        Ok(self.push(y, Op::AddScalar { x }))
+    }
+
+    /// `max(x, 0)`; the derivative at 0 is 0 (PyTorch).
+    pub fn relu(&mut self, x: Var) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "relu")?, |v| v.max(0.0));
+        Ok(self.push(y, Op::Relu { x }))
+    }
+
+    /// `x` if `x > 0` else `slope·x`; the derivative at 0 is `slope` (PyTorch).
+    pub fn leaky_relu(&mut self, x: Var, slope: f32) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "leaky_relu")?, |v| if v > 0.0 { v } else { v * slope });
+        Ok(self.push(y, Op::LeakyRelu { x, slope }))
+    }
+
+    pub fn exp(&mut self, x: Var) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "exp")?, f32::exp);
+        Ok(self.push(y, Op::Exp { x }))
+    }
+
+    pub fn log(&mut self, x: Var) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "log")?, f32::ln);
+        Ok(self.push(y, Op::Log { x }))
+    }
+
+    pub fn sqrt(&mut self, x: Var) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "sqrt")?, f32::sqrt);
+        Ok(self.push(y, Op::Sqrt { x }))
+    }
+
+    /// `log(1 + eˣ)`, and `x` itself above the threshold 20 (PyTorch's beta 1, threshold 20).
+    pub fn softplus(&mut self, x: Var) -> Result<Var, Error> {
+        let y = ew::map(self.get(x, "softplus")?, ew::softplus);
+        Ok(self.push(y, Op::Softplus { x }))
+    }
+
+    /// `min(max(x, min), max)`; the gradient passes where `min ≤ x ≤ max` (PyTorch). Use
+    /// `f32::NEG_INFINITY` / `f32::INFINITY` for a one-sided clamp.
+    pub fn clamp(&mut self, x: Var, min: f32, max: f32) -> Result<Var, Error> {
+        if min > max {
+            return Err(Error::Invalid { op: "clamp", detail: format!("min {min} > max {max}") });
+        }
+        let y = ew::map(self.get(x, "clamp")?, |v| v.max(min).min(max));
+        Ok(self.push(y, Op::Clamp { x, min, max }))
+    }
+
+    /// `value` where `mask` is true, `x` elsewhere; `mask` has one entry per element of `x`.
+    pub fn masked_fill(&mut self, x: Var, mask: &[bool], value: f32) -> Result<Var, Error> {
+        let xv = self.get(x, "masked_fill")?;
+        ew::check_mask("masked_fill", mask, xv.shape())?;
+        let data = xv.data().iter().zip(mask).map(|(&v, &m)| if m { value } else { v }).collect();
+        let y = Tensor::from_parts(xv.shape().to_vec(), data);
+        Ok(self.push(y, Op::MaskedFill { x, mask: mask.to_vec() }))
+    }
+
+    /// `a` where `mask` is true, `b` elsewhere; `a`, `b` of equal shape, one mask entry each.
+    pub fn where_(&mut self, mask: &[bool], a: Var, b: Var) -> Result<Var, Error> {
+        let (av, bv) = (self.get(a, "where")?, self.get(b, "where")?);
+        if av.shape() != bv.shape() {
+            return Err(Error::Shape { op: "where", detail: format!("a {:?} vs b {:?}", av.shape(), bv.shape()) });
+        }
+        ew::check_mask("where", mask, av.shape())?;
+        let data = mask.iter().zip(av.data().iter().zip(bv.data())).map(|(&m, (&p, &q))| if m { p } else { q }).collect();
+        let y = Tensor::from_parts(av.shape().to_vec(), data);
+        Ok(self.push(y, Op::Where { mask: mask.to_vec(), a, b }))
+    }
+
+    /// The same value with no gradient flowing back (PyTorch `detach`).
+    pub fn stop_gradient(&mut self, x: Var) -> Result<Var, Error> {
+        let y = self.get(x, "stop_gradient")?.clone();
+        Ok(self.push(y, Op::Constant))
+    }
+
+    // ------------------------------------------------------------------ reductions
+
+    /// Sum over `axes` (any order, no repeats; empty = all axes).
+    pub fn sum(&mut self, x: Var, axes: &[usize], keepdim: bool) -> Result<Var, Error> {
+        let (y, keep_shape, _) = reduce::sum(self.get(x, "sum")?, axes, keepdim, "sum")?;
+        Ok(self.push(y, Op::Sum { x, keep_shape, scale: 1.0 }))
+    }
+
+    /// Mean over `axes` (empty = all axes).
+    pub fn mean(&mut self, x: Var, axes: &[usize], keepdim: bool) -> Result<Var, Error> {
+        let (y, keep_shape, count) = reduce::sum(self.get(x, "mean")?, axes, keepdim, "mean")?;
+        let scale = 1.0 / count as f32;
+        let y = ew::map(&y, |v| v * scale);
+        Ok(self.push(y, Op::Sum { x, keep_shape, scale }))
+    }
+
+    /// Maximum along `axis`; the gradient goes to the first maximal element.
+    pub fn max(&mut self, x: Var, axis: usize, keepdim: bool) -> Result<Var, Error> {
+        let (y, argmax) = reduce::max(self.get(x, "max")?, axis, keepdim)?;
+        Ok(self.push(y, Op::Max { x, argmax }))
+    }
+
+    /// `log Σ exp(x)` along `axis`, stabilised by the maximum (−inf if all are −inf).
+    pub fn logsumexp(&mut self, x: Var, axis: usize, keepdim: bool) -> Result<Var, Error> {
+        let y = reduce::logsumexp(self.get(x, "logsumexp")?, axis, keepdim)?;
+        Ok(self.push(y, Op::LogSumExp { x, axis }))
+    }
+
+    /// Softmax along `axis`.
+    pub fn softmax(&mut self, x: Var, axis: usize) -> Result<Var, Error> {
+        let y = reduce::softmax(self.get(x, "softmax")?, axis)?;
+        Ok(self.push(y, Op::Softmax { x, axis }))
+    }
+
+    /// `x / max(‖x‖₂, eps)` along `axis` (PyTorch `F.normalize`, whose eps default is 1e-12).
+    pub fn l2_normalize(&mut self, x: Var, axis: usize, eps: f32) -> Result<Var, Error> {
+        let y = reduce::l2_normalize(self.get(x, "l2_normalize")?, axis, eps)?;
+        Ok(self.push(y, Op::L2Normalize { x, axis, eps }))
+    }
+
+    // ------------------------------------------------------------------ normalisation
+
+    /// LayerNorm over the last axis with affine `w`, `b` (both `[C]`); biased variance.
+    pub fn layer_norm(&mut self, x: Var, w: Var, b: Var, eps: f32) -> Result<Var, Error> {
+        let (y, mean, rstd) =
+            norm::layer_norm(self.get(x, "layer_norm")?, self.get(w, "layer_norm")?, self.get(b, "layer_norm")?, eps)?;
+        Ok(self.push(y, Op::LayerNorm { x, w, b, mean, rstd }))
+    }
+
+    /// GroupNorm of `[N, C, spatial...]` (each sample separately), affine `w`, `b` of `[C]`.
+    pub fn group_norm(&mut self, x: Var, groups: usize, w: Var, b: Var, eps: f32) -> Result<Var, Error> {
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, "group_norm")
+    }
+
+    /// GroupNorm of point features `[N, C]` where all N points form one sample (SPEC §3.4):
+    /// statistics of a group run over every point × the group's channels.
+    pub fn group_norm_points(&mut self, x: Var, groups: usize, w: Var, b: Var, eps: f32) -> Result<Var, Error> {
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, "group_norm_points")
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn group_norm_impl(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+        layout: GroupLayout,
+        op: &'static str,
+    ) -> Result<Var, Error> {
+        let (y, mean, rstd) =
+            norm::group_norm(self.get(x, op)?, groups, self.get(w, op)?, self.get(b, op)?, eps, layout, op)?;
+        Ok(self.push(y, Op::GroupNorm { x, w, b, layout, groups, mean, rstd }))
+    }
+
+    // ------------------------------------------------------------------ shape
+
+    /// Concatenation along `axis`; all other axes must agree.
+    pub fn concat(&mut self, xs: &[Var], axis: usize) -> Result<Var, Error> {
+        let values = xs.iter().map(|&v| self.get(v, "concat")).collect::<Result<Vec<_>, _>>()?;
+        let y = shape::concat(&values, axis)?;
+        Ok(self.push(y, Op::Concat { xs: xs.to_vec(), axis }))
+    }
+
+    /// Elements `start..end` along `axis`.
+    pub fn slice(&mut self, x: Var, axis: usize, start: usize, end: usize) -> Result<Var, Error> {
+        let y = shape::slice(self.get(x, "slice")?, axis, start, end)?;
+        Ok(self.push(y, Op::Slice { x, axis, start }))
+    }
+
+    /// Same elements, new shape (equal element count).
+    pub fn reshape(&mut self, x: Var, new_shape: &[usize]) -> Result<Var, Error> {
+        let xv = self.get(x, "reshape")?;
+        let n: usize = new_shape.iter().product();
+        if n != xv.numel() {
+            return Err(Error::Shape { op: "reshape", detail: format!("{:?} -> {new_shape:?}", xv.shape()) });
+        }
+        let y = Tensor::from_parts(new_shape.to_vec(), xv.data().to_vec());
+        Ok(self.push(y, Op::Reshape { x }))
+    }
+
+    /// Axis permutation: output axis i is input axis `perm[i]`.
+    pub fn permute(&mut self, x: Var, perm: &[usize]) -> Result<Var, Error> {
+        let y = shape::permute(self.get(x, "permute")?, perm)?;
+        Ok(self.push(y, Op::Permute { x, perm: perm.to_vec() }))
+    }
+
+    /// Swaps axes `a` and `b`.
+    pub fn transpose(&mut self, x: Var, a: usize, b: usize) -> Result<Var, Error> {
+        let ndim = self.get(x, "transpose")?.ndim();
+        for axis in [a, b] {
+            if axis >= ndim {
+                return Err(Error::Axis { op: "transpose", axis, ndim });
+            }
+        }
+        let mut perm: Vec<usize> = (0..ndim).collect();
+        perm.swap(a, b);
+        self.permute(x, &perm)
+    }
+
+    // ------------------------------------------------------------------ indexing
+
+    /// Rows `idx` of `x` (first axis), every index `< rows`; gradient scatter-adds back.
+    pub fn index_select(&mut self, x: Var, idx: &[usize]) -> Result<Var, Error> {
+        let xv = self.get(x, "index_select")?;
+        let y = index::gather_rows(xv, idx, false, "index_select")?;
+        Ok(self.push(y, Op::GatherRows { x, idx: idx.to_vec() }))
+    }
+
+    /// Like `index_select`, but an index equal to the row count (the neighbour-table sentinel,
+    /// SPEC §3.1) selects a zero row.
+    pub fn gather_rows(&mut self, x: Var, idx: &[usize]) -> Result<Var, Error> {
+        let xv = self.get(x, "gather_rows")?;
+        let y = index::gather_rows(xv, idx, true, "gather_rows")?;
+        Ok(self.push(y, Op::GatherRows { x, idx: idx.to_vec() }))
+    }
+
+    /// For x `[N, C]` and an M×K neighbour `table` (row-major, `table.len() == M·K`), output
+    /// `[M, C]` = channel-wise max over each row's neighbours; entries equal to N are sentinels
+    /// contributing a zero row (KPConv strided shortcut, SPEC §3.4). The gradient goes to the
+    /// first maximal neighbour.
+    pub fn gather_max(&mut self, x: Var, table: &[usize], k: usize) -> Result<Var, Error> {
+        let (y, argmax) = index::gather_max(self.get(x, "gather_max")?, table, k)?;
+        Ok(self.push(y, Op::GatherMax { x, argmax }))
+    }
+}
