@@ -10,7 +10,11 @@ pub enum Error {
     /// An index (row index, neighbour-table entry, slice bound) is out of range.
     Index { op: &'static str, detail: String },
     /// An axis argument does not exist for the operand's rank, or is repeated.
-    Axis { op: &'static str, axis: usize, ndim: usize },
+    Axis {
+        op: &'static str,
+        axis: usize,
+        ndim: usize,
+    },
     /// `backward` needs a loss with exactly one element.
     NotScalar { op: &'static str, shape: Vec<usize> },
     /// A configuration value is invalid (zero stride, groups not dividing channels, ...).
@@ -25,10 +29,16 @@ impl fmt::Display for Error {
             Error::Shape { op, detail } => write!(f, "{op}: shape mismatch: {detail}"),
             Error::Index { op, detail } => write!(f, "{op}: index out of range: {detail}"),
             Error::Axis { op, axis, ndim } => {
-                write!(f, "{op}: axis {axis} is invalid for a tensor of rank {ndim}")
+                write!(
+                    f,
+                    "{op}: axis {axis} is invalid for a tensor of rank {ndim}"
+                )
             }
             Error::NotScalar { op, shape } => {
-                write!(f, "{op}: expected a tensor with one element, got shape {shape:?}")
+                write!(
+                    f,
+                    "{op}: expected a tensor with one element, got shape {shape:?}"
+                )
             }
             Error::Invalid { op, detail } => write!(f, "{op}: {detail}"),
             Error::Released { op, var } => write!(

@@ -55,10 +55,11 @@ impl Adam {
             self.second_moment.push(vec![0.0; n]);
         }
         let (b1, b2, eps, wd) = (self.beta1, self.beta2, self.eps, self.weight_decay);
-        for ((value, grad), (m, v)) in store
-            .values_and_grads_mut()
-            .zip(self.first_moment.iter_mut().zip(self.second_moment.iter_mut()))
-        {
+        for ((value, grad), (m, v)) in store.values_and_grads_mut().zip(
+            self.first_moment
+                .iter_mut()
+                .zip(self.second_moment.iter_mut()),
+        ) {
             for (((p, &g), m), v) in value.data_mut().iter_mut().zip(grad.data()).zip(m).zip(v) {
                 let g = if wd != 0.0 { g + wd * *p } else { g };
                 *m = b1 * *m + (1.0 - b1) * g;
@@ -82,7 +83,11 @@ pub struct StepLr {
 impl StepLr {
     /// `step_size` 0 is treated as 1.
     pub fn new(base_lr: f32, step_size: usize, gamma: f32) -> Self {
-        StepLr { base_lr, step_size: step_size.max(1), gamma }
+        StepLr {
+            base_lr,
+            step_size: step_size.max(1),
+            gamma,
+        }
     }
 
     pub fn lr_at(&self, epoch: usize) -> f32 {
@@ -109,7 +114,10 @@ mod tests {
         let (mut m, mut v) = ([0.0f64; 2], [0.0f64; 2]);
         let grads = [[0.5f64, -0.25], [0.3, 0.1]];
         for (t, g) in grads.iter().enumerate() {
-            store.grad_mut(id).data_mut().copy_from_slice(&[g[0] as f32, g[1] as f32]);
+            store
+                .grad_mut(id)
+                .data_mut()
+                .copy_from_slice(&[g[0] as f32, g[1] as f32]);
             adam.step(&mut store);
             // Textbook Adam with L2 term, in f64.
             let t = (t + 1) as i32;
@@ -123,7 +131,11 @@ mod tests {
             }
             for i in 0..2 {
                 let got = store.value(id).data()[i] as f64;
-                assert!((got - expected[i]).abs() < 1e-6, "step {t}: {got} vs {}", expected[i]);
+                assert!(
+                    (got - expected[i]).abs() < 1e-6,
+                    "step {t}: {got} vs {}",
+                    expected[i]
+                );
             }
         }
         // First step of Adam moves every coordinate by ~lr against the gradient's sign.

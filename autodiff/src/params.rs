@@ -86,7 +86,11 @@ impl ParamStore {
 
     /// `(id, name, value)` in insertion order.
     pub fn iter(&self) -> impl Iterator<Item = (ParamId, &str, &Tensor)> {
-        self.names.iter().zip(&self.values).enumerate().map(|(i, (n, v))| (ParamId(i), n.as_str(), v))
+        self.names
+            .iter()
+            .zip(&self.values)
+            .enumerate()
+            .map(|(i, (n, v))| (ParamId(i), n.as_str(), v))
     }
 
     pub fn ids(&self) -> impl Iterator<Item = ParamId> {

@@ -55,7 +55,8 @@ mod tests {
 
     #[test]
     fn reference_sequence() {
-        // First outputs for seed 1234567 from the reference C implementation (splitmix64.c).
+        // First outputs for seed 1234567, from an independent transcription of the reference
+        // algorithm (Vigna, splitmix64.c) in Python.
         let mut r = SplitMix64::new(1234567);
         assert_eq!(r.next_u64(), 6457827717110365317);
         assert_eq!(r.next_u64(), 3203168211198807973);

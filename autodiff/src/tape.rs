@@ -28,13 +28,21 @@ pub struct Conv2d {
 
 impl Default for Conv2d {
     fn default() -> Self {
-        Conv2d { stride: 1, padding: 0, dilation: 1 }
+        Conv2d {
+            stride: 1,
+            padding: 0,
+            dilation: 1,
+        }
     }
 }
 
 impl Conv2d {
     pub fn new(stride: usize, padding: usize, dilation: usize) -> Self {
-        Conv2d { stride, padding, dilation }
+        Conv2d {
+            stride,
+            padding,
+            dilation,
+        }
     }
 }
 
@@ -57,43 +65,149 @@ pub(crate) enum Op {
     Input,
     /// A leaf whose gradient is added to the parameter store.
     Param(ParamId),
-    MatMul { a: Var, b: Var, trans_a: bool, trans_b: bool },
-    Linear { x: Var, w: Var, b: Option<Var> },
-    Conv2d { x: Var, w: Var, b: Option<Var>, cfg: Conv2d },
-    ResizeBilinear { x: Var },
-    Add { a: Var, b: Var },
-    Sub { a: Var, b: Var },
-    Mul { a: Var, b: Var },
-    Div { a: Var, b: Var },
-    Scale { x: Var, factor: f32 },
-    AddScalar { x: Var },
+    MatMul {
+        a: Var,
+        b: Var,
+        trans_a: bool,
+        trans_b: bool,
+    },
+    Linear {
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+    },
+    Conv2d {
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+        cfg: Conv2d,
+    },
+    ResizeBilinear {
+        x: Var,
+    },
+    Add {
+        a: Var,
+        b: Var,
+    },
+    Sub {
+        a: Var,
+        b: Var,
+    },
+    Mul {
+        a: Var,
+        b: Var,
+    },
+    Div {
+        a: Var,
+        b: Var,
+    },
+    Scale {
+        x: Var,
+        factor: f32,
+    },
+    AddScalar {
+        x: Var,
+    },
     /// Sum (and mean, with `scale` = 1/count) over `axes`; `keep_shape` is the output shape
     /// with reduced axes kept as 1.
-    Sum { x: Var, keep_shape: Vec<usize>, scale: f32 },
+    Sum {
+        x: Var,
+        keep_shape: Vec<usize>,
+        scale: f32,
+    },
     /// `argmax[o]` = flat input index chosen for output element `o`.
-    Max { x: Var, argmax: Vec<usize> },
-    Relu { x: Var },
-    LeakyRelu { x: Var, slope: f32 },
-    Exp { x: Var },
-    Log { x: Var },
-    Sqrt { x: Var },
-    Softplus { x: Var },
-    LogSumExp { x: Var, axis: usize },
-    Softmax { x: Var, axis: usize },
-    LayerNorm { x: Var, w: Var, b: Var, mean: Vec<f32>, rstd: Vec<f32> },
-    GroupNorm { x: Var, w: Var, b: Var, layout: GroupLayout, groups: usize, mean: Vec<f32>, rstd: Vec<f32> },
-    Concat { xs: Vec<Var>, axis: usize },
-    Slice { x: Var, axis: usize, start: usize },
-    Reshape { x: Var },
-    Permute { x: Var, perm: Vec<usize> },
+    Max {
+        x: Var,
+        argmax: Vec<usize>,
+    },
+    Relu {
+        x: Var,
+    },
+    LeakyRelu {
+        x: Var,
+        slope: f32,
+    },
+    Exp {
+        x: Var,
+    },
+    Log {
+        x: Var,
+    },
+    Sqrt {
+        x: Var,
+    },
+    Softplus {
+        x: Var,
+    },
+    LogSumExp {
+        x: Var,
+        axis: usize,
+    },
+    Softmax {
+        x: Var,
+        axis: usize,
+    },
+    LayerNorm {
+        x: Var,
+        w: Var,
+        b: Var,
+        mean: Vec<f32>,
+        rstd: Vec<f32>,
+    },
+    GroupNorm {
+        x: Var,
+        w: Var,
+        b: Var,
+        layout: GroupLayout,
+        groups: usize,
+        mean: Vec<f32>,
+        rstd: Vec<f32>,
+    },
+    Concat {
+        xs: Vec<Var>,
+        axis: usize,
+    },
+    Slice {
+        x: Var,
+        axis: usize,
+        start: usize,
+    },
+    Reshape {
+        x: Var,
+    },
+    Permute {
+        x: Var,
+        perm: Vec<usize>,
+    },
     /// Row gather; `idx[i] == rows` selects a zero row (sentinel).
-    GatherRows { x: Var, idx: Vec<usize> },
+    GatherRows {
+        x: Var,
+        idx: Vec<usize>,
+    },
     /// `argmax[m·C + c]` = source row, or `usize::MAX` when a sentinel's zero won.
-    GatherMax { x: Var, argmax: Vec<usize> },
-    L2Normalize { x: Var, axis: usize, eps: f32 },
-    Clamp { x: Var, min: f32, max: f32 },
-    MaskedFill { x: Var, mask: Vec<bool> },
-    Where { mask: Vec<bool>, a: Var, b: Var },
+    GatherMax {
+        x: Var,
+        argmax: Vec<usize>,
+    },
+    L2Normalize {
+        x: Var,
+        axis: usize,
+        eps: f32,
+    },
+    Clamp {
+        x: Var,
+        min: f32,
+        max: f32,
+    },
+    MaskedFill {
+        x: Var,
+        mask: Vec<bool>,
+    },
+    Where {
+        mask: Vec<bool>,
+        a: Var,
+        b: Var,
+    },
 }
 
 impl Op {
@@ -102,7 +216,9 @@ impl Op {
         use Op::*;
         match self {
             Constant | Input | Param(_) => vec![],
-            MatMul { a, b, .. } | Add { a, b } | Sub { a, b } | Mul { a, b } | Div { a, b } => vec![*a, *b],
+            MatMul { a, b, .. } | Add { a, b } | Sub { a, b } | Mul { a, b } | Div { a, b } => {
+                vec![*a, *b]
+            }
             Where { a, b, .. } => vec![*a, *b],
             Linear { x, w, b } | Conv2d { x, w, b, .. } => {
                 let mut v = vec![*x, *w];
@@ -186,12 +302,18 @@ impl Default for Tape {
 impl Tape {
     /// A training tape: ops are recorded for [`Tape::backward`].
     pub fn new() -> Tape {
-        Tape { nodes: Vec::new(), training: true }
+        Tape {
+            nodes: Vec::new(),
+            training: true,
+        }
     }
 
     /// An inference tape: nothing recorded for backward; free intermediates with `release`.
     pub fn inference() -> Tape {
-        Tape { nodes: Vec::new(), training: false }
+        Tape {
+            nodes: Vec::new(),
+            training: false,
+        }
     }
 
     pub fn is_training(&self) -> bool {
@@ -208,7 +330,11 @@ impl Tape {
     }
 
     fn leaf(&mut self, t: Tensor, op: Op, needs_grad: bool) -> Var {
-        self.nodes.push(Node { op, value: Some(t), needs_grad: needs_grad && self.training });
+        self.nodes.push(Node {
+            op,
+            value: Some(t),
+            needs_grad: needs_grad && self.training,
+        });
         Var((self.nodes.len() - 1) as u32)
     }
 
@@ -255,14 +381,22 @@ impl Tape {
         self.nodes
             .get_mut(v.index())
             .and_then(|n| n.value.take())
-            .ok_or(Error::Released { op: "Tape::take", var: v.0 })
+            .ok_or(Error::Released {
+                op: "Tape::take",
+                var: v.0,
+            })
     }
 
     /// Appends a computed node, recording `op` only when a gradient can flow through it.
     fn push(&mut self, value: Tensor, op: Op) -> Var {
-        let needs_grad = self.training && op.inputs().iter().any(|v| self.nodes[v.index()].needs_grad);
+        let needs_grad =
+            self.training && op.inputs().iter().any(|v| self.nodes[v.index()].needs_grad);
         let op = if needs_grad { op } else { Op::Constant };
-        self.nodes.push(Node { op, value: Some(value), needs_grad });
+        self.nodes.push(Node {
+            op,
+            value: Some(value),
+            needs_grad,
+        });
         Var((self.nodes.len() - 1) as u32)
     }
 
@@ -270,7 +404,10 @@ impl Tape {
     pub fn backward(&mut self, loss: Var, store: &mut ParamStore) -> Result<Grads, Error> {
         let v = self.get(loss, "backward")?;
         if v.numel() != 1 {
-            return Err(Error::NotScalar { op: "backward", shape: v.shape().to_vec() });
+            return Err(Error::NotScalar {
+                op: "backward",
+                shape: v.shape().to_vec(),
+            });
         }
         let seed = Tensor::full(v.shape(), 1.0);
         self.backward_with(loss, seed, store)
@@ -279,7 +416,12 @@ impl Tape {
     /// Backpropagates the gradient `upstream` (same shape as `out`) to every input and param.
     /// Param gradients are added into `store`; input gradients are returned. The walk frees
     /// every value once passed, so the tape is empty afterwards.
-    pub fn backward_with(&mut self, out: Var, upstream: Tensor, store: &mut ParamStore) -> Result<Grads, Error> {
+    pub fn backward_with(
+        &mut self,
+        out: Var,
+        upstream: Tensor,
+        store: &mut ParamStore,
+    ) -> Result<Grads, Error> {
         crate::backward::run(self, out, upstream, store)
     }
 
@@ -288,8 +430,21 @@ impl Tape {
     /// `op(a) · op(b)` where `op` transposes the last two axes when its flag is set (a faer view,
     /// no copy). 2-D, or ≥3-D with equal leading (batch) axes.
     pub fn matmul(&mut self, a: Var, b: Var, trans_a: bool, trans_b: bool) -> Result<Var, Error> {
-        let y = matmul::matmul(self.get(a, "matmul")?, self.get(b, "matmul")?, trans_a, trans_b)?;
-        Ok(self.push(y, Op::MatMul { a, b, trans_a, trans_b }))
+        let y = matmul::matmul(
+            self.get(a, "matmul")?,
+            self.get(b, "matmul")?,
+            trans_a,
+            trans_b,
+        )?;
+        Ok(self.push(
+            y,
+            Op::MatMul {
+                a,
+                b,
+                trans_a,
+                trans_b,
+            },
+        ))
     }
 
     /// `x · wᵀ + b` with PyTorch's layout: x `[N, in]`, w `[out, in]`, b `[out]`.
@@ -324,25 +479,33 @@ impl Tape {
 
     /// `a + b` with NumPy broadcasting.
     pub fn add(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("add", self.get(a, "add")?, self.get(b, "add")?, |p, q| p + q)?;
+        let y = ew::binary("add", self.get(a, "add")?, self.get(b, "add")?, |p, q| {
+            p + q
+        })?;
         Ok(self.push(y, Op::Add { a, b }))
     }
 
     /// `a − b` with NumPy broadcasting.
     pub fn sub(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("sub", self.get(a, "sub")?, self.get(b, "sub")?, |p, q| p - q)?;
+        let y = ew::binary("sub", self.get(a, "sub")?, self.get(b, "sub")?, |p, q| {
+            p - q
+        })?;
         Ok(self.push(y, Op::Sub { a, b }))
     }
 
     /// `a · b` with NumPy broadcasting.
     pub fn mul(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("mul", self.get(a, "mul")?, self.get(b, "mul")?, |p, q| p * q)?;
+        let y = ew::binary("mul", self.get(a, "mul")?, self.get(b, "mul")?, |p, q| {
+            p * q
+        })?;
         Ok(self.push(y, Op::Mul { a, b }))
     }
 
     /// `a / b` with NumPy broadcasting.
     pub fn div(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("div", self.get(a, "div")?, self.get(b, "div")?, |p, q| p / q)?;
+        let y = ew::binary("div", self.get(a, "div")?, self.get(b, "div")?, |p, q| {
+            p / q
+        })?;
         Ok(self.push(y, Op::Div { a, b }))
     }
 
@@ -366,7 +529,13 @@ impl Tape {
 
     /// `x` if `x > 0` else `slope·x`; the derivative at 0 is `slope` (PyTorch).
     pub fn leaky_relu(&mut self, x: Var, slope: f32) -> Result<Var, Error> {
-        let y = ew::map(self.get(x, "leaky_relu")?, |v| if v > 0.0 { v } else { v * slope });
+        let y = ew::map(self.get(x, "leaky_relu")?, |v| {
+            if v > 0.0 {
+                v
+            } else {
+                v * slope
+            }
+        });
         Ok(self.push(y, Op::LeakyRelu { x, slope }))
     }
 
@@ -395,7 +564,10 @@ impl Tape {
     /// `f32::NEG_INFINITY` / `f32::INFINITY` for a one-sided clamp.
     pub fn clamp(&mut self, x: Var, min: f32, max: f32) -> Result<Var, Error> {
         if min > max {
-            return Err(Error::Invalid { op: "clamp", detail: format!("min {min} > max {max}") });
+            return Err(Error::Invalid {
+                op: "clamp",
+                detail: format!("min {min} > max {max}"),
+            });
         }
         let y = ew::map(self.get(x, "clamp")?, |v| v.max(min).min(max));
         Ok(self.push(y, Op::Clamp { x, min, max }))
@@ -405,21 +577,46 @@ impl Tape {
     pub fn masked_fill(&mut self, x: Var, mask: &[bool], value: f32) -> Result<Var, Error> {
         let xv = self.get(x, "masked_fill")?;
         ew::check_mask("masked_fill", mask, xv.shape())?;
-        let data = xv.data().iter().zip(mask).map(|(&v, &m)| if m { value } else { v }).collect();
+        let data = xv
+            .data()
+            .iter()
+            .zip(mask)
+            .map(|(&v, &m)| if m { value } else { v })
+            .collect();
         let y = Tensor::from_parts(xv.shape().to_vec(), data);
-        Ok(self.push(y, Op::MaskedFill { x, mask: mask.to_vec() }))
+        Ok(self.push(
+            y,
+            Op::MaskedFill {
+                x,
+                mask: mask.to_vec(),
+            },
+        ))
     }
 
     /// `a` where `mask` is true, `b` elsewhere; `a`, `b` of equal shape, one mask entry each.
     pub fn where_(&mut self, mask: &[bool], a: Var, b: Var) -> Result<Var, Error> {
         let (av, bv) = (self.get(a, "where")?, self.get(b, "where")?);
         if av.shape() != bv.shape() {
-            return Err(Error::Shape { op: "where", detail: format!("a {:?} vs b {:?}", av.shape(), bv.shape()) });
+            return Err(Error::Shape {
+                op: "where",
+                detail: format!("a {:?} vs b {:?}", av.shape(), bv.shape()),
+            });
         }
         ew::check_mask("where", mask, av.shape())?;
-        let data = mask.iter().zip(av.data().iter().zip(bv.data())).map(|(&m, (&p, &q))| if m { p } else { q }).collect();
+        let data = mask
+            .iter()
+            .zip(av.data().iter().zip(bv.data()))
+            .map(|(&m, (&p, &q))| if m { p } else { q })
+            .collect();
         let y = Tensor::from_parts(av.shape().to_vec(), data);
-        Ok(self.push(y, Op::Where { mask: mask.to_vec(), a, b }))
+        Ok(self.push(
+            y,
+            Op::Where {
+                mask: mask.to_vec(),
+                a,
+                b,
+            },
+        ))
     }
 
     /// The same value with no gradient flowing back (PyTorch `detach`).
@@ -433,7 +630,14 @@ impl Tape {
     /// Sum over `axes` (any order, no repeats; empty = all axes).
     pub fn sum(&mut self, x: Var, axes: &[usize], keepdim: bool) -> Result<Var, Error> {
         let (y, keep_shape, _) = reduce::sum(self.get(x, "sum")?, axes, keepdim, "sum")?;
-        Ok(self.push(y, Op::Sum { x, keep_shape, scale: 1.0 }))
+        Ok(self.push(
+            y,
+            Op::Sum {
+                x,
+                keep_shape,
+                scale: 1.0,
+            },
+        ))
     }
 
     /// Mean over `axes` (empty = all axes).
@@ -441,7 +645,14 @@ impl Tape {
         let (y, keep_shape, count) = reduce::sum(self.get(x, "mean")?, axes, keepdim, "mean")?;
         let scale = 1.0 / count as f32;
         let y = ew::map(&y, |v| v * scale);
-        Ok(self.push(y, Op::Sum { x, keep_shape, scale }))
+        Ok(self.push(
+            y,
+            Op::Sum {
+                x,
+                keep_shape,
+                scale,
+            },
+        ))
     }
 
     /// Maximum along `axis`; the gradient goes to the first maximal element.
@@ -472,20 +683,55 @@ impl Tape {
 
     /// LayerNorm over the last axis with affine `w`, `b` (both `[C]`); biased variance.
     pub fn layer_norm(&mut self, x: Var, w: Var, b: Var, eps: f32) -> Result<Var, Error> {
-        let (y, mean, rstd) =
-            norm::layer_norm(self.get(x, "layer_norm")?, self.get(w, "layer_norm")?, self.get(b, "layer_norm")?, eps)?;
-        Ok(self.push(y, Op::LayerNorm { x, w, b, mean, rstd }))
+        let (y, mean, rstd) = norm::layer_norm(
+            self.get(x, "layer_norm")?,
+            self.get(w, "layer_norm")?,
+            self.get(b, "layer_norm")?,
+            eps,
+        )?;
+        Ok(self.push(
+            y,
+            Op::LayerNorm {
+                x,
+                w,
+                b,
+                mean,
+                rstd,
+            },
+        ))
     }
 
     /// GroupNorm of `[N, C, spatial...]` (each sample separately), affine `w`, `b` of `[C]`.
-    pub fn group_norm(&mut self, x: Var, groups: usize, w: Var, b: Var, eps: f32) -> Result<Var, Error> {
+    pub fn group_norm(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+    ) -> Result<Var, Error> {
         self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, "group_norm")
     }
 
     /// GroupNorm of point features `[N, C]` where all N points form one sample (SPEC §3.4):
     /// statistics of a group run over every point × the group's channels.
-    pub fn group_norm_points(&mut self, x: Var, groups: usize, w: Var, b: Var, eps: f32) -> Result<Var, Error> {
-        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, "group_norm_points")
+    pub fn group_norm_points(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+    ) -> Result<Var, Error> {
+        self.group_norm_impl(
+            x,
+            groups,
+            w,
+            b,
+            eps,
+            GroupLayout::Points,
+            "group_norm_points",
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -499,18 +745,45 @@ impl Tape {
         layout: GroupLayout,
         op: &'static str,
     ) -> Result<Var, Error> {
-        let (y, mean, rstd) =
-            norm::group_norm(self.get(x, op)?, groups, self.get(w, op)?, self.get(b, op)?, eps, layout, op)?;
-        Ok(self.push(y, Op::GroupNorm { x, w, b, layout, groups, mean, rstd }))
+        let (y, mean, rstd) = norm::group_norm(
+            self.get(x, op)?,
+            groups,
+            self.get(w, op)?,
+            self.get(b, op)?,
+            eps,
+            layout,
+            op,
+        )?;
+        Ok(self.push(
+            y,
+            Op::GroupNorm {
+                x,
+                w,
+                b,
+                layout,
+                groups,
+                mean,
+                rstd,
+            },
+        ))
     }
 
     // ------------------------------------------------------------------ shape
 
     /// Concatenation along `axis`; all other axes must agree.
     pub fn concat(&mut self, xs: &[Var], axis: usize) -> Result<Var, Error> {
-        let values = xs.iter().map(|&v| self.get(v, "concat")).collect::<Result<Vec<_>, _>>()?;
+        let values = xs
+            .iter()
+            .map(|&v| self.get(v, "concat"))
+            .collect::<Result<Vec<_>, _>>()?;
         let y = shape::concat(&values, axis)?;
-        Ok(self.push(y, Op::Concat { xs: xs.to_vec(), axis }))
+        Ok(self.push(
+            y,
+            Op::Concat {
+                xs: xs.to_vec(),
+                axis,
+            },
+        ))
     }
 
     /// Elements `start..end` along `axis`.
@@ -524,7 +797,10 @@ impl Tape {
         let xv = self.get(x, "reshape")?;
         let n: usize = new_shape.iter().product();
         if n != xv.numel() {
-            return Err(Error::Shape { op: "reshape", detail: format!("{:?} -> {new_shape:?}", xv.shape()) });
+            return Err(Error::Shape {
+                op: "reshape",
+                detail: format!("{:?} -> {new_shape:?}", xv.shape()),
+            });
         }
         let y = Tensor::from_parts(new_shape.to_vec(), xv.data().to_vec());
         Ok(self.push(y, Op::Reshape { x }))
@@ -533,7 +809,13 @@ impl Tape {
     /// Axis permutation: output axis i is input axis `perm[i]`.
     pub fn permute(&mut self, x: Var, perm: &[usize]) -> Result<Var, Error> {
         let y = shape::permute(self.get(x, "permute")?, perm)?;
-        Ok(self.push(y, Op::Permute { x, perm: perm.to_vec() }))
+        Ok(self.push(
+            y,
+            Op::Permute {
+                x,
+                perm: perm.to_vec(),
+            },
+        ))
     }
 
     /// Swaps axes `a` and `b`.
@@ -541,7 +823,11 @@ impl Tape {
         let ndim = self.get(x, "transpose")?.ndim();
         for axis in [a, b] {
             if axis >= ndim {
-                return Err(Error::Axis { op: "transpose", axis, ndim });
+                return Err(Error::Axis {
+                    op: "transpose",
+                    axis,
+                    ndim,
+                });
             }
         }
         let mut perm: Vec<usize> = (0..ndim).collect();
@@ -555,7 +841,13 @@ impl Tape {
     pub fn index_select(&mut self, x: Var, idx: &[usize]) -> Result<Var, Error> {
         let xv = self.get(x, "index_select")?;
         let y = index::gather_rows(xv, idx, false, "index_select")?;
-        Ok(self.push(y, Op::GatherRows { x, idx: idx.to_vec() }))
+        Ok(self.push(
+            y,
+            Op::GatherRows {
+                x,
+                idx: idx.to_vec(),
+            },
+        ))
     }
 
     /// Like `index_select`, but an index equal to the row count (the neighbour-table sentinel,
@@ -563,7 +855,13 @@ impl Tape {
     pub fn gather_rows(&mut self, x: Var, idx: &[usize]) -> Result<Var, Error> {
         let xv = self.get(x, "gather_rows")?;
         let y = index::gather_rows(xv, idx, true, "gather_rows")?;
-        Ok(self.push(y, Op::GatherRows { x, idx: idx.to_vec() }))
+        Ok(self.push(
+            y,
+            Op::GatherRows {
+                x,
+                idx: idx.to_vec(),
+            },
+        ))
     }
 
     /// For x `[N, C]` and an M×K neighbour `table` (row-major, `table.len() == M·K`), output

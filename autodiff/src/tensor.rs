@@ -22,7 +22,10 @@ impl Tensor {
                 ),
             });
         }
-        Ok(Tensor { shape: shape.to_vec(), data })
+        Ok(Tensor {
+            shape: shape.to_vec(),
+            data,
+        })
     }
 
     /// Internal constructor for buffers whose length is correct by construction.
@@ -36,11 +39,17 @@ impl Tensor {
     }
 
     pub fn full(shape: &[usize], v: f32) -> Tensor {
-        Tensor { shape: shape.to_vec(), data: vec![v; shape.iter().product()] }
+        Tensor {
+            shape: shape.to_vec(),
+            data: vec![v; shape.iter().product()],
+        }
     }
 
     pub fn scalar(v: f32) -> Tensor {
-        Tensor { shape: Vec::new(), data: vec![v] }
+        Tensor {
+            shape: Vec::new(),
+            data: vec![v],
+        }
     }
 
     pub fn shape(&self) -> &[usize] {

@@ -1,2 +1,511 @@
+//! 2-D convolution as im2col + faer GEMM, parallel over blocks of output rows.
+//!
+//! For a block of output rows of one sample, `cols` is the `[C·kh·kw, rows·OW]` matrix whose
+//! column (oy, ox) holds the receptive field of that output pixel (zeros in the padding). Then
+//! forward: Y_block = W · cols; backward: dW += dY_block · colsᵀ and d cols = Wᵀ · dY_block,
+//! which col2im scatters into a per-block slab of dX that is summed afterwards (blocks overlap
+//! by the kernel halo). A 1×1, stride-1, unpadded convolution skips im2col: cols is x itself.
+
+use super::matmul::{gemm_with, view};
 use crate::{Conv2d, Error, Tensor};
-pub fn conv2d(_x: &Tensor, _w: &Tensor, _b: Option<&Tensor>, _cfg: Conv2d) -> Result<Tensor, Error> { todo!() }
+use faer::{MatMut, Par};
+use rayon::prelude::*;
+
+/// Target number of output pixels per block. Small enough that a block's cols matrix
+/// (C·kh·kw × this, 1.5 MB for 128 channels 3×3) stays near L2 while im2col writes it and GEMM
+/// reads it, large enough for GEMM efficiency; 320 is one row of the 240×320 feature map.
+/// MEASURE-ME
+const BLOCK_PIXELS: usize = 320;
+
+/// Sizes of one convolution.
+#[derive(Clone, Copy, Debug)]
+struct Geom {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    o: usize,
+    kh: usize,
+    kw: usize,
+    oh: usize,
+    ow: usize,
+    s: usize,
+    p: usize,
+    d: usize,
+}
+
+impl Geom {
+    fn new(x: &[usize], w: &[usize], b: Option<&[usize]>, cfg: Conv2d) -> Result<Geom, Error> {
+        let bad = |why: &str| Error::Shape {
+            op: "conv2d",
+            detail: format!("x {x:?}, w {w:?}, b {b:?}, {cfg:?}: {why}"),
+        };
+        if cfg.stride == 0 || cfg.dilation == 0 {
+            return Err(Error::Invalid {
+                op: "conv2d",
+                detail: format!("stride and dilation must be ≥ 1, got {cfg:?}"),
+            });
+        }
+        if x.len() != 4 || w.len() != 4 {
+            return Err(bad("need x [N, C, H, W] and w [O, C, kh, kw]"));
+        }
+        if x[1] != w[1] {
+            return Err(bad("input channels differ"));
+        }
+        if b.is_some_and(|b| b != [w[0]]) {
+            return Err(bad("bias must be [O]"));
+        }
+        let (s, p, d) = (cfg.stride, cfg.padding, cfg.dilation);
+        let span_h = d * (w[2].max(1) - 1) + 1;
+        let span_w = d * (w[3].max(1) - 1) + 1;
+        if w[2] == 0 || w[3] == 0 || x[2] + 2 * p < span_h || x[3] + 2 * p < span_w {
+            return Err(bad("kernel larger than the padded input"));
+        }
+        Ok(Geom {
+            n: x[0],
+            c: x[1],
+            h: x[2],
+            w: x[3],
+            o: w[0],
+            kh: w[2],
+            kw: w[3],
+            oh: (x[2] + 2 * p - span_h) / s + 1,
+            ow: (x[3] + 2 * p - span_w) / s + 1,
+            s,
+            p,
+            d,
+        })
+    }
+
+    fn ckk(&self) -> usize {
+        self.c * self.kh * self.kw
+    }
+
+    fn is_pointwise(&self) -> bool {
+        self.kh == 1 && self.kw == 1 && self.s == 1 && self.p == 0
+    }
+
+    /// Output-row blocks `(sample, first row, end row)`.
+    fn blocks(&self) -> Vec<(usize, usize, usize)> {
+        let rows = (BLOCK_PIXELS / self.ow.max(1)).max(1);
+        (0..self.n)
+            .flat_map(|n| {
+                (0..self.oh)
+                    .step_by(rows)
+                    .map(move |r0| (n, r0, (r0 + rows).min(self.oh)))
+            })
+            .collect()
+    }
+
+    /// Input rows touched by output rows r0..r1 (clipped to the image).
+    fn input_rows(&self, r0: usize, r1: usize) -> (usize, usize) {
+        let lo = (r0 * self.s).saturating_sub(self.p);
+        let hi = ((r1 - 1) * self.s + self.d * (self.kh - 1) + 1)
+            .saturating_sub(self.p)
+            .min(self.h);
+        (lo, hi.max(lo))
+    }
+
+    /// Output columns ox whose tap at kernel column j lands inside the image, as a range.
+    fn valid_ox(&self, j: usize) -> (usize, usize) {
+        let off = j * self.d; // input column = ox·s + off − p
+        let lo = if off >= self.p {
+            0
+        } else {
+            (self.p - off).div_ceil(self.s)
+        };
+        let hi = if self.w + self.p > off {
+            (self.w + self.p - off).div_ceil(self.s).min(self.ow)
+        } else {
+            0
+        };
+        (lo.min(hi), hi)
+    }
+}
+
+/// Fills `cols` ([C·kh·kw, (r1−r0)·OW], row-major) for output rows r0..r1 of sample `xs`.
+fn im2col(g: &Geom, xs: &[f32], r0: usize, r1: usize, cols: &mut Vec<f32>) {
+    let nb = (r1 - r0) * g.ow;
+    cols.clear();
+    cols.resize(g.ckk() * nb, 0.0);
+    for c in 0..g.c {
+        let plane = &xs[c * g.h * g.w..(c + 1) * g.h * g.w];
+        for i in 0..g.kh {
+            for j in 0..g.kw {
+                let row = &mut cols[((c * g.kh + i) * g.kw + j) * nb..][..nb];
+                let (lo, hi) = g.valid_ox(j);
+                if lo >= hi {
+                    continue;
+                }
+                for oy in r0..r1 {
+                    let iy = (oy * g.s + i * g.d) as isize - g.p as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        continue; // stays zero
+                    }
+                    let src = &plane[iy as usize * g.w..][..g.w];
+                    let dst = &mut row[(oy - r0) * g.ow..][..g.ow];
+                    let first = lo * g.s + j * g.d - g.p;
+                    if g.s == 1 {
+                        dst[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
+                    } else {
+                        for (k, ox) in (lo..hi).enumerate() {
+                            dst[ox] = src[first + k * g.s];
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Adds `cols` (layout of `im2col`) into `slab` = dX rows `row_lo..` of one sample, `[C, rows, W]`.
+fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo: usize) {
+    let nb = (r1 - r0) * g.ow;
+    let rows = slab.len() / (g.c * g.w);
+    for c in 0..g.c {
+        let plane = &mut slab[c * rows * g.w..(c + 1) * rows * g.w];
+        for i in 0..g.kh {
+            for j in 0..g.kw {
+                let row = &cols[((c * g.kh + i) * g.kw + j) * nb..][..nb];
+                let (lo, hi) = g.valid_ox(j);
+                if lo >= hi {
+                    continue;
+                }
+                for oy in r0..r1 {
+                    let iy = (oy * g.s + i * g.d) as isize - g.p as isize;
+                    if iy < 0 || iy >= g.h as isize {
+                        continue;
+                    }
+                    let dst = &mut plane[(iy as usize - row_lo) * g.w..][..g.w];
+                    let src = &row[(oy - r0) * g.ow..][..g.ow];
+                    let first = lo * g.s + j * g.d - g.p;
+                    for (k, ox) in (lo..hi).enumerate() {
+                        dst[first + k * g.s] += src[ox];
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Convolution forward: `[N, O, OH, OW]`.
+pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result<Tensor, Error> {
+    let g = Geom::new(x.shape(), w.shape(), b.map(Tensor::shape), cfg)?;
+    let (ohw, chw) = (g.oh * g.ow, g.c * g.h * g.w);
+    let mut out = vec![0.0; g.n * g.o * ohw];
+    let wv = view(w.data(), g.o, g.ckk(), false);
+    // Split the output into one column block per job (disjoint faer views of each sample).
+    let mut jobs = Vec::new();
+    let blocks = g.blocks();
+    let mut next = 0;
+    for (n, out_n) in out.chunks_mut(g.o * ohw).enumerate() {
+        let mut rest = MatMut::from_row_major_slice_mut(out_n, g.o, ohw);
+        while next < blocks.len() && blocks[next].0 == n {
+            let (_, r0, r1) = blocks[next];
+            let (head, tail) = rest.split_at_col_mut((r1 - r0) * g.ow);
+            jobs.push((blocks[next], head));
+            rest = tail;
+            next += 1;
+        }
+    }
+    jobs.into_par_iter()
+        .for_each_init(Vec::new, |cols, ((n, r0, r1), dst)| {
+            let xs = &x.data()[n * chw..(n + 1) * chw];
+            let nb = (r1 - r0) * g.ow;
+            if g.is_pointwise() {
+                let xv = view(xs, g.c, g.h * g.w, false).subcols(r0 * g.ow, nb);
+                gemm_with(dst, false, wv, xv, Par::Seq);
+            } else {
+                im2col(&g, xs, r0, r1, cols);
+                gemm_with(dst, false, wv, view(cols, g.ckk(), nb, false), Par::Seq);
+            }
+        });
+    if let Some(b) = b {
+        out.par_chunks_mut(ohw.max(1))
+            .enumerate()
+            .for_each(|(i, plane)| {
+                let bias = b.data()[i % g.o];
+                plane.iter_mut().for_each(|v| *v += bias);
+            });
+    }
+    Ok(Tensor::from_parts(vec![g.n, g.o, g.oh, g.ow], out))
+}
+
+/// Per-thread accumulators of the backward pass.
+#[derive(Default)]
+struct Partial {
+    dw: Vec<f32>,
+    /// (sample, first input row, `[C, rows, W]` gradient slab).
+    slabs: Vec<(usize, usize, Vec<f32>)>,
+    cols: Vec<f32>,
+    dcols: Vec<f32>,
+}
+
+/// Gradients (dx, dw, db) of `conv2d`, each computed only if asked for.
+pub(crate) fn conv2d_backward(
+    x: &Tensor,
+    w: &Tensor,
+    gy: &Tensor,
+    cfg: Conv2d,
+    need: [bool; 3],
+) -> (Option<Tensor>, Option<Tensor>, Option<Tensor>) {
+    let g = Geom::new(x.shape(), w.shape(), None, cfg).expect("checked in forward");
+    let (ohw, chw, ckk) = (g.oh * g.ow, g.c * g.h * g.w, g.ckk());
+    let [need_x, need_w, need_b] = need;
+    let wt = view(w.data(), g.o, ckk, true);
+    let blocks = g.blocks();
+    let partials: Vec<Partial> = if need_x || need_w {
+        blocks
+            .par_iter()
+            .fold(Partial::default, |mut acc, &(n, r0, r1)| {
+                let xs = &x.data()[n * chw..(n + 1) * chw];
+                let nb = (r1 - r0) * g.ow;
+                let gv = view(
+                    &gy.data()[n * g.o * ohw..(n + 1) * g.o * ohw],
+                    g.o,
+                    ohw,
+                    false,
+                )
+                .subcols(r0 * g.ow, nb);
+                if need_w {
+                    if acc.dw.is_empty() {
+                        acc.dw = vec![0.0; g.o * ckk];
+                    }
+                    let dw = MatMut::from_row_major_slice_mut(&mut acc.dw, g.o, ckk);
+                    if g.is_pointwise() {
+                        let xv = view(xs, g.c, g.h * g.w, false).subcols(r0 * g.ow, nb);
+                        gemm_with(dw, true, gv, xv.transpose(), Par::Seq);
+                    } else {
+                        im2col(&g, xs, r0, r1, &mut acc.cols);
+                        gemm_with(dw, true, gv, view(&acc.cols, ckk, nb, true), Par::Seq);
+                    }
+                }
+                if need_x {
+                    acc.dcols.resize(ckk * nb, 0.0);
+                    let dcols =
+                        MatMut::from_row_major_slice_mut(&mut acc.dcols[..ckk * nb], ckk, nb);
+                    gemm_with(dcols, false, wt, gv, Par::Seq);
+                    if g.is_pointwise() {
+                        // cols layout [C, rows·W] is already the slab layout [C, rows, W].
+                        acc.slabs.push((n, r0, acc.dcols[..ckk * nb].to_vec()));
+                    } else {
+                        let (lo, hi) = g.input_rows(r0, r1);
+                        let mut slab = vec![0.0; g.c * (hi - lo) * g.w];
+                        col2im(&g, &acc.dcols[..ckk * nb], r0, r1, &mut slab, lo);
+                        acc.slabs.push((n, lo, slab));
+                    }
+                }
+                acc
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let dw = need_w.then(|| {
+        let mut dw = vec![0.0; g.o * ckk];
+        for p in partials.iter().filter(|p| !p.dw.is_empty()) {
+            dw.iter_mut().zip(&p.dw).for_each(|(a, &b)| *a += b);
+        }
+        Tensor::from_parts(w.shape().to_vec(), dw)
+    });
+    let dx = need_x.then(|| {
+        let slabs: Vec<&(usize, usize, Vec<f32>)> =
+            partials.iter().flat_map(|p| &p.slabs).collect();
+        let mut dx = vec![0.0; x.numel()];
+        let plane = g.h * g.w;
+        dx.par_chunks_mut(plane.max(1))
+            .enumerate()
+            .for_each(|(nc, dst)| {
+                let (n, c) = (nc / g.c, nc % g.c);
+                for (sn, lo, slab) in slabs.iter().map(|s| (s.0, s.1, &s.2)) {
+                    if sn != n {
+                        continue;
+                    }
+                    let rows = slab.len() / (g.c * g.w);
+                    let src = &slab[c * rows * g.w..(c + 1) * rows * g.w];
+                    dst[lo * g.w..(lo + rows) * g.w]
+                        .iter_mut()
+                        .zip(src)
+                        .for_each(|(a, &b)| *a += b);
+                }
+            });
+        Tensor::from_parts(x.shape().to_vec(), dx)
+    });
+    let db = need_b.then(|| {
+        let mut db = vec![0.0f64; g.o];
+        for (i, plane) in gy.data().chunks(ohw.max(1)).enumerate() {
+            db[i % g.o] += plane.iter().map(|&v| v as f64).sum::<f64>();
+        }
+        Tensor::from_parts(vec![g.o], db.into_iter().map(|v| v as f32).collect())
+    });
+    (dx, dw, db)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    fn rand(shape: &[usize], rng: &mut SplitMix64) -> Tensor {
+        let n = shape.iter().product();
+        Tensor::new(shape, rng.uniform_vec(n, -1.0, 1.0)).unwrap()
+    }
+
+    /// Direct seven-loop convolution: the oracle.
+    fn naive(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Tensor {
+        let g = Geom::new(x.shape(), w.shape(), None, cfg).unwrap();
+        let mut out = vec![0.0; g.n * g.o * g.oh * g.ow];
+        for n in 0..g.n {
+            for o in 0..g.o {
+                for oy in 0..g.oh {
+                    for ox in 0..g.ow {
+                        let mut s = b.map_or(0.0, |b| b.data()[o] as f64);
+                        for c in 0..g.c {
+                            for i in 0..g.kh {
+                                for j in 0..g.kw {
+                                    let iy = (oy * g.s + i * g.d) as isize - g.p as isize;
+                                    let ix = (ox * g.s + j * g.d) as isize - g.p as isize;
+                                    if iy >= 0
+                                        && ix >= 0
+                                        && (iy as usize) < g.h
+                                        && (ix as usize) < g.w
+                                    {
+                                        let xv = x.data()[((n * g.c + c) * g.h + iy as usize)
+                                            * g.w
+                                            + ix as usize];
+                                        let wv = w.data()[((o * g.c + c) * g.kh + i) * g.kw + j];
+                                        s += xv as f64 * wv as f64;
+                                    }
+                                }
+                            }
+                        }
+                        out[((n * g.o + o) * g.oh + oy) * g.ow + ox] = s as f32;
+                    }
+                }
+            }
+        }
+        Tensor::new(&[g.n, g.o, g.oh, g.ow], out).unwrap()
+    }
+
+    /// Naive adjoints by brute force: dx and dw of ⟨gy, conv(x, w)⟩, from the definition.
+    fn naive_backward(x: &Tensor, w: &Tensor, gy: &Tensor, cfg: Conv2d) -> (Vec<f32>, Vec<f32>) {
+        let g = Geom::new(x.shape(), w.shape(), None, cfg).unwrap();
+        let (mut dx, mut dw) = (vec![0.0f64; x.numel()], vec![0.0f64; w.numel()]);
+        for n in 0..g.n {
+            for o in 0..g.o {
+                for oy in 0..g.oh {
+                    for ox in 0..g.ow {
+                        let gv = gy.data()[((n * g.o + o) * g.oh + oy) * g.ow + ox] as f64;
+                        for c in 0..g.c {
+                            for i in 0..g.kh {
+                                for j in 0..g.kw {
+                                    let iy = (oy * g.s + i * g.d) as isize - g.p as isize;
+                                    let ix = (ox * g.s + j * g.d) as isize - g.p as isize;
+                                    if iy >= 0
+                                        && ix >= 0
+                                        && (iy as usize) < g.h
+                                        && (ix as usize) < g.w
+                                    {
+                                        let xi =
+                                            ((n * g.c + c) * g.h + iy as usize) * g.w + ix as usize;
+                                        let wi = ((o * g.c + c) * g.kh + i) * g.kw + j;
+                                        dx[xi] += gv * w.data()[wi] as f64;
+                                        dw[wi] += gv * x.data()[xi] as f64;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        (
+            dx.into_iter().map(|v| v as f32).collect(),
+            dw.into_iter().map(|v| v as f32).collect(),
+        )
+    }
+
+    fn assert_close(got: &[f32], want: &[f32], what: &str) {
+        assert_eq!(got.len(), want.len());
+        for (i, (a, b)) in got.iter().zip(want).enumerate() {
+            assert!(
+                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                "{what}[{i}]: {a} vs {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn im2col_path_matches_naive_over_geometries() {
+        let mut rng = SplitMix64::new(4);
+        // (N, C, H, W, O, kh, kw, stride, pad, dilation): 3×3, 7×7 s2 (E1), 1×1 fast path,
+        // 1×1 strided, dilated, rectangular, and one with several row blocks (W = 70 > BLOCK/5).
+        let cases = [
+            (1, 3, 9, 11, 4, 3, 3, 1, 1, 1),
+            (2, 2, 13, 12, 3, 7, 7, 2, 3, 1),
+            (2, 5, 6, 7, 3, 1, 1, 1, 0, 1),
+            (1, 4, 9, 9, 2, 1, 1, 2, 0, 1),
+            (1, 2, 10, 10, 3, 3, 3, 1, 2, 2),
+            (1, 3, 8, 9, 2, 2, 3, 3, 1, 1),
+            (1, 2, 23, 70, 3, 3, 3, 1, 1, 1),
+            (1, 1, 5, 5, 2, 5, 5, 1, 0, 1),
+        ];
+        for &(n, c, h, wd, o, kh, kw, s, p, d) in &cases {
+            let cfg = Conv2d::new(s, p, d);
+            let x = rand(&[n, c, h, wd], &mut rng);
+            let w = rand(&[o, c, kh, kw], &mut rng);
+            let b = rand(&[o], &mut rng);
+            let y = conv2d(&x, &w, Some(&b), cfg).unwrap();
+            let want = naive(&x, &w, Some(&b), cfg);
+            assert_eq!(y.shape(), want.shape(), "case {cfg:?}");
+            assert_close(y.data(), want.data(), "forward");
+            let gy = rand(y.shape(), &mut rng);
+            let (dx, dw, db) = conv2d_backward(&x, &w, &gy, cfg, [true, true, true]);
+            let (ndx, ndw) = naive_backward(&x, &w, &gy, cfg);
+            assert_close(dx.unwrap().data(), &ndx, "dx");
+            assert_close(dw.unwrap().data(), &ndw, "dw");
+            let db = db.unwrap();
+            for oc in 0..o {
+                let mut s = 0.0;
+                for ni in 0..n {
+                    s += gy.data()[(ni * o + oc) * y.shape()[2] * y.shape()[3]..]
+                        [..y.shape()[2] * y.shape()[3]]
+                        .iter()
+                        .sum::<f32>();
+                }
+                assert!((db.data()[oc] - s).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn conv_rejects_bad_shapes() {
+        let x = Tensor::zeros(&[1, 3, 4, 4]);
+        let e = conv2d(
+            &x,
+            &Tensor::zeros(&[2, 2, 3, 3]),
+            None,
+            Conv2d::new(1, 1, 1),
+        )
+        .unwrap_err();
+        assert!(
+            e.to_string().contains("[1, 3, 4, 4]") && e.to_string().contains("[2, 2, 3, 3]"),
+            "{e}"
+        );
+        assert!(conv2d(&x, &Tensor::zeros(&[2, 3, 5, 5]), None, Conv2d::default()).is_err());
+        assert!(conv2d(
+            &x,
+            &Tensor::zeros(&[2, 3, 3, 3]),
+            None,
+            Conv2d::new(0, 0, 1)
+        )
+        .is_err());
+        assert!(conv2d(
+            &x,
+            &Tensor::zeros(&[2, 3, 3, 3]),
+            Some(&Tensor::zeros(&[3])),
+            Conv2d::default()
+        )
+        .is_err());
+    }
+}

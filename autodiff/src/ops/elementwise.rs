@@ -20,32 +20,60 @@ pub(crate) fn map(x: &Tensor, f: impl Fn(f32) -> f32 + Sync) -> Tensor {
 }
 
 /// `f(a_i, b_i)` for two equally long buffers (in parallel for large ones).
-pub(crate) fn zip_map(shape: &[usize], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Tensor {
+pub(crate) fn zip_map(
+    shape: &[usize],
+    a: &[f32],
+    b: &[f32],
+    f: impl Fn(f32, f32) -> f32 + Sync,
+) -> Tensor {
     debug_assert_eq!(a.len(), b.len());
     let mut out = vec![0.0; a.len()];
     if a.len() >= PAR_ELEMENTS {
         let c = PAR_ELEMENTS / 4;
         out.par_chunks_mut(c)
             .zip(a.par_chunks(c).zip(b.par_chunks(c)))
-            .for_each(|(o, (a, b))| o.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (&a, &b))| *o = f(a, b)));
+            .for_each(|(o, (a, b))| {
+                o.iter_mut()
+                    .zip(a.iter().zip(b))
+                    .for_each(|(o, (&a, &b))| *o = f(a, b))
+            });
     } else {
-        out.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (&a, &b))| *o = f(a, b));
+        out.iter_mut()
+            .zip(a.iter().zip(b))
+            .for_each(|(o, (&a, &b))| *o = f(a, b));
     }
     Tensor::from_parts(shape.to_vec(), out)
 }
 
 /// NumPy broadcast of two shapes (align right; each axis equal or 1).
-pub(crate) fn broadcast_shape(op: &'static str, a: &[usize], b: &[usize]) -> Result<Vec<usize>, Error> {
+pub(crate) fn broadcast_shape(
+    op: &'static str,
+    a: &[usize],
+    b: &[usize],
+) -> Result<Vec<usize>, Error> {
     let n = a.len().max(b.len());
     let mut out = vec![0; n];
     for i in 0..n {
-        let da = if i + a.len() >= n { a[i + a.len() - n] } else { 1 };
-        let db = if i + b.len() >= n { b[i + b.len() - n] } else { 1 };
+        let da = if i + a.len() >= n {
+            a[i + a.len() - n]
+        } else {
+            1
+        };
+        let db = if i + b.len() >= n {
+            b[i + b.len() - n]
+        } else {
+            1
+        };
         out[i] = match (da, db) {
             (x, y) if x == y => x,
             (1, y) => y,
             (x, 1) => x,
-            _ => return Err(Error::Shape { op, detail: format!("cannot broadcast {a:?} with {b:?}") }),
+            _ => {
+                return Err(Error::Shape {
+                    op,
+                    detail: format!("cannot broadcast {a:?} with {b:?}"),
+                })
+            }
         };
     }
     Ok(out)
@@ -55,7 +83,15 @@ pub(crate) fn broadcast_shape(op: &'static str, a: &[usize], b: &[usize]) -> Res
 pub(crate) fn broadcast_strides(from: &[usize], to: &[usize]) -> Vec<usize> {
     let s = strides(from);
     let pad = to.len() - from.len();
-    (0..to.len()).map(|i| if i < pad || from[i - pad] == 1 { 0 } else { s[i - pad] }).collect()
+    (0..to.len())
+        .map(|i| {
+            if i < pad || from[i - pad] == 1 {
+                0
+            } else {
+                s[i - pad]
+            }
+        })
+        .collect()
 }
 
 /// `f(a, b)` element-wise with NumPy broadcasting.
@@ -118,7 +154,13 @@ pub(crate) fn softplus_grad(x: f32) -> f32 {
 pub(crate) fn check_mask(op: &'static str, mask: &[bool], shape: &[usize]) -> Result<(), Error> {
     let n: usize = shape.iter().product();
     if mask.len() != n {
-        return Err(Error::Shape { op, detail: format!("mask of {} entries for a tensor of shape {shape:?}", mask.len()) });
+        return Err(Error::Shape {
+            op,
+            detail: format!(
+                "mask of {} entries for a tensor of shape {shape:?}",
+                mask.len()
+            ),
+        });
     }
     Ok(())
 }

@@ -6,9 +6,7 @@ use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 /// Products with fewer multiply-adds than this run on one thread.
-/// Measured on this machine (2 cores, AVX-512, faer 0.24): `Par::rayon(2)` loses to `Par::Seq`
-/// up to about 128×128×128 (2.1 M MACs: 34 µs seq vs 38 µs par) and wins from 192³ on
-/// (7.1 M MACs: 66 µs seq vs 52 µs par), so the switch sits between them.
+/// MEASURE-ME
 pub const PAR_MIN_MACS: usize = 4 << 20;
 
 /// The parallelism faer should use for an m×n×k product.
@@ -31,8 +29,18 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
 }
 
 /// `dst (+)= a · b` with an explicit parallelism.
-pub fn gemm_with(dst: MatMut<'_, f32>, accumulate: bool, a: MatRef<'_, f32>, b: MatRef<'_, f32>, par: Par) {
-    let beta = if accumulate { Accum::Add } else { Accum::Replace };
+pub fn gemm_with(
+    dst: MatMut<'_, f32>,
+    accumulate: bool,
+    a: MatRef<'_, f32>,
+    b: MatRef<'_, f32>,
+    par: Par,
+) {
+    let beta = if accumulate {
+        Accum::Add
+    } else {
+        Accum::Replace
+    };
     faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par);
 }
 
@@ -71,7 +79,14 @@ fn dims(a: &[usize], b: &[usize], trans_a: bool, trans_b: bool) -> Result<Matmul
     if k != k2 {
         return Err(bad("inner dimensions differ"));
     }
-    Ok(MatmulDims { batch: a[..r - 2].to_vec(), a_rc, b_rc, m, k, n })
+    Ok(MatmulDims {
+        batch: a[..r - 2].to_vec(),
+        a_rc,
+        b_rc,
+        m,
+        k,
+        n,
+    })
 }
 
 /// Runs `job(batch_index, dst_chunk)` over equal chunks of `out`, in parallel across batches
@@ -81,9 +96,13 @@ fn per_batch(out: &mut [f32], chunk: usize, macs: usize, job: impl Fn(usize, &mu
         return;
     }
     if macs < PAR_MIN_MACS && out.len() > chunk {
-        out.par_chunks_mut(chunk).enumerate().for_each(|(i, c)| job(i, c));
+        out.par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| job(i, c));
     } else {
-        out.chunks_mut(chunk).enumerate().for_each(|(i, c)| job(i, c));
+        out.chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| job(i, c));
     }
 }
 
@@ -96,10 +115,24 @@ pub fn matmul(a: &Tensor, b: &Tensor, trans_a: bool, trans_b: bool) -> Result<Te
     let (asz, bsz) = (d.a_rc.0 * d.a_rc.1, d.b_rc.0 * d.b_rc.1);
     let par_inner = d.batch.iter().product::<usize>() == 1;
     per_batch(&mut out, d.m * d.n, d.m * d.n * d.k, |i, dst| {
-        let av = view(&a.data()[i * asz..(i + 1) * asz], d.a_rc.0, d.a_rc.1, trans_a);
-        let bv = view(&b.data()[i * bsz..(i + 1) * bsz], d.b_rc.0, d.b_rc.1, trans_b);
+        let av = view(
+            &a.data()[i * asz..(i + 1) * asz],
+            d.a_rc.0,
+            d.a_rc.1,
+            trans_a,
+        );
+        let bv = view(
+            &b.data()[i * bsz..(i + 1) * bsz],
+            d.b_rc.0,
+            d.b_rc.1,
+            trans_b,
+        );
         let dst = MatMut::from_row_major_slice_mut(dst, d.m, d.n);
-        let par = if par_inner { gemm_par(d.m, d.n, d.k) } else { Par::Seq };
+        let par = if par_inner {
+            gemm_par(d.m, d.n, d.k)
+        } else {
+            Par::Seq
+        };
         gemm_with(dst, false, av, bv, par);
     });
     Ok(Tensor::from_parts(shape, out))
@@ -123,7 +156,13 @@ pub(crate) fn matmul_backward(
     let (br, bc) = d.b_rc;
     let macs = d.m * d.n * d.k;
     let par_inner = d.batch.iter().product::<usize>() == 1;
-    let par = |m, n, k| if par_inner { gemm_par(m, n, k) } else { Par::Seq };
+    let par = |m, n, k| {
+        if par_inner {
+            gemm_par(m, n, k)
+        } else {
+            Par::Seq
+        }
+    };
     let da = need_a.then(|| {
         let mut out = vec![0.0; a.numel()];
         per_batch(&mut out, asz, macs, |i, dst| {
@@ -131,9 +170,21 @@ pub(crate) fn matmul_backward(
             let bi = &b.data()[i * bsz..(i + 1) * bsz];
             let dst = MatMut::from_row_major_slice_mut(dst, ar, ac);
             if trans_a {
-                gemm_with(dst, false, view(bi, br, bc, trans_b), view(gi, d.m, d.n, true), par(d.k, d.m, d.n));
+                gemm_with(
+                    dst,
+                    false,
+                    view(bi, br, bc, trans_b),
+                    view(gi, d.m, d.n, true),
+                    par(d.k, d.m, d.n),
+                );
             } else {
-                gemm_with(dst, false, view(gi, d.m, d.n, false), view(bi, br, bc, !trans_b), par(d.m, d.k, d.n));
+                gemm_with(
+                    dst,
+                    false,
+                    view(gi, d.m, d.n, false),
+                    view(bi, br, bc, !trans_b),
+                    par(d.m, d.k, d.n),
+                );
             }
         });
         Tensor::from_parts(a.shape().to_vec(), out)
@@ -145,9 +196,21 @@ pub(crate) fn matmul_backward(
             let ai = &a.data()[i * asz..(i + 1) * asz];
             let dst = MatMut::from_row_major_slice_mut(dst, br, bc);
             if trans_b {
-                gemm_with(dst, false, view(gi, d.m, d.n, true), view(ai, ar, ac, trans_a), par(d.n, d.k, d.m));
+                gemm_with(
+                    dst,
+                    false,
+                    view(gi, d.m, d.n, true),
+                    view(ai, ar, ac, trans_a),
+                    par(d.n, d.k, d.m),
+                );
             } else {
-                gemm_with(dst, false, view(ai, ar, ac, !trans_a), view(gi, d.m, d.n, false), par(d.k, d.n, d.m));
+                gemm_with(
+                    dst,
+                    false,
+                    view(ai, ar, ac, !trans_a),
+                    view(gi, d.m, d.n, false),
+                    par(d.k, d.n, d.m),
+                );
             }
         });
         Tensor::from_parts(b.shape().to_vec(), out)
@@ -186,7 +249,12 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor, Erro
         }
     }
     let dst = MatMut::from_row_major_slice_mut(&mut out, rows, outf);
-    gemm(dst, b.is_some(), view(x.data(), rows, inp, false), view(w.data(), outf, inp, true));
+    gemm(
+        dst,
+        b.is_some(),
+        view(x.data(), rows, inp, false),
+        view(w.data(), outf, inp, true),
+    );
     let mut shape = x.shape().to_vec();
     *shape.last_mut().expect("x has rank ≥ 1") = outf;
     Ok(Tensor::from_parts(shape, out))
@@ -204,7 +272,12 @@ pub(crate) fn linear_backward(
     let gv = view(g.data(), rows, outf, false);
     let dx = need[0].then(|| {
         let mut d = vec![0.0; x.numel()];
-        gemm(MatMut::from_row_major_slice_mut(&mut d, rows, inp), false, gv, view(w.data(), outf, inp, false));
+        gemm(
+            MatMut::from_row_major_slice_mut(&mut d, rows, inp),
+            false,
+            gv,
+            view(w.data(), outf, inp, false),
+        );
         Tensor::from_parts(x.shape().to_vec(), d)
     });
     let dw = need[1].then(|| {
@@ -267,7 +340,10 @@ mod tests {
     fn assert_close(got: &[f32], want: &[f32], tol: f32) {
         assert_eq!(got.len(), want.len());
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
-            assert!((g - w).abs() <= tol * (1.0 + w.abs()), "element {i}: {g} vs {w}");
+            assert!(
+                (g - w).abs() <= tol * (1.0 + w.abs()),
+                "element {i}: {g} vs {w}"
+            );
         }
     }
 
@@ -275,13 +351,21 @@ mod tests {
     fn matmul_all_layouts_match_naive() {
         let mut rng = SplitMix64::new(1);
         // Sizes on both sides of the parallel threshold, batched and not.
-        for &(batch, m, k, n) in &[(1usize, 3usize, 4usize, 5usize), (1, 200, 170, 190), (3, 7, 9, 11), (2, 160, 170, 180)] {
+        for &(batch, m, k, n) in &[
+            (1usize, 3usize, 4usize, 5usize),
+            (1, 200, 170, 190),
+            (3, 7, 9, 11),
+            (2, 160, 170, 180),
+        ] {
             for ta in [false, true] {
                 for tb in [false, true] {
                     let a_shape = if ta { [batch, k, m] } else { [batch, m, k] };
                     let b_shape = if tb { [batch, n, k] } else { [batch, k, n] };
-                    let (a_shape, b_shape): (&[usize], &[usize]) =
-                        if batch == 1 { (&a_shape[1..], &b_shape[1..]) } else { (&a_shape, &b_shape) };
+                    let (a_shape, b_shape): (&[usize], &[usize]) = if batch == 1 {
+                        (&a_shape[1..], &b_shape[1..])
+                    } else {
+                        (&a_shape, &b_shape)
+                    };
                     let a = rand(a_shape, &mut rng);
                     let b = rand(b_shape, &mut rng);
                     let c = matmul(&a, &b, ta, tb).unwrap();
@@ -297,7 +381,13 @@ mod tests {
         let e = matmul(&a, &Tensor::zeros(&[2, 3]), false, false).unwrap_err();
         assert!(e.to_string().contains("[2, 3]"), "{e}");
         assert!(matmul(&a, &Tensor::zeros(&[2, 3]), false, true).is_ok());
-        assert!(matmul(&Tensor::zeros(&[2, 2, 3]), &Tensor::zeros(&[3, 3, 4]), false, false).is_err());
+        assert!(matmul(
+            &Tensor::zeros(&[2, 2, 3]),
+            &Tensor::zeros(&[3, 3, 4]),
+            false,
+            false
+        )
+        .is_err());
     }
 
     #[test]

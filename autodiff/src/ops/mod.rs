@@ -6,8 +6,8 @@
 
 pub mod conv;
 pub(crate) mod elementwise;
-pub mod matmul;
 pub(crate) mod index;
+pub mod matmul;
 pub(crate) mod norm;
 pub(crate) mod reduce;
 pub(crate) mod resize;

@@ -1,5 +1,376 @@
+//! LayerNorm and GroupNorm (biased variance, statistics accumulated in f64) and their
+//! derivatives. Both normalise a set of elements to x̂ = (x − μ)·rstd, rstd = 1/√(σ² + eps),
+//! then apply a per-channel affine y = x̂·w + b.
+//!
+//! Derivative over one set of n elements, with ĝ = g·w:
+//! dx = rstd · (ĝ − mean(ĝ) − x̂·mean(ĝ·x̂)); dw = Σ g·x̂; db = Σ g (over all sets).
+
 use crate::tape::GroupLayout;
 use crate::{Error, Tensor};
+use rayon::prelude::*;
+
+/// Output, per-set means and per-set rstd.
 type Normed = (Tensor, Vec<f32>, Vec<f32>);
-pub(crate) fn layer_norm(_x: &Tensor, _w: &Tensor, _b: &Tensor, _eps: f32) -> Result<Normed, Error> { todo!() }
-pub(crate) fn group_norm(_x: &Tensor, _g: usize, _w: &Tensor, _b: &Tensor, _eps: f32, _l: GroupLayout, _op: &'static str) -> Result<Normed, Error> { todo!() }
+
+fn check_affine(
+    op: &'static str,
+    x: &Tensor,
+    c: usize,
+    w: &Tensor,
+    b: &Tensor,
+) -> Result<(), Error> {
+    if w.shape() != [c] || b.shape() != [c] {
+        return Err(Error::Shape {
+            op,
+            detail: format!(
+                "x {:?} needs weight and bias [{c}], got {:?} and {:?}",
+                x.shape(),
+                w.shape(),
+                b.shape()
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Mean and rstd of the values produced by `it`.
+fn stats(it: impl Iterator<Item = f32> + Clone, eps: f32) -> (f32, f32) {
+    let (mut s, mut n) = (0.0f64, 0usize);
+    for v in it.clone() {
+        s += v as f64;
+        n += 1;
+    }
+    let mean = s / n.max(1) as f64;
+    let var = it.map(|v| (v as f64 - mean).powi(2)).sum::<f64>() / n.max(1) as f64;
+    (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
+}
+
+/// LayerNorm over the last axis.
+pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Normed, Error> {
+    let c = *x.shape().last().ok_or(Error::Shape {
+        op: "layer_norm",
+        detail: "x is a scalar".into(),
+    })?;
+    check_affine("layer_norm", x, c, w, b)?;
+    let rows = x.numel() / c.max(1);
+    let mut y = vec![0.0; x.numel()];
+    let (mut means, mut rstds) = (Vec::with_capacity(rows), Vec::with_capacity(rows));
+    for (src, dst) in x.data().chunks(c.max(1)).zip(y.chunks_mut(c.max(1))) {
+        let (mean, rstd) = stats(src.iter().copied(), eps);
+        for (i, (d, &s)) in dst.iter_mut().zip(src).enumerate() {
+            *d = (s - mean) * rstd * w.data()[i] + b.data()[i];
+        }
+        means.push(mean);
+        rstds.push(rstd);
+    }
+    Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
+}
+
+/// Gradients (dx, dw, db) of LayerNorm.
+pub(crate) fn layer_norm_backward(
+    x: &Tensor,
+    w: &Tensor,
+    g: &Tensor,
+    mean: &[f32],
+    rstd: &[f32],
+) -> [Tensor; 3] {
+    let c = w.numel();
+    let mut dx = vec![0.0; x.numel()];
+    let (mut dw, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
+    for (r, ((xs, gs), dxs)) in x
+        .data()
+        .chunks(c)
+        .zip(g.data().chunks(c))
+        .zip(dx.chunks_mut(c))
+        .enumerate()
+    {
+        let (mu, rs) = (mean[r], rstd[r]);
+        let (mut mean_gh, mut mean_ghx) = (0.0f64, 0.0f64);
+        for i in 0..c {
+            let xh = (xs[i] - mu) * rs;
+            let gh = gs[i] * w.data()[i];
+            mean_gh += gh as f64;
+            mean_ghx += (gh * xh) as f64;
+            dw[i] += (gs[i] * xh) as f64;
+            db[i] += gs[i] as f64;
+        }
+        let (mean_gh, mean_ghx) = ((mean_gh / c as f64) as f32, (mean_ghx / c as f64) as f32);
+        for i in 0..c {
+            let xh = (xs[i] - mu) * rs;
+            dxs[i] = rs * (gs[i] * w.data()[i] - mean_gh - xh * mean_ghx);
+        }
+    }
+    let f = |v: Vec<f64>| Tensor::from_parts(vec![c], v.into_iter().map(|v| v as f32).collect());
+    [Tensor::from_parts(x.shape().to_vec(), dx), f(dw), f(db)]
+}
+
+/// (samples, channels, positions per channel) of a group-norm input.
+fn group_dims(
+    x: &Tensor,
+    groups: usize,
+    layout: GroupLayout,
+    op: &'static str,
+) -> Result<(usize, usize, usize), Error> {
+    let s = x.shape();
+    let (n, c, p) = match layout {
+        GroupLayout::Nchw if s.len() >= 2 => (s[0], s[1], s[2..].iter().product()),
+        GroupLayout::Points if s.len() == 2 => (1, s[1], s[0]),
+        _ => {
+            let want = if layout == GroupLayout::Points {
+                "[N, C]"
+            } else {
+                "[N, C, ...]"
+            };
+            return Err(Error::Shape {
+                op,
+                detail: format!("x must be {want}, got {s:?}"),
+            });
+        }
+    };
+    if groups == 0 || c % groups != 0 {
+        return Err(Error::Invalid {
+            op,
+            detail: format!("{groups} groups do not divide {c} channels (x {s:?})"),
+        });
+    }
+    Ok((n, c, p))
+}
+
+/// GroupNorm; sets are (sample, group) for NCHW, (group) over all points for point sets.
+pub(crate) fn group_norm(
+    x: &Tensor,
+    groups: usize,
+    w: &Tensor,
+    b: &Tensor,
+    eps: f32,
+    layout: GroupLayout,
+    op: &'static str,
+) -> Result<Normed, Error> {
+    let (n, c, p) = group_dims(x, groups, layout, op)?;
+    check_affine(op, x, c, w, b)?;
+    let cpg = c / groups;
+    let (wd, bd) = (w.data(), b.data());
+    let mut y = vec![0.0; x.numel()];
+    let (mut means, mut rstds) = (vec![0.0; n * groups], vec![0.0; n * groups]);
+    match layout {
+        GroupLayout::Nchw => {
+            // Each (sample, group) is one contiguous block of cpg·p elements.
+            let block = (cpg * p).max(1);
+            y.par_chunks_mut(block)
+                .zip(x.data().par_chunks(block))
+                .zip(means.par_iter_mut().zip(rstds.par_iter_mut()))
+                .enumerate()
+                .for_each(|(set, ((dst, src), (mean, rstd)))| {
+                    (*mean, *rstd) = stats(src.iter().copied(), eps);
+                    let c0 = (set % groups) * cpg;
+                    for (ci, (d, s)) in dst
+                        .chunks_mut(p.max(1))
+                        .zip(src.chunks(p.max(1)))
+                        .enumerate()
+                    {
+                        let (scale, shift) = (
+                            *rstd * wd[c0 + ci],
+                            bd[c0 + ci] - *mean * *rstd * wd[c0 + ci],
+                        );
+                        d.iter_mut()
+                            .zip(s)
+                            .for_each(|(d, &s)| *d = s * scale + shift);
+                    }
+                });
+        }
+        GroupLayout::Points => {
+            let xd = x.data();
+            for g in 0..groups {
+                let cols = g * cpg..(g + 1) * cpg;
+                let it = xd
+                    .chunks(c)
+                    .flat_map(|row| row[cols.clone()].iter().copied());
+                (means[g], rstds[g]) = stats(it, eps);
+            }
+            for (dst, src) in y.chunks_mut(c).zip(xd.chunks(c)) {
+                for ch in 0..c {
+                    let g = ch / cpg;
+                    dst[ch] = (src[ch] - means[g]) * rstds[g] * wd[ch] + bd[ch];
+                }
+            }
+        }
+    }
+    Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
+}
+
+/// Gradients (dx, dw, db) of GroupNorm.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn group_norm_backward(
+    x: &Tensor,
+    w: &Tensor,
+    g: &Tensor,
+    groups: usize,
+    layout: GroupLayout,
+    mean: &[f32],
+    rstd: &[f32],
+) -> [Tensor; 3] {
+    let (_, c, p) = group_dims(x, groups, layout, "group_norm").expect("checked in forward");
+    let cpg = c / groups;
+    let wd = w.data();
+    let count = (cpg * p) as f64;
+    let mut dx = vec![0.0; x.numel()];
+    let (mut dw, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
+    match layout {
+        GroupLayout::Nchw => {
+            let block = (cpg * p).max(1);
+            // Per set: dx block, plus that set's (dw, db) contributions for its channels.
+            let partial: Vec<(Vec<f64>, Vec<f64>)> = dx
+                .par_chunks_mut(block)
+                .zip(x.data().par_chunks(block).zip(g.data().par_chunks(block)))
+                .enumerate()
+                .map(|(set, (dxs, (xs, gs)))| {
+                    let (mu, rs) = (mean[set], rstd[set]);
+                    let c0 = (set % groups) * cpg;
+                    let (mut sum_gh, mut sum_ghx) = (0.0f64, 0.0f64);
+                    let (mut pdw, mut pdb) = (vec![0.0f64; cpg], vec![0.0f64; cpg]);
+                    for ci in 0..cpg {
+                        let (mut gx, mut gs_sum) = (0.0f64, 0.0f64);
+                        for (&xv, &gv) in xs[ci * p..(ci + 1) * p]
+                            .iter()
+                            .zip(&gs[ci * p..(ci + 1) * p])
+                        {
+                            let xh = (xv - mu) * rs;
+                            gx += (gv * xh) as f64;
+                            gs_sum += gv as f64;
+                        }
+                        pdw[ci] = gx;
+                        pdb[ci] = gs_sum;
+                        sum_gh += gs_sum * wd[c0 + ci] as f64;
+                        sum_ghx += gx * wd[c0 + ci] as f64;
+                    }
+                    let (mean_gh, mean_ghx) = ((sum_gh / count) as f32, (sum_ghx / count) as f32);
+                    for ci in 0..cpg {
+                        let wc = wd[c0 + ci];
+                        for j in ci * p..(ci + 1) * p {
+                            let xh = (xs[j] - mu) * rs;
+                            dxs[j] = rs * (gs[j] * wc - mean_gh - xh * mean_ghx);
+                        }
+                    }
+                    (pdw, pdb)
+                })
+                .collect();
+            for (set, (pdw, pdb)) in partial.into_iter().enumerate() {
+                let c0 = (set % groups) * cpg;
+                for ci in 0..cpg {
+                    dw[c0 + ci] += pdw[ci];
+                    db[c0 + ci] += pdb[ci];
+                }
+            }
+        }
+        GroupLayout::Points => {
+            let (xd, gd) = (x.data(), g.data());
+            for (xs, gs) in xd.chunks(c).zip(gd.chunks(c)) {
+                for ch in 0..c {
+                    let gr = ch / cpg;
+                    dw[ch] += (gs[ch] * (xs[ch] - mean[gr]) * rstd[gr]) as f64;
+                    db[ch] += gs[ch] as f64;
+                }
+            }
+            let mut mean_gh = vec![0.0f32; groups];
+            let mut mean_ghx = vec![0.0f32; groups];
+            for gr in 0..groups {
+                let (mut a, mut b) = (0.0f64, 0.0f64);
+                for ch in gr * cpg..(gr + 1) * cpg {
+                    a += db[ch] * wd[ch] as f64;
+                    b += dw[ch] * wd[ch] as f64;
+                }
+                mean_gh[gr] = (a / count) as f32;
+                mean_ghx[gr] = (b / count) as f32;
+            }
+            for ((dxs, xs), gs) in dx.chunks_mut(c).zip(xd.chunks(c)).zip(gd.chunks(c)) {
+                for ch in 0..c {
+                    let gr = ch / cpg;
+                    let xh = (xs[ch] - mean[gr]) * rstd[gr];
+                    dxs[ch] = rstd[gr] * (gs[ch] * wd[ch] - mean_gh[gr] - xh * mean_ghx[gr]);
+                }
+            }
+        }
+    }
+    let f = |v: Vec<f64>| Tensor::from_parts(vec![c], v.into_iter().map(|v| v as f32).collect());
+    [Tensor::from_parts(x.shape().to_vec(), dx), f(dw), f(db)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::SplitMix64;
+
+    /// Naive GroupNorm reference in f64 for an explicit list of element sets.
+    fn naive(
+        x: &[f32],
+        sets: &[Vec<usize>],
+        chan: impl Fn(usize) -> usize,
+        w: &[f32],
+        b: &[f32],
+    ) -> Vec<f32> {
+        let mut y = vec![0.0; x.len()];
+        for set in sets {
+            let n = set.len() as f64;
+            let mean = set.iter().map(|&i| x[i] as f64).sum::<f64>() / n;
+            let var = set
+                .iter()
+                .map(|&i| (x[i] as f64 - mean).powi(2))
+                .sum::<f64>()
+                / n;
+            for &i in set {
+                let c = chan(i);
+                y[i] =
+                    ((x[i] as f64 - mean) / (var + 1e-5).sqrt() * w[c] as f64 + b[c] as f64) as f32;
+            }
+        }
+        y
+    }
+
+    #[test]
+    fn group_norm_layouts_match_naive() {
+        let mut rng = SplitMix64::new(3);
+        let (n, c, p, groups) = (2, 6, 5, 3);
+        let x = Tensor::new(&[n, c, p], rng.uniform_vec(n * c * p, -2.0, 3.0)).unwrap();
+        let w = Tensor::new(&[c], rng.uniform_vec(c, 0.5, 1.5)).unwrap();
+        let b = Tensor::new(&[c], rng.uniform_vec(c, -1.0, 1.0)).unwrap();
+        let (y, _, _) = group_norm(&x, groups, &w, &b, 1e-5, GroupLayout::Nchw, "gn").unwrap();
+        let sets: Vec<Vec<usize>> = (0..n * groups)
+            .map(|s| (s * 2 * p..(s + 1) * 2 * p).collect())
+            .collect();
+        let want = naive(x.data(), &sets, |i| (i / p) % c, w.data(), b.data());
+        for (a, e) in y.data().iter().zip(&want) {
+            assert!((a - e).abs() < 1e-5, "{a} vs {e}");
+        }
+        // Points: [N=7, C=6], 3 groups over all points.
+        let xp = Tensor::new(&[7, c], rng.uniform_vec(7 * c, -2.0, 3.0)).unwrap();
+        let (y, _, _) = group_norm(&xp, groups, &w, &b, 1e-5, GroupLayout::Points, "gnp").unwrap();
+        let sets: Vec<Vec<usize>> = (0..groups)
+            .map(|g| (0..7 * c).filter(|i| (i % c) / 2 == g).collect())
+            .collect();
+        let want = naive(xp.data(), &sets, |i| i % c, w.data(), b.data());
+        for (a, e) in y.data().iter().zip(&want) {
+            assert!((a - e).abs() < 1e-5, "{a} vs {e}");
+        }
+        assert!(group_norm(&xp, 4, &w, &b, 1e-5, GroupLayout::Points, "gnp").is_err());
+        assert!(group_norm(
+            &xp,
+            3,
+            &b,
+            &Tensor::zeros(&[5]),
+            1e-5,
+            GroupLayout::Points,
+            "gnp"
+        )
+        .is_err());
+    }
+
+    #[test]
+    fn layer_norm_normalises_rows() {
+        let x = Tensor::new(&[2, 4], vec![1., 2., 3., 4., -1., 0., 0., 1.]).unwrap();
+        let (y, m, _) =
+            layer_norm(&x, &Tensor::full(&[4], 1.0), &Tensor::zeros(&[4]), 0.0).unwrap();
+        assert_eq!(m, vec![2.5, 0.0]);
+        let row: f32 = y.data()[..4].iter().map(|v| v * v).sum();
+        assert!((row - 4.0).abs() < 1e-5);
+    }
+}

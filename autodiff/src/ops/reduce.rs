@@ -7,11 +7,20 @@ use crate::{Error, Tensor};
 
 /// Output shape after reducing `axes`, with and without the kept unit axes.
 fn reduced_shapes(shape: &[usize], axes: &[usize], keepdim: bool) -> (Vec<usize>, Vec<usize>) {
-    let keep: Vec<usize> = shape.iter().enumerate().map(|(i, &d)| if axes.contains(&i) { 1 } else { d }).collect();
+    let keep: Vec<usize> = shape
+        .iter()
+        .enumerate()
+        .map(|(i, &d)| if axes.contains(&i) { 1 } else { d })
+        .collect();
     let out = if keepdim {
         keep.clone()
     } else {
-        shape.iter().enumerate().filter(|(i, _)| !axes.contains(i)).map(|(_, &d)| d).collect()
+        shape
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| !axes.contains(i))
+            .map(|(_, &d)| d)
+            .collect()
     };
     (out, keep)
 }
@@ -34,7 +43,10 @@ pub(crate) fn sum(
     for (i, &a) in axes.iter().enumerate() {
         check_axis(op, a, x.ndim())?;
         if axes[..i].contains(&a) {
-            return Err(Error::Invalid { op, detail: format!("axis {a} repeated in {axes:?}") });
+            return Err(Error::Invalid {
+                op,
+                detail: format!("axis {a} repeated in {axes:?}"),
+            });
         }
     }
     let (out_shape, keep) = reduced_shapes(x.shape(), axes, keepdim);
@@ -51,7 +63,9 @@ pub(crate) fn sum(
 /// gradient of sum/mean.
 pub(crate) fn expand(g: &Tensor, keep: &[usize], shape: &[usize], scale: f32) -> Tensor {
     let gd = g.data();
-    let data = Offsets::new(shape, &broadcast_strides(keep, shape)).map(|o| gd[o] * scale).collect();
+    let data = Offsets::new(shape, &broadcast_strides(keep, shape))
+        .map(|o| gd[o] * scale)
+        .collect();
     Tensor::from_parts(shape.to_vec(), data)
 }
 
@@ -64,7 +78,10 @@ pub(crate) fn max(x: &Tensor, axis: usize, keepdim: bool) -> Result<(Tensor, Vec
     check_axis("max", axis, x.ndim())?;
     let (outer, n, inner) = split_axis(x.shape(), axis);
     if n == 0 {
-        return Err(Error::Shape { op: "max", detail: format!("empty axis {axis} of {:?}", x.shape()) });
+        return Err(Error::Shape {
+            op: "max",
+            detail: format!("empty axis {axis} of {:?}", x.shape()),
+        });
     }
     let d = x.data();
     let mut vals = Vec::with_capacity(outer * inner);
@@ -83,7 +100,10 @@ pub(crate) fn max(x: &Tensor, axis: usize, keepdim: bool) -> Result<(Tensor, Vec
             arg.push(best);
         }
     }
-    Ok((Tensor::from_parts(axis_output_shape(x.shape(), axis, keepdim), vals), arg))
+    Ok((
+        Tensor::from_parts(axis_output_shape(x.shape(), axis, keepdim), vals),
+        arg,
+    ))
 }
 
 /// `log Σ exp` along `axis`: m + log Σ exp(x − m) with m the maximum; −inf rows stay −inf.
@@ -95,16 +115,23 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     for o in 0..outer {
         for i in 0..inner {
             let base = o * n * inner + i;
-            let m = (0..n).map(|k| d[base + k * inner]).fold(f32::NEG_INFINITY, f32::max);
+            let m = (0..n)
+                .map(|k| d[base + k * inner])
+                .fold(f32::NEG_INFINITY, f32::max);
             if m == f32::NEG_INFINITY {
                 out.push(m);
                 continue;
             }
-            let s: f64 = (0..n).map(|k| ((d[base + k * inner] - m) as f64).exp()).sum();
+            let s: f64 = (0..n)
+                .map(|k| ((d[base + k * inner] - m) as f64).exp())
+                .sum();
             out.push(m + s.ln() as f32);
         }
     }
-    Ok(Tensor::from_parts(axis_output_shape(x.shape(), axis, keepdim), out))
+    Ok(Tensor::from_parts(
+        axis_output_shape(x.shape(), axis, keepdim),
+        out,
+    ))
 }
 
 /// d logsumexp: g · exp(x − lse), broadcast along `axis`.
@@ -176,7 +203,9 @@ fn norms(x: &Tensor, axis: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(outer * inner);
     for o in 0..outer {
         for i in 0..inner {
-            let s: f64 = (0..n).map(|k| (d[o * n * inner + k * inner + i] as f64).powi(2)).sum();
+            let s: f64 = (0..n)
+                .map(|k| (d[o * n * inner + k * inner + i] as f64).powi(2))
+                .sum();
             out.push(s.sqrt() as f32);
         }
     }
@@ -201,7 +230,13 @@ pub(crate) fn l2_normalize(x: &Tensor, axis: usize, eps: f32) -> Result<Tensor, 
 }
 
 /// d normalize: (g − y·⟨y, g⟩)/‖x‖ where ‖x‖ > eps, else g/eps (the clamp is constant there).
-pub(crate) fn l2_normalize_backward(x: &Tensor, y: &Tensor, g: &Tensor, axis: usize, eps: f32) -> Tensor {
+pub(crate) fn l2_normalize_backward(
+    x: &Tensor,
+    y: &Tensor,
+    g: &Tensor,
+    axis: usize,
+    eps: f32,
+) -> Tensor {
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let nrm = norms(x, axis);
     let (yd, gd) = (y.data(), g.data());
@@ -237,7 +272,10 @@ mod tests {
     fn sum_over_axes_and_keepdim() {
         let x = t(&[2, 3], &[1., 2., 3., 4., 5., 6.]);
         let (y, keep, n) = sum(&x, &[1], false, "sum").unwrap();
-        assert_eq!((y.shape(), y.data(), &keep[..], n), (&[2][..], &[6., 15.][..], &[2, 1][..], 3));
+        assert_eq!(
+            (y.shape(), y.data(), &keep[..], n),
+            (&[2][..], &[6., 15.][..], &[2, 1][..], 3)
+        );
         let (y, _, _) = sum(&x, &[0], true, "sum").unwrap();
         assert_eq!((y.shape(), y.data()), (&[1, 3][..], &[5., 7., 9.][..]));
         let (y, _, n) = sum(&x, &[], false, "sum").unwrap();
@@ -252,7 +290,10 @@ mod tests {
         let (y, arg) = max(&x, 1, false).unwrap();
         assert_eq!((y.data(), &arg[..]), (&[7., 2.][..], &[1, 3][..]));
         let (y, arg) = max(&x, 0, true).unwrap();
-        assert_eq!((y.shape(), y.data(), &arg[..]), (&[1, 3][..], &[2., 7., 7.][..], &[3, 1, 2][..]));
+        assert_eq!(
+            (y.shape(), y.data(), &arg[..]),
+            (&[1, 3][..], &[2., 7., 7.][..], &[3, 1, 2][..])
+        );
     }
 
     #[test]
@@ -263,7 +304,10 @@ mod tests {
         let s = softmax(&x, 1).unwrap();
         assert_eq!(s.data(), &[0.5, 0.5, 0.0]);
         let ninf = t(&[2], &[f32::NEG_INFINITY; 2]);
-        assert_eq!(logsumexp(&ninf, 0, false).unwrap().data(), &[f32::NEG_INFINITY]);
+        assert_eq!(
+            logsumexp(&ninf, 0, false).unwrap().data(),
+            &[f32::NEG_INFINITY]
+        );
     }
 
     #[test]
