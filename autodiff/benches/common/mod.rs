@@ -1,0 +1,72 @@
+//! Shared by the `harness = false` benches: timing and the optional PyTorch companion run.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+/// Timed runs per measurement (after one untimed warm-up); `MATR_BENCH_RUNS` overrides.
+pub fn runs() -> usize {
+    std::env::var("MATR_BENCH_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or(5)
+}
+
+/// Median wall time in milliseconds of `runs` calls of `measure`, after one warm-up call.
+/// `measure` does its own setup and returns the milliseconds of the part being measured, so
+/// per-run setup (building inputs) stays out of the figure.
+pub fn median_ms(runs: usize, mut measure: impl FnMut() -> f64) -> f64 {
+    measure();
+    let mut times: Vec<f64> = (0..runs).map(|_| measure()).collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// Milliseconds taken by `f`.
+pub fn time_ms<T>(f: impl FnOnce() -> T) -> (T, f64) {
+    let start = Instant::now();
+    let out = f();
+    (out, start.elapsed().as_secs_f64() * 1e3)
+}
+
+/// Runs `benches/torch_ref.py <kind> <runs>` with the workspace's `.venv/bin/python` and returns its
+/// `key -> milliseconds` figures, or why there are none.
+pub fn torch_reference(kind: &str, runs: usize) -> Result<HashMap<String, f64>, String> {
+    let crate_dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let python = crate_dir.join("../.venv/bin/python");
+    if !python.exists() {
+        return Err(format!(
+            "no {} (a Python with torch), so no PyTorch comparison",
+            python.display()
+        ));
+    }
+    let script = crate_dir.join("benches/torch_ref.py");
+    let output = Command::new(&python)
+        .arg(&script)
+        .arg(kind)
+        .arg(runs.to_string())
+        .output()
+        .map_err(|e| format!("cannot run {}: {e}", python.display()))?;
+    if !output.status.success() {
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        return Err(format!("{} failed: {}", script.display(), stderr.trim()));
+    }
+    let mut figures = HashMap::new();
+    for line in String::from_utf8_lossy(&output.stdout).lines() {
+        let mut fields = line.split_whitespace();
+        if let (Some(key), Some(value)) = (fields.next(), fields.next()) {
+            let ms = value
+                .parse()
+                .map_err(|_| format!("torch_ref.py printed {line:?}"))?;
+            figures.insert(key.to_string(), ms);
+        }
+    }
+    Ok(figures)
+}
+
+/// "x.xx" for the ratio matr / PyTorch of two times (above 1 = matr is slower), or "-".
+pub fn ratio(matr_ms: f64, torch_ms: Option<f64>) -> String {
+    torch_ms.map_or_else(|| "-".to_string(), |t| format!("{:.2}", matr_ms / t))
+}
