@@ -1,0 +1,511 @@
+//! Finite-difference gradient checks of every op of the engine and of the composites the
+//! network is built from (conv-GN-LeakyReLU block, 4-head attention layer, circle loss), plus
+//! the tape's bookkeeping (params, sharing, stop-gradient, inference mode, errors).
+
+use autodiff::gradcheck::GradCheck;
+use autodiff::rng::SplitMix64;
+use autodiff::{Conv2d, Error, ParamStore, Tape, Tensor, Var};
+
+fn rand(shape: &[usize], lo: f32, hi: f32, seed: u64) -> Tensor {
+    let mut rng = SplitMix64::new(seed);
+    let n = shape.iter().product();
+    Tensor::new(shape, rng.uniform_vec(n, lo, hi)).unwrap()
+}
+
+/// Uniform in ±[gap, 1 + gap]: keeps inputs away from the kink at 0 of relu-like ops by more
+/// than the finite-difference step.
+fn away_from_zero(shape: &[usize], gap: f32, seed: u64) -> Tensor {
+    let mut t = rand(shape, -1.0, 1.0, seed);
+    for v in t.data_mut() {
+        *v += gap * v.signum();
+    }
+    t
+}
+
+fn check(what: &str, inputs: &[Tensor], f: impl Fn(&mut Tape, &[Var]) -> Result<Var, Error>) {
+    GradCheck::default().run(inputs, f).unwrap().assert_ok(what);
+}
+
+#[test]
+fn matmul_all_layouts_and_batched() {
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        let a = rand(if ta { &[4, 3] } else { &[3, 4] }, -1.0, 1.0, 1);
+        let b = rand(if tb { &[5, 4] } else { &[4, 5] }, -1.0, 1.0, 2);
+        check(&format!("matmul {ta} {tb}"), &[a, b], |t, v| {
+            t.matmul(v[0], v[1], ta, tb)
+        });
+        let a = rand(if ta { &[2, 4, 3] } else { &[2, 3, 4] }, -1.0, 1.0, 3);
+        let b = rand(if tb { &[2, 5, 4] } else { &[2, 4, 5] }, -1.0, 1.0, 4);
+        check(&format!("batched matmul {ta} {tb}"), &[a, b], |t, v| {
+            t.matmul(v[0], v[1], ta, tb)
+        });
+    }
+}
+
+#[test]
+fn linear_with_and_without_bias() {
+    let x = rand(&[2, 3, 5], -1.0, 1.0, 5);
+    let w = rand(&[4, 5], -1.0, 1.0, 6);
+    let b = rand(&[4], -1.0, 1.0, 7);
+    check("linear", &[x.clone(), w.clone(), b], |t, v| {
+        t.linear(v[0], v[1], Some(v[2]))
+    });
+    check("linear no bias", &[x, w], |t, v| t.linear(v[0], v[1], None));
+}
+
+#[test]
+fn conv2d_geometries() {
+    for (k, cfg) in [
+        (3, Conv2d::new(1, 1, 1)),
+        (3, Conv2d::new(2, 2, 2)),
+        (1, Conv2d::default()),
+        (7, Conv2d::new(2, 3, 1)),
+    ] {
+        let x = rand(&[2, 2, 8, 7], -1.0, 1.0, 8);
+        let w = rand(&[3, 2, k, k], -0.5, 0.5, 9);
+        let b = rand(&[3], -1.0, 1.0, 10);
+        check(&format!("conv2d k{k} {cfg:?}"), &[x, w, b], |t, v| {
+            t.conv2d(v[0], v[1], Some(v[2]), cfg)
+        });
+    }
+}
+
+#[test]
+fn resize_bilinear_up_and_down() {
+    let x = rand(&[1, 2, 3, 4], -1.0, 1.0, 11);
+    check("resize up", &[x], |t, v| t.resize_bilinear(v[0], 5, 7));
+    let x = rand(&[2, 1, 5, 6], -1.0, 1.0, 12);
+    check("resize down", &[x], |t, v| t.resize_bilinear(v[0], 3, 4));
+}
+
+#[test]
+fn broadcast_binary_ops() {
+    let a = rand(&[2, 3, 4], -1.0, 1.0, 13);
+    let b = rand(&[3, 1], 0.5, 1.5, 14); // positive: keeps div away from the pole
+    check("add", &[a.clone(), b.clone()], |t, v| t.add(v[0], v[1]));
+    check("sub", &[b.clone(), a.clone()], |t, v| t.sub(v[0], v[1]));
+    check("mul", &[a.clone(), b.clone()], |t, v| t.mul(v[0], v[1]));
+    check("div", &[a.clone(), b.clone()], |t, v| t.div(v[0], v[1]));
+    check(
+        "div by scalar-shaped",
+        &[a.clone(), Tensor::scalar(1.3)],
+        |t, v| t.div(v[0], v[1]),
+    );
+    check("mul same var twice", &[a.clone()], |t, v| t.mul(v[0], v[0]));
+    check("scale", &[a.clone()], |t, v| t.scale(v[0], -2.5));
+    check("add_scalar", &[a], |t, v| t.add_scalar(v[0], 3.0));
+}
+
+#[test]
+fn reductions() {
+    let x = rand(&[2, 3, 4], -1.0, 1.0, 15);
+    check("sum all", &[x.clone()], |t, v| t.sum(v[0], &[], false));
+    check("sum 0,2 keepdim", &[x.clone()], |t, v| {
+        t.sum(v[0], &[2, 0], true)
+    });
+    check("mean 1", &[x.clone()], |t, v| t.mean(v[0], &[1], false));
+    check("mean all keepdim", &[x.clone()], |t, v| {
+        t.mean(v[0], &[], true)
+    });
+    // Distinct random values: the max is unique with margin far above the FD step.
+    check("max axis 1", &[x.clone()], |t, v| t.max(v[0], 1, false));
+    check("max axis 2 keepdim", &[x.clone()], |t, v| {
+        t.max(v[0], 2, true)
+    });
+    check("logsumexp 0", &[x.clone()], |t, v| {
+        t.logsumexp(v[0], 0, false)
+    });
+    check("logsumexp 2 keepdim", &[x.clone()], |t, v| {
+        t.logsumexp(v[0], 2, true)
+    });
+    check("softmax 1", &[x.clone()], |t, v| t.softmax(v[0], 1));
+    check("softmax 2", &[x.clone()], |t, v| t.softmax(v[0], 2));
+    check("l2_normalize 2", &[x.clone()], |t, v| {
+        t.l2_normalize(v[0], 2, 1e-12)
+    });
+    check("l2_normalize 0", &[x], |t, v| {
+        t.l2_normalize(v[0], 0, 1e-12)
+    });
+}
+
+#[test]
+fn unary_maps() {
+    let x = away_from_zero(&[3, 5], 0.05, 16);
+    check("relu", &[x.clone()], |t, v| t.relu(v[0]));
+    check("leaky_relu", &[x.clone()], |t, v| t.leaky_relu(v[0], 0.2));
+    check("exp", &[x.clone()], |t, v| t.exp(v[0]));
+    let pos = rand(&[3, 5], 0.5, 2.0, 17);
+    check("log", &[pos.clone()], |t, v| t.log(v[0]));
+    check("sqrt", &[pos], |t, v| t.sqrt(v[0]));
+    // Both branches of softplus (threshold 20).
+    let mut sp = rand(&[2, 4], -4.0, 4.0, 18);
+    sp.data_mut()[0] = 25.0;
+    sp.data_mut()[1] = 19.5;
+    check("softplus", &[sp], |t, v| t.softplus(v[0]));
+    // Clamp: keep values at least 0.05 away from the bounds ±0.5.
+    let mut c = rand(&[4, 4], -1.0, 1.0, 19);
+    for v in c.data_mut() {
+        if (v.abs() - 0.5).abs() < 0.05 {
+            *v *= 1.3;
+        }
+    }
+    check("clamp", &[c.clone()], |t, v| t.clamp(v[0], -0.5, 0.5));
+    check("clamp one-sided", &[c], |t, v| {
+        t.clamp(v[0], -0.5, f32::INFINITY)
+    });
+}
+
+#[test]
+fn masks() {
+    let x = rand(&[3, 4], -1.0, 1.0, 20);
+    let y = rand(&[3, 4], -1.0, 1.0, 21);
+    let mask: Vec<bool> = (0..12).map(|i| i % 3 == 1).collect();
+    check("masked_fill", &[x.clone()], |t, v| {
+        t.masked_fill(v[0], &mask, -7.0)
+    });
+    check("where", &[x, y], |t, v| t.where_(&mask, v[0], v[1]));
+}
+
+#[test]
+fn norms() {
+    let x = rand(&[4, 6], -2.0, 2.0, 22);
+    let w = rand(&[6], 0.5, 1.5, 23);
+    let b = rand(&[6], -1.0, 1.0, 24);
+    check("layer_norm", &[x.clone(), w.clone(), b.clone()], |t, v| {
+        t.layer_norm(v[0], v[1], v[2], 1e-5)
+    });
+    check(
+        "group_norm_points",
+        &[rand(&[7, 6], -2.0, 2.0, 25), w.clone(), b.clone()],
+        |t, v| t.group_norm_points(v[0], 3, v[1], v[2], 1e-5),
+    );
+    let xi = rand(&[2, 6, 3, 3], -2.0, 2.0, 26);
+    check("group_norm nchw", &[xi, w, b], |t, v| {
+        t.group_norm(v[0], 2, v[1], v[2], 1e-5)
+    });
+}
+
+#[test]
+fn shape_ops() {
+    let a = rand(&[2, 3, 4], -1.0, 1.0, 27);
+    let b = rand(&[2, 2, 4], -1.0, 1.0, 28);
+    check("concat", &[a.clone(), b], |t, v| {
+        t.concat(&[v[0], v[1], v[0]], 1)
+    });
+    check("slice", &[a.clone()], |t, v| t.slice(v[0], 2, 1, 3));
+    check("reshape", &[a.clone()], |t, v| t.reshape(v[0], &[4, 6]));
+    check("permute", &[a.clone()], |t, v| t.permute(v[0], &[2, 0, 1]));
+    check("transpose", &[a], |t, v| t.transpose(v[0], 0, 2));
+}
+
+#[test]
+fn index_ops() {
+    let x = rand(&[5, 3], -1.0, 1.0, 29);
+    check("index_select", &[x.clone()], |t, v| {
+        t.index_select(v[0], &[4, 0, 0, 2, 4, 4])
+    });
+    check("gather_rows sentinel", &[x], |t, v| {
+        t.gather_rows(v[0], &[5, 1, 5, 3, 1])
+    });
+    // Values ≥ 0.05 from zero so a sentinel's zero never ties with a real neighbour.
+    let x = away_from_zero(&[6, 4], 0.05, 30);
+    let table = [0, 1, 2, 6, 3, 3, 4, 5, 6, 6, 6, 6, 5, 1, 0, 2];
+    check("gather_max", &[x], |t, v| t.gather_max(v[0], &table, 4));
+}
+
+/// ConvGN block of the image backbone (SPEC §2): Conv3×3 → GN → LReLU(0.2).
+#[test]
+fn conv_gn_leaky_relu_block() {
+    let inputs = [
+        rand(&[1, 4, 7, 6], -1.0, 1.0, 31),
+        rand(&[8, 4, 3, 3], -0.3, 0.3, 32),
+        rand(&[8], -0.5, 0.5, 33),
+        rand(&[8], 0.5, 1.5, 34),
+        rand(&[8], -0.5, 0.5, 35),
+    ];
+    // Every input element moves the whole group's statistics, so a step of 1e-2 pushes some of
+    // the 336 GN outputs across LeakyReLU's kink; 1e-3 keeps them on their side.
+    let fine_step = GradCheck {
+        eps: 1e-3,
+        ..GradCheck::default()
+    };
+    fine_step
+        .run(&inputs, |t, v| {
+            let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+            let y = t.group_norm(y, 2, v[3], v[4], 1e-5)?;
+            t.leaky_relu(y, 0.2)
+        })
+        .unwrap()
+        .assert_ok("conv-gn-lrelu");
+    check("conv-gn (no kink) at the default step", &inputs, |t, v| {
+        let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+        t.group_norm(y, 2, v[3], v[4], 1e-5)
+    });
+}
+
+/// One post-norm transformer layer (SPEC §4.4) at d = 16, 4 heads of 4 channels, FFN 16→32→16.
+/// Inputs: xq, xm, then (w, b) for q, k, v, out, ffn1, ffn2, then ln1 (w, b), ln2 (w, b).
+fn attention_layer(t: &mut Tape, v: &[Var]) -> Result<Var, Error> {
+    let (heads, d) = (4, 16);
+    let dh = d / heads;
+    let (xq, xm) = (v[0], v[1]);
+    let lin = |t: &mut Tape, x, i: usize| t.linear(x, v[2 + 2 * i], Some(v[3 + 2 * i]));
+    let split = |t: &mut Tape, x: Var, rows: usize| -> Result<Var, Error> {
+        let x = t.reshape(x, &[rows, heads, dh])?;
+        t.permute(x, &[1, 0, 2])
+    };
+    let (lq, lm) = (t.value(xq).shape()[0], t.value(xm).shape()[0]);
+    let q = lin(t, xq, 0)?;
+    let q = split(t, q, lq)?;
+    let k = lin(t, xm, 1)?;
+    let k = split(t, k, lm)?;
+    let val = lin(t, xm, 2)?;
+    let val = split(t, val, lm)?;
+    let scores = t.matmul(q, k, false, true)?;
+    let scores = t.scale(scores, 1.0 / (dh as f32).sqrt())?;
+    let attn = t.softmax(scores, 2)?;
+    let o = t.matmul(attn, val, false, false)?; // [heads, lq, dh]
+    let o = t.permute(o, &[1, 0, 2])?;
+    let o = t.reshape(o, &[lq, d])?;
+    let o = lin(t, o, 3)?;
+    let x1 = t.add(o, xq)?;
+    let x1 = t.layer_norm(x1, v[14], v[15], 1e-5)?;
+    let h = lin(t, x1, 4)?;
+    let h = t.relu(h)?;
+    let h = lin(t, h, 5)?;
+    let x2 = t.add(x1, h)?;
+    t.layer_norm(x2, v[16], v[17], 1e-5)
+}
+
+#[test]
+fn four_head_attention_layer() {
+    let mut inputs = vec![rand(&[5, 16], -1.0, 1.0, 40), rand(&[6, 16], -1.0, 1.0, 41)];
+    let dims = [(16, 16), (16, 16), (16, 16), (16, 16), (32, 16), (16, 32)];
+    for (i, &(o, n)) in dims.iter().enumerate() {
+        inputs.push(rand(&[o, n], -0.4, 0.4, 50 + i as u64));
+        inputs.push(rand(&[o], -0.2, 0.2, 60 + i as u64));
+    }
+    for i in 0..2 {
+        inputs.push(rand(&[16], 0.8, 1.2, 70 + i));
+        inputs.push(rand(&[16], -0.2, 0.2, 72 + i));
+    }
+    // A step of 1e-2 moves FFN ReLU inputs across 0 (each input feeds all of them through
+    // LayerNorm); 1e-3 does not.
+    let fine_step = GradCheck {
+        eps: 1e-3,
+        ..GradCheck::default()
+    };
+    fine_step
+        .run(&inputs, attention_layer)
+        .unwrap()
+        .assert_ok("attention layer");
+}
+
+/// Circle loss of SPEC §9.1 on a distance matrix `d` with masks and optional positive scales.
+/// `weights_from` is the variable the stop-gradient weights are computed from.
+#[allow(clippy::too_many_arguments)]
+fn circle_loss(
+    t: &mut Tape,
+    d: Var,
+    weights_from: Var,
+    pos: &[bool],
+    neg: &[bool],
+    scales: Option<&Tensor>,
+    (rows, cols): (usize, usize),
+) -> Result<Var, Error> {
+    let (pos_margin, pos_opt, neg_margin, neg_opt, gamma) = (0.1, 0.1, 1.4, 1.4, 40.0);
+    let src = t.stop_gradient(weights_from)?;
+    let wp = t.add_scalar(src, -pos_opt)?;
+    let wp = t.relu(wp)?;
+    let mut wp = t.masked_fill(wp, &pos.iter().map(|p| !p).collect::<Vec<_>>(), 0.0)?;
+    if let Some(s) = scales {
+        let s = t.constant(s.clone());
+        wp = t.mul(wp, s)?;
+    }
+    let wn = t.scale(src, -1.0)?;
+    let wn = t.add_scalar(wn, neg_opt)?;
+    let wn = t.relu(wn)?;
+    let wn = t.masked_fill(wn, &neg.iter().map(|n| !n).collect::<Vec<_>>(), 0.0)?;
+    let ap = t.add_scalar(d, -pos_margin)?;
+    let ap = t.mul(ap, wp)?;
+    let ap = t.scale(ap, gamma)?;
+    let an = t.scale(d, -1.0)?;
+    let an = t.add_scalar(an, neg_margin)?;
+    let an = t.mul(an, wn)?;
+    let an = t.scale(an, gamma)?;
+    let mut halves = Vec::new();
+    for axis in [1, 0] {
+        let lp = t.logsumexp(ap, axis, false)?;
+        let ln = t.logsumexp(an, axis, false)?;
+        let s = t.add(lp, ln)?;
+        let s = t.softplus(s)?;
+        let s = t.scale(s, 1.0 / gamma)?;
+        let n = if axis == 1 { rows } else { cols };
+        let at = |i: usize, j: usize| {
+            if axis == 1 {
+                i * cols + j
+            } else {
+                j * cols + i
+            }
+        };
+        let other = if axis == 1 { cols } else { rows };
+        let valid: Vec<usize> = (0..n)
+            .filter(|&i| (0..other).any(|j| pos[at(i, j)]) && (0..other).any(|j| neg[at(i, j)]))
+            .collect();
+        assert!(
+            !valid.is_empty() && valid.len() < n,
+            "test data should have valid and invalid lines"
+        );
+        let s = t.index_select(s, &valid)?;
+        halves.push(t.mean(s, &[], false)?);
+    }
+    let total = t.add(halves[0], halves[1])?;
+    t.scale(total, 0.5)
+}
+
+#[test]
+fn circle_loss_with_stop_gradient_weights() {
+    let (rows, cols) = (6, 7);
+    let d0 = rand(&[rows, cols], 0.0, 1.8, 80);
+    let mut rng = SplitMix64::new(81);
+    let mut pos = vec![false; rows * cols];
+    let mut neg = vec![false; rows * cols];
+    for i in 0..rows * cols {
+        let r = rng.next_f64();
+        pos[i] = r < 0.25 && i / cols != 0; // row 0 has no positive: invalid
+        neg[i] = r > 0.4;
+    }
+    let scales = rand(&[rows, cols], 0.5, 1.0, 82);
+    // FD sees the weights as functions of d; the op's gradient treats them as constants. So the
+    // FD check computes the weights from a fixed copy of d (a constant at the evaluation point)...
+    let fixed = d0.clone();
+    let report = GradCheck::default()
+        .run(&[d0.clone()], |t, v| {
+            let w = t.constant(fixed.clone());
+            circle_loss(t, v[0], w, &pos, &neg, Some(&scales), (rows, cols))
+        })
+        .unwrap();
+    report.assert_ok("circle loss");
+    // ...and stop_gradient on d itself must give exactly that gradient.
+    let grad = |use_stop_gradient: bool| {
+        let mut t = Tape::new();
+        let d = t.input(d0.clone());
+        let w = if use_stop_gradient {
+            d
+        } else {
+            t.constant(d0.clone())
+        };
+        let loss = circle_loss(&mut t, d, w, &pos, &neg, Some(&scales), (rows, cols)).unwrap();
+        let g = t.backward(loss, &mut ParamStore::new()).unwrap();
+        g.wrt(d).unwrap().clone()
+    };
+    let g = grad(true);
+    assert_eq!(g, grad(false));
+    assert!(g.data().iter().any(|&v| v != 0.0));
+}
+
+#[test]
+fn stop_gradient_blocks_flow() {
+    // f = x · sg(x): df/dx = sg(x) = x, not 2x.
+    let x = rand(&[4], -1.0, 1.0, 90);
+    let mut t = Tape::new();
+    let v = t.input(x.clone());
+    let s = t.stop_gradient(v).unwrap();
+    let y = t.mul(v, s).unwrap();
+    let y = t.sum(y, &[], false).unwrap();
+    let g = t.backward(y, &mut ParamStore::new()).unwrap();
+    assert_eq!(g.wrt(v).unwrap(), &x);
+}
+
+#[test]
+fn params_accumulate_across_uses_and_passes() {
+    let mut store = ParamStore::new();
+    let w = store.add("w", Tensor::new(&[2], vec![1.0, 2.0]).unwrap());
+    for pass in 1..=2 {
+        let mut t = Tape::new();
+        // Weight sharing: the same parameter enters twice (as in SPEC §4.5).
+        let (a, b) = (t.param(&store, w), t.param(&store, w));
+        let x = t.constant(Tensor::new(&[2], vec![3.0, 4.0]).unwrap());
+        let p = t.mul(a, x).unwrap();
+        let q = t.mul(b, b).unwrap();
+        let s = t.add(p, q).unwrap();
+        let loss = t.sum(s, &[], false).unwrap();
+        let grads = t.backward(loss, &mut store).unwrap();
+        assert!(grads.wrt(a).is_none() && t.is_empty());
+        // d/dw (x·w + w²) = x + 2w = (5, 8), summed over passes.
+        assert_eq!(
+            store.grad(w).data(),
+            &[5.0 * pass as f32, 8.0 * pass as f32]
+        );
+    }
+    store.zero_grad();
+    assert_eq!(store.grad(w).data(), &[0.0, 0.0]);
+    assert_eq!(
+        (store.len(), store.num_scalars(), store.find("w")),
+        (1, 2, Some(w))
+    );
+}
+
+#[test]
+fn inference_tape_records_nothing_and_releases() {
+    let mut store = ParamStore::new();
+    let w = store.add("w", Tensor::full(&[2, 2], 0.5));
+    let mut t = Tape::inference();
+    let p = t.param(&store, w);
+    let x = t.input(Tensor::full(&[2, 2], 1.0));
+    let y = t.matmul(x, p, false, false).unwrap();
+    t.release(x);
+    assert!(matches!(t.relu(x), Err(Error::Released { .. })));
+    assert_eq!(t.value(y).data(), &[1.0; 4]);
+    let z = t.sum(y, &[], false).unwrap();
+    let g = t.backward(z, &mut store).unwrap();
+    assert!(g.wrt(x).is_none());
+    assert_eq!(store.grad(w).data(), &[0.0; 4]);
+}
+
+#[test]
+fn backward_rejects_bad_seeds() {
+    let mut t = Tape::new();
+    let x = t.input(Tensor::zeros(&[2, 3]));
+    let y = t.relu(x).unwrap();
+    assert!(matches!(
+        t.backward(y, &mut ParamStore::new()),
+        Err(Error::NotScalar { .. })
+    ));
+    let e = t
+        .backward_with(y, Tensor::zeros(&[3, 2]), &mut ParamStore::new())
+        .unwrap_err();
+    assert!(
+        e.to_string().contains("[3, 2]") && e.to_string().contains("[2, 3]"),
+        "{e}"
+    );
+}
+
+#[test]
+fn shape_errors_name_op_and_shapes() {
+    let mut t = Tape::new();
+    let a = t.input(Tensor::zeros(&[2, 3]));
+    let b = t.input(Tensor::zeros(&[4]));
+    let e = t.add(a, b).unwrap_err().to_string();
+    assert!(
+        e.starts_with("add") && e.contains("[2, 3]") && e.contains("[4]"),
+        "{e}"
+    );
+    let e = t.linear(a, b, None).unwrap_err().to_string();
+    assert!(
+        e.starts_with("linear") && e.contains("[2, 3]") && e.contains("[4]"),
+        "{e}"
+    );
+    assert!(matches!(
+        t.softmax(a, 2),
+        Err(Error::Axis {
+            op: "softmax",
+            axis: 2,
+            ndim: 2
+        })
+    ));
+    assert!(t.group_norm_points(a, 2, b, b, 1e-5).is_err());
+    assert!(t.reshape(a, &[5]).is_err());
+    assert!(t.masked_fill(a, &[true; 5], 0.0).is_err());
+    assert!(matches!(t.index_select(a, &[2]), Err(Error::Index { .. })));
+}
