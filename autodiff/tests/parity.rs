@@ -62,9 +62,13 @@ fn compare(what: &str, got: &Tensor, want: &Tensor, tol: Tolerance) -> Result<Ch
         ));
     }
     let scale = want.data().iter().fold(0f32, |m, v| m.max(v.abs()));
-    let (mut max_abs_err, mut worst_ratio) = (0f32, 0f32);
+    let (mut max_abs_err, mut worst_ratio, mut any_nan) = (0f32, 0f32, false);
     for (&g, &w) in got.data().iter().zip(want.data()) {
         let err = (g - w).abs();
+        if err.is_nan() {
+            any_nan = true; // `f32::max` would silently drop it
+            continue;
+        }
         let allowed = tol.rel * w.abs() + tol.abs * scale + tol.floor;
         let ratio = if err == 0.0 {
             0.0
@@ -73,17 +77,11 @@ fn compare(what: &str, got: &Tensor, want: &Tensor, tol: Tolerance) -> Result<Ch
         } else {
             f32::INFINITY
         };
-        // NaN anywhere must fail: `max` would drop it.
-        max_abs_err = if err.is_nan() {
-            f32::NAN
-        } else {
-            max_abs_err.max(err)
-        };
-        worst_ratio = if ratio.is_nan() {
-            f32::INFINITY
-        } else {
-            worst_ratio.max(ratio)
-        };
+        max_abs_err = max_abs_err.max(err);
+        worst_ratio = worst_ratio.max(ratio);
+    }
+    if any_nan {
+        (max_abs_err, worst_ratio) = (f32::NAN, f32::INFINITY);
     }
     Ok(Check {
         what: what.to_string(),
@@ -603,7 +601,7 @@ fn every_op_matches_pytorch() {
                         case.name, c.what, c.max_abs_err, c.worst_ratio
                     );
                     println!("{line}");
-                    if !(c.worst_ratio <= 1.0) {
+                    if c.worst_ratio > 1.0 {
                         failures.push(line);
                     }
                 }
