@@ -14,7 +14,10 @@ use rayon::prelude::*;
 /// Target number of output pixels per block. Small enough that a block's cols matrix
 /// (C·kh·kw × this, 1.5 MB for 128 channels 3×3) stays near L2 while im2col writes it and GEMM
 /// reads it, large enough for GEMM efficiency; 320 is one row of the 240×320 feature map.
-/// MEASURE-ME
+/// Timed per block on the 3×3 128→128 240×320 case (fastest of ~1000 blocks, machine shared
+/// with other jobs): forward im2col + GEMM cost 0.94 ms / 320 px, 1.99 ms / 640 px and
+/// 4.05 ms / 1280 px, backward 2.2 / 4.5 / 10.4 ms: no gain from larger blocks, and one row of
+/// 320 keeps 240 blocks to balance over the threads.
 const BLOCK_PIXELS: usize = 320;
 
 /// Sizes of one convolution.
@@ -86,8 +89,8 @@ impl Geom {
     }
 
     /// Output-row blocks `(sample, first row, end row)`.
-    fn blocks(&self) -> Vec<(usize, usize, usize)> {
-        let rows = (BLOCK_PIXELS / self.ow.max(1)).max(1);
+    fn blocks(&self, pixels: usize) -> Vec<(usize, usize, usize)> {
+        let rows = (pixels / self.ow.max(1)).max(1);
         (0..self.n)
             .flat_map(|n| {
                 (0..self.oh)
@@ -124,9 +127,9 @@ impl Geom {
 }
 
 /// Fills `cols` ([C·kh·kw, (r1−r0)·OW], row-major) for output rows r0..r1 of sample `xs`.
+/// Every element is written (zeros in the padding), so the buffer is reused without clearing.
 fn im2col(g: &Geom, xs: &[f32], r0: usize, r1: usize, cols: &mut Vec<f32>) {
     let nb = (r1 - r0) * g.ow;
-    cols.clear();
     cols.resize(g.ckk() * nb, 0.0);
     for c in 0..g.c {
         let plane = &xs[c * g.h * g.w..(c + 1) * g.h * g.w];
@@ -134,22 +137,22 @@ fn im2col(g: &Geom, xs: &[f32], r0: usize, r1: usize, cols: &mut Vec<f32>) {
             for j in 0..g.kw {
                 let row = &mut cols[((c * g.kh + i) * g.kw + j) * nb..][..nb];
                 let (lo, hi) = g.valid_ox(j);
-                if lo >= hi {
-                    continue;
-                }
                 for oy in r0..r1 {
+                    let dst = &mut row[(oy - r0) * g.ow..][..g.ow];
                     let iy = (oy * g.s + i * g.d) as isize - g.p as isize;
-                    if iy < 0 || iy >= g.h as isize {
-                        continue; // stays zero
+                    if iy < 0 || iy >= g.h as isize || lo >= hi {
+                        dst.fill(0.0);
+                        continue;
                     }
                     let src = &plane[iy as usize * g.w..][..g.w];
-                    let dst = &mut row[(oy - r0) * g.ow..][..g.ow];
                     let first = lo * g.s + j * g.d - g.p;
+                    dst[..lo].fill(0.0);
+                    dst[hi..].fill(0.0);
                     if g.s == 1 {
                         dst[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
                     } else {
-                        for (k, ox) in (lo..hi).enumerate() {
-                            dst[ox] = src[first + k * g.s];
+                        for (k, d) in dst[lo..hi].iter_mut().enumerate() {
+                            *d = src[first + k * g.s];
                         }
                     }
                 }
@@ -179,8 +182,13 @@ fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo
                     let dst = &mut plane[(iy as usize - row_lo) * g.w..][..g.w];
                     let src = &row[(oy - r0) * g.ow..][..g.ow];
                     let first = lo * g.s + j * g.d - g.p;
-                    for (k, ox) in (lo..hi).enumerate() {
-                        dst[first + k * g.s] += src[ox];
+                    if g.s == 1 {
+                        let dst = &mut dst[first..first + (hi - lo)];
+                        dst.iter_mut().zip(&src[lo..hi]).for_each(|(d, &v)| *d += v);
+                    } else {
+                        for (k, &v) in src[lo..hi].iter().enumerate() {
+                            dst[first + k * g.s] += v;
+                        }
                     }
                 }
             }
@@ -196,7 +204,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
     let wv = view(w.data(), g.o, g.ckk(), false);
     // Split the output into one column block per job (disjoint faer views of each sample).
     let mut jobs = Vec::new();
-    let blocks = g.blocks();
+    let blocks = g.blocks(BLOCK_PIXELS);
     let mut next = 0;
     for (n, out_n) in out.chunks_mut(g.o * ohw).enumerate() {
         let mut rest = MatMut::from_row_major_slice_mut(out_n, g.o, ohw);
@@ -253,7 +261,7 @@ pub(crate) fn conv2d_backward(
     let (ohw, chw, ckk) = (g.oh * g.ow, g.c * g.h * g.w, g.ckk());
     let [need_x, need_w, need_b] = need;
     let wt = view(w.data(), g.o, ckk, true);
-    let blocks = g.blocks();
+    let blocks = g.blocks(BLOCK_PIXELS);
     let partials: Vec<Partial> = if need_x || need_w {
         blocks
             .par_iter()
