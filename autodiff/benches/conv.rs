@@ -58,8 +58,10 @@ fn main() {
     // MACs of the forward: every output pixel × out channels × in channels × 9 taps.
     let gmacs = (240.0 * 320.0 * 128.0 * 128.0 * 9.0) / 1e9;
     println!(
-        "conv2d 3×3 128→128 pad 1 on 1×128×240×320 ({:.1} GFLOP forward), median of {runs} runs",
-        2.0 * gmacs
+        "conv2d 3×3 128→128 pad 1 on 1×128×240×320 ({:.1} GFLOP forward), median of {runs} runs, \
+         {} rayon threads",
+        2.0 * gmacs,
+        rayon::current_num_threads()
     );
     println!(
         "{:<22} {:>10} {:>9} {:>10} {:>13}",

@@ -37,7 +37,11 @@ fn main() {
     if let Err(why) = &torch {
         println!("matr only: {why}");
     }
-    println!("f32 GEMM through Tape::matmul, median of {runs} runs after a warm-up; peak {PEAK_GFLOPS} GFLOP/s");
+    println!(
+        "f32 GEMM through Tape::matmul, median of {runs} runs after a warm-up, {} rayon threads; \
+         peak {PEAK_GFLOPS} GFLOP/s",
+        rayon::current_num_threads()
+    );
     println!(
         "{:<18} {:>4} {:>10} {:>9} {:>7} {:>10} {:>9} {:>13}",
         "M×K×N", "op", "matr ms", "GFLOP/s", "% peak", "torch ms", "GFLOP/s", "matr/torch t"
