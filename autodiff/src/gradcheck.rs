@@ -140,7 +140,9 @@ impl GradCheck {
                 report.checked += 1;
                 report.max_abs_err = report.max_abs_err.max(err);
                 report.max_abs_grad = report.max_abs_grad.max(numeric.abs());
-                if !(err <= self.atol + self.rtol * numeric.abs()) {
+                // Written so that a NaN on either side counts as a mismatch.
+                let within = err <= self.atol + self.rtol * numeric.abs();
+                if !within {
                     report.mismatches.push(Mismatch {
                         input: k,
                         element: e,

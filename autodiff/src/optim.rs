@@ -129,12 +129,10 @@ mod tests {
                 let vhat = v[i] / (1.0 - 0.999f64.powi(t));
                 expected[i] -= 0.1 * mhat / (vhat.sqrt() + 1e-8);
             }
-            for i in 0..2 {
-                let got = store.value(id).data()[i] as f64;
+            for (&got, &want) in store.value(id).data().iter().zip(&expected) {
                 assert!(
-                    (got - expected[i]).abs() < 1e-6,
-                    "step {t}: {got} vs {}",
-                    expected[i]
+                    (got as f64 - want).abs() < 1e-6,
+                    "step {t}: {got} vs {want}"
                 );
             }
         }

@@ -22,8 +22,11 @@ fn away_from_zero(shape: &[usize], gap: f32, seed: u64) -> Tensor {
     t
 }
 
-fn check(what: &str, inputs: &[Tensor], f: impl Fn(&mut Tape, &[Var]) -> Result<Var, Error>) {
-    GradCheck::default().run(inputs, f).unwrap().assert_ok(what);
+fn check(what: &str, inputs: Vec<Tensor>, f: impl Fn(&mut Tape, &[Var]) -> Result<Var, Error>) {
+    GradCheck::default()
+        .run(&inputs, f)
+        .unwrap()
+        .assert_ok(what);
 }
 
 #[test]
@@ -31,12 +34,12 @@ fn matmul_all_layouts_and_batched() {
     for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
         let a = rand(if ta { &[4, 3] } else { &[3, 4] }, -1.0, 1.0, 1);
         let b = rand(if tb { &[5, 4] } else { &[4, 5] }, -1.0, 1.0, 2);
-        check(&format!("matmul {ta} {tb}"), &[a, b], |t, v| {
+        check(&format!("matmul {ta} {tb}"), vec![a, b], |t, v| {
             t.matmul(v[0], v[1], ta, tb)
         });
         let a = rand(if ta { &[2, 4, 3] } else { &[2, 3, 4] }, -1.0, 1.0, 3);
         let b = rand(if tb { &[2, 5, 4] } else { &[2, 4, 5] }, -1.0, 1.0, 4);
-        check(&format!("batched matmul {ta} {tb}"), &[a, b], |t, v| {
+        check(&format!("batched matmul {ta} {tb}"), vec![a, b], |t, v| {
             t.matmul(v[0], v[1], ta, tb)
         });
     }
@@ -47,10 +50,12 @@ fn linear_with_and_without_bias() {
     let x = rand(&[2, 3, 5], -1.0, 1.0, 5);
     let w = rand(&[4, 5], -1.0, 1.0, 6);
     let b = rand(&[4], -1.0, 1.0, 7);
-    check("linear", &[x.clone(), w.clone(), b], |t, v| {
+    check("linear", vec![x.clone(), w.clone(), b], |t, v| {
         t.linear(v[0], v[1], Some(v[2]))
     });
-    check("linear no bias", &[x, w], |t, v| t.linear(v[0], v[1], None));
+    check("linear no bias", vec![x, w], |t, v| {
+        t.linear(v[0], v[1], None)
+    });
 }
 
 #[test]
@@ -64,7 +69,7 @@ fn conv2d_geometries() {
         let x = rand(&[2, 2, 8, 7], -1.0, 1.0, 8);
         let w = rand(&[3, 2, k, k], -0.5, 0.5, 9);
         let b = rand(&[3], -1.0, 1.0, 10);
-        check(&format!("conv2d k{k} {cfg:?}"), &[x, w, b], |t, v| {
+        check(&format!("conv2d k{k} {cfg:?}"), vec![x, w, b], |t, v| {
             t.conv2d(v[0], v[1], Some(v[2]), cfg)
         });
     }
@@ -73,57 +78,59 @@ fn conv2d_geometries() {
 #[test]
 fn resize_bilinear_up_and_down() {
     let x = rand(&[1, 2, 3, 4], -1.0, 1.0, 11);
-    check("resize up", &[x], |t, v| t.resize_bilinear(v[0], 5, 7));
+    check("resize up", vec![x], |t, v| t.resize_bilinear(v[0], 5, 7));
     let x = rand(&[2, 1, 5, 6], -1.0, 1.0, 12);
-    check("resize down", &[x], |t, v| t.resize_bilinear(v[0], 3, 4));
+    check("resize down", vec![x], |t, v| t.resize_bilinear(v[0], 3, 4));
 }
 
 #[test]
 fn broadcast_binary_ops() {
     let a = rand(&[2, 3, 4], -1.0, 1.0, 13);
     let b = rand(&[3, 1], 0.5, 1.5, 14); // positive: keeps div away from the pole
-    check("add", &[a.clone(), b.clone()], |t, v| t.add(v[0], v[1]));
-    check("sub", &[b.clone(), a.clone()], |t, v| t.sub(v[0], v[1]));
-    check("mul", &[a.clone(), b.clone()], |t, v| t.mul(v[0], v[1]));
-    check("div", &[a.clone(), b.clone()], |t, v| t.div(v[0], v[1]));
+    check("add", vec![a.clone(), b.clone()], |t, v| t.add(v[0], v[1]));
+    check("sub", vec![b.clone(), a.clone()], |t, v| t.sub(v[0], v[1]));
+    check("mul", vec![a.clone(), b.clone()], |t, v| t.mul(v[0], v[1]));
+    check("div", vec![a.clone(), b.clone()], |t, v| t.div(v[0], v[1]));
     check(
         "div by scalar-shaped",
-        &[a.clone(), Tensor::scalar(1.3)],
+        vec![a.clone(), Tensor::scalar(1.3)],
         |t, v| t.div(v[0], v[1]),
     );
-    check("mul same var twice", &[a.clone()], |t, v| t.mul(v[0], v[0]));
-    check("scale", &[a.clone()], |t, v| t.scale(v[0], -2.5));
-    check("add_scalar", &[a], |t, v| t.add_scalar(v[0], 3.0));
+    check("mul same var twice", vec![a.clone()], |t, v| {
+        t.mul(v[0], v[0])
+    });
+    check("scale", vec![a.clone()], |t, v| t.scale(v[0], -2.5));
+    check("add_scalar", vec![a], |t, v| t.add_scalar(v[0], 3.0));
 }
 
 #[test]
 fn reductions() {
     let x = rand(&[2, 3, 4], -1.0, 1.0, 15);
-    check("sum all", &[x.clone()], |t, v| t.sum(v[0], &[], false));
-    check("sum 0,2 keepdim", &[x.clone()], |t, v| {
+    check("sum all", vec![x.clone()], |t, v| t.sum(v[0], &[], false));
+    check("sum 0,2 keepdim", vec![x.clone()], |t, v| {
         t.sum(v[0], &[2, 0], true)
     });
-    check("mean 1", &[x.clone()], |t, v| t.mean(v[0], &[1], false));
-    check("mean all keepdim", &[x.clone()], |t, v| {
+    check("mean 1", vec![x.clone()], |t, v| t.mean(v[0], &[1], false));
+    check("mean all keepdim", vec![x.clone()], |t, v| {
         t.mean(v[0], &[], true)
     });
     // Distinct random values: the max is unique with margin far above the FD step.
-    check("max axis 1", &[x.clone()], |t, v| t.max(v[0], 1, false));
-    check("max axis 2 keepdim", &[x.clone()], |t, v| {
+    check("max axis 1", vec![x.clone()], |t, v| t.max(v[0], 1, false));
+    check("max axis 2 keepdim", vec![x.clone()], |t, v| {
         t.max(v[0], 2, true)
     });
-    check("logsumexp 0", &[x.clone()], |t, v| {
+    check("logsumexp 0", vec![x.clone()], |t, v| {
         t.logsumexp(v[0], 0, false)
     });
-    check("logsumexp 2 keepdim", &[x.clone()], |t, v| {
+    check("logsumexp 2 keepdim", vec![x.clone()], |t, v| {
         t.logsumexp(v[0], 2, true)
     });
-    check("softmax 1", &[x.clone()], |t, v| t.softmax(v[0], 1));
-    check("softmax 2", &[x.clone()], |t, v| t.softmax(v[0], 2));
-    check("l2_normalize 2", &[x.clone()], |t, v| {
+    check("softmax 1", vec![x.clone()], |t, v| t.softmax(v[0], 1));
+    check("softmax 2", vec![x.clone()], |t, v| t.softmax(v[0], 2));
+    check("l2_normalize 2", vec![x.clone()], |t, v| {
         t.l2_normalize(v[0], 2, 1e-12)
     });
-    check("l2_normalize 0", &[x], |t, v| {
+    check("l2_normalize 0", vec![x], |t, v| {
         t.l2_normalize(v[0], 0, 1e-12)
     });
 }
@@ -131,17 +138,19 @@ fn reductions() {
 #[test]
 fn unary_maps() {
     let x = away_from_zero(&[3, 5], 0.05, 16);
-    check("relu", &[x.clone()], |t, v| t.relu(v[0]));
-    check("leaky_relu", &[x.clone()], |t, v| t.leaky_relu(v[0], 0.2));
-    check("exp", &[x.clone()], |t, v| t.exp(v[0]));
+    check("relu", vec![x.clone()], |t, v| t.relu(v[0]));
+    check("leaky_relu", vec![x.clone()], |t, v| {
+        t.leaky_relu(v[0], 0.2)
+    });
+    check("exp", vec![x.clone()], |t, v| t.exp(v[0]));
     let pos = rand(&[3, 5], 0.5, 2.0, 17);
-    check("log", &[pos.clone()], |t, v| t.log(v[0]));
-    check("sqrt", &[pos], |t, v| t.sqrt(v[0]));
+    check("log", vec![pos.clone()], |t, v| t.log(v[0]));
+    check("sqrt", vec![pos], |t, v| t.sqrt(v[0]));
     // Both branches of softplus (threshold 20).
     let mut sp = rand(&[2, 4], -4.0, 4.0, 18);
     sp.data_mut()[0] = 25.0;
     sp.data_mut()[1] = 19.5;
-    check("softplus", &[sp], |t, v| t.softplus(v[0]));
+    check("softplus", vec![sp], |t, v| t.softplus(v[0]));
     // Clamp: keep values at least 0.05 away from the bounds ±0.5.
     let mut c = rand(&[4, 4], -1.0, 1.0, 19);
     for v in c.data_mut() {
@@ -149,8 +158,8 @@ fn unary_maps() {
             *v *= 1.3;
         }
     }
-    check("clamp", &[c.clone()], |t, v| t.clamp(v[0], -0.5, 0.5));
-    check("clamp one-sided", &[c], |t, v| {
+    check("clamp", vec![c.clone()], |t, v| t.clamp(v[0], -0.5, 0.5));
+    check("clamp one-sided", vec![c], |t, v| {
         t.clamp(v[0], -0.5, f32::INFINITY)
     });
 }
@@ -160,10 +169,10 @@ fn masks() {
     let x = rand(&[3, 4], -1.0, 1.0, 20);
     let y = rand(&[3, 4], -1.0, 1.0, 21);
     let mask: Vec<bool> = (0..12).map(|i| i % 3 == 1).collect();
-    check("masked_fill", &[x.clone()], |t, v| {
+    check("masked_fill", vec![x.clone()], |t, v| {
         t.masked_fill(v[0], &mask, -7.0)
     });
-    check("where", &[x, y], |t, v| t.where_(&mask, v[0], v[1]));
+    check("where", vec![x, y], |t, v| t.where_(&mask, v[0], v[1]));
 }
 
 #[test]
@@ -171,16 +180,18 @@ fn norms() {
     let x = rand(&[4, 6], -2.0, 2.0, 22);
     let w = rand(&[6], 0.5, 1.5, 23);
     let b = rand(&[6], -1.0, 1.0, 24);
-    check("layer_norm", &[x.clone(), w.clone(), b.clone()], |t, v| {
-        t.layer_norm(v[0], v[1], v[2], 1e-5)
-    });
+    check(
+        "layer_norm",
+        vec![x.clone(), w.clone(), b.clone()],
+        |t, v| t.layer_norm(v[0], v[1], v[2], 1e-5),
+    );
     check(
         "group_norm_points",
-        &[rand(&[7, 6], -2.0, 2.0, 25), w.clone(), b.clone()],
+        vec![rand(&[7, 6], -2.0, 2.0, 25), w.clone(), b.clone()],
         |t, v| t.group_norm_points(v[0], 3, v[1], v[2], 1e-5),
     );
     let xi = rand(&[2, 6, 3, 3], -2.0, 2.0, 26);
-    check("group_norm nchw", &[xi, w, b], |t, v| {
+    check("group_norm nchw", vec![xi, w, b], |t, v| {
         t.group_norm(v[0], 2, v[1], v[2], 1e-5)
     });
 }
@@ -189,28 +200,30 @@ fn norms() {
 fn shape_ops() {
     let a = rand(&[2, 3, 4], -1.0, 1.0, 27);
     let b = rand(&[2, 2, 4], -1.0, 1.0, 28);
-    check("concat", &[a.clone(), b], |t, v| {
+    check("concat", vec![a.clone(), b], |t, v| {
         t.concat(&[v[0], v[1], v[0]], 1)
     });
-    check("slice", &[a.clone()], |t, v| t.slice(v[0], 2, 1, 3));
-    check("reshape", &[a.clone()], |t, v| t.reshape(v[0], &[4, 6]));
-    check("permute", &[a.clone()], |t, v| t.permute(v[0], &[2, 0, 1]));
-    check("transpose", &[a], |t, v| t.transpose(v[0], 0, 2));
+    check("slice", vec![a.clone()], |t, v| t.slice(v[0], 2, 1, 3));
+    check("reshape", vec![a.clone()], |t, v| t.reshape(v[0], &[4, 6]));
+    check("permute", vec![a.clone()], |t, v| {
+        t.permute(v[0], &[2, 0, 1])
+    });
+    check("transpose", vec![a], |t, v| t.transpose(v[0], 0, 2));
 }
 
 #[test]
 fn index_ops() {
     let x = rand(&[5, 3], -1.0, 1.0, 29);
-    check("index_select", &[x.clone()], |t, v| {
+    check("index_select", vec![x.clone()], |t, v| {
         t.index_select(v[0], &[4, 0, 0, 2, 4, 4])
     });
-    check("gather_rows sentinel", &[x], |t, v| {
+    check("gather_rows sentinel", vec![x], |t, v| {
         t.gather_rows(v[0], &[5, 1, 5, 3, 1])
     });
     // Values ≥ 0.05 from zero so a sentinel's zero never ties with a real neighbour.
     let x = away_from_zero(&[6, 4], 0.05, 30);
     let table = [0, 1, 2, 6, 3, 3, 4, 5, 6, 6, 6, 6, 5, 1, 0, 2];
-    check("gather_max", &[x], |t, v| t.gather_max(v[0], &table, 4));
+    check("gather_max", vec![x], |t, v| t.gather_max(v[0], &table, 4));
 }
 
 /// ConvGN block of the image backbone (SPEC §2): Conv3×3 → GN → LReLU(0.2).
@@ -237,10 +250,14 @@ fn conv_gn_leaky_relu_block() {
         })
         .unwrap()
         .assert_ok("conv-gn-lrelu");
-    check("conv-gn (no kink) at the default step", &inputs, |t, v| {
-        let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
-        t.group_norm(y, 2, v[3], v[4], 1e-5)
-    });
+    check(
+        "conv-gn (no kink) at the default step",
+        inputs.to_vec(),
+        |t, v| {
+            let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+            t.group_norm(y, 2, v[3], v[4], 1e-5)
+        },
+    );
 }
 
 /// One post-norm transformer layer (SPEC §4.4) at d = 16, 4 heads of 4 channels, FFN 16→32→16.
@@ -380,7 +397,7 @@ fn circle_loss_with_stop_gradient_weights() {
     // FD check computes the weights from a fixed copy of d (a constant at the evaluation point)...
     let fixed = d0.clone();
     let report = GradCheck::default()
-        .run(&[d0.clone()], |t, v| {
+        .run(std::slice::from_ref(&d0), |t, v| {
             let w = t.constant(fixed.clone());
             circle_loss(t, v[0], w, &pos, &neg, Some(&scales), (rows, cols))
         })

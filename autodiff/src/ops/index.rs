@@ -14,7 +14,7 @@ fn rows_of(x: &Tensor, op: &'static str) -> Result<(usize, usize), Error> {
         });
     }
     let rows = x.shape()[0];
-    Ok((rows, if rows == 0 { 0 } else { x.numel() / rows }))
+    Ok((rows, x.numel().checked_div(rows).unwrap_or(0)))
 }
 
 /// Rows `idx` of x's first axis; with `sentinel`, index `rows` gives a zero row.
