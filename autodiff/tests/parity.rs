@@ -378,27 +378,40 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
                 .map_err(e)?;
             tape.leaky_relu(y, case.f32_attr("slope")?).map_err(e)?
         }
-        "attention_layer" => {
-            attention_layer(tape, case, v, var(v, "xq")?, var(v, "xm")?).map_err(e)?
+        "attention_layer" | "attention_layer_self" => {
+            let (xq, xm) = if case.op == "attention_layer" {
+                (var(v, "xq")?, var(v, "xm")?)
+            } else {
+                (x()?, x()?)
+            };
+            for role in ATTENTION_PARAMS {
+                var(v, role)?;
+            }
+            let (d, heads) = (case.usize_attr("d_model")?, case.usize_attr("heads")?);
+            attention_layer(tape, v, xq, xm, d, heads, case.f32_attr("eps")?).map_err(e)?
         }
-        "attention_layer_self" => attention_layer(tape, case, v, x()?, x()?).map_err(e)?,
         "circle_loss" => circle_loss(tape, case, v)?,
         other => return Err(format!("no engine op for fixture op {other:?}")),
     })
 }
 
+/// Parameters of [`attention_layer`], by their role names in the fixtures.
+const ATTENTION_PARAMS: [&str; 16] = [
+    "w_q", "b_q", "w_k", "b_k", "w_v", "b_v", "w_o", "b_o", "ln1_w", "ln1_b", "w_ffn1", "b_ffn1",
+    "w_ffn2", "b_ffn2", "ln2_w", "ln2_b",
+];
+
 /// SPEC §4.4 post-norm layer written with engine ops, the way the model composes it.
 fn attention_layer(
     tape: &mut Tape,
-    case: &Case,
     v: &Vars,
     xq: Var,
     xm: Var,
+    d: usize,
+    heads: usize,
+    eps: f32,
 ) -> Result<Var, autodiff::Error> {
     let p = |role: &str| v[role];
-    let d = case.usize_attr("d_model").expect("d_model");
-    let heads = case.usize_attr("heads").expect("heads");
-    let eps = case.f32_attr("eps").expect("eps");
     let dh = d / heads;
     let rows = |tape: &Tape, x: Var| tape.value(x).shape()[0];
     // [N, d] -> [heads, N, dh]: channel = head·dh + c.
