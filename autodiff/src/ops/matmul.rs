@@ -115,7 +115,8 @@ pub fn matmul(a: &Tensor, b: &Tensor, trans_a: bool, trans_b: bool) -> Result<Te
     shape.extend([d.m, d.n]);
     let mut out = vec![0.0; shape.iter().product()];
     let (asz, bsz) = (d.a_rc.0 * d.a_rc.1, d.b_rc.0 * d.b_rc.1);
-    let par_inner = d.batch.iter().product::<usize>() == 1;
+    // Threads go either across batches (small products) or inside each product (see per_batch).
+    let par_inner = d.batch.iter().product::<usize>() == 1 || d.m * d.n * d.k >= PAR_MIN_MACS;
     per_batch(&mut out, d.m * d.n, d.m * d.n * d.k, |i, dst| {
         let av = view(
             &a.data()[i * asz..(i + 1) * asz],
@@ -157,7 +158,7 @@ pub(crate) fn matmul_backward(
     let (ar, ac) = d.a_rc;
     let (br, bc) = d.b_rc;
     let macs = d.m * d.n * d.k;
-    let par_inner = d.batch.iter().product::<usize>() == 1;
+    let par_inner = d.batch.iter().product::<usize>() == 1 || macs >= PAR_MIN_MACS;
     let par = |m, n, k| {
         if par_inner {
             gemm_par(m, n, k)
@@ -339,6 +340,19 @@ mod tests {
         out
     }
 
+    /// Per batch, the transpose of a row-major r×c matrix.
+    fn transpose_last2(v: &[f32], batch: usize, r: usize, c: usize) -> Vec<f32> {
+        let mut out = vec![0.0; v.len()];
+        for b in 0..batch {
+            for i in 0..r {
+                for j in 0..c {
+                    out[b * r * c + j * r + i] = v[b * r * c + i * c + j];
+                }
+            }
+        }
+        out
+    }
+
     fn assert_close(got: &[f32], want: &[f32], tol: f32) {
         assert_eq!(got.len(), want.len());
         for (i, (g, w)) in got.iter().zip(want).enumerate() {
@@ -355,9 +369,10 @@ mod tests {
         // Sizes on both sides of the parallel threshold, batched and not.
         for &(batch, m, k, n) in &[
             (1usize, 3usize, 4usize, 5usize),
-            (1, 200, 170, 190),
+            (1, 200, 190, 210),
             (3, 7, 9, 11),
             (2, 160, 170, 180),
+            (2, 200, 190, 210),
         ] {
             for ta in [false, true] {
                 for tb in [false, true] {
@@ -372,6 +387,23 @@ mod tests {
                     let b = rand(b_shape, &mut rng);
                     let c = matmul(&a, &b, ta, tb).unwrap();
                     assert_close(c.data(), &naive(&a, &b, ta, tb), 1e-5);
+                    // Backward: d op(a) = G·op(b)ᵀ, d op(b) = op(a)ᵀ·G, transposed back.
+                    let g = rand(c.shape(), &mut rng);
+                    let (da, db) = matmul_backward(&a, &b, &g, ta, tb, true, true);
+                    let d_opa = naive(&g, &b, false, !tb);
+                    let d_opb = naive(&a, &g, !ta, false);
+                    let want_a = if ta {
+                        transpose_last2(&d_opa, batch, m, k)
+                    } else {
+                        d_opa
+                    };
+                    let want_b = if tb {
+                        transpose_last2(&d_opb, batch, k, n)
+                    } else {
+                        d_opb
+                    };
+                    assert_close(da.unwrap().data(), &want_a, 1e-5);
+                    assert_close(db.unwrap().data(), &want_b, 1e-5);
                 }
             }
         }
