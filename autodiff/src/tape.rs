@@ -267,8 +267,8 @@ pub(crate) struct Node {
 ///   walk has passed it and leaves the tape empty (read the loss before calling it).
 /// * [`Tape::inference`]: nothing is recorded for backward (every result is a constant, no
 ///   saved statistics are kept for gradients) and the caller frees intermediates as early as it
-///   likes with [`Tape::release`] (or moves them out with [`Tape::take`]); using a released
-///   variable afterwards is an `Error::Released`.
+///   likes with [`Tape::release`], [`Tape::retain_only`] (keep just a block's outputs) or
+///   [`Tape::take`]; using a released variable afterwards is an `Error::Released`.
 pub struct Tape {
     pub(crate) nodes: Vec<Node>,
     training: bool,
@@ -373,6 +373,16 @@ impl Tape {
     pub fn release(&mut self, v: Var) {
         if let Some(n) = self.nodes.get_mut(v.index()) {
             n.value = None;
+        }
+    }
+
+    /// Frees every value except those of `keep` (an inference-time checkpoint: call it after a
+    /// block with the block's outputs and any skip connections still needed).
+    pub fn retain_only(&mut self, keep: &[Var]) {
+        for (i, n) in self.nodes.iter_mut().enumerate() {
+            if !keep.iter().any(|v| v.index() == i) {
+                n.value = None;
+            }
         }
     }
 

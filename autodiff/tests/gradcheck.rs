@@ -226,6 +226,33 @@ fn index_ops() {
     check("gather_max", vec![x], |t, v| t.gather_max(v[0], &table, 4));
 }
 
+/// A rigid-KPConv-shaped composite (SPEC §3.3): gather neighbour features with sentinels,
+/// weight them by constant kernel influences (batched matmul), apply per-kernel-point weights,
+/// divide by the constant neighbour count, add the bias.
+#[test]
+fn kpconv_like_composite() {
+    let (n, m, k, kp, cin, cout) = (6, 4, 3, 2, 3, 2);
+    let table = [0, 1, 6, 2, 2, 5, 4, 6, 6, 3, 0, 1];
+    let influence = rand(&[m, kp, k], 0.0, 1.0, 36);
+    let counts = Tensor::new(&[m, 1], vec![2.0, 3.0, 1.0, 3.0]).unwrap();
+    let inputs = vec![
+        rand(&[n, cin], -1.0, 1.0, 37),
+        rand(&[cout, kp * cin], -1.0, 1.0, 38),
+        rand(&[cout], -1.0, 1.0, 39),
+    ];
+    check("kpconv-like", inputs, |t, v| {
+        let f = t.gather_rows(v[0], &table)?;
+        let f = t.reshape(f, &[m, k, cin])?;
+        let h = t.constant(influence.clone());
+        let agg = t.matmul(h, f, false, false)?; // [m, kp, cin]
+        let agg = t.reshape(agg, &[m, kp * cin])?;
+        let y = t.linear(agg, v[1], None)?;
+        let c = t.constant(counts.clone());
+        let y = t.div(y, c)?;
+        t.add(y, v[2])
+    });
+}
+
 /// ConvGN block of the image backbone (SPEC §2): Conv3×3 → GN → LReLU(0.2).
 #[test]
 fn conv_gn_leaky_relu_block() {
@@ -475,6 +502,9 @@ fn inference_tape_records_nothing_and_releases() {
     assert!(matches!(t.relu(x), Err(Error::Released { .. })));
     assert_eq!(t.value(y).data(), &[1.0; 4]);
     let z = t.sum(y, &[], false).unwrap();
+    t.retain_only(&[z]);
+    assert!(t.get(y, "test").is_err() && t.get(p, "test").is_err());
+    assert_eq!(t.value(z).data(), &[4.0]);
     let g = t.backward(z, &mut store).unwrap();
     assert!(g.wrt(x).is_none());
     assert_eq!(store.grad(w).data(), &[0.0; 4]);
