@@ -3,8 +3,10 @@
 //! For a block of output rows of one sample, `cols` is the `[C·kh·kw, rows·OW]` matrix whose
 //! column (oy, ox) holds the receptive field of that output pixel (zeros in the padding). Then
 //! forward: Y_block = W · cols; backward: dW += dY_block · colsᵀ and d cols = Wᵀ · dY_block,
-//! which col2im scatters into a per-block slab of dX that is summed afterwards (blocks overlap
-//! by the kernel halo). A 1×1, stride-1, unpadded convolution skips im2col: cols is x itself.
+//! which col2im scatters into a slab of dX rows owned by the thread (consecutive blocks extend
+//! the same slab; slabs of different threads overlap by the kernel halo and are summed at the
+//! end). A 1×1, stride-1, unpadded convolution skips im2col in the forward and the dW product:
+//! cols is x itself.
 
 use super::matmul::{gemm_with, view};
 use crate::{Conv2d, Error, Tensor};
@@ -161,12 +163,11 @@ fn im2col(g: &Geom, xs: &[f32], r0: usize, r1: usize, cols: &mut Vec<f32>) {
     }
 }
 
-/// Adds `cols` (layout of `im2col`) into `slab` = dX rows `row_lo..` of one sample, `[C, rows, W]`.
+/// Adds `cols` (layout of `im2col`) into `slab` = dX rows `row_lo..` of one sample, laid out
+/// `[rows, C, W]` so that a slab grows by appending rows.
 fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo: usize) {
     let nb = (r1 - r0) * g.ow;
-    let rows = slab.len() / (g.c * g.w);
     for c in 0..g.c {
-        let plane = &mut slab[c * rows * g.w..(c + 1) * rows * g.w];
         for i in 0..g.kh {
             for j in 0..g.kw {
                 let row = &cols[((c * g.kh + i) * g.kw + j) * nb..][..nb];
@@ -179,7 +180,7 @@ fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo
                     if iy < 0 || iy >= g.h as isize {
                         continue;
                     }
-                    let dst = &mut plane[(iy as usize - row_lo) * g.w..][..g.w];
+                    let dst = &mut slab[((iy as usize - row_lo) * g.c + c) * g.w..][..g.w];
                     let src = &row[(oy - r0) * g.ow..][..g.ow];
                     let first = lo * g.s + j * g.d - g.p;
                     if g.s == 1 {
@@ -243,7 +244,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
 #[derive(Default)]
 struct Partial {
     dw: Vec<f32>,
-    /// (sample, first input row, `[C, rows, W]` gradient slab).
+    /// (sample, first input row, `[rows, C, W]` gradient slab).
     slabs: Vec<(usize, usize, Vec<f32>)>,
     cols: Vec<f32>,
     dcols: Vec<f32>,
@@ -293,15 +294,21 @@ pub(crate) fn conv2d_backward(
                     let dcols =
                         MatMut::from_row_major_slice_mut(&mut acc.dcols[..ckk * nb], ckk, nb);
                     gemm_with(dcols, false, wt, gv, Par::Seq);
-                    if g.is_pointwise() {
-                        // cols layout [C, rows·W] is already the slab layout [C, rows, W].
-                        acc.slabs.push((n, r0, acc.dcols[..ckk * nb].to_vec()));
-                    } else {
-                        let (lo, hi) = g.input_rows(r0, r1);
-                        let mut slab = vec![0.0; g.c * (hi - lo) * g.w];
-                        col2im(&g, &acc.dcols[..ckk * nb], r0, r1, &mut slab, lo);
-                        acc.slabs.push((n, lo, slab));
+                    let (lo, hi) = g.input_rows(r0, r1);
+                    let row_len = g.c * g.w;
+                    // Blocks arrive in order within a fold: extend the current slab if this
+                    // block's rows start inside or right after it, else open a new one.
+                    let extends = acc.slabs.last().is_some_and(|(sn, slo, slab)| {
+                        *sn == n && lo >= *slo && lo <= slo + slab.len() / row_len
+                    });
+                    if !extends {
+                        acc.slabs.push((n, lo, Vec::new()));
                     }
+                    let (_, slo, slab) = acc.slabs.last_mut().expect("just ensured");
+                    if slab.len() < (hi - *slo) * row_len {
+                        slab.resize((hi - *slo) * row_len, 0.0);
+                    }
+                    col2im(&g, &acc.dcols[..ckk * nb], r0, r1, slab, *slo);
                 }
                 acc
             })
@@ -329,12 +336,11 @@ pub(crate) fn conv2d_backward(
                     if sn != n {
                         continue;
                     }
-                    let rows = slab.len() / (g.c * g.w);
-                    let src = &slab[c * rows * g.w..(c + 1) * rows * g.w];
-                    dst[lo * g.w..(lo + rows) * g.w]
-                        .iter_mut()
-                        .zip(src)
-                        .for_each(|(a, &b)| *a += b);
+                    for (r, src) in slab.chunks(g.c * g.w).enumerate() {
+                        let src = &src[c * g.w..(c + 1) * g.w];
+                        let row = &mut dst[(lo + r) * g.w..(lo + r + 1) * g.w];
+                        row.iter_mut().zip(src).for_each(|(a, &b)| *a += b);
+                    }
                 }
             });
         Tensor::from_parts(x.shape().to_vec(), dx)
