@@ -78,7 +78,7 @@ fn compare_in_view_j(depth_j: &DepthImage, k: &Intrinsics, p_j: &Point3<f64>, to
     let (c, r) = (u.floor() as u32, v.floor() as u32);
     let around = [(c, r), (c + 1, r), (c, r + 1), (c + 1, r + 1)]
         .map(|(c, r)| depth_j.get_pixel(c, r).0[0] as f64 / 1000.0);
-    if around.iter().any(|&d| d == 0.0) {
+    if around.contains(&0.0) {
         return Check::Skipped;
     }
     let lo = around.iter().cloned().fold(f64::INFINITY, f64::min);

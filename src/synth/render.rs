@@ -299,7 +299,7 @@ fn images(width: u32, height: u32, rgb: Vec<u8>, depth: Vec<u16>) -> (RgbImage, 
 
 fn metres_to_mm(z: f64) -> u16 {
     let mm = (z * 1000.0).round();
-    if mm >= 1.0 && mm < 65535.0 {
+    if (1.0..65535.0).contains(&mm) {
         mm as u16
     } else {
         0

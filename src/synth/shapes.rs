@@ -27,6 +27,9 @@ pub struct Hit {
     pub material: u32,
 }
 
+/// A shape's own hit: (t, unit normal, surface coordinates, face); see [`Hit`].
+pub type FaceHit = (f64, V3, [f64; 2], u32);
+
 /// A box rotated about the vertical (world z) axis.
 #[derive(Clone, Debug)]
 pub struct Cuboid {
@@ -110,7 +113,7 @@ impl Cuboid {
     }
 
     /// Nearest hit with `t > t_min` from outside the box.
-    pub fn intersect(&self, ray: &Ray, t_min: f64) -> Option<(f64, V3, [f64; 2], u32)> {
+    pub fn intersect(&self, ray: &Ray, t_min: f64) -> Option<FaceHit> {
         let o = self.to_local(&(ray.origin - self.center));
         let d = self.to_local(&ray.dir);
         let (t_near, t_far, axis, positive) = slabs(&o, &d, &self.half);
@@ -157,11 +160,11 @@ impl Cuboid {
 
 impl Cylinder {
     /// Nearest hit with `t > t_min` from outside the cylinder.
-    pub fn intersect(&self, ray: &Ray, t_min: f64) -> Option<(f64, V3, [f64; 2], u32)> {
+    pub fn intersect(&self, ray: &Ray, t_min: f64) -> Option<FaceHit> {
         let px = ray.origin.x - self.center_x;
         let py = ray.origin.y - self.center_y;
         let (dx, dy, dz) = (ray.dir.x, ray.dir.y, ray.dir.z);
-        let mut best: Option<(f64, V3, [f64; 2], u32)> = None;
+        let mut best: Option<FaceHit> = None;
         let a = dx * dx + dy * dy;
         if a > 0.0 {
             let b = px * dx + py * dy; // half of the usual b
@@ -335,7 +338,7 @@ mod tests {
                 continue; // the intersectors are for rays from outside
             }
             let t_end = 8.0 / ray.dir.norm();
-            let pairs: [(Option<(f64, V3, [f64; 2], u32)>, Option<f64>); 2] = [
+            let pairs: [(Option<FaceHit>, Option<f64>); 2] = [
                 (
                     cuboid.intersect(&ray, 0.0),
                     march(|p| cuboid.contains(p), &ray, t_end, step),
