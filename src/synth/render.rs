@@ -101,7 +101,7 @@ impl Scene {
         let rgb: Vec<u8> = raw
             .colour
             .par_iter()
-            .flat_map_iter(|p| p.map(|x| (x * 255.0).round().clamp(0.0, 255.0) as u8))
+            .flat_map_iter(|p| p.map(to_u8))
             .collect();
         let depth: Vec<u16> = raw.z.par_iter().map(|&z| metres_to_mm(z)).collect();
         images(width, height, rgb, depth)
@@ -142,7 +142,7 @@ impl Scene {
                 (0..3).map(move |k| {
                     let n = noise.colour_sigma
                         * approx_normal_from_hash(hash2(seed, 4 * i as u64 + 1 + k as u64));
-                    (p[k] as f64 * 255.0 + n).round().clamp(0.0, 255.0) as u8
+                    to_u8(p[k] + (n / 255.0) as f32)
                 })
             })
             .collect();
@@ -297,8 +297,15 @@ fn images(width: u32, height: u32, rgb: Vec<u8>, depth: Vec<u16>) -> (RgbImage, 
     (rgb, depth)
 }
 
+/// [0, 1] → 0..=255, rounding to nearest (`as` saturates; avoids a libm `round` call per channel).
+#[inline]
+fn to_u8(x: f32) -> u8 {
+    (x * 255.0 + 0.5).max(0.0) as u8
+}
+
+/// Metres → rounded millimetres; 0 (invalid) outside 1..=65534 mm.
 fn metres_to_mm(z: f64) -> u16 {
-    let mm = (z * 1000.0).round();
+    let mm = z * 1000.0 + 0.5; // `as` truncates: round half up for positive values
     if (1.0..65535.0).contains(&mm) {
         mm as u16
     } else {

@@ -437,7 +437,7 @@ fn marble(u: f32, v: f32, scale: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb
                 u + 1.6 * scale * qx,
                 v + 1.6 * scale * qy,
                 scale,
-                fp,
+                fp.max(scale / 25.0), // finer detail comes from the common overlay
                 seed ^ 0xA3,
             );
     let t = smooth01(t);
