@@ -39,6 +39,44 @@ fn same_seed_gives_the_same_bits_and_other_seeds_differ() {
     assert_ne!(rgb_a.as_raw(), rgb_c.as_raw());
 }
 
+#[test]
+fn camera_path_moves_like_a_handheld_30hz_recording() {
+    for seed in [0, 7, 123] {
+        let poses = Scene::generate(seed).camera_path(300);
+        let (mut steps, mut angles) = (Vec::new(), Vec::new());
+        for pair in poses.windows(2) {
+            let delta = pair[0].inverse() * pair[1];
+            steps.push(delta.translation.vector.norm());
+            angles.push(delta.rotation.angle().to_degrees());
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let max = |v: &[f64]| v.iter().cloned().fold(0.0, f64::max);
+        // A few cm and about a degree per frame, never a jump.
+        assert!(
+            (0.015..0.04).contains(&mean(&steps)),
+            "seed {seed}: mean step {}",
+            mean(&steps)
+        );
+        assert!(max(&steps) < 0.05, "seed {seed}: max step {}", max(&steps));
+        assert!(
+            (0.4..2.5).contains(&mean(&angles)),
+            "seed {seed}: mean angle {}",
+            mean(&angles)
+        );
+        assert!(
+            max(&angles) < 4.0,
+            "seed {seed}: max angle {}",
+            max(&angles)
+        );
+        // Smooth: consecutive steps differ little (no kinks).
+        let kink = steps
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        assert!(kink < 0.003, "seed {seed}: step changes by {kink}");
+    }
+}
+
 fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Point3<f64> {
     Point3::new(
         (col as f64 - k.cx) * z / k.fx,

@@ -289,8 +289,10 @@ impl Scene {
     }
 
     /// A smooth camera-to-world trajectory of `frames` poses, 30 Hz-like: the camera circles the
-    /// table at 1.2–1.75 m height, ~2.5 cm and ~1–1.5° per frame, looking at and around the table
-    /// with slowly varying height, yaw offset, pitch and a little roll. Camera axes follow OpenCV:
+    /// table at 1.32–1.68 m height, ~2 cm (1.5–3) and ~0.5–1° per frame, looking at and around
+    /// the table with slowly varying height, yaw offset, pitch and a little roll. (The real
+    /// redkitchen seq-01 moves 0.7 cm and 0.4° per frame on average, with bursts to 3.6 cm: this
+    /// path is a brisk walk, so a 25-frame fragment spans ~0.5 m.) Camera axes follow OpenCV:
     /// x right, y down, z forward. Depends only on the scene's seed.
     pub fn camera_path(&self, frames: usize) -> Vec<Isometry3<f64>> {
         let mut rng = SplitMix64::new(self.seed ^ 0xCA3E_7A7B);
@@ -317,8 +319,8 @@ impl Scene {
             let target = self.table_top + V3::new(look_x(t), look_y(t), 0.1 + look_z(t));
             let forward = Rotation3::from_axis_angle(&V3::z_axis(), yaw_off(t)) * (target - eye);
             poses.push(look_at(&eye, &forward, roll(t)));
-            // Advance along the ellipse by ~2.5 cm of arc.
-            let step = 0.025 * (1.0 + speed(t));
+            // Advance along the ellipse by ~2 cm of arc.
+            let step = 0.02 * (1.0 + speed(t));
             let radius = (ax * theta.sin()).hypot(ay * theta.cos());
             theta += direction * step / radius;
         }
@@ -516,5 +518,43 @@ fn bin_or_lamp(
             h + 0.22,
             shade_mat,
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn camera_stays_inside_the_room_and_clear_of_every_object() {
+        for seed in 0..30 {
+            let scene = Scene::generate(seed);
+            for pose in scene.camera_path(400) {
+                let eye = pose.translation.vector;
+                let margin = (0..3)
+                    .map(|k| (eye[k] - scene.room.min[k]).min(scene.room.max[k] - eye[k]))
+                    .fold(f64::INFINITY, f64::min);
+                assert!(
+                    margin > 0.5,
+                    "seed {seed}: camera {eye:?} is {margin} m from a wall"
+                );
+                // Probe a 0.15 m ball around the eye: nothing may be that close.
+                for d in [
+                    V3::zeros(),
+                    V3::x(),
+                    -V3::x(),
+                    V3::y(),
+                    -V3::y(),
+                    V3::z(),
+                    -V3::z(),
+                ] {
+                    let p = eye + d * 0.15;
+                    assert!(
+                        !scene.objects.iter().any(|o| o.contains(&p)),
+                        "seed {seed}: camera {eye:?} inside or touching an object"
+                    );
+                }
+            }
+        }
     }
 }

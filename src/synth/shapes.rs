@@ -233,6 +233,14 @@ impl Primitive {
         })
     }
 
+    /// Whether a point lies inside (for brute-force tests and layout checks).
+    pub fn contains(&self, p: &V3) -> bool {
+        match &self.shape {
+            Shape::Cuboid(b) => b.contains(p),
+            Shape::Cylinder(c) => c.contains(p),
+        }
+    }
+
     /// Eight points whose convex hull contains the primitive (used for screen-space culling).
     pub fn corners(&self) -> [V3; 8] {
         match &self.shape {
