@@ -85,15 +85,25 @@ fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Point3<f64> {
     )
 }
 
-/// Depth (m) of the surface seen through the *sub-pixel* image point (u, v) of `pose`: a 1×1
-/// render whose principal point is shifted so its only pixel looks exactly there.
-fn depth_at_subpixel(scene: &Scene, pose: &Isometry3<f64>, k: &Intrinsics, u: f64, v: f64) -> f64 {
+/// Colour and depth (m) seen through the *sub-pixel* image point (u, v) of `pose`: a 1×1 render
+/// whose principal point is shifted so its only pixel looks exactly there.
+fn render_at_subpixel(
+    scene: &Scene,
+    pose: &Isometry3<f64>,
+    k: &Intrinsics,
+    u: f64,
+    v: f64,
+) -> ([u8; 3], f64) {
     let shifted = Intrinsics {
         cx: k.cx - u,
         cy: k.cy - v,
         ..*k
     };
-    scene.render(pose, &shifted, 1, 1).1.get_pixel(0, 0).0[0] as f64 / 1000.0
+    let (rgb, depth) = scene.render(pose, &shifted, 1, 1);
+    (
+        rgb.get_pixel(0, 0).0,
+        depth.get_pixel(0, 0).0[0] as f64 / 1000.0,
+    )
 }
 
 enum Check {
@@ -142,9 +152,10 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
     let k = Intrinsics::for_size(W, H);
     let poses = scene.camera_path(25);
     for (i, j) in [(0usize, 8usize), (3, 24)] {
-        let (_, depth_i) = scene.render(&poses[i], &k, W, H);
+        let (rgb_i, depth_i) = scene.render(&poses[i], &k, W, H);
         let (_, depth_j) = scene.render(&poses[j], &k, W, H);
         let i_to_j = poses[j].inverse() * poses[i];
+        let mut colour_diffs = Vec::new();
         let (mut exact, mut exact_ok, mut bracket, mut bracket_ok, mut occluded) = (0, 0, 0, 0, 0);
         let mut worst_exact = 0.0f64;
         for row in (2..H - 2).step_by(5) {
@@ -164,7 +175,7 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
                 }
                 // The same point through view j's exact sub-pixel ray.
                 let (u, v) = (k.fx * p_j.x / p_j.z + k.cx, k.fy * p_j.y / p_j.z + k.cy);
-                let d = depth_at_subpixel(&scene, &poses[j], &k, u, v);
+                let (colour_j, d) = render_at_subpixel(&scene, &poses[j], &k, u, v);
                 if d < p_j.z - 0.02 {
                     continue; // occluded in view j
                 }
@@ -172,6 +183,15 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
                 let err = (d - p_j.z).abs();
                 exact_ok += (err <= 1.5e-3) as usize;
                 worst_exact = worst_exact.max(err);
+                // Texture lives on the surface and shading is view-independent, so the point has
+                // the same colour in both views (up to the distance-dependent fading of octaves
+                // finer than a pixel, and the sub-mm shift of the point).
+                let colour_i = rgb_i.get_pixel(col, row).0;
+                let diff = (0..3)
+                    .map(|c| (colour_i[c] as i32 - colour_j[c] as i32).abs())
+                    .max()
+                    .unwrap();
+                colour_diffs.push(diff);
             }
         }
         assert!(
@@ -187,6 +207,13 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
         assert!(
             exact_ok as f64 >= 0.995 * exact as f64,
             "frames {i}->{j}: {exact_ok}/{exact} within 1.5 mm, worst {worst_exact}"
+        );
+        colour_diffs.sort_unstable();
+        let median = colour_diffs[colour_diffs.len() / 2];
+        let p90 = colour_diffs[colour_diffs.len() * 9 / 10];
+        assert!(
+            median <= 1 && p90 <= 4,
+            "frames {i}->{j}: colour differences median {median}, 90th percentile {p90}"
         );
         assert!(
             occluded < bracket,
