@@ -5,6 +5,24 @@ use std::time::Instant;
 
 use matr::synth::{write_sequence, Intrinsics, Scene, SensorNoise, SynthConfig};
 
+/// CPU seconds used by this process so far (Linux `/proc/self/stat`, 100 Hz ticks), to report
+/// figures that mean something on a shared machine; `None` elsewhere.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let fields: Vec<&str> = rest.split(' ').collect();
+    let ticks: f64 = fields.get(11)?.parse::<f64>().ok()? + fields.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+fn cpu_note(start: Option<f64>, frames: usize) -> String {
+    match (start, cpu_seconds()) {
+        (Some(a), Some(b)) => format!(", CPU {:.0} ms/frame", (b - a) / frames as f64 * 1e3),
+        _ => String::new(),
+    }
+}
+
 fn main() {
     let frames: usize = std::env::var("SYNTH_BENCH_FRAMES")
         .ok()
@@ -25,11 +43,14 @@ fn main() {
         .step_by((frames / 10).max(1))
         .collect::<Vec<_>>();
     let t = Instant::now();
+    let cpu = cpu_seconds();
     for pose in &sample {
         std::hint::black_box(scene.render(pose, &k, 640, 480));
     }
     let clean = t.elapsed().as_secs_f64() / sample.len() as f64;
+    let clean_cpu = cpu_note(cpu, sample.len());
     let t = Instant::now();
+    let cpu = cpu_seconds();
     for (i, pose) in sample.iter().enumerate() {
         std::hint::black_box(scene.render_noisy(
             pose,
@@ -41,24 +62,25 @@ fn main() {
         ));
     }
     let noisy = t.elapsed().as_secs_f64() / sample.len() as f64;
+    let noisy_cpu = cpu_note(cpu, sample.len());
     println!(
-        "render 640x480 ({threads} threads): clean {:.1} ms/frame, noisy {:.1} ms/frame ({:.2} Mpixel/s)",
+        "render 640x480 ({threads} threads): clean {:.1} ms/frame{clean_cpu}; noisy {:.1} ms/frame{noisy_cpu}",
         clean * 1e3,
         noisy * 1e3,
-        640.0 * 480.0 / clean / 1e6
     );
     let out = std::env::temp_dir().join(format!("matr-synth-bench-{}", std::process::id()));
     let mut config = SynthConfig::new(0);
     config.frames = frames;
     let t = Instant::now();
+    let cpu = cpu_seconds();
     let written = write_sequence(&config, &out).expect("writing the benchmark sequence");
     let total = t.elapsed().as_secs_f64();
     println!(
-        "write_sequence: {} frames 640x480 with noise in {:.2} s ({:.1} ms/frame; PNG encoding and I/O {:.0} % of it)",
+        "write_sequence: {} frames 640x480 with noise, PNGs included: {:.2} s ({:.1} ms/frame{})",
         written.frames,
         total,
         total / frames as f64 * 1e3,
-        100.0 * (1.0 - noisy * frames as f64 / total).max(0.0)
+        cpu_note(cpu, frames)
     );
     std::fs::remove_dir_all(&out).expect("removing the benchmark output");
 }
