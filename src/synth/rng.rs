@@ -21,13 +21,14 @@ pub fn hash2(seed: u64, key: u64) -> u64 {
 /// Uniform in [0, 1) from the top 24 bits of a hash (f32 precision is enough for textures).
 #[inline]
 pub fn unit_f32(h: u64) -> f32 {
-    (h >> 40) as f32 * (1.0 / (1u64 << 24) as f32)
+    // Through i32/i64: unsigned-to-float conversion is a multi-instruction sequence on x86-64.
+    (h >> 40) as i32 as f32 * (1.0 / (1u64 << 24) as f32)
 }
 
 /// Uniform in [0, 1) from the top 53 bits of a hash.
 #[inline]
 pub fn unit_f64(h: u64) -> f64 {
-    (h >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+    (h >> 11) as i64 as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
 /// A standard normal sample from one hash (Box–Muller on its two 32-bit halves).

@@ -326,7 +326,8 @@ fn value_noise(x: f32, y: f32, seed: u64) -> f32 {
     // One mixer call per corner on a multiplicative combination of the lattice coordinates.
     let n = |i: i32, j: i32| {
         let key = (i as u32).wrapping_mul(0x27D4_EB2D) ^ (j as u32).wrapping_mul(0x1656_67B1) ^ s;
-        hash32(key) as f32 * (1.0 / 4_294_967_296.0)
+        // Via i32: u32 → f32 has no single instruction on x86-64 without AVX-512.
+        (hash32(key) >> 8) as i32 as f32 * (1.0 / 16_777_216.0)
     };
     let top = mix(n(i, j), n(i + 1, j), sx);
     let bottom = mix(n(i, j + 1), n(i + 1, j + 1), sx);
