@@ -8,12 +8,15 @@ use crate::synth::{write_sequence, Intrinsics, SensorNoise, SynthConfig};
 
 #[derive(clap::Args, Debug)]
 pub struct SynthArgs {
-    /// Output folder; the sequence goes to OUT/<scene>/seq-01, K to OUT/<scene>/camera-intrinsics.txt.
+    /// Output folder; frames go to OUT/<scene>/seq-01, K to OUT/<scene>/camera-intrinsics.txt.
     #[arg(long)]
     pub out: PathBuf,
-    /// Number of frames (30 Hz-like spacing).
+    /// Frames per sequence (30 Hz-like spacing).
     #[arg(long, default_value_t = 100)]
     pub frames: usize,
+    /// Sequences (seq-01, seq-02, ...), each along its own camera path through the same room.
+    #[arg(long, default_value_t = 1)]
+    pub sequences: usize,
     /// Seed of the scene, camera path and noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -37,6 +40,7 @@ pub struct SynthArgs {
 pub fn run(args: &SynthArgs) -> Result<(), CliError> {
     let mut config = SynthConfig::new(args.seed);
     config.frames = args.frames;
+    config.sequences = args.sequences;
     config.width = args.width;
     config.height = args.height;
     config.intrinsics = Intrinsics::for_size(args.width, args.height);
@@ -49,9 +53,10 @@ pub fn run(args: &SynthArgs) -> Result<(), CliError> {
     let start = Instant::now();
     let out = write_sequence(&config, &args.out)?;
     eprintln!(
-        "wrote {} frames to {} in {:.1} s",
+        "wrote {} × {} frames to {}/seq-* in {:.1} s",
+        out.sequence_dirs.len(),
         out.frames,
-        out.sequence_dir.display(),
+        out.scene_dir.display(),
         start.elapsed().as_secs_f64()
     );
     Ok(())

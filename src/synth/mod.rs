@@ -6,17 +6,19 @@
 //! - [`Scene::generate`]`(seed)` builds a room (~4 × 5 × 2.7 m: four walls, floor, ceiling) with a
 //!   table, objects on it, chairs, cabinets, shelves with books, sideboards, bins, lamps and posters:
 //!   yawed boxes and vertical cylinders, each with its own procedural texture (see [`texture`]).
-//! - [`Scene::camera_path`]`(frames)` is a smooth 30 Hz-like trajectory circling the table.
+//! - [`Scene::camera_path`]`(frames)` is a smooth 30 Hz-like trajectory circling the table
+//!   ([`Scene::sequence_path`] gives further, different ones for more sequences).
 //! - [`Scene::render`]`(&camera_to_world, &intrinsics, w, h)` ray-casts colour (Lambert shading from
 //!   one point light plus ambient) and depth along the optical axis (Z, not ray length) in mm;
 //!   [`Scene::render_noisy`] adds Kinect-like noise and holes ([`SensorNoise`]).
-//! - [`write_sequence`]`(&config, out_dir)` writes a whole sequence:
+//! - [`write_sequence`]`(&config, out_dir)` writes one or more sequences of a scene:
 //!
 //! ```text
 //! OUT/<scene>/camera-intrinsics.txt           3×3 K (colour and depth share it: use --no-rescale)
-//! OUT/<scene>/seq-01/frame-XXXXXX.color.png   8-bit RGB
-//! OUT/<scene>/seq-01/frame-XXXXXX.depth.png   16-bit, mm along the optical axis, 0 = invalid
-//! OUT/<scene>/seq-01/frame-XXXXXX.pose.txt    4×4 camera-to-world, row-major, metres
+//! OUT/<scene>/seq-NN/frame-XXXXXX.color.png   8-bit RGB
+//! OUT/<scene>/seq-NN/frame-XXXXXX.depth.png   16-bit, mm along the optical axis, 0 = invalid
+//! OUT/<scene>/seq-NN/frame-XXXXXX.pose.txt    4×4 camera-to-world, row-major, metres
+//!                                             (NumPy `%.18e`, like the 7-Scenes files)
 //! ```
 //!
 //! Camera convention: OpenCV (x right, y down, z forward); col = fx·X/Z + cx, row = fy·Y/Z + cy,

@@ -7,7 +7,7 @@
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 
-use super::rng::SplitMix64;
+use super::rng::{hash2, SplitMix64};
 use super::shapes::{Cuboid, Cylinder, Primitive, Room, Shape, V3};
 use super::texture::{Material, Surface};
 
@@ -293,9 +293,17 @@ impl Scene {
     /// the table with slowly varying height, yaw offset, pitch and a little roll. (The real
     /// redkitchen seq-01 moves 0.7 cm and 0.4° per frame on average, with bursts to 3.6 cm: this
     /// path is a brisk walk, so a 25-frame fragment spans ~0.5 m.) Camera axes follow OpenCV:
-    /// x right, y down, z forward. Depends only on the scene's seed.
+    /// x right, y down, z forward. This is the path of sequence 0 (`seq-01`); see
+    /// [`Scene::sequence_path`].
     pub fn camera_path(&self, frames: usize) -> Vec<Isometry3<f64>> {
-        let mut rng = SplitMix64::new(self.seed ^ 0xCA3E_7A7B);
+        self.sequence_path(0, frames)
+    }
+
+    /// The camera path of sequence `sequence` (0-based; folder `seq-<sequence+1>`): same kind of
+    /// motion as [`Scene::camera_path`], with its own start, direction and sway, so several
+    /// sequences of one room can serve as separate training and test recordings.
+    pub fn sequence_path(&self, sequence: usize, frames: usize) -> Vec<Isometry3<f64>> {
+        let mut rng = SplitMix64::new(hash2(self.seed ^ 0xCA3E_7A7B, sequence as u64));
         let tau = std::f64::consts::TAU;
         let direction = if rng.chance(0.5) { 1.0 } else { -1.0 };
         let mut theta = rng.range(0.0, tau);

@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ImageBuffer, Pixel, PixelWithColorType};
+use nalgebra::Isometry3;
 use rayon::prelude::*;
 
 use super::render::{Intrinsics, SensorNoise};
@@ -18,7 +19,10 @@ use crate::progress::Progress;
 #[derive(Clone, Debug)]
 pub struct SynthConfig {
     pub seed: u64,
+    /// Frames per sequence.
     pub frames: usize,
+    /// Number of sequences (`seq-01`, `seq-02`, …), each along its own camera path.
+    pub sequences: usize,
     pub width: u32,
     pub height: u32,
     pub intrinsics: Intrinsics,
@@ -33,11 +37,13 @@ pub struct SynthConfig {
 }
 
 impl SynthConfig {
-    /// 100 noisy 640×480 frames with the 7-Scenes intrinsics, scene folder `synth-<seed>`.
+    /// One sequence of 100 noisy 640×480 frames with the 7-Scenes intrinsics, scene folder
+    /// `synth-<seed>`.
     pub fn new(seed: u64) -> SynthConfig {
         SynthConfig {
             seed,
             frames: 100,
+            sequences: 1,
             width: 640,
             height: 480,
             intrinsics: Intrinsics::for_size(640, 480),
@@ -54,8 +60,9 @@ impl SynthConfig {
 pub struct SynthOutput {
     /// `OUT/<scene>`, holding `camera-intrinsics.txt`.
     pub scene_dir: PathBuf,
-    /// `OUT/<scene>/seq-01`, holding the frames.
-    pub sequence_dir: PathBuf,
+    /// `OUT/<scene>/seq-01`, `seq-02`, …, holding the frames.
+    pub sequence_dirs: Vec<PathBuf>,
+    /// Frames per sequence.
     pub frames: usize,
 }
 
@@ -162,6 +169,12 @@ fn validate(config: &SynthConfig) -> Result<(), SynthError> {
             config.frames
         ));
     }
+    if !(1..=99).contains(&config.sequences) {
+        return bad(format!(
+            "sequences = {} must be within 1..=99",
+            config.sequences
+        ));
+    }
     if config.width == 0 || config.height == 0 || config.width > 8192 || config.height > 8192 {
         return bad(format!(
             "image size {}×{} must be within 1..=8192",
@@ -226,34 +239,50 @@ pub fn write_sequence(config: &SynthConfig, out_dir: &Path) -> Result<SynthOutpu
         fs::rename(&tmp, &scene_dir).map_err(io_err(&scene_dir))?;
     }
     Ok(SynthOutput {
-        sequence_dir: scene_dir.join("seq-01"),
+        sequence_dirs: (0..config.sequences)
+            .map(|s| scene_dir.join(sequence_name(s)))
+            .collect(),
         scene_dir,
         frames: config.frames,
     })
 }
 
+/// `seq-01` for sequence 0, as in 7-Scenes.
+fn sequence_name(sequence: usize) -> String {
+    format!("seq-{:02}", sequence + 1)
+}
+
 fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError> {
-    let seq = scene_dir.join("seq-01");
-    fs::create_dir_all(&seq).map_err(io_err(&seq))?;
+    for s in 0..config.sequences {
+        let seq = scene_dir.join(sequence_name(s));
+        fs::create_dir_all(&seq).map_err(io_err(&seq))?;
+    }
     let k = &config.intrinsics;
     write_text(
         &scene_dir.join("camera-intrinsics.txt"),
         &format_matrix(&[[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]),
     )?;
     let scene = Scene::generate(config.seed);
-    let poses = scene.camera_path(config.frames);
-    let progress = config
-        .progress
-        .then(|| Progress::new("synth", config.frames));
-    poses.par_iter().enumerate().try_for_each(|(i, pose)| {
+    let jobs: Vec<(usize, usize, Isometry3<f64>)> = (0..config.sequences)
+        .flat_map(|s| {
+            let path = scene.sequence_path(s, config.frames);
+            path.into_iter()
+                .enumerate()
+                .map(move |(i, pose)| (s, i, pose))
+        })
+        .collect();
+    let progress = config.progress.then(|| Progress::new("synth", jobs.len()));
+    jobs.par_iter().try_for_each(|&(s, i, ref pose)| {
         let (rgb, depth) = match &config.noise {
             Some(noise) => {
-                let noise_seed = hash2(config.seed ^ 0x5E75_0A15, i as u64);
+                let noise_seed = hash2(config.seed ^ 0x5E75_0A15, ((s as u64) << 32) | i as u64);
                 scene.render_noisy(pose, k, config.width, config.height, noise, noise_seed)
             }
             None => scene.render(pose, k, config.width, config.height),
         };
-        let stem = seq.join(format!("frame-{i:06}"));
+        let stem = scene_dir
+            .join(sequence_name(s))
+            .join(format!("frame-{i:06}"));
         write_png(&stem.with_extension("color.png"), &rgb)?;
         write_png(&stem.with_extension("depth.png"), &depth)?;
         let m = pose.to_homogeneous();

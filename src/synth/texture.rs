@@ -337,7 +337,7 @@ fn value_noise(x: f32, y: f32, seed: u64) -> f32 {
 /// Fractal sum of value-noise octaves from `wavelength` metres down to the pixel footprint,
 /// roughly in [-0.5, 0.5]. Octaves shorter than 5 footprints fade out and stop at 2.5.
 fn fbm(x: f32, y: f32, wavelength: f32, footprint: f32, seed: u64) -> f32 {
-    const GAIN: f32 = 0.6;
+    const GAIN: f32 = 0.68; // high: fine octaves keep enough contrast to be matchable
     const LACUNARITY: f32 = 2.3; // not 2, so octaves do not line up on a common lattice
     let (rs, rc) = 0.62f32.sin_cos(); // rotate each octave, also against lattice alignment
     let (mut px, mut py) = (x / wavelength, y / wavelength);
@@ -379,9 +379,12 @@ fn coverage(f: f32, w: f32, a: f32, b: f32) -> f32 {
 }
 
 /// A palette colour with ±15 % brightness picked by a cell hash.
+///
+/// Sub-draws from one hash use `rotate_left`, never `>>`: [`unit_f32`] reads the top bits, so a
+/// right shift would confine the value to a small range.
 fn cell_colour(pal: &[Rgb; 4], h: u64, choices: usize) -> Rgb {
     let k = (h % choices as u64) as usize;
-    scale3(&pal[k], 0.85 + 0.3 * unit_f32(h >> 8))
+    scale3(&pal[k], 0.85 + 0.3 * unit_f32(h.rotate_left(8)))
 }
 
 fn checker(u: f32, v: f32, cell: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb {
@@ -400,7 +403,7 @@ fn checker(u: f32, v: f32, cell: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb
             let h = cell_hash(seed, ci, cj);
             let family = if (ci + cj) & 1 == 0 { &pal[0] } else { &pal[1] };
             let c = mix3(family, &pal[2], 0.25 * unit_f32(h));
-            let c = scale3(&c, 0.85 + 0.3 * unit_f32(h >> 8));
+            let c = scale3(&c, 0.85 + 0.3 * unit_f32(h.rotate_left(8)));
             for k in 0..3 {
                 out[k] += w * c[k];
             }
@@ -450,7 +453,15 @@ fn marble(u: f32, v: f32, scale: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb
     // Thin dark veins where the warped field crosses a level set.
     let vein_width = (fp / scale * 6.0).max(0.04);
     let vein = (((t * 9.0).fract() - 0.5).abs() * 2.0 - (1.0 - vein_width)).max(0.0) / vein_width;
-    scale3(&c, 1.0 - 0.35 * vein)
+    let c = scale3(&c, 1.0 - 0.5 * vein);
+    // Terrazzo-like flecks: small sharp blobs where fine noise is high; big smooth marble alone
+    // gives too few matchable features.
+    const FLECK: f32 = 0.012;
+    let f = value_noise(u / FLECK + 31.7, v / FLECK - 5.3, seed ^ 0xF1EC);
+    let w = (fp / FLECK * 0.25).max(0.01); // edge softness in noise units, ~ one pixel
+    let cover = ((f - 0.78) / w + 0.5).clamp(0.0, 1.0);
+    let fleck = if seed & 1 == 0 { &pal[1] } else { &pal[3] };
+    mix3(&c, fleck, 0.8 * cover)
 }
 
 #[allow(clippy::too_many_arguments)] // a pattern's own parameters plus the common ones
@@ -474,7 +485,7 @@ fn brick(
     let inside = coverage(fx, fp / width, mx, 1.0 - mx) * coverage(fy, fp / height, my, 1.0 - my);
     let h = cell_hash(seed, col, row);
     let c = mix3(&pal[0], &pal[1], unit_f32(h));
-    let c = scale3(&c, 0.85 + 0.3 * unit_f32(h >> 8));
+    let c = scale3(&c, 0.85 + 0.3 * unit_f32(h.rotate_left(8)));
     mix3(&pal[2], &c, inside)
 }
 
@@ -484,7 +495,7 @@ fn wood(u: f32, v: f32, plank: f32, ring: f32, fp: f32, pal: &[Rgb; 4], seed: u6
     let (row, fy) = split(y);
     let hr = cell_hash(seed, row, 3);
     let length = 0.6 + 1.2 * unit_f32(hr);
-    let x = u / length + unit_f32(hr >> 20);
+    let x = u / length + unit_f32(hr.rotate_left(20));
     let (col, fx) = split(x);
     let joint = 0.004;
     let inside = coverage(fy, fp / plank, joint / plank, 1.0 - joint / plank)
@@ -501,7 +512,7 @@ fn wood(u: f32, v: f32, plank: f32, ring: f32, fp: f32, pal: &[Rgb; 4], seed: u6
         0.15 // rings finer than the pixel average out
     };
     let streak = fbm(u * 0.08, v, 0.03, fp, pseed ^ 0x5);
-    let light = scale3(&pal[0], 0.85 + 0.3 * unit_f32(hp >> 8));
+    let light = scale3(&pal[0], 0.85 + 0.3 * unit_f32(hp.rotate_left(8)));
     let dark = mix3(&pal[1], &pal[2], 0.3);
     let c = mix3(&light, &dark, (0.7 * ring_t + 0.8 * streak).clamp(0.0, 1.0));
     scale3(&c, 0.35 + 0.65 * inside)
@@ -531,16 +542,16 @@ fn spots(u: f32, v: f32, cell: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb {
     for di in -1..=1 {
         for dj in -1..=1 {
             let h = cell_hash(seed, i + di, j + dj);
-            if unit_f32(h >> 3) < 0.25 {
+            if unit_f32(h.rotate_left(3)) < 0.25 {
                 continue; // some cells stay empty
             }
             let cx = (i + di) as f32 + unit_f32(h);
-            let cy = (j + dj) as f32 + unit_f32(h >> 24);
-            let r = 0.15 + 0.45 * unit_f32(h >> 44);
+            let cy = (j + dj) as f32 + unit_f32(h.rotate_left(24));
+            let r = 0.15 + 0.45 * unit_f32(h.rotate_left(44));
             let d = ((x - cx).powi(2) + (y - cy).powi(2)).sqrt();
             let cover = coverage(d, fp / cell, -1.0, r);
             if cover > 0.0 {
-                let c = cell_colour(pal, h >> 5, 2);
+                let c = cell_colour(pal, h.rotate_left(5), 2);
                 let c = if (h >> 60) & 1 == 0 {
                     c
                 } else {
@@ -585,6 +596,47 @@ mod tests {
                 .sum()
         };
         assert!(rough(0.1) < 0.3 * rough(0.001));
+    }
+
+    #[test]
+    fn spots_cover_part_of_the_surface_with_varied_discs() {
+        let pal = [
+            [1.0, 1.0, 1.0],
+            [0.0, 0.0, 0.0],
+            [0.5, 0.5, 0.5],
+            [0.5, 0.5, 0.5],
+        ];
+        let n = 10_000;
+        // Background is near 0.5..1 grey; discs are white, black or their mix with grey.
+        let dark = (0..n)
+            .filter(|k| {
+                let c = spots(
+                    (k % 100) as f32 * 0.01,
+                    (k / 100) as f32 * 0.01,
+                    0.1,
+                    0.002,
+                    &pal,
+                    77,
+                );
+                c[0] < 0.3
+            })
+            .count();
+        assert!(
+            (0.03..0.4).contains(&(dark as f64 / n as f64)),
+            "dark disc fraction {dark}/{n}"
+        );
+    }
+
+    #[test]
+    fn per_cell_draws_span_their_range() {
+        // Sub-draws of one hash must each be uniform in [0, 1), not squeezed by a shift.
+        let pal = [[1.0, 1.0, 1.0]; 4];
+        let brightness: Vec<f32> = (0..2000)
+            .map(|i| cell_colour(&pal, cell_hash(5, i, 0), 1)[0])
+            .collect();
+        let lo = brightness.iter().cloned().fold(f32::INFINITY, f32::min);
+        let hi = brightness.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+        assert!(lo < 0.87 && hi > 1.13, "brightness range {lo}..{hi}");
     }
 
     #[test]
