@@ -39,6 +39,44 @@ fn same_seed_gives_the_same_bits_and_other_seeds_differ() {
     assert_ne!(rgb_a.as_raw(), rgb_c.as_raw());
 }
 
+#[test]
+fn camera_path_moves_like_a_handheld_30hz_recording() {
+    for seed in [0, 7, 123] {
+        let poses = Scene::generate(seed).camera_path(300);
+        let (mut steps, mut angles) = (Vec::new(), Vec::new());
+        for pair in poses.windows(2) {
+            let delta = pair[0].inverse() * pair[1];
+            steps.push(delta.translation.vector.norm());
+            angles.push(delta.rotation.angle().to_degrees());
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let max = |v: &[f64]| v.iter().cloned().fold(0.0, f64::max);
+        // A few cm and about a degree per frame, never a jump.
+        assert!(
+            (0.015..0.04).contains(&mean(&steps)),
+            "seed {seed}: mean step {}",
+            mean(&steps)
+        );
+        assert!(max(&steps) < 0.05, "seed {seed}: max step {}", max(&steps));
+        assert!(
+            (0.4..2.5).contains(&mean(&angles)),
+            "seed {seed}: mean angle {}",
+            mean(&angles)
+        );
+        assert!(
+            max(&angles) < 4.0,
+            "seed {seed}: max angle {}",
+            max(&angles)
+        );
+        // Smooth: consecutive steps differ little (no kinks).
+        let kink = steps
+            .windows(2)
+            .map(|w| (w[1] - w[0]).abs())
+            .fold(0.0, f64::max);
+        assert!(kink < 0.003, "seed {seed}: step changes by {kink}");
+    }
+}
+
 fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Point3<f64> {
     Point3::new(
         (col as f64 - k.cx) * z / k.fx,
@@ -47,15 +85,25 @@ fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Point3<f64> {
     )
 }
 
-/// Depth (m) of the surface seen through the *sub-pixel* image point (u, v) of `pose`: a 1×1
-/// render whose principal point is shifted so its only pixel looks exactly there.
-fn depth_at_subpixel(scene: &Scene, pose: &Isometry3<f64>, k: &Intrinsics, u: f64, v: f64) -> f64 {
+/// Colour and depth (m) seen through the *sub-pixel* image point (u, v) of `pose`: a 1×1 render
+/// whose principal point is shifted so its only pixel looks exactly there.
+fn render_at_subpixel(
+    scene: &Scene,
+    pose: &Isometry3<f64>,
+    k: &Intrinsics,
+    u: f64,
+    v: f64,
+) -> ([u8; 3], f64) {
     let shifted = Intrinsics {
         cx: k.cx - u,
         cy: k.cy - v,
         ..*k
     };
-    scene.render(pose, &shifted, 1, 1).1.get_pixel(0, 0).0[0] as f64 / 1000.0
+    let (rgb, depth) = scene.render(pose, &shifted, 1, 1);
+    (
+        rgb.get_pixel(0, 0).0,
+        depth.get_pixel(0, 0).0[0] as f64 / 1000.0,
+    )
 }
 
 enum Check {
@@ -78,7 +126,7 @@ fn compare_in_view_j(depth_j: &DepthImage, k: &Intrinsics, p_j: &Point3<f64>, to
     let (c, r) = (u.floor() as u32, v.floor() as u32);
     let around = [(c, r), (c + 1, r), (c, r + 1), (c + 1, r + 1)]
         .map(|(c, r)| depth_j.get_pixel(c, r).0[0] as f64 / 1000.0);
-    if around.iter().any(|&d| d == 0.0) {
+    if around.contains(&0.0) {
         return Check::Skipped;
     }
     let lo = around.iter().cloned().fold(f64::INFINITY, f64::min);
@@ -104,9 +152,10 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
     let k = Intrinsics::for_size(W, H);
     let poses = scene.camera_path(25);
     for (i, j) in [(0usize, 8usize), (3, 24)] {
-        let (_, depth_i) = scene.render(&poses[i], &k, W, H);
+        let (rgb_i, depth_i) = scene.render(&poses[i], &k, W, H);
         let (_, depth_j) = scene.render(&poses[j], &k, W, H);
         let i_to_j = poses[j].inverse() * poses[i];
+        let mut colour_diffs = Vec::new();
         let (mut exact, mut exact_ok, mut bracket, mut bracket_ok, mut occluded) = (0, 0, 0, 0, 0);
         let mut worst_exact = 0.0f64;
         for row in (2..H - 2).step_by(5) {
@@ -126,7 +175,7 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
                 }
                 // The same point through view j's exact sub-pixel ray.
                 let (u, v) = (k.fx * p_j.x / p_j.z + k.cx, k.fy * p_j.y / p_j.z + k.cy);
-                let d = depth_at_subpixel(&scene, &poses[j], &k, u, v);
+                let (colour_j, d) = render_at_subpixel(&scene, &poses[j], &k, u, v);
                 if d < p_j.z - 0.02 {
                     continue; // occluded in view j
                 }
@@ -134,6 +183,17 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
                 let err = (d - p_j.z).abs();
                 exact_ok += (err <= 1.5e-3) as usize;
                 worst_exact = worst_exact.max(err);
+                // Texture lives on the surface and shading is view-independent, so the point has
+                // the same colour in both views, up to the distance-dependent fading of octaves
+                // finer than a pixel and edge anti-aliasing widths (both follow the pixel
+                // footprint, which changes with distance), and the sub-mm shift of the point:
+                // measured median 0-1 and 90th percentile 1-5 levels.
+                let colour_i = rgb_i.get_pixel(col, row).0;
+                let diff = (0..3)
+                    .map(|c| (colour_i[c] as i32 - colour_j[c] as i32).abs())
+                    .max()
+                    .unwrap();
+                colour_diffs.push(diff);
             }
         }
         assert!(
@@ -149,6 +209,13 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
         assert!(
             exact_ok as f64 >= 0.995 * exact as f64,
             "frames {i}->{j}: {exact_ok}/{exact} within 1.5 mm, worst {worst_exact}"
+        );
+        colour_diffs.sort_unstable();
+        let median = colour_diffs[colour_diffs.len() / 2];
+        let p90 = colour_diffs[colour_diffs.len() * 9 / 10];
+        assert!(
+            median <= 2 && p90 <= 8,
+            "frames {i}->{j}: colour differences median {median}, 90th percentile {p90}"
         );
         assert!(
             occluded < bracket,
@@ -248,7 +315,10 @@ fn written_sequence_parses_back() {
     config.noise = None;
     let written = write_sequence(&config, &out).unwrap();
     assert_eq!(written.scene_dir, out.join("synth-6"));
-    assert_eq!(written.sequence_dir, out.join("synth-6").join("seq-01"));
+    assert_eq!(
+        written.sequence_dirs,
+        vec![out.join("synth-6").join("seq-01")]
+    );
     let listing: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
         .map(|e| e.unwrap().file_name().into_string().unwrap())
@@ -272,7 +342,7 @@ fn written_sequence_parses_back() {
     let scene = Scene::generate(6);
     let poses = scene.camera_path(3);
     for (i, pose) in poses.iter().enumerate() {
-        let stem = written.sequence_dir.join(format!("frame-{i:06}"));
+        let stem = written.sequence_dirs[0].join(format!("frame-{i:06}"));
         let m = parse_matrix(&stem.with_extension("pose.txt"));
         let m = Matrix4::from_fn(|r, c| m[r][c]);
         // `%.18e` keeps 19 significant digits, enough to round-trip every f64 exactly.
@@ -295,7 +365,9 @@ fn written_sequence_parses_back() {
         assert_eq!(colour.to_rgb8().as_raw(), rgb.as_raw());
         assert_eq!(depth.to_luma16().as_raw(), d.as_raw());
     }
-    assert!(!written.sequence_dir.join("frame-000003.pose.txt").exists());
+    assert!(!written.sequence_dirs[0]
+        .join("frame-000003.pose.txt")
+        .exists());
     std::fs::remove_dir_all(&out).unwrap();
 }
 
@@ -311,6 +383,39 @@ fn write_sequence_rejects_bad_configs_without_touching_disk() {
     let err = write_sequence(&config, &out).unwrap_err().to_string();
     assert!(err.contains("scene name"), "{err}");
     assert!(!out.exists());
+}
+
+#[test]
+fn several_sequences_share_the_room_but_not_the_path() {
+    let out = temp_dir("sequences");
+    let mut config = SynthConfig::new(8);
+    config.frames = 2;
+    config.sequences = 2;
+    config.width = 48;
+    config.height = 36;
+    config.intrinsics = Intrinsics::for_size(48, 36);
+    let written = write_sequence(&config, &out).unwrap();
+    assert_eq!(written.sequence_dirs.len(), 2);
+    let read = |s: usize, name: &str| std::fs::read(written.sequence_dirs[s].join(name)).unwrap();
+    assert_ne!(
+        read(0, "frame-000001.pose.txt"),
+        read(1, "frame-000001.pose.txt")
+    );
+    // Sequence 1 of a two-sequence scene is the single sequence of a one-sequence scene.
+    config.sequences = 1;
+    config.scene_name = "single".into();
+    let single = write_sequence(&config, &out).unwrap();
+    for name in [
+        "frame-000001.pose.txt",
+        "frame-000001.color.png",
+        "frame-000001.depth.png",
+    ] {
+        assert_eq!(
+            read(0, name),
+            std::fs::read(single.sequence_dirs[0].join(name)).unwrap()
+        );
+    }
+    std::fs::remove_dir_all(&out).unwrap();
 }
 
 fn matr(args: &[&str]) -> std::process::Output {
