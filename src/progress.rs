@@ -50,11 +50,15 @@ impl Progress {
         }
     }
 
-    /// Draws the final state and ends the line.
+    /// Draws the final state and ends the line (off a terminal, only if `tick` has not already
+    /// printed the final count).
     pub fn finish(&self) {
-        self.draw(self.done.load(Ordering::Relaxed));
+        let done = self.done.load(Ordering::Relaxed);
         if self.terminal {
+            self.draw(done);
             eprintln!();
+        } else if done != self.total {
+            self.draw(done);
         }
     }
 
