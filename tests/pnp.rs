@@ -398,9 +398,24 @@ fn ransac_rejects_invalid_input_with_typed_errors() {
         }
     ));
     for bad in [
-        Intrinsics::new(0.0, 585.0, 320.0, 240.0),
-        Intrinsics::new(585.0, -1.0, 320.0, 240.0),
-        Intrinsics::new(585.0, 585.0, f64::NAN, 240.0),
+        Intrinsics {
+            fx: 0.0,
+            fy: 585.0,
+            cx: 320.0,
+            cy: 240.0,
+        },
+        Intrinsics {
+            fx: 585.0,
+            fy: -1.0,
+            cx: 320.0,
+            cy: 240.0,
+        },
+        Intrinsics {
+            fx: 585.0,
+            fy: 585.0,
+            cx: f64::NAN,
+            cy: 240.0,
+        },
     ] {
         assert!(matches!(
             err(&s.points, &s.pixels, bad, p),

@@ -33,7 +33,7 @@ fn load(name: &str) -> (Vec<f64>, Vec<usize>) {
 
 fn intrinsics() -> Intrinsics {
     let (k, _) = load("intrinsics.npy");
-    Intrinsics::new(k[0], k[1], k[2], k[3])
+    Intrinsics::new(k[0], k[1], k[2], k[3]).unwrap()
 }
 
 fn pose34(v: &[f64]) -> Pose {

@@ -81,8 +81,7 @@ fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
     let [fx, fy, cx, cy] = values[..] else {
         return Err(format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy").into());
     };
-    let k = Intrinsics::new(fx, fy, cx, cy);
-    k.validate().map_err(|e| format!("--intrinsics: {e}"))?;
+    let k = Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("--intrinsics: {e}"))?;
     Ok(k)
 }
 

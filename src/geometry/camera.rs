@@ -64,6 +64,26 @@ impl Intrinsics {
         Ok(Intrinsics { fx, fy, cx, cy })
     }
 
+    /// The 7-Scenes depth camera (585, 585, 320, 240) scaled to a `width × height` image: focal
+    /// length scales with the width (square pixels), the principal point sits at the centre.
+    pub fn for_size(width: u32, height: u32) -> Intrinsics {
+        let f = 585.0 * width as f64 / 640.0;
+        Intrinsics {
+            fx: f,
+            fy: f,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+        }
+    }
+
+    /// Pixel (row, col) to normalised image coordinates (x, y) with x along columns.
+    pub fn normalise(&self, row_col: [f64; 2]) -> nalgebra::Vector2<f64> {
+        nalgebra::Vector2::new(
+            (row_col[1] - self.cx) / self.fx,
+            (row_col[0] - self.cy) / self.fy,
+        )
+    }
+
     /// From `[fx, fy, cx, cy]` (the CONTRACTS.md order).
     pub fn from_array(k: [f64; 4]) -> Result<Self, CameraError> {
         Self::new(k[0], k[1], k[2], k[3])

@@ -24,36 +24,14 @@ pub use refine::{refine_lm, Loss};
 use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
 use std::fmt;
 
-/// Pinhole intrinsics: col = fx·X/Z + cx, row = fy·Y/Z + cy.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-}
+pub use crate::geometry::Intrinsics;
 
-impl Intrinsics {
-    pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Self {
-        Intrinsics { fx, fy, cx, cy }
-    }
-
-    /// Finite values and positive focal lengths, or the reason why not.
-    pub fn validate(&self) -> Result<(), PnpError> {
-        let all = [self.fx, self.fy, self.cx, self.cy];
-        if all.iter().any(|v| !v.is_finite()) || self.fx <= 0.0 || self.fy <= 0.0 {
-            return Err(PnpError::BadIntrinsics(*self));
-        }
-        Ok(())
-    }
-
-    /// Pixel (row, col) to normalised image coordinates (x, y) with x along columns.
-    pub fn normalise(&self, row_col: [f64; 2]) -> Vector2<f64> {
-        Vector2::new(
-            (row_col[1] - self.cx) / self.fx,
-            (row_col[0] - self.cy) / self.fy,
-        )
-    }
+/// Finite values and positive focal lengths, or the reason why not (the fields are public, so a
+/// caller may have built the struct without [`Intrinsics::new`]'s check).
+pub fn check_intrinsics(k: &Intrinsics) -> Result<(), PnpError> {
+    Intrinsics::new(k.fx, k.fy, k.cx, k.cy)
+        .map(|_| ())
+        .map_err(|_| PnpError::BadIntrinsics(*k))
 }
 
 /// A rigid transform x_cam = R·x + t.

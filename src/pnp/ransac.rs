@@ -29,7 +29,7 @@
 use super::epnp::{epnp, principal_axes};
 use super::p3p::p3p;
 use super::refine::{refine_lm, Loss};
-use super::{Intrinsics, PnpError, Pose};
+use super::{check_intrinsics, Intrinsics, PnpError, Pose};
 use crate::rng::SplitMix64;
 use nalgebra::{Matrix4, Vector2, Vector3};
 use std::fmt;
@@ -153,7 +153,7 @@ pub fn solve_pnp_ransac(
     k: &Intrinsics,
     params: &RansacParams,
 ) -> Result<PnpResult, PnpError> {
-    k.validate()?;
+    check_intrinsics(k)?;
     if !(params.threshold_px.is_finite() && params.threshold_px > 0.0) {
         return Err(PnpError::BadParameter {
             name: "threshold_px",

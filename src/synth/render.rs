@@ -11,33 +11,7 @@ use super::shapes::{Ray, V3};
 /// A 16-bit depth map in millimetres along the optical axis; 0 = no measurement.
 pub type DepthImage = ImageBuffer<Luma<u16>, Vec<u16>>;
 
-/// Pinhole intrinsics: col = fx·X/Z + cx, row = fy·Y/Z + cy (camera x right, y down, z forward).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-}
-
-impl Intrinsics {
-    /// The 7-Scenes depth camera (585, 585, 320, 240) scaled to a `width × height` image: focal
-    /// length scales with the width (square pixels), the principal point sits at the centre.
-    pub fn for_size(width: u32, height: u32) -> Intrinsics {
-        let f = 585.0 * width as f64 / 640.0;
-        Intrinsics {
-            fx: f,
-            fy: f,
-            cx: width as f64 / 2.0,
-            cy: height as f64 / 2.0,
-        }
-    }
-
-    /// `[fx, fy, cx, cy]`, the project's usual order.
-    pub fn to_array(&self) -> [f64; 4] {
-        [self.fx, self.fy, self.cx, self.cy]
-    }
-}
+pub use crate::geometry::Intrinsics;
 
 /// Kinect-v1-like degradations applied by [`Scene::render_noisy`]. All randomness is a hash of
 /// (seed, pixel), so the result does not depend on thread scheduling.

@@ -10,7 +10,7 @@ pub const WIDTH: f64 = 640.0;
 pub const HEIGHT: f64 = 480.0;
 
 pub fn kinect() -> Intrinsics {
-    Intrinsics::new(585.0, 585.0, 320.0, 240.0)
+    Intrinsics::seven_scenes()
 }
 
 pub struct Synthetic {
