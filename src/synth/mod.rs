@@ -33,7 +33,6 @@
 //! ```
 
 mod render;
-pub mod rng;
 mod scene;
 mod sequence;
 pub mod shapes;

@@ -4,9 +4,9 @@ use image::{ImageBuffer, Luma, RgbImage};
 use nalgebra::Isometry3;
 use rayon::prelude::*;
 
-use super::rng::{approx_normal_from_hash, hash2, unit_f64, SplitMix64};
 use super::scene::Scene;
 use super::shapes::{Ray, V3};
+use crate::rng::{approx_normal_from_hash, hash2, unit_f64, SplitMix64};
 
 /// A 16-bit depth map in millimetres along the optical axis; 0 = no measurement.
 pub type DepthImage = ImageBuffer<Luma<u16>, Vec<u16>>;
@@ -319,7 +319,7 @@ fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
     let mut rng = SplitMix64::new(seed ^ 0xB10B);
     let scale = w as f64 / 640.0;
     let expected = noise.blobs_per_frame * (w * h) as f64 / (640.0 * 480.0);
-    let count = (expected + rng.unit()).floor() as usize;
+    let count = (expected + rng.next_f64()).floor() as usize;
     for _ in 0..count {
         let (cr, cc) = (rng.range(0.0, h as f64), rng.range(0.0, w as f64));
         let (ar, ac) = (rng.range(1.5, 6.0) * scale, rng.range(1.5, 6.0) * scale);

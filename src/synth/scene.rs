@@ -7,9 +7,9 @@
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 
-use super::rng::{hash2, SplitMix64};
 use super::shapes::{Cuboid, Cylinder, Primitive, Room, Shape, V3};
 use super::texture::{Material, Surface};
+use crate::rng::{hash2, SplitMix64};
 
 /// A generated room: geometry, materials and lighting. Build with [`Scene::generate`].
 pub struct Scene {
@@ -234,7 +234,7 @@ impl Scene {
             let mut s = rng.range(0.0, 0.3);
             while s < wall.length - 0.5 {
                 let width = rng.range(0.5, 1.2).min(wall.length - s - 0.02);
-                let kind = rng.unit();
+                let kind = rng.next_f64();
                 let mid = s + width / 2.0;
                 if kind < 0.3 {
                     cabinet(&mut b, rng, &mut looks, wall, mid, width);

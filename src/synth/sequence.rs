@@ -11,9 +11,9 @@ use nalgebra::Isometry3;
 use rayon::prelude::*;
 
 use super::render::{Intrinsics, SensorNoise};
-use super::rng::hash2;
 use super::scene::Scene;
 use crate::progress::Progress;
+use crate::rng::hash2;
 
 /// What [`write_sequence`] renders.
 #[derive(Clone, Debug)]

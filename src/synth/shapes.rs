@@ -300,7 +300,7 @@ impl Room {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::synth::rng::SplitMix64;
+    use crate::rng::SplitMix64;
 
     /// Brute-force oracle: march along the ray in small steps and return the first `t` inside.
     fn march(contains: impl Fn(&V3) -> bool, ray: &Ray, t_end: f64, step: f64) -> Option<f64> {

@@ -7,7 +7,7 @@
 //! edges are box-filtered over the pixel footprint, so textures do not alias into view-dependent
 //! noise.
 
-use super::rng::{hash2, unit_f32, SplitMix64};
+use crate::rng::{hash2, unit_f32, SplitMix64};
 
 pub type Rgb = [f32; 3];
 
@@ -107,9 +107,9 @@ impl Material {
         } else {
             rng.range(-0.8, 0.8) as f32
         };
-        let hue = rng.unit();
+        let hue = rng.next_f64();
         let wood_hue = rng.range(0.04, 0.11);
-        let pick = rng.unit();
+        let pick = rng.next_f64();
         let (pattern, palette, detail) = match surface {
             Surface::Wall => {
                 let pal = palette(rng, hue, (0.1, 0.6), (0.45, 0.95));
