@@ -218,25 +218,31 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
         }
     }
     jobs.into_par_iter()
-        .for_each_init(Vec::new, |cols, ((n, r0, r1), dst)| {
+        .for_each_init(Vec::new, |cols, ((n, r0, r1), mut dst)| {
             let xs = &x.data()[n * chw..(n + 1) * chw];
             let nb = (r1 - r0) * g.ow;
+            // The bias is written into the (cache-resident) block and the product added to it,
+            // instead of a separate pass over the whole output.
+            if let Some(b) = b {
+                for (o, &bias) in b.data().iter().enumerate() {
+                    dst.as_mut().row_mut(o).fill(bias);
+                }
+            }
+            let accumulate = b.is_some();
             if g.is_pointwise() {
                 let xv = view(xs, g.c, g.h * g.w, false).subcols(r0 * g.ow, nb);
-                gemm_with(dst, false, wv, xv, Par::Seq);
+                gemm_with(dst, accumulate, wv, xv, Par::Seq);
             } else {
                 im2col(&g, xs, r0, r1, cols);
-                gemm_with(dst, false, wv, view(cols, g.ckk(), nb, false), Par::Seq);
+                gemm_with(
+                    dst,
+                    accumulate,
+                    wv,
+                    view(cols, g.ckk(), nb, false),
+                    Par::Seq,
+                );
             }
         });
-    if let Some(b) = b {
-        out.par_chunks_mut(ohw.max(1))
-            .enumerate()
-            .for_each(|(i, plane)| {
-                let bias = b.data()[i % g.o];
-                plane.iter_mut().for_each(|v| *v += bias);
-            });
-    }
     Ok(Tensor::from_parts(vec![g.n, g.o, g.oh, g.ow], out))
 }
 
