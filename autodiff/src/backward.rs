@@ -118,26 +118,15 @@ fn rule(tape: &Tape, op: &Op, y: &Tensor, g: Tensor) -> Result<Vec<(Var, Tensor)
         ),
 
         // Broadcasting ops: the local derivative at the broadcast shape, summed back down.
-        Op::Add { a, b } => {
-            give(
-                *a,
-                need(*a).then(|| ew::reduce_to_shape(g.clone(), val(*a).unwrap().shape())),
-            );
-            give(
-                *b,
-                need(*b).then(|| ew::reduce_to_shape(g.clone(), val(*b).unwrap().shape())),
-            );
-        }
-        Op::Sub { a, b } => {
-            give(
-                *a,
-                need(*a).then(|| ew::reduce_to_shape(g.clone(), val(*a).unwrap().shape())),
-            );
-            give(
-                *b,
-                need(*b)
-                    .then(|| ew::reduce_to_shape(ew::map(&g, |v| -v), val(*b).unwrap().shape())),
-            );
+        Op::Add { a, b } | Op::Sub { a, b } => {
+            let (sa, sb) = (val(*a)?.shape(), val(*b)?.shape());
+            let gb = if matches!(op, Op::Sub { .. }) {
+                ew::map(&g, |v| -v)
+            } else {
+                g.clone()
+            };
+            give(*a, need(*a).then(|| ew::reduce_to_shape(g, sa)));
+            give(*b, need(*b).then(|| ew::reduce_to_shape(gb, sb)));
         }
         Op::Mul { a, b } => {
             let (av, bv) = (val(*a)?, val(*b)?);
