@@ -459,7 +459,8 @@ mod tests {
     fn im2col_path_matches_naive_over_geometries() {
         let mut rng = SplitMix64::new(4);
         // (N, C, H, W, O, kh, kw, stride, pad, dilation): 3×3, 7×7 s2 (E1), 1×1 fast path,
-        // 1×1 strided, dilated, rectangular, and one with several row blocks (W = 70 > BLOCK/5).
+        // 1×1 strided, dilated, rectangular, and three (3×3, 3×3 s2, 1×1) with several row
+        // blocks per sample.
         let cases = [
             (1, 3, 9, 11, 4, 3, 3, 1, 1, 1),
             (2, 2, 13, 12, 3, 7, 7, 2, 3, 1),
@@ -467,7 +468,9 @@ mod tests {
             (1, 4, 9, 9, 2, 1, 1, 2, 0, 1),
             (1, 2, 10, 10, 3, 3, 3, 1, 2, 2),
             (1, 3, 8, 9, 2, 2, 3, 3, 1, 1),
-            (1, 2, 23, 70, 3, 3, 3, 1, 1, 1),
+            (2, 2, 23, 70, 3, 3, 3, 1, 1, 1),
+            (2, 3, 30, 80, 2, 3, 3, 2, 1, 1),
+            (2, 4, 20, 64, 3, 1, 1, 1, 0, 1),
             (1, 1, 5, 5, 2, 5, 5, 1, 0, 1),
         ];
         for &(n, c, h, wd, o, kh, kw, s, p, d) in &cases {
