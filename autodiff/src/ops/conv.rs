@@ -352,9 +352,14 @@ pub(crate) fn conv2d_backward(
         Tensor::from_parts(x.shape().to_vec(), dx)
     });
     let db = need_b.then(|| {
+        let plane_sums: Vec<f64> = gy
+            .data()
+            .par_chunks(ohw.max(1))
+            .map(|plane| plane.iter().map(|&v| v as f64).sum())
+            .collect();
         let mut db = vec![0.0f64; g.o];
-        for (i, plane) in gy.data().chunks(ohw.max(1)).enumerate() {
-            db[i % g.o] += plane.iter().map(|&v| v as f64).sum::<f64>();
+        for (i, s) in plane_sums.into_iter().enumerate() {
+            db[i % g.o] += s;
         }
         Tensor::from_parts(vec![g.o], db.into_iter().map(|v| v as f32).collect())
     });
