@@ -218,25 +218,31 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
         }
     }
     jobs.into_par_iter()
-        .for_each_init(Vec::new, |cols, ((n, r0, r1), dst)| {
+        .for_each_init(Vec::new, |cols, ((n, r0, r1), mut dst)| {
             let xs = &x.data()[n * chw..(n + 1) * chw];
             let nb = (r1 - r0) * g.ow;
+            // The bias is written into the (cache-resident) block and the product added to it,
+            // instead of a separate pass over the whole output.
+            if let Some(b) = b {
+                for (o, &bias) in b.data().iter().enumerate() {
+                    dst.as_mut().row_mut(o).fill(bias);
+                }
+            }
+            let accumulate = b.is_some();
             if g.is_pointwise() {
                 let xv = view(xs, g.c, g.h * g.w, false).subcols(r0 * g.ow, nb);
-                gemm_with(dst, false, wv, xv, Par::Seq);
+                gemm_with(dst, accumulate, wv, xv, Par::Seq);
             } else {
                 im2col(&g, xs, r0, r1, cols);
-                gemm_with(dst, false, wv, view(cols, g.ckk(), nb, false), Par::Seq);
+                gemm_with(
+                    dst,
+                    accumulate,
+                    wv,
+                    view(cols, g.ckk(), nb, false),
+                    Par::Seq,
+                );
             }
         });
-    if let Some(b) = b {
-        out.par_chunks_mut(ohw.max(1))
-            .enumerate()
-            .for_each(|(i, plane)| {
-                let bias = b.data()[i % g.o];
-                plane.iter_mut().for_each(|v| *v += bias);
-            });
-    }
     Ok(Tensor::from_parts(vec![g.n, g.o, g.oh, g.ow], out))
 }
 
@@ -346,9 +352,14 @@ pub(crate) fn conv2d_backward(
         Tensor::from_parts(x.shape().to_vec(), dx)
     });
     let db = need_b.then(|| {
+        let plane_sums: Vec<f64> = gy
+            .data()
+            .par_chunks(ohw.max(1))
+            .map(|plane| plane.iter().map(|&v| v as f64).sum())
+            .collect();
         let mut db = vec![0.0f64; g.o];
-        for (i, plane) in gy.data().chunks(ohw.max(1)).enumerate() {
-            db[i % g.o] += plane.iter().map(|&v| v as f64).sum::<f64>();
+        for (i, s) in plane_sums.into_iter().enumerate() {
+            db[i % g.o] += s;
         }
         Tensor::from_parts(vec![g.o], db.into_iter().map(|v| v as f32).collect())
     });
@@ -453,7 +464,8 @@ mod tests {
     fn im2col_path_matches_naive_over_geometries() {
         let mut rng = SplitMix64::new(4);
         // (N, C, H, W, O, kh, kw, stride, pad, dilation): 3×3, 7×7 s2 (E1), 1×1 fast path,
-        // 1×1 strided, dilated, rectangular, and one with several row blocks (W = 70 > BLOCK/5).
+        // 1×1 strided, dilated, rectangular, and three (3×3, 3×3 s2, 1×1) with several row
+        // blocks per sample.
         let cases = [
             (1, 3, 9, 11, 4, 3, 3, 1, 1, 1),
             (2, 2, 13, 12, 3, 7, 7, 2, 3, 1),
@@ -461,7 +473,9 @@ mod tests {
             (1, 4, 9, 9, 2, 1, 1, 2, 0, 1),
             (1, 2, 10, 10, 3, 3, 3, 1, 2, 2),
             (1, 3, 8, 9, 2, 2, 3, 3, 1, 1),
-            (1, 2, 23, 70, 3, 3, 3, 1, 1, 1),
+            (2, 2, 23, 70, 3, 3, 3, 1, 1, 1),
+            (2, 3, 30, 80, 2, 3, 3, 2, 1, 1),
+            (2, 4, 20, 64, 3, 1, 1, 1, 0, 1),
             (1, 1, 5, 5, 2, 5, 5, 1, 0, 1),
         ];
         for &(n, c, h, wd, o, kh, kw, s, p, d) in &cases {
