@@ -14,5 +14,7 @@ pub mod data;
 pub mod geometry;
 pub mod pnp;
 pub mod progress;
-pub mod rng;
 pub mod synth;
+
+/// The one seeded PRNG, shared with the engine.
+pub use autodiff::rng;
