@@ -78,7 +78,11 @@ fn pose_txt_reader_checks_shape_and_rigidity() {
     let p = tmp.path().join("frame-000000.pose.txt");
     std::fs::write(&p, "0 -1 0 0.5\n1 0 0 -2\n0 0 1 3\n0 0 0 1\n").unwrap();
     let pose = read_pose_txt(&p).unwrap();
-    assert_eq!(pose.apply(&[1.0, 0.0, 0.0]), [0.5, -1.0, 3.0]);
+    let moved = pose.apply(&[1.0, 0.0, 0.0]);
+    assert!(
+        (0..3).all(|i| (moved[i] - [0.5, -1.0, 3.0][i]).abs() < 1e-12),
+        "{moved:?}"
+    );
     for (text, kind) in [
         ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", "count"),
         ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 x\n", "number"),

@@ -16,6 +16,7 @@ use super::sequence::{Frame, Sequence};
 use super::splits::{rgbd_v2_split, seven_scenes_split, Split};
 use super::DataError;
 use crate::geometry::camera::back_project;
+use crate::geometry::search::dist2;
 use crate::geometry::{grid_subsample, DepthImage, Intrinsics, PointIndex, Rigid, SearchError};
 use crate::progress::Progress;
 use rayon::prelude::*;
@@ -136,22 +137,145 @@ pub fn fuse_fragment(
     })
 }
 
-/// Fraction of `image_points` (image camera frame) within [`OVERLAP_RADIUS`] of a fragment point,
-/// the points being moved into the fragment frame by `image_to_fragment` first. Exact (every point
-/// is tested); 0 for an image without valid depth.
+/// A fragment prepared for overlap queries: its k-d tree and a dilated occupancy grid.
+pub struct FragmentIndex {
+    pub tree: PointIndex,
+    near: NearGrid,
+}
+
+impl FragmentIndex {
+    pub fn new(points: &[[f32; 3]]) -> Result<Self, SearchError> {
+        Ok(FragmentIndex {
+            tree: PointIndex::new(points)?,
+            near: NearGrid::new(points),
+        })
+    }
+}
+
+/// Cells of side slightly more than [`OVERLAP_RADIUS`] over the fragment's bounding box, each
+/// flagged when it or one of its 26 neighbours holds a fragment point. A point within the radius
+/// of a query differs from it by less than one cell per axis, so it lies in the query's cell or a
+/// neighbour: an unflagged cell (or one outside the box) proves that no point is near.
+struct NearGrid {
+    origin: [f64; 3],
+    dims: [usize; 3],
+    flags: Vec<bool>,
+}
+
+/// Cells beyond which the grid is not built (a huge fragment then goes to the tree only).
+const MAX_GRID_CELLS: usize = 1 << 26;
+
+impl NearGrid {
+    const CELL: f64 = OVERLAP_RADIUS * (1.0 + 1e-6);
+
+    fn new(points: &[[f32; 3]]) -> NearGrid {
+        let mut min = [f64::INFINITY; 3];
+        let mut max = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                min[a] = min[a].min(p[a] as f64);
+                max[a] = max[a].max(p[a] as f64);
+            }
+        }
+        // Two cells of padding on each side: room for the dilation whatever the rounding.
+        let origin = min.map(|m| m - 2.0 * Self::CELL);
+        let dims: [usize; 3] =
+            std::array::from_fn(|a| ((max[a] - origin[a]) / Self::CELL).floor() as usize + 3);
+        let cells = dims.iter().product::<usize>();
+        if points.is_empty() || cells > MAX_GRID_CELLS {
+            return NearGrid {
+                origin,
+                dims: [0; 3],
+                flags: Vec::new(),
+            };
+        }
+        let mut flags = vec![false; cells];
+        let mut grid = NearGrid {
+            origin,
+            dims,
+            flags: Vec::new(),
+        };
+        for p in points {
+            let c = grid.cell(p).expect("inside the padded box");
+            for dz in 0..3 {
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        flags[grid.flat([c[0] + dx - 1, c[1] + dy - 1, c[2] + dz - 1])] = true;
+                    }
+                }
+            }
+        }
+        grid.flags = flags;
+        grid
+    }
+
+    fn cell(&self, p: &[f32; 3]) -> Option<[usize; 3]> {
+        let mut c = [0usize; 3];
+        for a in 0..3 {
+            let x = ((p[a] as f64 - self.origin[a]) / Self::CELL).floor();
+            if !(x >= 0.0 && x < self.dims[a] as f64) {
+                return None;
+            }
+            c[a] = x as usize;
+        }
+        Some(c)
+    }
+
+    fn flat(&self, c: [usize; 3]) -> usize {
+        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
+    }
+
+    /// False only when no fragment point can lie within the radius of `q`.
+    fn maybe_near(&self, q: &[f32; 3]) -> bool {
+        if self.flags.is_empty() {
+            return true;
+        }
+        self.cell(q).is_some_and(|c| self.flags[self.flat(c)])
+    }
+}
+
+/// Fraction of `image_points` (image camera frame) within [`OVERLAP_RADIUS`] of a fragment point
+/// (inclusive, f64 distances of the f32 points, the rule of [`PointIndex`]), the points being moved
+/// into the fragment frame by `image_to_fragment` first; 0 for an image without valid depth.
+///
+/// Exact, but most pixels need no tree query: consecutive valid pixels are neighbours in 3D, so
+/// the fragment point that made the last pixel a hit usually settles the next one, and pixels far
+/// from the fragment are rejected by its occupancy grid. Only the rest ask the k-d tree.
 pub fn overlap(
     image_points: &[[f32; 3]],
     image_to_fragment: &Rigid,
-    fragment: &PointIndex,
+    fragment: &FragmentIndex,
 ) -> Result<f64, SearchError> {
     if image_points.is_empty() {
         return Ok(0.0);
     }
-    let hits = fragment.count_within(
-        &image_to_fragment.apply_points(image_points),
-        OVERLAP_RADIUS,
-    )?;
-    Ok(hits as f64 / image_points.len() as f64)
+    Ok(
+        count_overlapping(image_points.iter(), image_to_fragment, fragment)? as f64
+            / image_points.len() as f64,
+    )
+}
+
+fn count_overlapping<'a>(
+    points: impl Iterator<Item = &'a [f32; 3]>,
+    image_to_fragment: &Rigid,
+    fragment: &FragmentIndex,
+) -> Result<usize, SearchError> {
+    let r2 = OVERLAP_RADIUS * OVERLAP_RADIUS;
+    let supports = fragment.tree.points();
+    let mut last_support: Option<[f32; 3]> = None;
+    let mut hits = 0;
+    for p in points {
+        let q = image_to_fragment.apply_f32(p);
+        if last_support.is_some_and(|f| dist2(&q, &f) <= r2) {
+            hits += 1;
+        } else if fragment.near.maybe_near(&q) {
+            if let Some(n) = fragment.tree.within(&q, OVERLAP_RADIUS, 1)?.first() {
+                last_support = Some(supports[n.index as usize]);
+                hits += 1;
+            }
+        }
+    }
+    Ok(hits)
 }
 
 /// Every how many valid pixels the screening pass of [`screened_overlap`] tests.
@@ -168,17 +292,17 @@ const SCREEN_MIN_POINTS: usize = 20_000;
 pub fn screened_overlap(
     image_points: &[[f32; 3]],
     image_to_fragment: &Rigid,
-    fragment: &PointIndex,
+    fragment: &FragmentIndex,
     min_overlap: f64,
 ) -> Result<Option<f64>, SearchError> {
     if image_points.len() >= SCREEN_MIN_POINTS {
-        let sample: Vec<[f32; 3]> = image_points
-            .iter()
-            .step_by(SCREEN_STEP)
-            .map(|p| image_to_fragment.apply_f32(p))
-            .collect();
-        let hits = fragment.count_within(&sample, OVERLAP_RADIUS)?;
-        if (hits as f64 / sample.len() as f64) < min_overlap - SCREEN_MARGIN {
+        let hits = count_overlapping(
+            image_points.iter().step_by(SCREEN_STEP),
+            image_to_fragment,
+            fragment,
+        )?;
+        let tested = image_points.len().div_ceil(SCREEN_STEP);
+        if (hits as f64 / tested as f64) < min_overlap - SCREEN_MARGIN {
             return Ok(None);
         }
     }
@@ -286,7 +410,7 @@ fn prepare_sequence(
     let indexes = fragments
         .par_iter()
         .map(|f| {
-            PointIndex::new(&f.points).map_err(|e| {
+            FragmentIndex::new(&f.points).map_err(|e| {
                 DataError::format(
                     &seq.frames[f.index * FRAMES_PER_FRAGMENT].depth,
                     format!("fragment {}: {e}", f.first_frame),

@@ -9,7 +9,7 @@
 
 use super::DataError;
 use crate::geometry::{Intrinsics, Rigid};
-use nalgebra::{Matrix3, Matrix4, Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -40,47 +40,10 @@ pub const INTRINSICS_FILE: &str = "camera-intrinsics.txt";
 /// overrides these.
 pub const RGBD_V2_INTRINSICS: [f64; 4] = [570.3, 570.3, 320.0, 240.0];
 
-/// How far a pose file's rotation may be from orthonormal (max |RᵀR − I| entry) before it is
-/// rejected. 7-Scenes poses (KinectFusion, printed to 7 digits) deviate by up to 3e-4 on the
-/// real excerpt, beyond [`crate::geometry::se3::RIGIDITY_TOLERANCE`]; a scaled or sheared matrix
-/// deviates by far more than 1e-2.
-pub const POSE_ORTHONORMALITY_TOLERANCE: f64 = 1e-2;
-
-/// A rigid transform from a row-major 4×4 that is rigid up to print precision. A rotation within
-/// the geometry layer's tolerance is kept as written (bit-exact); a noisier one is replaced by the
-/// nearest rotation matrix (SVD, U·Vᵀ). The translation is kept.
-pub fn rigid_from_noisy_rows(rows: &[[f64; 4]; 4]) -> Result<Rigid, String> {
-    let m = Matrix4::from_fn(|r, c| rows[r][c]);
-    if m.iter().any(|v| !v.is_finite()) {
-        return Err("has a NaN or infinite entry".into());
-    }
-    let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
-    if last != [0.0, 0.0, 0.0, 1.0] {
-        return Err(format!("last row is {last:?}, expected [0, 0, 0, 1]"));
-    }
-    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
-    let deviation = (r.transpose() * r - Matrix3::identity()).amax();
-    if deviation > POSE_ORTHONORMALITY_TOLERANCE {
-        return Err(format!("rotation is not orthonormal (max |RᵀR − I| = {deviation:.3e}, tolerance {POSE_ORTHONORMALITY_TOLERANCE:e})"));
-    }
-    if r.determinant() <= 0.0 {
-        return Err(format!(
-            "rotation has determinant {}, expected +1 (a reflection?)",
-            r.determinant()
-        ));
-    }
-    let t = m.fixed_view::<3, 1>(0, 3).into_owned();
-    if let Ok(exact) = Rigid::from_parts(r, t) {
-        return Ok(exact);
-    }
-    let svd = r.svd(true, true);
-    let (u, v_t) = (svd.u.expect("requested"), svd.v_t.expect("requested"));
-    let rotation = u * v_t;
-    Rigid::from_parts(rotation, t).map_err(|e| e.to_string())
-}
-
-/// Reads a 7-Scenes `pose.txt`: 16 numbers, a row-major 4×4 camera-to-world transform, rigid up to
-/// print precision (see [`rigid_from_noisy_rows`]).
+/// Reads a 7-Scenes `pose.txt`: 16 numbers, a row-major 4×4 camera-to-world transform. The
+/// rotation must pass the geometry layer's rigidity check and is then replaced by the nearest
+/// rotation: 7-Scenes poses (KinectFusion, printed to 7 digits) deviate from orthonormal by up to
+/// 3e-4, and inverses use Rᵀ.
 pub fn read_pose_txt(path: &Path) -> Result<Rigid, DataError> {
     let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
     let values: Vec<f64> = text
@@ -97,10 +60,12 @@ pub fn read_pose_txt(path: &Path) -> Result<Rigid, DataError> {
         ));
     }
     let rows: [[f64; 4]; 4] = std::array::from_fn(|r| std::array::from_fn(|c| values[4 * r + c]));
-    rigid_from_noisy_rows(&rows).map_err(|problem| DataError::NotRigid {
-        path: path.to_path_buf(),
-        problem,
-    })
+    Rigid::from_rows(&rows)
+        .map(|pose| pose.orthonormalized())
+        .map_err(|e| DataError::NotRigid {
+            path: path.to_path_buf(),
+            problem: e.to_string(),
+        })
 }
 
 /// The intrinsics of a 7-Scenes-style sequence: `camera-intrinsics.txt` in `dir` or its parent, else
