@@ -230,14 +230,11 @@ fn bad_input_is_reported_and_leaves_no_output() {
             out.to_str().unwrap(),
         ]);
         assert!(!ok, "{what}: should fail");
+        // stderr also holds the progress lines; the error is the last line.
+        let message = err.trim().lines().last().unwrap_or_default();
         assert!(
-            err.contains(expect_in_message),
+            message.starts_with("matr: ") && message.contains(expect_in_message),
             "{what}: message {err:?} should name {expect_in_message}"
-        );
-        assert_eq!(
-            err.trim().lines().count(),
-            1,
-            "{what}: one-line message, got {err:?}"
         );
         assert!(
             leftovers(tmp.path()).is_empty(),
@@ -439,6 +436,24 @@ fn real_sequence_overlaps_match_brute_force() {
         let to_fragment = mat4(&rows(&r["cloud_to_image"])).try_inverse().unwrap();
         let brute = SlabSearch::new(&cloud).overlap(&sample, &to_fragment, 0.0375);
         let overlap = r["overlap"].as_f64().unwrap();
+        // The shortcut-based exact count equals the plain per-pixel tree test on all pixels.
+        let depth =
+            matr::geometry::DepthImage::read_png(&out.join(r["depth"].as_str().unwrap())).unwrap();
+        let intrinsics = matr::geometry::Intrinsics::from_array([k[0], k[1], k[2], k[3]]).unwrap();
+        let pixels = matr::geometry::camera::back_project(&depth, &intrinsics)
+            .compact()
+            .0;
+        let image_to_fragment = matr::geometry::Rigid::from_rows(&rows(&r["cloud_to_image"]))
+            .unwrap()
+            .inverse();
+        let index = matr::data::prepare::FragmentIndex::new(&cloud).unwrap();
+        let tree_hits = index
+            .tree
+            .count_within(&image_to_fragment.apply_points(&pixels), 0.0375)
+            .unwrap();
+        let exact = matr::data::prepare::overlap(&pixels, &image_to_fragment, &index).unwrap();
+        assert_eq!(exact, tree_hits as f64 / pixels.len() as f64, "{}", r["id"]);
+        assert_eq!(exact, overlap, "{}", r["id"]);
         // Sampling error of a regular 1-in-11 subsample; 0.02 is 5 standard errors.
         assert!(
             (brute - overlap).abs() < 0.02,
