@@ -157,7 +157,7 @@ fn real_seven_scenes_sequence_reads() {
     // deviates by 1.1e-4, so entries may move by about that much); the translation is exact.
     let m = seq.frames[0].camera_to_world.to_matrix();
     assert!((m[(0, 0)] - 0.9093129).abs() < 3e-4, "{m}");
-    assert_eq!(m[(0, 3)], -3.404563400000000239e-01);
+    assert_eq!(m[(0, 3)], -0.340_456_34);
     let r = m.fixed_view::<3, 3>(0, 0).into_owned();
     assert!((r.transpose() * r - nalgebra::Matrix3::identity()).amax() < 1e-12);
 }

@@ -440,18 +440,17 @@ fn real_sequence_overlaps_match_brute_force() {
         let depth =
             matr::geometry::DepthImage::read_png(&out.join(r["depth"].as_str().unwrap())).unwrap();
         let intrinsics = matr::geometry::Intrinsics::from_array([k[0], k[1], k[2], k[3]]).unwrap();
-        let pixels = matr::geometry::camera::back_project(&depth, &intrinsics)
-            .compact()
-            .0;
+        let image = matr::data::prepare::ImagePoints::from_depth(&depth, &intrinsics);
+        let pixels = &image.points;
         let image_to_fragment = matr::geometry::Rigid::from_rows(&rows(&r["cloud_to_image"]))
             .unwrap()
             .inverse();
         let index = matr::data::prepare::FragmentIndex::new(&cloud).unwrap();
         let tree_hits = index
             .tree
-            .count_within(&image_to_fragment.apply_points(&pixels), 0.0375)
+            .count_within(&image_to_fragment.apply_points(pixels), 0.0375)
             .unwrap();
-        let exact = matr::data::prepare::overlap(&pixels, &image_to_fragment, &index).unwrap();
+        let exact = matr::data::prepare::overlap(&image, &image_to_fragment, &index).unwrap();
         assert_eq!(exact, tree_hits as f64 / pixels.len() as f64, "{}", r["id"]);
         assert_eq!(exact, overlap, "{}", r["id"]);
         // Sampling error of a regular 1-in-11 subsample; 0.02 is 5 standard errors.

@@ -98,11 +98,6 @@ fn read_depth(frame: &Frame, size: Option<(u32, u32)>) -> Result<DepthImage, Dat
     Ok(depth)
 }
 
-/// Valid depth pixels of a frame as camera-frame points (row-major order).
-fn frame_points(depth: &DepthImage, k: &Intrinsics) -> Vec<[f32; 3]> {
-    back_project(depth, k).compact().0
-}
-
 /// Fuses frames `run` of `sequence` into a fragment (see the module doc).
 pub fn fuse_fragment(
     sequence: &Sequence,
@@ -118,7 +113,8 @@ pub fn fuse_fragment(
         .map(|frame| {
             let depth = read_depth(frame, Some(size))?;
             let to_fragment = world_to_frame.compose(&frame.camera_to_world);
-            let points = to_fragment.apply_points(&frame_points(&depth, &sequence.intrinsics));
+            let points =
+                to_fragment.apply_points(&back_project(&depth, &sequence.intrinsics).compact().0);
             if let Some(p) = progress {
                 p.tick(1);
             }
@@ -234,45 +230,82 @@ impl NearGrid {
     }
 }
 
-/// Fraction of `image_points` (image camera frame) within [`OVERLAP_RADIUS`] of a fragment point
-/// (inclusive, f64 distances of the f32 points, the rule of [`PointIndex`]), the points being moved
-/// into the fragment frame by `image_to_fragment` first; 0 for an image without valid depth.
+/// The valid-depth pixels of an image as camera-frame points, row-major, with their columns.
+pub struct ImagePoints {
+    pub points: Vec<[f32; 3]>,
+    pub cols: Vec<u32>,
+    pub width: usize,
+}
+
+impl ImagePoints {
+    pub fn from_depth(depth: &DepthImage, k: &Intrinsics) -> ImagePoints {
+        let (points, pixels) = back_project(depth, k).compact();
+        ImagePoints {
+            points,
+            cols: pixels.iter().map(|p| p[1]).collect(),
+            width: depth.width,
+        }
+    }
+}
+
+/// Fraction of the image's points within [`OVERLAP_RADIUS`] of a fragment point (inclusive, f64
+/// distances of the f32 points, the rule of [`PointIndex`]), the points being moved into the
+/// fragment frame by `image_to_fragment` first; 0 for an image without valid depth.
 ///
-/// Exact, but most pixels need no tree query: consecutive valid pixels are neighbours in 3D, so
-/// the fragment point that made the last pixel a hit usually settles the next one, and pixels far
-/// from the fragment are rejected by its occupancy grid. Only the rest ask the k-d tree.
+/// Exact, but most pixels need no tree query: neighbouring pixels are neighbours in 3D, so a
+/// fragment point that made the pixel on the left or the one above a hit usually settles this one
+/// too, and pixels far from the fragment are rejected by its occupancy grid. Only the rest ask
+/// the k-d tree.
 pub fn overlap(
-    image_points: &[[f32; 3]],
+    image: &ImagePoints,
     image_to_fragment: &Rigid,
     fragment: &FragmentIndex,
 ) -> Result<f64, SearchError> {
-    if image_points.is_empty() {
+    if image.points.is_empty() {
         return Ok(0.0);
     }
-    Ok(
-        count_overlapping(image_points.iter(), image_to_fragment, fragment)? as f64
-            / image_points.len() as f64,
-    )
+    let hits = count_overlapping(
+        image.points.iter().zip(&image.cols),
+        image.width,
+        image_to_fragment,
+        fragment,
+    )?;
+    Ok(hits as f64 / image.points.len() as f64)
 }
 
 fn count_overlapping<'a>(
-    points: impl Iterator<Item = &'a [f32; 3]>,
+    pixels: impl Iterator<Item = (&'a [f32; 3], &'a u32)>,
+    width: usize,
     image_to_fragment: &Rigid,
     fragment: &FragmentIndex,
 ) -> Result<usize, SearchError> {
     let r2 = OVERLAP_RADIUS * OVERLAP_RADIUS;
     let supports = fragment.tree.points();
-    let mut last_support: Option<[f32; 3]> = None;
+    let near = |q: &[f32; 3], f: &Option<[f32; 3]>| f.is_some_and(|f| dist2(q, &f) <= r2);
+    // The support that settled the last hit, and the last hit's support in every column.
+    let mut left: Option<[f32; 3]> = None;
+    let mut above: Vec<Option<[f32; 3]>> = vec![None; width];
     let mut hits = 0;
-    for p in points {
+    for (p, &col) in pixels {
+        let col = col as usize;
         let q = image_to_fragment.apply_f32(p);
-        if last_support.is_some_and(|f| dist2(&q, &f) <= r2) {
-            hits += 1;
+        let support = if near(&q, &left) {
+            left
+        } else if near(&q, &above[col]) {
+            above[col]
         } else if fragment.near.maybe_near(&q) {
-            if let Some(n) = fragment.tree.within(&q, OVERLAP_RADIUS, 1)?.first() {
-                last_support = Some(supports[n.index as usize]);
-                hits += 1;
-            }
+            fragment
+                .tree
+                .within(&q, OVERLAP_RADIUS, 1)?
+                .first()
+                .map(|n| supports[n.index as usize])
+        } else {
+            None
+        };
+        if support.is_some() {
+            hits += 1;
+            left = support;
+            above[col] = support;
         }
     }
     Ok(hits)
@@ -290,23 +323,20 @@ const SCREEN_MIN_POINTS: usize = 20_000;
 /// subsample of a smooth depth map, whose estimate is far more accurate than the 0.1 margin) and
 /// only the promising ones are scored exactly. Images with few valid pixels are scored exactly.
 pub fn screened_overlap(
-    image_points: &[[f32; 3]],
+    image: &ImagePoints,
     image_to_fragment: &Rigid,
     fragment: &FragmentIndex,
     min_overlap: f64,
 ) -> Result<Option<f64>, SearchError> {
-    if image_points.len() >= SCREEN_MIN_POINTS {
-        let hits = count_overlapping(
-            image_points.iter().step_by(SCREEN_STEP),
-            image_to_fragment,
-            fragment,
-        )?;
-        let tested = image_points.len().div_ceil(SCREEN_STEP);
-        if (hits as f64 / tested as f64) < min_overlap - SCREEN_MARGIN {
+    let n = image.points.len();
+    if n >= SCREEN_MIN_POINTS {
+        let sample = image.points.iter().zip(&image.cols).step_by(SCREEN_STEP);
+        let hits = count_overlapping(sample, image.width, image_to_fragment, fragment)?;
+        if (hits as f64 / n.div_ceil(SCREEN_STEP) as f64) < min_overlap - SCREEN_MARGIN {
             return Ok(None);
         }
     }
-    let value = overlap(image_points, image_to_fragment, fragment)?;
+    let value = overlap(image, image_to_fragment, fragment)?;
     Ok((value >= min_overlap && value > 0.0).then_some(value))
 }
 
@@ -431,7 +461,7 @@ fn prepare_sequence(
         .map(|&i| {
             let frame = &seq.frames[i];
             let depth = read_depth(frame, Some(size))?;
-            let points = frame_points(&depth, &seq.intrinsics);
+            let points = ImagePoints::from_depth(&depth, &seq.intrinsics);
             let world_to_camera = frame.camera_to_world.inverse();
             let mut pairs = Vec::new();
             for (fragment, index) in fragments.iter().zip(&indexes) {
