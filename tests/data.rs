@@ -78,7 +78,11 @@ fn pose_txt_reader_checks_shape_and_rigidity() {
     let p = tmp.path().join("frame-000000.pose.txt");
     std::fs::write(&p, "0 -1 0 0.5\n1 0 0 -2\n0 0 1 3\n0 0 0 1\n").unwrap();
     let pose = read_pose_txt(&p).unwrap();
-    assert_eq!(pose.apply(&[1.0, 0.0, 0.0]), [0.5, -1.0, 3.0]);
+    let moved = pose.apply(&[1.0, 0.0, 0.0]);
+    assert!(
+        (0..3).all(|i| (moved[i] - [0.5, -1.0, 3.0][i]).abs() < 1e-12),
+        "{moved:?}"
+    );
     for (text, kind) in [
         ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", "count"),
         ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 x\n", "number"),
@@ -153,7 +157,7 @@ fn real_seven_scenes_sequence_reads() {
     // deviates by 1.1e-4, so entries may move by about that much); the translation is exact.
     let m = seq.frames[0].camera_to_world.to_matrix();
     assert!((m[(0, 0)] - 0.9093129).abs() < 3e-4, "{m}");
-    assert_eq!(m[(0, 3)], -3.404563400000000239e-01);
+    assert_eq!(m[(0, 3)], -0.340_456_34);
     let r = m.fixed_view::<3, 3>(0, 0).into_owned();
     assert!((r.transpose() * r - nalgebra::Matrix3::identity()).amax() < 1e-12);
 }

@@ -16,6 +16,7 @@ use super::sequence::{Frame, Sequence};
 use super::splits::{rgbd_v2_split, seven_scenes_split, Split};
 use super::DataError;
 use crate::geometry::camera::back_project;
+use crate::geometry::search::dist2;
 use crate::geometry::{grid_subsample, DepthImage, Intrinsics, PointIndex, Rigid, SearchError};
 use crate::progress::Progress;
 use rayon::prelude::*;
@@ -97,11 +98,6 @@ fn read_depth(frame: &Frame, size: Option<(u32, u32)>) -> Result<DepthImage, Dat
     Ok(depth)
 }
 
-/// Valid depth pixels of a frame as camera-frame points (row-major order).
-fn frame_points(depth: &DepthImage, k: &Intrinsics) -> Vec<[f32; 3]> {
-    back_project(depth, k).compact().0
-}
-
 /// Fuses frames `run` of `sequence` into a fragment (see the module doc).
 pub fn fuse_fragment(
     sequence: &Sequence,
@@ -117,7 +113,8 @@ pub fn fuse_fragment(
         .map(|frame| {
             let depth = read_depth(frame, Some(size))?;
             let to_fragment = world_to_frame.compose(&frame.camera_to_world);
-            let points = to_fragment.apply_points(&frame_points(&depth, &sequence.intrinsics));
+            let points =
+                to_fragment.apply_points(&back_project(&depth, &sequence.intrinsics).compact().0);
             if let Some(p) = progress {
                 p.tick(1);
             }
@@ -136,22 +133,182 @@ pub fn fuse_fragment(
     })
 }
 
-/// Fraction of `image_points` (image camera frame) within [`OVERLAP_RADIUS`] of a fragment point,
-/// the points being moved into the fragment frame by `image_to_fragment` first. Exact (every point
-/// is tested); 0 for an image without valid depth.
+/// A fragment prepared for overlap queries: its k-d tree and a dilated occupancy grid.
+pub struct FragmentIndex {
+    pub tree: PointIndex,
+    near: NearGrid,
+}
+
+impl FragmentIndex {
+    pub fn new(points: &[[f32; 3]]) -> Result<Self, SearchError> {
+        Ok(FragmentIndex {
+            tree: PointIndex::new(points)?,
+            near: NearGrid::new(points),
+        })
+    }
+}
+
+/// Cells of side slightly more than [`OVERLAP_RADIUS`] over the fragment's bounding box, each
+/// flagged when it or one of its 26 neighbours holds a fragment point. A point within the radius
+/// of a query differs from it by less than one cell per axis, so it lies in the query's cell or a
+/// neighbour: an unflagged cell (or one outside the box) proves that no point is near.
+struct NearGrid {
+    origin: [f64; 3],
+    dims: [usize; 3],
+    flags: Vec<bool>,
+}
+
+/// Cells beyond which the grid is not built (a huge fragment then goes to the tree only).
+const MAX_GRID_CELLS: usize = 1 << 26;
+
+impl NearGrid {
+    const CELL: f64 = OVERLAP_RADIUS * (1.0 + 1e-6);
+
+    fn new(points: &[[f32; 3]]) -> NearGrid {
+        let mut min = [f64::INFINITY; 3];
+        let mut max = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                min[a] = min[a].min(p[a] as f64);
+                max[a] = max[a].max(p[a] as f64);
+            }
+        }
+        // Two cells of padding on each side: room for the dilation whatever the rounding.
+        let origin = min.map(|m| m - 2.0 * Self::CELL);
+        let dims: [usize; 3] =
+            std::array::from_fn(|a| ((max[a] - origin[a]) / Self::CELL).floor() as usize + 3);
+        let cells = dims.iter().product::<usize>();
+        if points.is_empty() || cells > MAX_GRID_CELLS {
+            return NearGrid {
+                origin,
+                dims: [0; 3],
+                flags: Vec::new(),
+            };
+        }
+        let mut flags = vec![false; cells];
+        let mut grid = NearGrid {
+            origin,
+            dims,
+            flags: Vec::new(),
+        };
+        for p in points {
+            let c = grid.cell(p).expect("inside the padded box");
+            for dz in 0..3 {
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        flags[grid.flat([c[0] + dx - 1, c[1] + dy - 1, c[2] + dz - 1])] = true;
+                    }
+                }
+            }
+        }
+        grid.flags = flags;
+        grid
+    }
+
+    fn cell(&self, p: &[f32; 3]) -> Option<[usize; 3]> {
+        let mut c = [0usize; 3];
+        for a in 0..3 {
+            let x = ((p[a] as f64 - self.origin[a]) / Self::CELL).floor();
+            if !(x >= 0.0 && x < self.dims[a] as f64) {
+                return None;
+            }
+            c[a] = x as usize;
+        }
+        Some(c)
+    }
+
+    fn flat(&self, c: [usize; 3]) -> usize {
+        (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
+    }
+
+    /// False only when no fragment point can lie within the radius of `q`.
+    fn maybe_near(&self, q: &[f32; 3]) -> bool {
+        if self.flags.is_empty() {
+            return true;
+        }
+        self.cell(q).is_some_and(|c| self.flags[self.flat(c)])
+    }
+}
+
+/// The valid-depth pixels of an image as camera-frame points, row-major, with their columns.
+pub struct ImagePoints {
+    pub points: Vec<[f32; 3]>,
+    pub cols: Vec<u32>,
+    pub width: usize,
+}
+
+impl ImagePoints {
+    pub fn from_depth(depth: &DepthImage, k: &Intrinsics) -> ImagePoints {
+        let (points, pixels) = back_project(depth, k).compact();
+        ImagePoints {
+            points,
+            cols: pixels.iter().map(|p| p[1]).collect(),
+            width: depth.width,
+        }
+    }
+}
+
+/// Fraction of the image's points within [`OVERLAP_RADIUS`] of a fragment point (inclusive, f64
+/// distances of the f32 points, the rule of [`PointIndex`]), the points being moved into the
+/// fragment frame by `image_to_fragment` first; 0 for an image without valid depth.
+///
+/// Exact, but most pixels need no tree query: neighbouring pixels are neighbours in 3D, so a
+/// fragment point that made the pixel on the left or the one above a hit usually settles this one
+/// too, and pixels far from the fragment are rejected by its occupancy grid. Only the rest ask
+/// the k-d tree.
 pub fn overlap(
-    image_points: &[[f32; 3]],
+    image: &ImagePoints,
     image_to_fragment: &Rigid,
-    fragment: &PointIndex,
+    fragment: &FragmentIndex,
 ) -> Result<f64, SearchError> {
-    if image_points.is_empty() {
+    if image.points.is_empty() {
         return Ok(0.0);
     }
-    let hits = fragment.count_within(
-        &image_to_fragment.apply_points(image_points),
-        OVERLAP_RADIUS,
+    let hits = count_overlapping(
+        image.points.iter().zip(&image.cols),
+        image.width,
+        image_to_fragment,
+        fragment,
     )?;
-    Ok(hits as f64 / image_points.len() as f64)
+    Ok(hits as f64 / image.points.len() as f64)
+}
+
+fn count_overlapping<'a>(
+    pixels: impl Iterator<Item = (&'a [f32; 3], &'a u32)>,
+    width: usize,
+    image_to_fragment: &Rigid,
+    fragment: &FragmentIndex,
+) -> Result<usize, SearchError> {
+    let r2 = OVERLAP_RADIUS * OVERLAP_RADIUS;
+    let supports = fragment.tree.points();
+    let near = |q: &[f32; 3], f: &Option<[f32; 3]>| f.is_some_and(|f| dist2(q, &f) <= r2);
+    // The support that settled the last hit, and the last hit's support in every column.
+    let mut left: Option<[f32; 3]> = None;
+    let mut above: Vec<Option<[f32; 3]>> = vec![None; width];
+    let mut hits = 0;
+    for (p, &col) in pixels {
+        let col = col as usize;
+        let q = image_to_fragment.apply_f32(p);
+        let support = if near(&q, &left) {
+            left
+        } else if near(&q, &above[col]) {
+            above[col]
+        } else if fragment.near.maybe_near(&q) {
+            fragment
+                .tree
+                .within(&q, OVERLAP_RADIUS, 1)?
+                .first()
+                .map(|n| supports[n.index as usize])
+        } else {
+            None
+        };
+        if support.is_some() {
+            hits += 1;
+            left = support;
+            above[col] = support;
+        }
+    }
+    Ok(hits)
 }
 
 /// Every how many valid pixels the screening pass of [`screened_overlap`] tests.
@@ -166,23 +323,20 @@ const SCREEN_MIN_POINTS: usize = 20_000;
 /// subsample of a smooth depth map, whose estimate is far more accurate than the 0.1 margin) and
 /// only the promising ones are scored exactly. Images with few valid pixels are scored exactly.
 pub fn screened_overlap(
-    image_points: &[[f32; 3]],
+    image: &ImagePoints,
     image_to_fragment: &Rigid,
-    fragment: &PointIndex,
+    fragment: &FragmentIndex,
     min_overlap: f64,
 ) -> Result<Option<f64>, SearchError> {
-    if image_points.len() >= SCREEN_MIN_POINTS {
-        let sample: Vec<[f32; 3]> = image_points
-            .iter()
-            .step_by(SCREEN_STEP)
-            .map(|p| image_to_fragment.apply_f32(p))
-            .collect();
-        let hits = fragment.count_within(&sample, OVERLAP_RADIUS)?;
-        if (hits as f64 / sample.len() as f64) < min_overlap - SCREEN_MARGIN {
+    let n = image.points.len();
+    if n >= SCREEN_MIN_POINTS {
+        let sample = image.points.iter().zip(&image.cols).step_by(SCREEN_STEP);
+        let hits = count_overlapping(sample, image.width, image_to_fragment, fragment)?;
+        if (hits as f64 / n.div_ceil(SCREEN_STEP) as f64) < min_overlap - SCREEN_MARGIN {
             return Ok(None);
         }
     }
-    let value = overlap(image_points, image_to_fragment, fragment)?;
+    let value = overlap(image, image_to_fragment, fragment)?;
     Ok((value >= min_overlap && value > 0.0).then_some(value))
 }
 
@@ -286,7 +440,7 @@ fn prepare_sequence(
     let indexes = fragments
         .par_iter()
         .map(|f| {
-            PointIndex::new(&f.points).map_err(|e| {
+            FragmentIndex::new(&f.points).map_err(|e| {
                 DataError::format(
                     &seq.frames[f.index * FRAMES_PER_FRAGMENT].depth,
                     format!("fragment {}: {e}", f.first_frame),
@@ -307,7 +461,7 @@ fn prepare_sequence(
         .map(|&i| {
             let frame = &seq.frames[i];
             let depth = read_depth(frame, Some(size))?;
-            let points = frame_points(&depth, &seq.intrinsics);
+            let points = ImagePoints::from_depth(&depth, &seq.intrinsics);
             let world_to_camera = frame.camera_to_world.inverse();
             let mut pairs = Vec::new();
             for (fragment, index) in fragments.iter().zip(&indexes) {
