@@ -7,8 +7,8 @@ use data_support::*;
 use matr::data::loader::{
     epoch_order, load_sample, random_rigid_motion, BackgroundLoader, LoaderConfig, PreparedDataset,
 };
-use matr::data::rng::SplitMix64;
 use matr::data::splits::Split;
+use matr::rng::SplitMix64;
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
 

@@ -61,6 +61,13 @@ impl SplitMix64 {
         SplitMix64 { state: seed }
     }
 
+    /// A generator for item `index` of pass `epoch` of a seeded stream, independent of how many
+    /// items came before, so that (say) sample 7 of epoch 3 gets the same numbers whichever
+    /// thread loads it and when.
+    pub fn for_item(seed: u64, epoch: u64, index: u64) -> Self {
+        SplitMix64::new(hash2(hash2(seed, epoch), index))
+    }
+
     pub fn next_u64(&mut self) -> u64 {
         self.state = self.state.wrapping_add(GOLDEN);
         mix64(self.state)

@@ -12,11 +12,11 @@
 
 use super::colour::{grayscale, remove_mean};
 use super::metadata::{read_metadata, PairRecord};
-use super::rng::SplitMix64;
 use super::splits::Split;
 use super::DataError;
 use crate::geometry::camera::back_project;
 use crate::geometry::{DepthImage, Intrinsics, PointIndex, Rigid};
+use crate::rng::SplitMix64;
 use nalgebra::{Matrix3, Vector3};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
@@ -157,14 +157,14 @@ pub struct Sample {
 /// axis from φ ~ U(0, 2π), θ ~ U(0, π) (not area-uniform, as in the reference), angle
 /// α ~ U(0, 1)·0.1π/√3, translation N(0, (0.1/√3)²) per axis; p ↦ R(p − c) + c + t.
 pub fn random_rigid_motion(rng: &mut SplitMix64, centroid: [f64; 3]) -> Rigid {
-    let phi = rng.uniform_in(0.0, std::f64::consts::TAU);
-    let theta = rng.uniform_in(0.0, std::f64::consts::PI);
+    let phi = rng.range(0.0, std::f64::consts::TAU);
+    let theta = rng.range(0.0, std::f64::consts::PI);
     let axis = Vector3::new(
         theta.sin() * phi.cos(),
         theta.sin() * phi.sin(),
         theta.cos(),
     );
-    let angle = rng.uniform() * 0.1 * std::f64::consts::PI / 3f64.sqrt();
+    let angle = rng.next_f64() * 0.1 * std::f64::consts::PI / 3f64.sqrt();
     let k = Matrix3::new(
         0.0, -axis.z, axis.y, axis.z, 0.0, -axis.x, -axis.y, axis.x, 0.0,
     );
@@ -200,7 +200,7 @@ pub fn augment(points: &mut [[f32; 3]], transform: &mut Rigid, rng: &mut SplitMi
     for p in points.iter_mut() {
         let q = motion.apply(&[p[0] as f64, p[1] as f64, p[2] as f64]);
         *p = std::array::from_fn(|a| {
-            (q[a] + rng.uniform_in(-AUGMENTATION_NOISE, AUGMENTATION_NOISE)) as f32
+            (q[a] + rng.range(-AUGMENTATION_NOISE, AUGMENTATION_NOISE)) as f32
         });
     }
     motion

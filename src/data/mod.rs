@@ -6,13 +6,11 @@
 //! - [`metadata`]: the `metadata.jsonl` records of CONTRACTS.md;
 //! - [`prepare`]: fragments, overlaps, pairs and the prepared folder;
 //! - [`loader`]: prepared folder → training / evaluation samples, in the background;
-//! - [`rng`]: the small seeded generator every random choice here uses.
 
 pub mod colour;
 pub mod loader;
 pub mod metadata;
 pub mod prepare;
-pub mod rng;
 pub mod sequence;
 pub mod splits;
 
