@@ -74,6 +74,10 @@ fn check_case(seed: u64, n_sup: usize, n_q: usize, lattice: bool, radius: f64, l
             .collect();
         expected_any += usize::from(!in_ball.is_empty());
         assert_eq!(index.any_within(q, radius).unwrap(), !in_ball.is_empty());
+        match index.some_within(q, radius).unwrap() {
+            Some(j) => assert!(in_ball.contains(&j), "{ctx}: {j} is not within the radius"),
+            None => assert!(in_ball.is_empty(), "{ctx}: missed {in_ball:?}"),
+        }
         let capped = &in_ball[..in_ball.len().min(limit)];
         expected_width = expected_width.max(capped.len());
         assert_eq!(table.neighbors(i), capped, "{ctx}");

@@ -296,9 +296,8 @@ fn count_overlapping<'a>(
         } else if fragment.near.maybe_near(&q) {
             fragment
                 .tree
-                .within(&q, OVERLAP_RADIUS, 1)?
-                .first()
-                .map(|n| supports[n.index as usize])
+                .some_within(&q, OVERLAP_RADIUS)?
+                .map(|i| supports[i as usize])
         } else {
             None
         };

@@ -254,7 +254,8 @@ impl PointIndex {
         scratch.truncate(limit);
     }
 
-    fn any_within_unchecked(&self, q: &[f32; 3], r2: f64) -> bool {
+    /// Some support within √r2 of `q` (kiddo's nearest when it qualifies), or `None`.
+    fn some_within_unchecked(&self, q: &[f32; 3], r2: f64) -> Option<u32> {
         let guess = self
             .tree
             .query(q)
@@ -262,16 +263,28 @@ impl PointIndex {
             .execute();
         let d2 = dist2(q, &self.points[guess.item as usize]);
         if d2 <= r2 {
-            return true;
+            return Some(guess.item as u32);
         }
         // kiddo ranks in f32; only when its nearest is within rounding of the radius can another
         // support be exactly inside, so only then rescan (exactly, without allocating).
         if d2 > r2 * (1.0 + CANDIDATE_MARGIN) + f64::from(f32::MIN_POSITIVE) {
-            return false;
+            return None;
         }
-        let mut any = false;
-        self.visit_within(q, r2, |_| any = true);
+        let mut any = None;
+        self.visit_within(q, r2, |n| any = any.or(Some(n.index)));
         any
+    }
+
+    fn any_within_unchecked(&self, q: &[f32; 3], r2: f64) -> bool {
+        self.some_within_unchecked(q, r2).is_some()
+    }
+
+    /// The index of some support within `radius` of `q` (inclusive), which one unspecified;
+    /// no allocation in the common case. For "is anything near, and what" hot loops.
+    pub fn some_within(&self, q: &[f32; 3], radius: f64) -> Result<Option<u32>, SearchError> {
+        check_queries(std::slice::from_ref(q))?;
+        check_radius(radius)?;
+        Ok(self.some_within_unchecked(q, radius * radius))
     }
 
     /// Whether some support lies within `radius` of `q` (inclusive); no allocation in the
