@@ -105,14 +105,8 @@ fn real_fragment() -> Option<Result<Labelled, String>> {
 
 /// A synthetic room (floor, two walls, a table) voxelised at 2.5 cm.
 fn synthetic_fragment() -> Vec<[f32; 3]> {
-    let mut state = 42u64;
-    let mut uniform = move || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f32 / (1u64 << 53) as f32
-    };
+    let mut rng = matr::rng::SplitMix64::new(42);
+    let mut uniform = move || rng.next_f64() as f32;
     let mut raw = Vec::new();
     for _ in 0..400_000 {
         let (u, v) = (uniform(), uniform());

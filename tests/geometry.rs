@@ -6,20 +6,17 @@ use matr::geometry::camera::{back_project, depth_is_valid, project_points};
 use matr::geometry::{
     grid_subsample, CameraError, DepthError, DepthImage, GridError, Intrinsics, Rigid, Se3Error,
 };
+use matr::rng::SplitMix64;
 use nalgebra::{Matrix3, Rotation3, Vector3};
 
-/// SplitMix64: a tiny seeded generator so every test cloud is reproducible.
-struct Rng(u64);
+/// Test randomness: the project's seeded SplitMix64 with the helpers these tests use.
+struct Rng(SplitMix64);
 impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+    fn new(seed: u64) -> Self {
+        Rng(SplitMix64::new(seed))
     }
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        self.0.range(lo, hi)
     }
     fn rigid(&mut self) -> Rigid {
         let axis = Vector3::new(
@@ -45,7 +42,7 @@ fn tmp_dir(name: &str) -> std::path::PathBuf {
 
 #[test]
 fn rigid_rows_round_trip_exactly_and_compose_inverse() {
-    let mut rng = Rng(1);
+    let mut rng = Rng::new(1);
     for _ in 0..20 {
         let a = rng.rigid();
         let b = rng.rigid();
@@ -104,7 +101,7 @@ fn rigidity_check_names_the_defect() {
     assert!((r - drifted.rotation).amax() < 1e-3);
     assert_eq!(clean.translation, drifted.translation);
     // An exact rotation is a fixed point (up to rounding).
-    let exact = Rng(3).rigid();
+    let exact = Rng::new(3).rigid();
     assert!((exact.orthonormalized().rotation - exact.rotation).amax() < 1e-12);
     assert!(Rigid::from_parts(Matrix3::identity() * 2.0, Vector3::zeros()).is_err());
 }
@@ -142,7 +139,7 @@ fn intrinsics_file_is_parsed_and_validated() {
 fn back_projection_inverts_projection_and_drops_invalid_depth() {
     let k = Intrinsics::new(585.0, 580.0, 321.5, 239.0).unwrap();
     let (w, h) = (16, 12);
-    let mut rng = Rng(7);
+    let mut rng = Rng::new(7);
     let mm: Vec<u16> = (0..w * h)
         .map(|i| match i % 7 {
             0 => 0,
@@ -181,7 +178,7 @@ fn back_projection_inverts_projection_and_drops_invalid_depth() {
         assert!((*got as f64 - want).abs() < 1e-6);
     }
     // Through a transform: points moved into a "fragment" frame by T⁻¹ project back with T.
-    let cloud_to_camera = Rng(11).rigid();
+    let cloud_to_camera = Rng::new(11).rigid();
     let fragment = cloud_to_camera.inverse().apply_points(&points);
     let reprojected = project_points(&k, &cloud_to_camera, &fragment);
     for (uv, px) in reprojected.iter().zip(&pixels) {
@@ -248,7 +245,7 @@ fn grid_brute(points: &[[f32; 3]], v: f32) -> Vec<([i64; 3], [f32; 3])> {
 #[test]
 fn grid_subsampling_matches_brute_force_in_voxel_order() {
     for seed in 0..5u64 {
-        let mut rng = Rng(seed);
+        let mut rng = Rng::new(seed);
         let n = 500 + 700 * seed as usize;
         let points: Vec<[f32; 3]> = (0..n)
             .map(|_| {

@@ -3,18 +3,16 @@
 
 use matr::geometry::search::dist2;
 use matr::geometry::{Neighbor, PointIndex, SearchError};
+use matr::rng::SplitMix64;
 
-struct Rng(u64);
+/// Test randomness: the project's seeded SplitMix64 with the helpers these tests use.
+struct Rng(SplitMix64);
 impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+    fn new(seed: u64) -> Self {
+        Rng(SplitMix64::new(seed))
     }
     fn uniform(&mut self, lo: f64, hi: f64) -> f32 {
-        (lo + (hi - lo) * (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64) as f32
+        self.0.range(lo, hi) as f32
     }
 }
 
@@ -52,7 +50,7 @@ fn brute_sorted(supports: &[[f32; 3]], q: &[f32; 3]) -> Vec<Neighbor> {
 }
 
 fn check_case(seed: u64, n_sup: usize, n_q: usize, lattice: bool, radius: f64, limit: usize) {
-    let mut rng = Rng(seed);
+    let mut rng = Rng::new(seed);
     let supports = cloud(&mut rng, n_sup, lattice);
     let queries = cloud(&mut rng, n_q, lattice);
     let index = PointIndex::new(&supports).unwrap();
@@ -111,7 +109,7 @@ fn kiddo_matches_brute_force_over_seeds_sizes_and_radii() {
 
 #[test]
 fn self_queries_find_themselves_first() {
-    let mut rng = Rng(99);
+    let mut rng = Rng::new(99);
     let points = cloud(&mut rng, 1000, false);
     let index = PointIndex::new(&points).unwrap();
     let table = index.radius_table(&points, 0.1, 30).unwrap();
