@@ -220,15 +220,7 @@ fn bad_input_is_reported_and_leaves_no_output() {
     let seq = write_seven_scenes(tmp.path(), "room", "seq-01", 26);
     let out = tmp.path().join("out");
     let run = |what: &str, expect_in_message: &str| {
-        let (ok, _, err) = matr(&[
-            "prepare",
-            "--dataset",
-            "7scenes",
-            "--root",
-            seq.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let (ok, err) = try_prepare(&seq, &out, &["--dataset", "7scenes"]);
         assert!(!ok, "{what}: should fail");
         // stderr also holds the progress lines; the error is the last line.
         let message = err.trim().lines().last().unwrap_or_default();
@@ -288,15 +280,7 @@ fn bad_input_is_reported_and_leaves_no_output() {
 
     let empty = tmp.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
-    let (ok, _, err) = matr(&[
-        "prepare",
-        "--dataset",
-        "7scenes",
-        "--root",
-        empty.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, err) = try_prepare(&empty, &out, &["--dataset", "7scenes"]);
     assert!(
         !ok && err.contains("empty") && err.contains("no 7-Scenes-style sequence"),
         "empty folder: {err}"
@@ -310,15 +294,7 @@ fn bad_input_is_reported_and_leaves_no_output() {
         )
         .unwrap();
     }
-    let (ok, _, err) = matr(&[
-        "prepare",
-        "--dataset",
-        "7scenes",
-        "--root",
-        short.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, err) = try_prepare(&short, &out, &["--dataset", "7scenes"]);
     assert!(
         !ok && err.contains("seq-01"),
         "sequence shorter than a fragment: {err}"
@@ -328,15 +304,7 @@ fn bad_input_is_reported_and_leaves_no_output() {
     // The repaired sequence prepares; an existing output is kept without --force, replaced with it.
     prepare(&seq, &out, &["--dataset", "7scenes", "--min-overlap", "0"]);
     std::fs::write(out.join("marker"), "old").unwrap();
-    let (ok, _, err) = matr(&[
-        "prepare",
-        "--dataset",
-        "7scenes",
-        "--root",
-        seq.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, err) = try_prepare(&seq, &out, &["--dataset", "7scenes"]);
     assert!(!ok && err.contains("already exists"), "{err}");
     assert!(out.join("marker").exists());
     prepare(

@@ -305,8 +305,8 @@ pub fn matr(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-/// `matr prepare` with the given extra arguments; panics with stderr on failure.
-pub fn prepare(root: &Path, out: &Path, extra: &[&str]) {
+/// Runs `matr prepare --root ROOT --out OUT EXTRA…`; returns (success, stderr).
+pub fn try_prepare(root: &Path, out: &Path, extra: &[&str]) -> (bool, String) {
     let mut args = vec![
         "prepare",
         "--root",
@@ -316,5 +316,11 @@ pub fn prepare(root: &Path, out: &Path, extra: &[&str]) {
     ];
     args.extend_from_slice(extra);
     let (ok, _, err) = matr(&args);
+    (ok, err)
+}
+
+/// `matr prepare` with the given extra arguments; panics with stderr on failure.
+pub fn prepare(root: &Path, out: &Path, extra: &[&str]) {
+    let (ok, err) = try_prepare(root, out, extra);
     assert!(ok, "matr prepare failed: {err}");
 }
