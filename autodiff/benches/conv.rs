@@ -12,8 +12,7 @@ const X_SHAPE: [usize; 4] = [1, 128, 240, 320];
 const W_SHAPE: [usize; 4] = [128, 128, 3, 3];
 
 fn random(rng: &mut SplitMix64, shape: &[usize], bound: f32) -> Tensor {
-    let n = shape.iter().product();
-    Tensor::new(shape, rng.uniform_vec(n, -bound, bound)).expect("shape matches data")
+    Tensor::uniform(shape, -bound, bound, rng)
 }
 
 fn main() {

@@ -27,8 +27,7 @@ const VARIANTS: [(&str, bool, bool); 3] = [
 ];
 
 fn random(rng: &mut SplitMix64, shape: &[usize]) -> Tensor {
-    let n = shape.iter().product();
-    Tensor::new(shape, rng.uniform_vec(n, -1.0, 1.0)).expect("shape matches data")
+    Tensor::uniform(shape, -1.0, 1.0, rng)
 }
 
 fn main() {

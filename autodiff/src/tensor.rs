@@ -38,6 +38,14 @@ impl Tensor {
         Tensor::full(shape, 0.0)
     }
 
+    /// Values drawn uniformly from [lo, hi) by `rng` (initialisation, tests, benches).
+    pub fn uniform(shape: &[usize], lo: f32, hi: f32, rng: &mut crate::rng::SplitMix64) -> Tensor {
+        Tensor {
+            shape: shape.to_vec(),
+            data: rng.uniform_vec(shape.iter().product(), lo, hi),
+        }
+    }
+
     pub fn full(shape: &[usize], v: f32) -> Tensor {
         Tensor {
             shape: shape.to_vec(),

@@ -7,9 +7,7 @@ use autodiff::rng::SplitMix64;
 use autodiff::{Conv2d, Error, ParamStore, Tape, Tensor, Var};
 
 fn rand(shape: &[usize], lo: f32, hi: f32, seed: u64) -> Tensor {
-    let mut rng = SplitMix64::new(seed);
-    let n = shape.iter().product();
-    Tensor::new(shape, rng.uniform_vec(n, lo, hi)).unwrap()
+    Tensor::uniform(shape, lo, hi, &mut SplitMix64::new(seed))
 }
 
 /// Uniform in ±[gap, 1 + gap]: keeps inputs away from the kink at 0 of relu-like ops by more

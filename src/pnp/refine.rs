@@ -82,22 +82,11 @@ pub fn refine_lm(
             let dx = Vector3::new(fx * iz, 0.0, -fx * px * iz);
             let dy = Vector3::new(0.0, fy * iz, -fy * py * iz);
             // dc/dω = −[RX]ₓ, so (dr/dc)·(dc/dω) = (RX × dr/dc)ᵀ row-wise.
-            let jx = Vector6::new(
-                rotated.y * dx.z - rotated.z * dx.y,
-                rotated.z * dx.x - rotated.x * dx.z,
-                rotated.x * dx.y - rotated.y * dx.x,
-                dx.x,
-                dx.y,
-                dx.z,
-            );
-            let jy = Vector6::new(
-                rotated.y * dy.z - rotated.z * dy.y,
-                rotated.z * dy.x - rotated.x * dy.z,
-                rotated.x * dy.y - rotated.y * dy.x,
-                dy.x,
-                dy.y,
-                dy.z,
-            );
+            let jacobian_row = |d: Vector3<f64>| {
+                let m = rotated.cross(&d);
+                Vector6::new(m.x, m.y, m.z, d.x, d.y, d.z)
+            };
+            let (jx, jy) = (jacobian_row(dx), jacobian_row(dy));
             let weight = loss.weight(r.norm_squared());
             jtj += (jx * jx.transpose() + jy * jy.transpose()) * weight;
             jtr += (jx * r.x + jy * r.y) * weight;

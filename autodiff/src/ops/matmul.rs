@@ -309,8 +309,7 @@ mod tests {
     use crate::rng::SplitMix64;
 
     fn rand(shape: &[usize], rng: &mut SplitMix64) -> Tensor {
-        let n = shape.iter().product();
-        Tensor::new(shape, rng.uniform_vec(n, -1.0, 1.0)).unwrap()
+        Tensor::uniform(shape, -1.0, 1.0, rng)
     }
 
     /// Naive triple loop on stored layouts: the oracle for every transpose combination.
