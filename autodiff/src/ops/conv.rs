@@ -1,16 +1,24 @@
-//! 2-D convolution as im2col + faer GEMM, parallel over blocks of output rows.
+//! 2-D convolution on faer GEMM, parallel over blocks of output rows, by one of two schemes.
 //!
-//! For a block of output rows of one sample, `cols` is the `[C·kh·kw, rows·OW]` matrix whose
-//! column (oy, ox) holds the receptive field of that output pixel (zeros in the padding). Then
-//! forward: Y_block = W · cols; backward: dW += dY_block · colsᵀ and d cols = Wᵀ · dY_block,
-//! which col2im scatters into a slab of dX rows owned by the thread (consecutive blocks extend
-//! the same slab; slabs of different threads overlap by the kernel halo and are summed at the
-//! end). A 1×1, stride-1, unpadded convolution skips im2col in the forward and the dW product:
-//! cols is x itself.
+//! Stride 1 (every 3×3 of the backbone's blocks): shifted GEMMs. The input is zero-padded once;
+//! over the padded width Wp, output pixel q = oy·Wp + ox reads input q + (i·d·Wp + j·d) at tap
+//! (i, j), so a block of output rows is Σ_taps W_tap · (a contiguous window of the padded
+//! planes): kh·kw GEMMs on strided views, nothing materialised. The Wp − OW columns past each
+//! row are computed and thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the
+//! same forward with the taps flipped and transposed (padding d·(k−1) − p), dW_tap += dY ·
+//! windowᵀ with dY widened to Wp by zero columns, so the thrown-away columns contribute nothing.
+//!
+//! Other strides: im2col. For a block of output rows of one sample, `cols` is the
+//! `[C·kh·kw, rows·OW]` matrix whose column (oy, ox) holds the receptive field of that output
+//! pixel (zeros in the padding). Then forward: Y_block = W · cols; backward: dW += dY_block ·
+//! colsᵀ and d cols = Wᵀ · dY_block, which col2im scatters into a slab of dX rows owned by the
+//! thread (consecutive blocks extend the same slab; slabs of different threads overlap by the
+//! kernel halo and are summed at the end). A 1×1, stride-1, unpadded convolution skips im2col
+//! in the forward and the dW product: cols is x itself.
 
 use super::matmul::{gemm_with, view};
 use crate::{Conv2d, Error, Tensor};
-use faer::{MatMut, Par};
+use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 /// Target number of output pixels per block. Small enough that a block's cols matrix
@@ -88,6 +96,38 @@ impl Geom {
 
     fn is_pointwise(&self) -> bool {
         self.kh == 1 && self.kw == 1 && self.s == 1 && self.p == 0
+    }
+
+    /// The shifted-GEMM form of this convolution, for stride 1 (a pointwise one needs neither).
+    fn shifted(&self) -> Option<Shift> {
+        (self.s == 1 && !self.is_pointwise()).then_some(Shift {
+            c: self.c,
+            h: self.h,
+            w: self.w,
+            o: self.o,
+            kh: self.kh,
+            kw: self.kw,
+            ph: self.p,
+            pw: self.p,
+            d: self.d,
+        })
+    }
+
+    /// dX of a stride-1 convolution as a forward one over dY with the flipped kernel, when the
+    /// padding that needs, d·(k−1) − p, is not negative.
+    fn shifted_adjoint(&self) -> Option<Shift> {
+        let (span_h, span_w) = (self.d * (self.kh - 1), self.d * (self.kw - 1));
+        (self.shifted().is_some() && self.p <= span_h.min(span_w)).then_some(Shift {
+            c: self.o,
+            h: self.oh,
+            w: self.ow,
+            o: self.c,
+            kh: self.kh,
+            kw: self.kw,
+            ph: span_h - self.p,
+            pw: span_w - self.p,
+            d: self.d,
+        })
     }
 
     /// Output-row blocks `(sample, first row, end row)`.
@@ -197,9 +237,230 @@ fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo
     }
 }
 
+/// Output pixels per block of the shifted forward. Measured on the 3×3 128→128 240×320 case
+/// (whole forward, 2 threads): one padded row (322 px) 126–138 ms, two rows 128–138 ms, four
+/// 139–148 ms, eight 162–170 ms; the product stays in L2 and 240 blocks balance the threads.
+const SHIFT_BLOCK_PIXELS: usize = 320;
+
+/// Output pixels per block of the shifted dW: dW_tap += dY · windowᵀ has the block's pixels as
+/// its depth, so blocks are longer than in the forward.
+const SHIFT_DW_BLOCK_PIXELS: usize = 2048;
+
+/// A stride-1 convolution over a zero-padded input: sizes and the padded layout.
+#[derive(Clone, Copy, Debug)]
+struct Shift {
+    c: usize,
+    h: usize,
+    w: usize,
+    o: usize,
+    kh: usize,
+    kw: usize,
+    ph: usize,
+    pw: usize,
+    d: usize,
+}
+
+impl Shift {
+    fn hp(&self) -> usize {
+        self.h + 2 * self.ph
+    }
+
+    fn wp(&self) -> usize {
+        self.w + 2 * self.pw
+    }
+
+    fn oh(&self) -> usize {
+        self.hp() - self.d * (self.kh - 1)
+    }
+
+    fn ow(&self) -> usize {
+        self.wp() - self.d * (self.kw - 1)
+    }
+
+    fn plane(&self) -> usize {
+        self.hp() * self.wp()
+    }
+
+    fn taps(&self) -> usize {
+        self.kh * self.kw
+    }
+
+    /// Flat offset of tap t in the padded plane.
+    fn tap_offset(&self, t: usize) -> usize {
+        let (i, j) = (t / self.kw, t % self.kw);
+        (i * self.wp() + j) * self.d
+    }
+
+    /// Zero-padded copy of one sample `[C, H, W]` → `[C, Hp, Wp]`, followed by the
+    /// (kw − 1)·d zeros that the thrown-away columns of the last row read past the end.
+    fn pad(&self, xs: &[f32]) -> Vec<f32> {
+        let (wp, plane) = (self.wp(), self.plane());
+        let mut padded = vec![0.0; self.c * plane + (self.kw - 1) * self.d];
+        for (dst, src) in padded
+            .chunks_mut(plane)
+            .zip(xs.chunks_exact(self.h * self.w))
+        {
+            for (y, row) in src.chunks_exact(self.w).enumerate() {
+                let at = (y + self.ph) * wp + self.pw;
+                dst[at..at + self.w].copy_from_slice(row);
+            }
+        }
+        padded
+    }
+
+    /// Output-row blocks `(sample, first row, end row)` of about `pixels` padded pixels each.
+    fn blocks(&self, n: usize, pixels: usize) -> Vec<(usize, usize, usize)> {
+        let (oh, rows) = (self.oh(), (pixels / self.wp()).max(1));
+        (0..n)
+            .flat_map(|s| {
+                (0..oh)
+                    .step_by(rows)
+                    .map(move |r0| (s, r0, (r0 + rows).min(oh)))
+            })
+            .collect()
+    }
+
+    /// The `[C, rows·Wp]` window of `padded` that tap t reads for output rows r0..r1.
+    fn window<'a>(&self, padded: &'a [f32], t: usize, r0: usize, r1: usize) -> MatRef<'a, f32> {
+        let (len, start) = ((r1 - r0) * self.wp(), r0 * self.wp() + self.tap_offset(t));
+        let last = start + (self.c - 1) * self.plane() + len;
+        assert!(last <= padded.len(), "window past the padded input");
+        // SAFETY: rows start plane apart and hold len elements; the last one ends inside
+        // `padded` (checked above), so every element of the view lies in the slice.
+        unsafe {
+            MatRef::from_raw_parts(
+                padded.as_ptr().add(start),
+                self.c,
+                len,
+                self.plane() as isize,
+                1,
+            )
+        }
+    }
+}
+
+/// Weights `[O, C, kh, kw]` as contiguous per-tap `[O, C]` matrices, or as `[C, O]` matrices
+/// of the flipped kernel (tap (i, j) ← (kh−1−i, kw−1−j)) for the backward dX.
+fn pack_taps(w: &[f32], o: usize, c: usize, kh: usize, kw: usize, flip: bool) -> Vec<f32> {
+    let taps = kh * kw;
+    let mut packed = vec![0.0; taps * o * c];
+    for oi in 0..o {
+        for ci in 0..c {
+            for t in 0..taps {
+                let v = w[(oi * c + ci) * taps + t];
+                if flip {
+                    packed[((taps - 1 - t) * c + ci) * o + oi] = v;
+                } else {
+                    packed[(t * o + oi) * c + ci] = v;
+                }
+            }
+        }
+    }
+    packed
+}
+
+/// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` by shifted GEMMs; `taps` as from
+/// `pack_taps(.., flip = false)` for this `s`.
+fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
+    let padded: Vec<Vec<f32>> = x
+        .par_chunks_exact(s.c * s.h * s.w)
+        .map(|xs| s.pad(xs))
+        .collect();
+    let mut out = vec![0.0; n * s.o * oh * ow];
+    let blocks = s.blocks(n, SHIFT_BLOCK_PIXELS);
+    let mut jobs = Vec::with_capacity(blocks.len());
+    let mut next = 0;
+    for (sample, out_n) in out.chunks_mut(s.o * oh * ow).enumerate() {
+        let mut rest = MatMut::from_row_major_slice_mut(out_n, s.o, oh * ow);
+        while next < blocks.len() && blocks[next].0 == sample {
+            let (_, r0, r1) = blocks[next];
+            let (head, tail) = rest.split_at_col_mut((r1 - r0) * ow);
+            jobs.push((blocks[next], head));
+            rest = tail;
+            next += 1;
+        }
+    }
+    jobs.into_par_iter()
+        .for_each_init(Vec::new, |wide, ((sample, r0, r1), mut dst)| {
+            let len = (r1 - r0) * wp;
+            wide.resize(s.o * len, 0.0);
+            let mut acc = MatMut::from_row_major_slice_mut(&mut wide[..s.o * len], s.o, len);
+            for t in 0..s.taps() {
+                let beta = if t == 0 { Accum::Replace } else { Accum::Add };
+                let wt = view(&taps[t * s.o * s.c..][..s.o * s.c], s.o, s.c, false);
+                let win = s.window(&padded[sample], t, r0, r1);
+                faer::linalg::matmul::matmul(acc.as_mut(), beta, wt, win, 1.0f32, Par::Seq);
+            }
+            for o in 0..s.o {
+                let src = &wide[o * len..(o + 1) * len];
+                let row = dst.as_mut().row_mut(o).try_as_row_major_mut();
+                let row = row.expect("output rows are contiguous").as_slice_mut();
+                let b = bias.map_or(0.0, |b| b[o]);
+                for (d, s) in row.chunks_exact_mut(ow).zip(src.chunks_exact(wp)) {
+                    d.iter_mut().zip(s).for_each(|(d, &v)| *d = v + b);
+                }
+            }
+        });
+    out
+}
+
+/// dW of a stride-1 convolution by shifted GEMMs, as per-tap `[O, C]` matrices summed over
+/// blocks: dW_tap += dY_wide · window_tapᵀ.
+fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
+    let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
+    let per_tap = s.o * s.c;
+    let blocks = s.blocks(n, SHIFT_DW_BLOCK_PIXELS);
+    let padded: Vec<Vec<f32>> = x
+        .par_chunks_exact(s.c * s.h * s.w)
+        .map(|xs| s.pad(xs))
+        .collect();
+    let partials: Vec<Vec<f32>> = blocks
+        .par_iter()
+        .fold(
+            || (Vec::new(), Vec::new()),
+            |(mut dw, mut wide), &(sample, r0, r1)| {
+                if dw.is_empty() {
+                    dw = vec![0.0; s.taps() * per_tap];
+                }
+                let len = (r1 - r0) * wp;
+                wide.clear();
+                wide.resize(s.o * len, 0.0);
+                let gs = &gy[sample * s.o * oh * ow..][..s.o * oh * ow];
+                for o in 0..s.o {
+                    let src = &gs[o * oh * ow + r0 * ow..][..(r1 - r0) * ow];
+                    let dst = &mut wide[o * len..(o + 1) * len];
+                    for (d, g) in dst.chunks_exact_mut(wp).zip(src.chunks_exact(ow)) {
+                        d[..ow].copy_from_slice(g);
+                    }
+                }
+                let gv = view(&wide, s.o, len, false);
+                for (t, dwt) in dw.chunks_exact_mut(per_tap).enumerate() {
+                    let dst = MatMut::from_row_major_slice_mut(dwt, s.o, s.c);
+                    let win = s.window(&padded[sample], t, r0, r1).transpose();
+                    faer::linalg::matmul::matmul(dst, Accum::Add, gv, win, 1.0f32, Par::Seq);
+                }
+                (dw, wide)
+            },
+        )
+        .map(|(dw, _)| dw)
+        .collect();
+    let mut dw = vec![0.0; s.taps() * per_tap];
+    for p in partials.iter().filter(|p| !p.is_empty()) {
+        dw.iter_mut().zip(p).for_each(|(a, &b)| *a += b);
+    }
+    dw
+}
+
 /// Convolution forward: `[N, O, OH, OW]`.
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result<Tensor, Error> {
     let g = Geom::new(x.shape(), w.shape(), b.map(Tensor::shape), cfg)?;
+    let shape = vec![g.n, g.o, g.oh, g.ow];
+    if let Some(s) = g.shifted() {
+        let taps = pack_taps(w.data(), g.o, g.c, g.kh, g.kw, false);
+        let out = shifted_conv(x.data(), g.n, s, &taps, b.map(Tensor::data));
+        return Ok(Tensor::from_parts(shape, out));
+    }
     let (ohw, chw) = (g.oh * g.ow, g.c * g.h * g.w);
     let mut out = vec![0.0; g.n * g.o * ohw];
     let wv = view(w.data(), g.o, g.ckk(), false);
@@ -243,10 +504,24 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
                 );
             }
         });
-    Ok(Tensor::from_parts(vec![g.n, g.o, g.oh, g.ow], out))
+    Ok(Tensor::from_parts(shape, out))
 }
 
-/// Per-thread accumulators of the backward pass.
+/// db: the sum of dY over samples and pixels, per output channel (in f64).
+fn bias_gradient(gy: &Tensor, o: usize, ohw: usize) -> Tensor {
+    let plane_sums: Vec<f64> = gy
+        .data()
+        .par_chunks(ohw.max(1))
+        .map(|plane| plane.iter().map(|&v| v as f64).sum())
+        .collect();
+    let mut db = vec![0.0f64; o];
+    for (i, s) in plane_sums.into_iter().enumerate() {
+        db[i % o] += s;
+    }
+    Tensor::from_parts(vec![o], db.into_iter().map(|v| v as f32).collect())
+}
+
+/// Per-thread accumulators of the im2col backward pass.
 #[derive(Default)]
 struct Partial {
     dw: Vec<f32>,
@@ -267,6 +542,25 @@ pub(crate) fn conv2d_backward(
     let g = Geom::new(x.shape(), w.shape(), None, cfg).expect("checked in forward");
     let (ohw, chw, ckk) = (g.oh * g.ow, g.c * g.h * g.w, g.ckk());
     let [need_x, need_w, need_b] = need;
+    let db = need_b.then(|| bias_gradient(gy, g.o, ohw));
+    if let (Some(s), Some(adjoint)) = (g.shifted(), g.shifted_adjoint()) {
+        let dx = need_x.then(|| {
+            let flipped = pack_taps(w.data(), g.o, g.c, g.kh, g.kw, true);
+            let dx = shifted_conv(gy.data(), g.n, adjoint, &flipped, None);
+            Tensor::from_parts(x.shape().to_vec(), dx)
+        });
+        let dw = need_w.then(|| {
+            let per_tap = shifted_dw(x.data(), gy.data(), g.n, s);
+            let mut dw = vec![0.0; g.o * ckk];
+            for (t, tap) in per_tap.chunks_exact(g.o * g.c).enumerate() {
+                for (oc, &v) in tap.iter().enumerate() {
+                    dw[oc * s.taps() + t] = v;
+                }
+            }
+            Tensor::from_parts(w.shape().to_vec(), dw)
+        });
+        return (dx, dw, db);
+    }
     let wt = view(w.data(), g.o, ckk, true);
     let blocks = g.blocks(BLOCK_PIXELS);
     let partials: Vec<Partial> = if need_x || need_w {
@@ -350,18 +644,6 @@ pub(crate) fn conv2d_backward(
                 }
             });
         Tensor::from_parts(x.shape().to_vec(), dx)
-    });
-    let db = need_b.then(|| {
-        let plane_sums: Vec<f64> = gy
-            .data()
-            .par_chunks(ohw.max(1))
-            .map(|plane| plane.iter().map(|&v| v as f64).sum())
-            .collect();
-        let mut db = vec![0.0f64; g.o];
-        for (i, s) in plane_sums.into_iter().enumerate() {
-            db[i % g.o] += s;
-        }
-        Tensor::from_parts(vec![g.o], db.into_iter().map(|v| v as f32).collect())
     });
     (dx, dw, db)
 }
@@ -460,11 +742,12 @@ mod tests {
     }
 
     #[test]
-    fn im2col_path_matches_naive_over_geometries() {
+    fn both_schemes_match_naive_over_geometries() {
         let mut rng = SplitMix64::new(4);
         // (N, C, H, W, O, kh, kw, stride, pad, dilation): 3×3, 7×7 s2 (E1), 1×1 fast path,
-        // 1×1 strided, dilated, rectangular, and three (3×3, 3×3 s2, 1×1) with several row
-        // blocks per sample.
+        // 1×1 strided, dilated, rectangular strided, three (3×3, 3×3 s2, 1×1) with several row
+        // blocks per sample, 5×5 unpadded; then stride 1 with a rectangular kernel, with several
+        // dW blocks per sample, and with padding beyond d·(k−1) (dX falls back to im2col).
         let cases = [
             (1, 3, 9, 11, 4, 3, 3, 1, 1, 1),
             (2, 2, 13, 12, 3, 7, 7, 2, 3, 1),
@@ -476,6 +759,9 @@ mod tests {
             (2, 3, 30, 80, 2, 3, 3, 2, 1, 1),
             (2, 4, 20, 64, 3, 1, 1, 1, 0, 1),
             (1, 1, 5, 5, 2, 5, 5, 1, 0, 1),
+            (1, 3, 8, 9, 2, 2, 3, 1, 1, 1),
+            (2, 2, 70, 40, 3, 3, 3, 1, 1, 1),
+            (1, 2, 6, 7, 2, 3, 3, 1, 3, 1),
         ];
         for &(n, c, h, wd, o, kh, kw, s, p, d) in &cases {
             let cfg = Conv2d::new(s, p, d);
