@@ -1,14 +1,19 @@
 //! f32 GEMM throughput through the engine's `matmul` (`cargo bench -p autodiff --bench gemm`):
 //! square sizes and the im2col shape of a 3×3 conv at 1/8 resolution, each with the operand
 //! transpositions the backward pass uses. Prints ms, GFLOP/s, % of the machine's 305 GFLOP/s
-//! peak and, when `.venv/bin/python` exists, PyTorch's figures for the same products.
+//! peak, the same product through faer's own parallel matmul (what the engine's tiling adds or
+//! costs) and, when `.venv/bin/python` exists, PyTorch's figures for the same products.
 
 mod common;
 
+use autodiff::ops::matmul::view;
 use autodiff::rng::SplitMix64;
 use autodiff::{Tape, Tensor};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, Par};
 
-/// Peak f32 throughput of the 2-core target machine (AVX2 FMA), GFLOP/s.
+/// Peak f32 throughput of the 2-core target machine (AVX-512 FMA), GFLOP/s: an FMA-only loop
+/// on 12 independent zmm accumulators per core measured 289–307.
 const PEAK_GFLOPS: f64 = 305.0;
 
 /// M×K×N products: squares, then the im2col GEMM of a 3×3 conv (16384 pixels, 128·9 taps, 128 out).
@@ -42,8 +47,16 @@ fn main() {
         rayon::current_num_threads()
     );
     println!(
-        "{:<18} {:>4} {:>10} {:>9} {:>7} {:>10} {:>9} {:>13}",
-        "M×K×N", "op", "matr ms", "GFLOP/s", "% peak", "torch ms", "GFLOP/s", "matr/torch t"
+        "{:<18} {:>4} {:>9} {:>8} {:>7} {:>11} {:>9} {:>8} {:>13}",
+        "M×K×N",
+        "op",
+        "matr ms",
+        "GFLOP/s",
+        "% peak",
+        "faer GFLOP/s",
+        "torch ms",
+        "GFLOP/s",
+        "matr/torch t"
     );
     let mut rng = SplitMix64::new(7351);
     for (m, k, n) in SHAPES {
@@ -59,18 +72,28 @@ fn main() {
                 tape.release(product);
                 ms
             });
+            let faer_ms = common::median_ms(runs, || {
+                let mut c = vec![0.0f32; m * n];
+                let (av, bv) = (tape.value(a), tape.value(b));
+                let av = view(av.data(), a_shape[0], a_shape[1], trans_a);
+                let bv = view(bv.data(), b_shape[0], b_shape[1], trans_b);
+                let dst = MatMut::from_row_major_slice_mut(&mut c, m, n);
+                let one = 1.0f32;
+                common::time_ms(|| matmul(dst, Accum::Replace, av, bv, one, Par::rayon(0))).1
+            });
             let gflops = |ms: f64| 2.0 * (m * k * n) as f64 / (ms * 1e6);
             let torch_ms = torch
                 .as_ref()
                 .ok()
                 .and_then(|t| t.get(&format!("gemm_{m}x{k}x{n}_{name}")).copied());
             println!(
-                "{:<18} {:>4} {:>10.3} {:>9.1} {:>6.1}% {:>10} {:>9} {:>13}",
+                "{:<18} {:>4} {:>9.3} {:>8.1} {:>6.1}% {:>11.1} {:>9} {:>8} {:>13}",
                 format!("{m}×{k}×{n}"),
                 name,
                 ms,
                 gflops(ms),
                 100.0 * gflops(ms) / PEAK_GFLOPS,
+                gflops(faer_ms),
                 torch_ms.map_or("-".into(), |t| format!("{t:.3}")),
                 torch_ms.map_or("-".into(), |t| format!("{:.1}", gflops(t))),
                 common::ratio(ms, torch_ms),

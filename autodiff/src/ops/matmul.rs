@@ -30,7 +30,19 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
     }
 }
 
-/// `dst (+)= a · b` with an explicit parallelism.
+/// Tile of the product that one thread computes in a parallel GEMM: rows × columns of dst,
+/// and the depth of each faer call on it. faer's own split of a large product sizes its blocks
+/// from the cache sizes the OS reports, and this VM reports a 300 MB L3 (the host's, shared by
+/// every tenant): on 1024³–2048³ products with A transposed it ran at 66–93 GFLOP/s against
+/// 115–140 for these tiles (nn and nt: equal or better, 133–200 vs 119–200; 2 threads,
+/// `cargo bench -p autodiff --bench gemm` shapes). A tile keeps dst (256 KB) and the A and B
+/// panels it reads in the 2 MB L2.
+const TILE_ROWS: usize = 128;
+const TILE_COLS: usize = 512;
+const TILE_DEPTH: usize = 256;
+
+/// `dst (+)= a · b` with an explicit parallelism: sequential faer, or faer on tiles of dst
+/// spread over the rayon threads.
 pub fn gemm_with(
     dst: MatMut<'_, f32>,
     accumulate: bool,
@@ -38,12 +50,41 @@ pub fn gemm_with(
     b: MatRef<'_, f32>,
     par: Par,
 ) {
-    let beta = if accumulate {
+    let first_beta = if accumulate {
         Accum::Add
     } else {
         Accum::Replace
     };
-    faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par);
+    if par == Par::Seq {
+        faer::linalg::matmul::matmul(dst, first_beta, a, b, 1.0f32, Par::Seq);
+        return;
+    }
+    let depth = a.ncols();
+    let tiles = dst.nrows().div_ceil(TILE_ROWS) * dst.ncols().div_ceil(TILE_COLS);
+    if tiles < 2 * rayon::current_num_threads() {
+        // Too few tiles to balance (say a weight gradient, small m·n and a long depth).
+        faer::linalg::matmul::matmul(dst, first_beta, a, b, 1.0f32, par);
+        return;
+    }
+    dst.par_row_chunks_mut(TILE_ROWS)
+        .enumerate()
+        .flat_map(|(bi, rows)| {
+            rows.par_col_chunks_mut(TILE_COLS)
+                .enumerate()
+                .map(move |(bj, tile)| (bi * TILE_ROWS, bj * TILE_COLS, tile))
+        })
+        .for_each(|(i0, j0, mut tile)| {
+            let (m, n) = (tile.nrows(), tile.ncols());
+            if depth == 0 && !accumulate {
+                tile.fill(0.0);
+            }
+            for k0 in (0..depth).step_by(TILE_DEPTH) {
+                let k = TILE_DEPTH.min(depth - k0);
+                let beta = if k0 == 0 { first_beta } else { Accum::Add };
+                let (at, bt) = (a.submatrix(i0, k0, m, k), b.submatrix(k0, j0, k, n));
+                faer::linalg::matmul::matmul(tile.as_mut(), beta, at, bt, 1.0f32, Par::Seq);
+            }
+        });
 }
 
 /// `dst (+)= a · b`, parallel when large enough.
@@ -319,7 +360,7 @@ mod tests {
         let (br, bc) = (b.shape()[r - 2], b.shape()[r - 1]);
         let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
         let n = if tb { br } else { bc };
-        let batches = a.numel() / (ar * ac);
+        let batches: usize = a.shape()[..r - 2].iter().product();
         let mut out = Vec::new();
         for bi in 0..batches {
             let ad = &a.data()[bi * ar * ac..];
@@ -404,6 +445,54 @@ mod tests {
                     assert_close(da.unwrap().data(), &want_a, 1e-5);
                     assert_close(db.unwrap().data(), &want_b, 1e-5);
                 }
+            }
+        }
+    }
+
+    /// The tiled parallel product over partial tiles in every direction, a depth split into
+    /// partial steps, both dst layouts, accumulation, an empty depth and the few-tiles fallback.
+    #[test]
+    fn parallel_tiles_match_naive() {
+        let mut rng = SplitMix64::new(3);
+        for &(m, k, n) in &[(300, 300, 1100), (5, 300, 7), (300, 0, 1100)] {
+            for (ta, tb, dst_col_major, accumulate) in [
+                (false, false, false, false),
+                (true, false, false, true),
+                (false, true, true, false),
+                (true, true, true, true),
+            ] {
+                let a_shape = if ta { [k, m] } else { [m, k] };
+                let b_shape = if tb { [n, k] } else { [k, n] };
+                let (a, b) = (rand(&a_shape, &mut rng), rand(&b_shape, &mut rng));
+                let start = rand(&[m, n], &mut rng);
+                let mut want = naive(&a, &b, ta, tb);
+                if accumulate {
+                    want.iter_mut().zip(start.data()).for_each(|(w, s)| *w += s);
+                }
+                // A column-major dst is the row-major [n, m] buffer, transposed.
+                let mut buf = if dst_col_major {
+                    transpose_last2(start.data(), 1, m, n)
+                } else {
+                    start.data().to_vec()
+                };
+                let dst = if dst_col_major {
+                    MatMut::from_row_major_slice_mut(&mut buf, n, m).transpose_mut()
+                } else {
+                    MatMut::from_row_major_slice_mut(&mut buf, m, n)
+                };
+                let (av, bv) = (
+                    view(a.data(), a.shape()[0], a.shape()[1], ta),
+                    view(b.data(), b.shape()[0], b.shape()[1], tb),
+                );
+                gemm_with(dst, accumulate, av, bv, Par::rayon(0));
+                let got = if dst_col_major {
+                    transpose_last2(&buf, 1, n, m)
+                } else {
+                    buf
+                };
+                // f32 sums of k products of magnitude ≤ 1, in faer's blocked order: the
+                // rounding grows with k, so the bound is 1e-7·k (3e-5 at k = 300).
+                assert_close(&got, &want, 1e-7 * k.max(100) as f32);
             }
         }
     }
