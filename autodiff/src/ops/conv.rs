@@ -1,7 +1,7 @@
 //! 2-D convolution on faer GEMM, parallel over blocks of output rows, by one of two schemes.
 //!
-//! Stride 1 (every 3×3 of the backbone's blocks): shifted GEMMs. The input is zero-padded once;
-//! over the padded width Wp, output pixel q = oy·Wp + ox reads input q + (i·d·Wp + j·d) at tap
+//! Stride 1 (every 3×3 of the backbone's blocks): shifted GEMMs. Each block's input rows are
+//! zero-padded into a per-thread buffer; over the padded width Wp, output pixel q = oy·Wp + ox reads input q + (i·d·Wp + j·d) at tap
 //! (i, j), so a block of output rows is Σ_taps W_tap · (a contiguous window of the padded
 //! planes): kh·kw GEMMs on strided views, nothing materialised. The Wp − OW columns past each
 //! row are computed and thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the
@@ -277,35 +277,36 @@ impl Shift {
         self.wp() - self.d * (self.kw - 1)
     }
 
-    fn plane(&self) -> usize {
-        self.hp() * self.wp()
+    /// Padded rows that output rows r0..r1 read: their own and the kernel's reach below.
+    fn block_rows(&self, r0: usize, r1: usize) -> usize {
+        r1 - r0 + self.d * (self.kh - 1)
     }
 
     fn taps(&self) -> usize {
         self.kh * self.kw
     }
 
-    /// Flat offset of tap t in the padded plane.
-    fn tap_offset(&self, t: usize) -> usize {
-        let (i, j) = (t / self.kw, t % self.kw);
-        (i * self.wp() + j) * self.d
-    }
-
-    /// Zero-padded copy of one sample `[C, H, W]` → `[C, Hp, Wp]`, followed by the
-    /// (kw − 1)·d zeros that the thrown-away columns of the last row read past the end.
-    fn pad(&self, xs: &[f32]) -> Vec<f32> {
-        let (wp, plane) = (self.wp(), self.plane());
-        let mut padded = vec![0.0; self.c * plane + (self.kw - 1) * self.d];
-        for (dst, src) in padded
-            .chunks_mut(plane)
+    /// Fills `buf` with the zero-padded input rows that output rows r0..r1 of sample `xs`
+    /// (`[C, H, W]`) read: `[C, block_rows, Wp]`, followed by the (kw − 1)·d zeros that the
+    /// thrown-away columns of the last row read past the end. Padding per block keeps the
+    /// input of the block's GEMMs in L2 and allocates nothing per call.
+    fn pad_block(&self, xs: &[f32], r0: usize, r1: usize, buf: &mut Vec<f32>) {
+        let (wp, rows) = (self.wp(), self.block_rows(r0, r1));
+        buf.clear();
+        buf.resize(self.c * rows * wp + (self.kw - 1) * self.d, 0.0);
+        for (dst, src) in buf
+            .chunks_mut(rows * wp)
             .zip(xs.chunks_exact(self.h * self.w))
         {
-            for (y, row) in src.chunks_exact(self.w).enumerate() {
-                let at = (y + self.ph) * wp + self.pw;
-                dst[at..at + self.w].copy_from_slice(row);
+            // Padded row r0 + r holds input row r0 + r − ph, when that is inside the image.
+            for r in 0..rows {
+                let Some(y) = (r0 + r).checked_sub(self.ph).filter(|&y| y < self.h) else {
+                    continue;
+                };
+                let at = r * wp + self.pw;
+                dst[at..at + self.w].copy_from_slice(&src[y * self.w..(y + 1) * self.w]);
             }
         }
-        padded
     }
 
     /// Output-row blocks `(sample, first row, end row)` of about `pixels` padded pixels each.
@@ -320,22 +321,16 @@ impl Shift {
             .collect()
     }
 
-    /// The `[C, rows·Wp]` window of `padded` that tap t reads for output rows r0..r1.
-    fn window<'a>(&self, padded: &'a [f32], t: usize, r0: usize, r1: usize) -> MatRef<'a, f32> {
-        let (len, start) = ((r1 - r0) * self.wp(), r0 * self.wp() + self.tap_offset(t));
-        let last = start + (self.c - 1) * self.plane() + len;
-        assert!(last <= padded.len(), "window past the padded input");
-        // SAFETY: rows start plane apart and hold len elements; the last one ends inside
-        // `padded` (checked above), so every element of the view lies in the slice.
-        unsafe {
-            MatRef::from_raw_parts(
-                padded.as_ptr().add(start),
-                self.c,
-                len,
-                self.plane() as isize,
-                1,
-            )
-        }
+    /// The `[C, rows·Wp]` window that tap t reads in `block` (from `pad_block(.., r0, r1, ..)`).
+    fn window<'a>(&self, block: &'a [f32], t: usize, r0: usize, r1: usize) -> MatRef<'a, f32> {
+        let (i, j) = (t / self.kw, t % self.kw);
+        let (wp, plane) = (self.wp(), self.block_rows(r0, r1) * self.wp());
+        let (len, start) = ((r1 - r0) * wp, (i * wp + j) * self.d);
+        let last = start + (self.c - 1) * plane + len;
+        assert!(last <= block.len(), "window past the padded block");
+        // SAFETY: rows start `plane` apart and hold `len` elements; the last one ends inside
+        // `block` (checked above), so every element of the view lies in the slice.
+        unsafe { MatRef::from_raw_parts(block.as_ptr().add(start), self.c, len, plane as isize, 1) }
     }
 }
 
@@ -362,11 +357,7 @@ fn pack_taps(w: &[f32], o: usize, c: usize, kh: usize, kw: usize, flip: bool) ->
 /// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` by shifted GEMMs; `taps` as from
 /// `pack_taps(.., flip = false)` for this `s`.
 fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
-    let padded: Vec<Vec<f32>> = x
-        .par_chunks_exact(s.c * s.h * s.w)
-        .map(|xs| s.pad(xs))
-        .collect();
+    let (oh, ow, wp, chw) = (s.oh(), s.ow(), s.wp(), s.c * s.h * s.w);
     let mut out = vec![0.0; n * s.o * oh * ow];
     let blocks = s.blocks(n, SHIFT_BLOCK_PIXELS);
     let mut jobs = Vec::with_capacity(blocks.len());
@@ -381,15 +372,17 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]
             next += 1;
         }
     }
-    jobs.into_par_iter()
-        .for_each_init(Vec::new, |wide, ((sample, r0, r1), mut dst)| {
+    jobs.into_par_iter().for_each_init(
+        || (Vec::new(), Vec::new()),
+        |(block, wide), ((sample, r0, r1), mut dst)| {
+            s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, block);
             let len = (r1 - r0) * wp;
             wide.resize(s.o * len, 0.0);
             let mut acc = MatMut::from_row_major_slice_mut(&mut wide[..s.o * len], s.o, len);
             for t in 0..s.taps() {
                 let beta = if t == 0 { Accum::Replace } else { Accum::Add };
                 let wt = view(&taps[t * s.o * s.c..][..s.o * s.c], s.o, s.c, false);
-                let win = s.window(&padded[sample], t, r0, r1);
+                let win = s.window(block, t, r0, r1);
                 faer::linalg::matmul::matmul(acc.as_mut(), beta, wt, win, 1.0f32, Par::Seq);
             }
             for o in 0..s.o {
@@ -401,7 +394,8 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]
                     d.iter_mut().zip(s).for_each(|(d, &v)| *d = v + b);
                 }
             }
-        });
+        },
+    );
     out
 }
 
@@ -411,18 +405,16 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
     let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
     let per_tap = s.o * s.c;
     let blocks = s.blocks(n, SHIFT_DW_BLOCK_PIXELS);
-    let padded: Vec<Vec<f32>> = x
-        .par_chunks_exact(s.c * s.h * s.w)
-        .map(|xs| s.pad(xs))
-        .collect();
+    let chw = s.c * s.h * s.w;
     let partials: Vec<Vec<f32>> = blocks
         .par_iter()
         .fold(
-            || (Vec::new(), Vec::new()),
-            |(mut dw, mut wide), &(sample, r0, r1)| {
+            || (Vec::new(), Vec::new(), Vec::new()),
+            |(mut dw, mut wide, mut block), &(sample, r0, r1)| {
                 if dw.is_empty() {
                     dw = vec![0.0; s.taps() * per_tap];
                 }
+                s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, &mut block);
                 let len = (r1 - r0) * wp;
                 wide.clear();
                 wide.resize(s.o * len, 0.0);
@@ -437,13 +429,13 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
                 let gv = view(&wide, s.o, len, false);
                 for (t, dwt) in dw.chunks_exact_mut(per_tap).enumerate() {
                     let dst = MatMut::from_row_major_slice_mut(dwt, s.o, s.c);
-                    let win = s.window(&padded[sample], t, r0, r1).transpose();
+                    let win = s.window(&block, t, r0, r1).transpose();
                     faer::linalg::matmul::matmul(dst, Accum::Add, gv, win, 1.0f32, Par::Seq);
                 }
-                (dw, wide)
+                (dw, wide, block)
             },
         )
-        .map(|(dw, _)| dw)
+        .map(|(dw, _, _)| dw)
         .collect();
     let mut dw = vec![0.0; s.taps() * per_tap];
     for p in partials.iter().filter(|p| !p.is_empty()) {
