@@ -100,26 +100,39 @@ pub fn grid_subsample(points: &[[f32; 3]], voxel: f32) -> Result<Vec<[f32; 3]>, 
         .par_iter()
         .map(|p| {
             (0..3).fold(0u64, |key, a| {
-                // min ≥ origin, so coordinates are ≥ 0 up to rounding; clamp the rounding away.
-                (key << KEY_BITS) | voxel_coord(p, a).max(0.0) as u64
+                // min ≥ origin, so coordinates are ≥ 0 up to rounding; the saturating cast
+                // clamps the rounding away and, on x ≥ 0, truncation is the floor (and much
+                // cheaper than a libm `floorf` call).
+                (key << KEY_BITS) | ((p[a] - origin[a]) / voxel) as u64
             })
         })
         .collect();
 
     // One sequential pass: each voxel's sum runs in input order (deterministic, and the same
     // order as NumPy's `add.at` in the reference fixtures). The map stays small (one entry per
-    // occupied voxel), so this is much faster than sorting all points.
-    let mut voxels: HashMap<u64, ([f64; 3], u32), BuildHasherDefault<KeyHasher>> =
-        HashMap::default();
+    // occupied voxel), so this is much faster than sorting all points. Consecutive points (the
+    // pixels of a depth row) mostly share a voxel, so the last voxel's slot is remembered.
+    let mut slots: HashMap<u64, usize, BuildHasherDefault<KeyHasher>> = HashMap::default();
+    let mut occupied: Vec<(u64, [f64; 3], u32)> = Vec::new();
+    let mut last: Option<(u64, usize)> = None;
     for (p, &key) in points.iter().zip(&keys) {
-        let entry = voxels.entry(key).or_insert(([0.0; 3], 0));
-        for (sum, &c) in entry.0.iter_mut().zip(p) {
+        let slot = match last {
+            Some((k, slot)) if k == key => slot,
+            _ => {
+                let slot = *slots.entry(key).or_insert_with(|| {
+                    occupied.push((key, [0.0; 3], 0));
+                    occupied.len() - 1
+                });
+                last = Some((key, slot));
+                slot
+            }
+        };
+        let entry = &mut occupied[slot];
+        for (sum, &c) in entry.1.iter_mut().zip(p) {
             *sum += c as f64;
         }
-        entry.1 += 1;
+        entry.2 += 1;
     }
-    let mut occupied: Vec<(u64, [f64; 3], u32)> =
-        voxels.into_iter().map(|(k, (s, n))| (k, s, n)).collect();
     occupied.par_sort_unstable_by_key(|v| v.0);
     let out = occupied
         .into_iter()
