@@ -404,7 +404,7 @@ fn real_sequence_overlaps_match_brute_force() {
         let to_fragment = mat4(&rows(&r["cloud_to_image"])).try_inverse().unwrap();
         let brute = SlabSearch::new(&cloud).overlap(&sample, &to_fragment, 0.0375);
         let overlap = r["overlap"].as_f64().unwrap();
-        // The shortcut-based exact count equals the plain per-pixel tree test on all pixels.
+        // The shortcut- and cell-grid-based count equals the plain per-pixel tree test on all pixels.
         let depth =
             matr::geometry::DepthImage::read_png(&out.join(r["depth"].as_str().unwrap())).unwrap();
         let intrinsics = matr::geometry::Intrinsics::from_array([k[0], k[1], k[2], k[3]]).unwrap();
@@ -414,8 +414,8 @@ fn real_sequence_overlaps_match_brute_force() {
             .unwrap()
             .inverse();
         let index = matr::data::prepare::FragmentIndex::new(&cloud).unwrap();
-        let tree_hits = index
-            .tree
+        let tree_hits = matr::geometry::PointIndex::new(&cloud)
+            .unwrap()
             .count_within(&image_to_fragment.apply_points(pixels), 0.0375)
             .unwrap();
         let exact = matr::data::prepare::overlap(&image, &image_to_fragment, &index).unwrap();

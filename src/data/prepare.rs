@@ -15,7 +15,7 @@ use super::metadata::{write_atomically, write_metadata, PairRecord};
 use super::sequence::{Frame, Sequence};
 use super::splits::{rgbd_v2_split, seven_scenes_split, Split};
 use super::DataError;
-use crate::geometry::camera::back_project;
+use crate::geometry::camera::{back_project, depth_is_valid};
 use crate::geometry::search::dist2;
 use crate::geometry::{grid_subsample, DepthImage, Intrinsics, PointIndex, Rigid, SearchError};
 use crate::progress::Progress;
@@ -98,6 +98,20 @@ fn read_depth(frame: &Frame, size: Option<(u32, u32)>) -> Result<DepthImage, Dat
     Ok(depth)
 }
 
+/// The valid points of `back_project(depth, k).compact()` moved by `to_fragment`, in one pass
+/// without the full-frame buffers (the same arithmetic, so the same bits).
+fn moved_valid_points(depth: &DepthImage, k: &Intrinsics, to_fragment: &Rigid) -> Vec<[f32; 3]> {
+    let mut points = Vec::with_capacity(depth.mm.len());
+    for (i, &mm) in depth.mm.iter().enumerate() {
+        if depth_is_valid(mm) {
+            let (row, col) = (i / depth.width, i % depth.width);
+            let p = k.unproject(row as f64, col as f64, mm as f64 / 1000.0);
+            points.push(to_fragment.apply_f32(&[p[0] as f32, p[1] as f32, p[2] as f32]));
+        }
+    }
+    points
+}
+
 /// Fuses frames `run` of `sequence` into a fragment (see the module doc).
 pub fn fuse_fragment(
     sequence: &Sequence,
@@ -113,8 +127,7 @@ pub fn fuse_fragment(
         .map(|frame| {
             let depth = read_depth(frame, Some(size))?;
             let to_fragment = world_to_frame.compose(&frame.camera_to_world);
-            let points =
-                to_fragment.apply_points(&back_project(&depth, &sequence.intrinsics).compact().0);
+            let points = moved_valid_points(&depth, &sequence.intrinsics, &to_fragment);
             if let Some(p) = progress {
                 p.tick(1);
             }
@@ -133,38 +146,66 @@ pub fn fuse_fragment(
     })
 }
 
-/// A fragment prepared for overlap queries: its k-d tree and a dilated occupancy grid.
+/// A fragment prepared for overlap queries: a cell grid over its points, or (for a fragment too
+/// large for the grid) a k-d tree.
 pub struct FragmentIndex {
-    pub tree: PointIndex,
-    near: NearGrid,
+    lookup: Lookup,
+}
+
+enum Lookup {
+    Cells(NearGrid),
+    Tree(PointIndex),
 }
 
 impl FragmentIndex {
     pub fn new(points: &[[f32; 3]]) -> Result<Self, SearchError> {
-        Ok(FragmentIndex {
-            tree: PointIndex::new(points)?,
-            near: NearGrid::new(points),
-        })
+        if points.is_empty() {
+            return Err(SearchError::NoSupports);
+        }
+        if let Some(index) = points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+            return Err(SearchError::NonFiniteSupport { index });
+        }
+        let lookup = match NearGrid::new(points) {
+            Some(grid) => Lookup::Cells(grid),
+            None => Lookup::Tree(PointIndex::new(points)?),
+        };
+        Ok(FragmentIndex { lookup })
+    }
+
+    /// Some fragment point within [`OVERLAP_RADIUS`] of `q` (inclusive, [`dist2`]), which one
+    /// unspecified.
+    fn some_near(&self, q: &[f32; 3]) -> Result<Option<[f32; 3]>, SearchError> {
+        match &self.lookup {
+            Lookup::Cells(grid) => Ok(grid.some_near(q)),
+            Lookup::Tree(tree) => Ok(tree
+                .some_within(q, OVERLAP_RADIUS)?
+                .map(|i| tree.points()[i as usize])),
+        }
     }
 }
 
-/// Cells of side slightly more than [`OVERLAP_RADIUS`] over the fragment's bounding box, each
-/// flagged when it or one of its 26 neighbours holds a fragment point. A point within the radius
-/// of a query differs from it by less than one cell per axis, so it lies in the query's cell or a
-/// neighbour: an unflagged cell (or one outside the box) proves that no point is near.
+/// The fragment's points bucketed into cells of side slightly more than [`OVERLAP_RADIUS`] over
+/// its bounding box. A point within the radius of a query differs from it by less than one cell
+/// per axis, so it lies in the query's cell or one of the 26 neighbours: scanning those 27 cells
+/// is an exact radius test, much cheaper than a k-d tree query at this small radius. Each cell
+/// is also flagged when it or a neighbour holds a point, so most far queries stop at one lookup.
 struct NearGrid {
     origin: [f64; 3],
     dims: [usize; 3],
-    flags: Vec<bool>,
+    near: Vec<bool>,
+    /// The points of cell `c` are `points[starts[c]..starts[c + 1]]` (cells in flat order).
+    starts: Vec<u32>,
+    points: Vec<[f32; 3]>,
 }
 
-/// Cells beyond which the grid is not built (a huge fragment then goes to the tree only).
-const MAX_GRID_CELLS: usize = 1 << 26;
+/// Cells beyond which the grid is not built (a huge fragment then goes to the k-d tree).
+const MAX_GRID_CELLS: usize = 1 << 24;
 
 impl NearGrid {
     const CELL: f64 = OVERLAP_RADIUS * (1.0 + 1e-6);
 
-    fn new(points: &[[f32; 3]]) -> NearGrid {
+    /// `None` when the grid would exceed [`MAX_GRID_CELLS`]. `points` are finite and non-empty.
+    fn new(points: &[[f32; 3]]) -> Option<NearGrid> {
         let mut min = [f64::INFINITY; 3];
         let mut max = [f64::NEG_INFINITY; 3];
         for p in points {
@@ -173,45 +214,59 @@ impl NearGrid {
                 max[a] = max[a].max(p[a] as f64);
             }
         }
-        // Two cells of padding on each side: room for the dilation whatever the rounding.
-        let origin = min.map(|m| m - 2.0 * Self::CELL);
+        // Padding: every point's cell is ≥ 2 and ≤ dims − 4 per axis whatever the rounding, so
+        // the flagged cells (a point's 27) and their own neighbours all exist.
+        let origin = min.map(|m| m - 3.0 * Self::CELL);
         let dims: [usize; 3] =
-            std::array::from_fn(|a| ((max[a] - origin[a]) / Self::CELL).floor() as usize + 3);
+            std::array::from_fn(|a| ((max[a] - origin[a]) / Self::CELL).floor() as usize + 4);
         let cells = dims.iter().product::<usize>();
-        if points.is_empty() || cells > MAX_GRID_CELLS {
-            return NearGrid {
-                origin,
-                dims: [0; 3],
-                flags: Vec::new(),
-            };
+        if cells > MAX_GRID_CELLS || points.len() >= u32::MAX as usize {
+            return None;
         }
-        let mut flags = vec![false; cells];
         let mut grid = NearGrid {
             origin,
             dims,
-            flags: Vec::new(),
+            near: vec![false; cells],
+            starts: vec![0; cells + 1],
+            points: vec![[0.0; 3]; points.len()],
         };
-        for p in points {
-            let c = grid.cell(p).expect("inside the padded box");
-            for dz in 0..3 {
-                for dy in 0..3 {
-                    for dx in 0..3 {
-                        flags[grid.flat([c[0] + dx - 1, c[1] + dy - 1, c[2] + dz - 1])] = true;
-                    }
+        let flat: Vec<usize> = points
+            .iter()
+            .map(|p| grid.flat(grid.cell(p).expect("inside the padded box")))
+            .collect();
+        // Counting sort by cell.
+        for &c in &flat {
+            grid.starts[c + 1] += 1;
+        }
+        for c in 0..cells {
+            grid.starts[c + 1] += grid.starts[c];
+        }
+        let mut next = grid.starts.clone();
+        for (p, &c) in points.iter().zip(&flat) {
+            grid.points[next[c] as usize] = *p;
+            next[c] += 1;
+        }
+        let row = dims[0];
+        let slab = dims[0] * dims[1];
+        for &c in &flat {
+            for dz in [-1isize, 0, 1] {
+                for dy in [-1isize, 0, 1] {
+                    let centre = c.wrapping_add_signed(dz * slab as isize + dy * row as isize);
+                    grid.near[centre - 1..=centre + 1].fill(true);
                 }
             }
         }
-        grid.flags = flags;
-        grid
+        Some(grid)
     }
 
     fn cell(&self, p: &[f32; 3]) -> Option<[usize; 3]> {
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let x = ((p[a] as f64 - self.origin[a]) / Self::CELL).floor();
+            let x = (p[a] as f64 - self.origin[a]) / Self::CELL;
             if !(x >= 0.0 && x < self.dims[a] as f64) {
                 return None;
             }
+            // x ≥ 0, so truncation is the floor.
             c[a] = x as usize;
         }
         Some(c)
@@ -221,12 +276,36 @@ impl NearGrid {
         (c[2] * self.dims[1] + c[1]) * self.dims[0] + c[0]
     }
 
-    /// False only when no fragment point can lie within the radius of `q`.
-    fn maybe_near(&self, q: &[f32; 3]) -> bool {
-        if self.flags.is_empty() {
-            return true;
+    fn some_near(&self, q: &[f32; 3]) -> Option<[f32; 3]> {
+        let r2 = OVERLAP_RADIUS * OVERLAP_RADIUS;
+        let c = self.cell(q)?;
+        let centre = self.flat(c);
+        if !self.near[centre] {
+            return None;
         }
-        self.cell(q).is_some_and(|c| self.flags[self.flat(c)])
+        // A flagged cell is not on the padding's outer layer, so all its neighbours exist. Each
+        // (dy, dz) row of three cells is one contiguous run of points; the query's own row first,
+        // where a hit is likeliest.
+        let (row, slab) = (
+            self.dims[0] as isize,
+            (self.dims[0] * self.dims[1]) as isize,
+        );
+        const ROWS: [(isize, isize); 9] = [
+            (0, 0),
+            (-1, 0),
+            (1, 0),
+            (0, -1),
+            (0, 1),
+            (-1, -1),
+            (1, -1),
+            (-1, 1),
+            (1, 1),
+        ];
+        ROWS.iter().find_map(|&(dy, dz)| {
+            let mid = centre.wrapping_add_signed(dz * slab + dy * row);
+            let run = self.starts[mid - 1] as usize..self.starts[mid + 2] as usize;
+            self.points[run].iter().find(|p| dist2(q, p) <= r2).copied()
+        })
     }
 }
 
@@ -254,8 +333,7 @@ impl ImagePoints {
 ///
 /// Exact, but most pixels need no tree query: neighbouring pixels are neighbours in 3D, so a
 /// fragment point that made the pixel on the left or the one above a hit usually settles this one
-/// too, and pixels far from the fragment are rejected by its occupancy grid. Only the rest ask
-/// the k-d tree.
+/// too. Only the rest ask the fragment's cell grid.
 pub fn overlap(
     image: &ImagePoints,
     image_to_fragment: &Rigid,
@@ -280,7 +358,6 @@ fn count_overlapping<'a>(
     fragment: &FragmentIndex,
 ) -> Result<usize, SearchError> {
     let r2 = OVERLAP_RADIUS * OVERLAP_RADIUS;
-    let supports = fragment.tree.points();
     let near = |q: &[f32; 3], f: &Option<[f32; 3]>| f.is_some_and(|f| dist2(q, &f) <= r2);
     // The support that settled the last hit, and the last hit's support in every column.
     let mut left: Option<[f32; 3]> = None;
@@ -293,13 +370,8 @@ fn count_overlapping<'a>(
             left
         } else if near(&q, &above[col]) {
             above[col]
-        } else if fragment.near.maybe_near(&q) {
-            fragment
-                .tree
-                .some_within(&q, OVERLAP_RADIUS)?
-                .map(|i| supports[i as usize])
         } else {
-            None
+            fragment.some_near(&q)?
         };
         if support.is_some() {
             hits += 1;
@@ -601,4 +673,35 @@ fn build(
         std::fs::rename(tmp, out).map_err(|e| DataError::io(out, e))?;
     }
     Ok(summary)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn moved_valid_points_equal_back_project_compact_apply() {
+        let (width, height) = (37, 23);
+        // Valid depths, zeros, the 65535 marker and out-of-range values, pseudo-randomly mixed.
+        let mm: Vec<u16> = (0..width * height)
+            .map(|i| match (i * 7919) % 11 {
+                0 => 0,
+                1 => u16::MAX,
+                2 => 60_000,
+                r => 400 + (r as u16) * 317 + (i as u16 % 13),
+            })
+            .collect();
+        let depth = DepthImage::new(width, height, mm).unwrap();
+        let k = Intrinsics::from_array([585.0, 585.0, 18.3, 11.7]).unwrap();
+        let pose = Rigid::from_rows(&[
+            [0.36, 0.48, -0.8, 0.1],
+            [-0.8, 0.6, 0.0, -2.3],
+            [0.48, 0.64, 0.6, 0.7],
+            [0.0, 0.0, 0.0, 1.0],
+        ])
+        .unwrap();
+        let expected = pose.apply_points(&back_project(&depth, &k).compact().0);
+        assert!(expected.len() > width * height / 2);
+        assert_eq!(moved_valid_points(&depth, &k, &pose), expected);
+    }
 }
