@@ -58,6 +58,30 @@ struct RawFrame {
     cos_incidence: Vec<f32>,
 }
 
+/// An object that may be visible in a tile.
+#[derive(Clone)]
+struct Candidate {
+    /// A lower bound on the depth of its points.
+    near: f64,
+    index: u32,
+    /// The pixels its projection may cover (a tile's share of them is often small).
+    pixels: Rect,
+}
+
+/// Inclusive pixel ranges.
+#[derive(Clone, Copy)]
+struct Rect {
+    cols: [usize; 2],
+    rows: [usize; 2],
+}
+
+impl Rect {
+    #[inline]
+    fn contains(&self, row: usize, col: usize) -> bool {
+        (self.rows[0]..=self.rows[1]).contains(&row) && (self.cols[0]..=self.cols[1]).contains(&col)
+    }
+}
+
 const AMBIENT: f32 = 0.42;
 const TILE: usize = 16;
 
@@ -133,7 +157,7 @@ impl Scene {
         k: &Intrinsics,
         width: usize,
         height: usize,
-    ) -> Vec<Vec<(f64, u32)>> {
+    ) -> Vec<Vec<Candidate>> {
         let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
         let mut lists = vec![Vec::new(); tiles_x * tiles_y];
         let world_to_camera = pose.inverse();
@@ -149,40 +173,55 @@ impl Scene {
             if far <= 0.0 {
                 continue; // entirely behind the camera
             }
-            let (mut c0, mut c1, mut r0, mut r1) = (0, width - 1, 0, height - 1);
-            if near > 1e-6 {
-                // In front of the camera, the projection of the hull of the corners bounds the
-                // projection of the shape.
-                let (mut u_lo, mut u_hi, mut v_lo, mut v_hi) = (
-                    f64::INFINITY,
-                    f64::NEG_INFINITY,
-                    f64::INFINITY,
-                    f64::NEG_INFINITY,
-                );
-                for c in &corners {
-                    let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
-                    (u_lo, u_hi, v_lo, v_hi) = (u_lo.min(u), u_hi.max(u), v_lo.min(v), v_hi.max(v));
-                }
-                if u_hi < 0.0
-                    || v_hi < 0.0
-                    || u_lo > (width - 1) as f64
-                    || v_lo > (height - 1) as f64
-                {
-                    continue;
-                }
-                c0 = u_lo.floor().max(0.0) as usize;
-                c1 = (u_hi.ceil() as usize).min(width - 1);
-                r0 = v_lo.floor().max(0.0) as usize;
-                r1 = (v_hi.ceil() as usize).min(height - 1);
+            // The projection of the hull of the points bounds the projection of the shape; an
+            // object reaching behind the camera is first clipped to the part that rays can hit.
+            let clipped;
+            let (visible, margin) = if near > 1e-6 {
+                (&corners[..], 0.0)
+            } else {
+                clipped = clip_to_front(&corners);
+                // Points at the clip plane project far out: a pixel of margin for the rounding.
+                (&clipped[..], 1.0)
+            };
+            let (mut u_lo, mut u_hi, mut v_lo, mut v_hi) = (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            );
+            for c in visible {
+                let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                (u_lo, u_hi, v_lo, v_hi) = (u_lo.min(u), u_hi.max(u), v_lo.min(v), v_hi.max(v));
             }
+            if visible.is_empty()
+                || u_hi < -margin
+                || v_hi < -margin
+                || u_lo > (width - 1) as f64 + margin
+                || v_lo > (height - 1) as f64 + margin
+            {
+                continue;
+            }
+            let c0 = (u_lo - margin).floor().max(0.0) as usize;
+            let c1 = ((u_hi + margin).ceil() as usize).min(width - 1);
+            let r0 = (v_lo - margin).floor().max(0.0) as usize;
+            let r1 = ((v_hi + margin).ceil() as usize).min(height - 1);
+            // One pixel of margin covers any rounding between a ray and its projection.
+            let pixels = Rect {
+                cols: [c0.saturating_sub(1), (c1 + 1).min(width - 1)],
+                rows: [r0.saturating_sub(1), (r1 + 1).min(height - 1)],
+            };
             for ty in r0 / TILE..=r1 / TILE {
                 for tx in c0 / TILE..=c1 / TILE {
-                    lists[ty * tiles_x + tx].push((near.max(0.0), index as u32));
+                    lists[ty * tiles_x + tx].push(Candidate {
+                        near: near.max(0.0),
+                        index: index as u32,
+                        pixels,
+                    });
                 }
             }
         }
         for list in &mut lists {
-            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            list.sort_by(|a, b| a.near.total_cmp(&b.near).then(a.index.cmp(&b.index)));
         }
         lists
     }
@@ -221,11 +260,15 @@ impl Scene {
                         dir: rotation * d_cam,
                     };
                     let mut hit = self.room.intersect(&ray);
-                    for &(near, index) in &lists[(row / TILE) * tiles_x + col / TILE] {
-                        if near >= hit.t {
+                    for candidate in &lists[(row / TILE) * tiles_x + col / TILE] {
+                        if candidate.near >= hit.t {
                             break;
                         }
-                        if let Some(h) = self.objects[index as usize].intersect(&ray, 1e-9) {
+                        if !candidate.pixels.contains(row, col) {
+                            continue;
+                        }
+                        let object = &self.objects[candidate.index as usize];
+                        if let Some(h) = object.intersect(&ray, 1e-9) {
                             if h.t < hit.t {
                                 hit = h;
                             }
@@ -263,6 +306,29 @@ impl Scene {
             cos_incidence,
         }
     }
+}
+
+/// Rays meet surfaces at camera depth t > 1e-9 (the renderer's `t_min`); clipping a little in
+/// front of that keeps every hittable point.
+const CLIP_Z: f64 = 1e-10;
+
+/// The vertices of the part of the box spanned by `corners` (bit b of the index selects the side
+/// along the box's axis b, as [`super::shapes::Primitive::corners`] numbers them) at camera depth ≥ [`CLIP_Z`]:
+/// the corners there and the crossings of the twelve edges with that plane.
+fn clip_to_front(corners: &[nalgebra::Point3<f64>; 8]) -> Vec<nalgebra::Point3<f64>> {
+    let mut points: Vec<_> = corners.iter().filter(|c| c.z >= CLIP_Z).copied().collect();
+    for a in 0..8 {
+        for bit in 0..3 {
+            let b = a | 1 << bit;
+            let (za, zb) = (corners[a].z, corners[b].z);
+            if b != a && (za < CLIP_Z) != (zb < CLIP_Z) {
+                let mut p = corners[a] + (corners[b] - corners[a]) * ((CLIP_Z - za) / (zb - za));
+                p.z = CLIP_Z;
+                points.push(p);
+            }
+        }
+    }
+    points
 }
 
 fn images(width: u32, height: u32, rgb: Vec<u8>, depth: Vec<u16>) -> (RgbImage, DepthImage) {
