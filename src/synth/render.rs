@@ -133,17 +133,19 @@ impl Scene {
                 metres_to_mm(noisy)
             })
             .collect();
-        let rgb: Vec<u8> = (0..w * h)
-            .into_par_iter()
-            .flat_map_iter(|i| {
-                let p = raw.colour[i];
-                (0..3).map(move |k| {
-                    let n = noise.colour_sigma
-                        * approx_normal_from_hash(hash2(seed, 4 * i as u64 + 1 + k as u64));
-                    to_u8(p[k] + (n / 255.0) as f32)
-                })
-            })
-            .collect();
+        let mut rgb = vec![0u8; 3 * w * h];
+        rgb.par_chunks_mut(3 * w.max(1))
+            .enumerate()
+            .for_each(|(row, out)| {
+                for (col, channels) in out.chunks_exact_mut(3).enumerate() {
+                    let i = row * w + col;
+                    for (k, channel) in channels.iter_mut().enumerate() {
+                        let n = noise.colour_sigma
+                            * approx_normal_from_hash(hash2(seed, 4 * i as u64 + 1 + k as u64));
+                        *channel = to_u8(raw.colour[i][k] + (n / 255.0) as f32);
+                    }
+                }
+            });
         images(width, height, rgb, depth)
     }
 
