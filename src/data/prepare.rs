@@ -203,6 +203,9 @@ const MAX_GRID_CELLS: usize = 1 << 24;
 
 impl NearGrid {
     const CELL: f64 = OVERLAP_RADIUS * (1.0 + 1e-6);
+    /// Multiplying is cheaper than dividing; rounding only blurs cell borders by an ulp, far
+    /// inside the 1e-6 margin of [`Self::CELL`] over the radius.
+    const PER_CELL: f64 = 1.0 / Self::CELL;
 
     /// `None` when the grid would exceed [`MAX_GRID_CELLS`]. `points` are finite and non-empty.
     fn new(points: &[[f32; 3]]) -> Option<NearGrid> {
@@ -218,7 +221,7 @@ impl NearGrid {
         // the flagged cells (a point's 27) and their own neighbours all exist.
         let origin = min.map(|m| m - 3.0 * Self::CELL);
         let dims: [usize; 3] =
-            std::array::from_fn(|a| ((max[a] - origin[a]) / Self::CELL).floor() as usize + 4);
+            std::array::from_fn(|a| ((max[a] - origin[a]) * Self::PER_CELL) as usize + 4);
         let cells = dims.iter().product::<usize>();
         if cells > MAX_GRID_CELLS || points.len() >= u32::MAX as usize {
             return None;
@@ -262,7 +265,7 @@ impl NearGrid {
     fn cell(&self, p: &[f32; 3]) -> Option<[usize; 3]> {
         let mut c = [0usize; 3];
         for a in 0..3 {
-            let x = (p[a] as f64 - self.origin[a]) / Self::CELL;
+            let x = (p[a] as f64 - self.origin[a]) * Self::PER_CELL;
             if !(x >= 0.0 && x < self.dims[a] as f64) {
                 return None;
             }
