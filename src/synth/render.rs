@@ -362,11 +362,13 @@ fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
     let mut holes: Vec<bool> = (0..w * h)
         .into_par_iter()
         .map(|i| {
-            let u = unit_f64(hash2(seed, 4 * i as u64 + 3));
             let cos = raw.cos_incidence[i] as f64;
             let g = noise.grazing_cos;
-            if g > 0.0 && cos < g && u < ((g - cos) / (0.5 * g)).min(1.0) {
-                return true;
+            if g > 0.0 && cos < g {
+                let u = unit_f64(hash2(seed, 4 * i as u64 + 3));
+                if u < ((g - cos) / (0.5 * g)).min(1.0) {
+                    return true;
+                }
             }
             let (r, c) = ((i / w) as isize, (i % w) as isize);
             let z = raw.z[i];
