@@ -681,6 +681,60 @@ fn build(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::rng::SplitMix64;
+
+    /// Image points scattered around `fragment`'s points at distances straddling the radius.
+    fn queries_around(fragment: &[[f32; 3]], rng: &mut SplitMix64) -> ImagePoints {
+        let points: Vec<[f32; 3]> = (0..4000)
+            .map(|i| {
+                let f = fragment[i % fragment.len()];
+                let dir: [f64; 3] = std::array::from_fn(|_| rng.range(-1.0, 1.0));
+                let norm = dir.iter().map(|d| d * d).sum::<f64>().sqrt().max(1e-9);
+                let d = rng.range(0.0, 2.0 * OVERLAP_RADIUS);
+                std::array::from_fn(|a| (f[a] as f64 + dir[a] / norm * d) as f32)
+            })
+            .collect();
+        ImagePoints {
+            cols: (0..points.len() as u32).map(|i| i % 64).collect(),
+            width: 64,
+            points,
+        }
+    }
+
+    fn brute_force_overlap(image: &ImagePoints, fragment: &[[f32; 3]]) -> f64 {
+        let r2 = OVERLAP_RADIUS * OVERLAP_RADIUS;
+        let hits = image
+            .points
+            .iter()
+            .filter(|q| fragment.iter().any(|f| dist2(q, f) <= r2))
+            .count();
+        hits as f64 / image.points.len() as f64
+    }
+
+    #[test]
+    fn overlap_equals_brute_force_with_the_grid_and_the_tree() {
+        let mut rng = SplitMix64::new(11);
+        // A surface-like patch on a 2.5 cm lattice, jittered.
+        let patch: Vec<[f32; 3]> = (0..400)
+            .map(|i| {
+                let (x, y) = ((i % 20) as f64 * 0.025, (i / 20) as f64 * 0.025);
+                [x, y, 0.3 * x + rng.range(-0.01, 0.01)].map(|c| (c + 1.0) as f32)
+            })
+            .collect();
+        // A point 100 m away makes the grid too large: that fragment goes to the k-d tree.
+        let mut spread = patch.clone();
+        spread.push([101.0, -99.0, 100.0]);
+        for fragment in [&patch, &spread] {
+            let index = FragmentIndex::new(fragment).unwrap();
+            let is_grid = matches!(index.lookup, Lookup::Cells(_));
+            assert_eq!(is_grid, fragment.len() == patch.len());
+            let image = queries_around(&patch, &mut rng);
+            let expected = brute_force_overlap(&image, fragment);
+            assert!((0.3..0.9).contains(&expected), "{expected}");
+            let found = overlap(&image, &Rigid::identity(), &index).unwrap();
+            assert_eq!(found, expected, "grid: {is_grid}");
+        }
+    }
 
     #[test]
     fn moved_valid_points_equal_back_project_compact_apply() {
