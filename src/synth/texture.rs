@@ -537,10 +537,24 @@ fn spots(u: f32, v: f32, cell: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb {
     let background = mix3(&pal[0], &pal[2], t.clamp(0.0, 1.0));
     let (x, y) = (u / cell, v / cell);
     let (i, j) = (floor_i32(x), floor_i32(y));
+    let (fx, fy) = (x - i as f32, y - j as f32);
+    // A disc (radius < 0.6, centre inside its cell) covers nothing at 0.6 + the filter window
+    // from its cell, so such neighbours are skipped before hashing; 1e-3 cells of margin dwarf
+    // the rounding of the distances.
+    let reach = 0.6 + (fp / cell).max(1e-6) + 1e-3;
+    let gap = |d: i32, f: f32| match d {
+        -1 => f,
+        0 => 0.0,
+        _ => 1.0 - f,
+    };
     let mut out = background;
     // Discs may reach into neighbouring cells, so look at the 3×3 block.
     for di in -1..=1 {
         for dj in -1..=1 {
+            let (gx, gy) = (gap(di, fx), gap(dj, fy));
+            if gx * gx + gy * gy >= reach * reach {
+                continue;
+            }
             let h = cell_hash(seed, i + di, j + dj);
             if unit_f32(h.rotate_left(3)) < 0.25 {
                 continue; // some cells stay empty
