@@ -412,3 +412,79 @@ fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
     }
     holes
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The culled trace finds the same depth as testing the room and every object at every
+    /// pixel: along the camera path, and from beside objects, looking along a face, where the
+    /// object reaches behind the camera (the clipped case).
+    #[test]
+    fn culled_trace_matches_testing_every_object() {
+        let scene = Scene::generate(3);
+        let (width, height) = (160, 120);
+        let k = Intrinsics::for_size(width as u32, height as u32);
+        let beside = scene.objects.iter().take(40).filter_map(|o| {
+            let c = o.corners();
+            // 4 cm out from the middle of the face through corners 0, 2, 4, 6 (one side of the
+            // box's first axis), looking along that face towards corners 2 and 6.
+            let face = (c[0] + c[2] + c[4] + c[6]) / 4.0;
+            let out = (c[0] - c[1]).normalize();
+            let eye = face + out * 0.04;
+            let along = c[2] - c[0];
+            let target = eye + along;
+            let up = V3::new(0.0, 0.0, -1.0); // image rows run down
+            (along.norm() > 0.1).then(|| {
+                Isometry3::face_towards(
+                    &nalgebra::Point3::from(eye),
+                    &nalgebra::Point3::from(target),
+                    &up,
+                )
+            })
+        });
+        let poses: Vec<Isometry3<f64>> = scene
+            .camera_path(40)
+            .into_iter()
+            .step_by(8)
+            .chain(beside)
+            .collect();
+        let mut straddling = 0;
+        for pose in &poses {
+            let world_to_camera = pose.inverse();
+            straddling += scene
+                .objects
+                .iter()
+                .filter(|o| {
+                    let z = o
+                        .corners()
+                        .map(|c| (world_to_camera * nalgebra::Point3::from(c)).z);
+                    z.iter().any(|&z| z <= 1e-6) && z.iter().any(|&z| z > 0.0)
+                })
+                .count();
+            let raw = scene.trace(pose, &k, width, height);
+            let rotation = pose.rotation.to_rotation_matrix();
+            for row in 0..height {
+                for col in 0..width {
+                    let d_cam =
+                        V3::new((col as f64 - k.cx) / k.fx, (row as f64 - k.cy) / k.fy, 1.0);
+                    let ray = Ray {
+                        origin: pose.translation.vector,
+                        dir: rotation * d_cam,
+                    };
+                    let t = scene
+                        .objects
+                        .iter()
+                        .filter_map(|o| o.intersect(&ray, 1e-9))
+                        .map(|h| h.t)
+                        .fold(scene.room.intersect(&ray).t, f64::min);
+                    assert_eq!(raw.z[row * width + col], t, "pixel ({row}, {col})");
+                }
+            }
+        }
+        assert!(
+            straddling > 20,
+            "only {straddling} views exercise the clipping"
+        );
+    }
+}
