@@ -58,6 +58,30 @@ struct RawFrame {
     cos_incidence: Vec<f32>,
 }
 
+/// An object that may be visible in a tile.
+#[derive(Clone)]
+struct Candidate {
+    /// A lower bound on the depth of its points.
+    near: f64,
+    index: u32,
+    /// The pixels its projection may cover (a tile's share of them is often small).
+    pixels: Rect,
+}
+
+/// Inclusive pixel ranges.
+#[derive(Clone, Copy)]
+struct Rect {
+    cols: [usize; 2],
+    rows: [usize; 2],
+}
+
+impl Rect {
+    #[inline]
+    fn contains(&self, row: usize, col: usize) -> bool {
+        (self.rows[0]..=self.rows[1]).contains(&row) && (self.cols[0]..=self.cols[1]).contains(&col)
+    }
+}
+
 const AMBIENT: f32 = 0.42;
 const TILE: usize = 16;
 
@@ -109,17 +133,19 @@ impl Scene {
                 metres_to_mm(noisy)
             })
             .collect();
-        let rgb: Vec<u8> = (0..w * h)
-            .into_par_iter()
-            .flat_map_iter(|i| {
-                let p = raw.colour[i];
-                (0..3).map(move |k| {
-                    let n = noise.colour_sigma
-                        * approx_normal_from_hash(hash2(seed, 4 * i as u64 + 1 + k as u64));
-                    to_u8(p[k] + (n / 255.0) as f32)
-                })
-            })
-            .collect();
+        let mut rgb = vec![0u8; 3 * w * h];
+        rgb.par_chunks_mut(3 * w.max(1))
+            .enumerate()
+            .for_each(|(row, out)| {
+                for (col, channels) in out.chunks_exact_mut(3).enumerate() {
+                    let i = row * w + col;
+                    for (k, channel) in channels.iter_mut().enumerate() {
+                        let n = noise.colour_sigma
+                            * approx_normal_from_hash(hash2(seed, 4 * i as u64 + 1 + k as u64));
+                        *channel = to_u8(raw.colour[i][k] + (n / 255.0) as f32);
+                    }
+                }
+            });
         images(width, height, rgb, depth)
     }
 
@@ -133,7 +159,7 @@ impl Scene {
         k: &Intrinsics,
         width: usize,
         height: usize,
-    ) -> Vec<Vec<(f64, u32)>> {
+    ) -> Vec<Vec<Candidate>> {
         let (tiles_x, tiles_y) = (width.div_ceil(TILE), height.div_ceil(TILE));
         let mut lists = vec![Vec::new(); tiles_x * tiles_y];
         let world_to_camera = pose.inverse();
@@ -149,40 +175,55 @@ impl Scene {
             if far <= 0.0 {
                 continue; // entirely behind the camera
             }
-            let (mut c0, mut c1, mut r0, mut r1) = (0, width - 1, 0, height - 1);
-            if near > 1e-6 {
-                // In front of the camera, the projection of the hull of the corners bounds the
-                // projection of the shape.
-                let (mut u_lo, mut u_hi, mut v_lo, mut v_hi) = (
-                    f64::INFINITY,
-                    f64::NEG_INFINITY,
-                    f64::INFINITY,
-                    f64::NEG_INFINITY,
-                );
-                for c in &corners {
-                    let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
-                    (u_lo, u_hi, v_lo, v_hi) = (u_lo.min(u), u_hi.max(u), v_lo.min(v), v_hi.max(v));
-                }
-                if u_hi < 0.0
-                    || v_hi < 0.0
-                    || u_lo > (width - 1) as f64
-                    || v_lo > (height - 1) as f64
-                {
-                    continue;
-                }
-                c0 = u_lo.floor().max(0.0) as usize;
-                c1 = (u_hi.ceil() as usize).min(width - 1);
-                r0 = v_lo.floor().max(0.0) as usize;
-                r1 = (v_hi.ceil() as usize).min(height - 1);
+            // The projection of the hull of the points bounds the projection of the shape; an
+            // object reaching behind the camera is first clipped to the part that rays can hit.
+            let clipped;
+            let (visible, margin) = if near > 1e-6 {
+                (&corners[..], 0.0)
+            } else {
+                clipped = clip_to_front(&corners);
+                // Points at the clip plane project far out: a pixel of margin for the rounding.
+                (&clipped[..], 1.0)
+            };
+            let (mut u_lo, mut u_hi, mut v_lo, mut v_hi) = (
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+                f64::INFINITY,
+                f64::NEG_INFINITY,
+            );
+            for c in visible {
+                let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                (u_lo, u_hi, v_lo, v_hi) = (u_lo.min(u), u_hi.max(u), v_lo.min(v), v_hi.max(v));
             }
+            if visible.is_empty()
+                || u_hi < -margin
+                || v_hi < -margin
+                || u_lo > (width - 1) as f64 + margin
+                || v_lo > (height - 1) as f64 + margin
+            {
+                continue;
+            }
+            let c0 = (u_lo - margin).floor().max(0.0) as usize;
+            let c1 = ((u_hi + margin).ceil() as usize).min(width - 1);
+            let r0 = (v_lo - margin).floor().max(0.0) as usize;
+            let r1 = ((v_hi + margin).ceil() as usize).min(height - 1);
+            // One pixel of margin covers any rounding between a ray and its projection.
+            let pixels = Rect {
+                cols: [c0.saturating_sub(1), (c1 + 1).min(width - 1)],
+                rows: [r0.saturating_sub(1), (r1 + 1).min(height - 1)],
+            };
             for ty in r0 / TILE..=r1 / TILE {
                 for tx in c0 / TILE..=c1 / TILE {
-                    lists[ty * tiles_x + tx].push((near.max(0.0), index as u32));
+                    lists[ty * tiles_x + tx].push(Candidate {
+                        near: near.max(0.0),
+                        index: index as u32,
+                        pixels,
+                    });
                 }
             }
         }
         for list in &mut lists {
-            list.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            list.sort_by(|a, b| a.near.total_cmp(&b.near).then(a.index.cmp(&b.index)));
         }
         lists
     }
@@ -221,11 +262,15 @@ impl Scene {
                         dir: rotation * d_cam,
                     };
                     let mut hit = self.room.intersect(&ray);
-                    for &(near, index) in &lists[(row / TILE) * tiles_x + col / TILE] {
-                        if near >= hit.t {
+                    for candidate in &lists[(row / TILE) * tiles_x + col / TILE] {
+                        if candidate.near >= hit.t {
                             break;
                         }
-                        if let Some(h) = self.objects[index as usize].intersect(&ray, 1e-9) {
+                        if !candidate.pixels.contains(row, col) {
+                            continue;
+                        }
+                        let object = &self.objects[candidate.index as usize];
+                        if let Some(h) = object.intersect(&ray, 1e-9) {
                             if h.t < hit.t {
                                 hit = h;
                             }
@@ -265,6 +310,29 @@ impl Scene {
     }
 }
 
+/// Rays meet surfaces at camera depth t > 1e-9 (the renderer's `t_min`); clipping a little in
+/// front of that keeps every hittable point.
+const CLIP_Z: f64 = 1e-10;
+
+/// The vertices of the part of the box spanned by `corners` (bit b of the index selects the side
+/// along the box's axis b, as [`super::shapes::Primitive::corners`] numbers them) at camera depth ≥ [`CLIP_Z`]:
+/// the corners there and the crossings of the twelve edges with that plane.
+fn clip_to_front(corners: &[nalgebra::Point3<f64>; 8]) -> Vec<nalgebra::Point3<f64>> {
+    let mut points: Vec<_> = corners.iter().filter(|c| c.z >= CLIP_Z).copied().collect();
+    for a in 0..8 {
+        for bit in 0..3 {
+            let b = a | 1 << bit;
+            let (za, zb) = (corners[a].z, corners[b].z);
+            if b != a && (za < CLIP_Z) != (zb < CLIP_Z) {
+                let mut p = corners[a] + (corners[b] - corners[a]) * ((CLIP_Z - za) / (zb - za));
+                p.z = CLIP_Z;
+                points.push(p);
+            }
+        }
+    }
+    points
+}
+
 fn images(width: u32, height: u32, rgb: Vec<u8>, depth: Vec<u16>) -> (RgbImage, DepthImage) {
     let rgb = RgbImage::from_raw(width, height, rgb).expect("one RGB triple per pixel");
     let depth = DepthImage::from_raw(width, height, depth).expect("one depth per pixel");
@@ -294,11 +362,13 @@ fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
     let mut holes: Vec<bool> = (0..w * h)
         .into_par_iter()
         .map(|i| {
-            let u = unit_f64(hash2(seed, 4 * i as u64 + 3));
             let cos = raw.cos_incidence[i] as f64;
             let g = noise.grazing_cos;
-            if g > 0.0 && cos < g && u < ((g - cos) / (0.5 * g)).min(1.0) {
-                return true;
+            if g > 0.0 && cos < g {
+                let u = unit_f64(hash2(seed, 4 * i as u64 + 3));
+                if u < ((g - cos) / (0.5 * g)).min(1.0) {
+                    return true;
+                }
             }
             let (r, c) = ((i / w) as isize, (i % w) as isize);
             let z = raw.z[i];
@@ -341,4 +411,80 @@ fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
         }
     }
     holes
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The culled trace finds the same depth as testing the room and every object at every
+    /// pixel: along the camera path, and from beside objects, looking along a face, where the
+    /// object reaches behind the camera (the clipped case).
+    #[test]
+    fn culled_trace_matches_testing_every_object() {
+        let scene = Scene::generate(3);
+        let (width, height) = (160, 120);
+        let k = Intrinsics::for_size(width as u32, height as u32);
+        let beside = scene.objects.iter().take(40).filter_map(|o| {
+            let c = o.corners();
+            // 4 cm out from the middle of the face through corners 0, 2, 4, 6 (one side of the
+            // box's first axis), looking along that face towards corners 2 and 6.
+            let face = (c[0] + c[2] + c[4] + c[6]) / 4.0;
+            let out = (c[0] - c[1]).normalize();
+            let eye = face + out * 0.04;
+            let along = c[2] - c[0];
+            let target = eye + along;
+            let up = V3::new(0.0, 0.0, -1.0); // image rows run down
+            (along.norm() > 0.1).then(|| {
+                Isometry3::face_towards(
+                    &nalgebra::Point3::from(eye),
+                    &nalgebra::Point3::from(target),
+                    &up,
+                )
+            })
+        });
+        let poses: Vec<Isometry3<f64>> = scene
+            .camera_path(40)
+            .into_iter()
+            .step_by(8)
+            .chain(beside)
+            .collect();
+        let mut straddling = 0;
+        for pose in &poses {
+            let world_to_camera = pose.inverse();
+            straddling += scene
+                .objects
+                .iter()
+                .filter(|o| {
+                    let z = o
+                        .corners()
+                        .map(|c| (world_to_camera * nalgebra::Point3::from(c)).z);
+                    z.iter().any(|&z| z <= 1e-6) && z.iter().any(|&z| z > 0.0)
+                })
+                .count();
+            let raw = scene.trace(pose, &k, width, height);
+            let rotation = pose.rotation.to_rotation_matrix();
+            for row in 0..height {
+                for col in 0..width {
+                    let d_cam =
+                        V3::new((col as f64 - k.cx) / k.fx, (row as f64 - k.cy) / k.fy, 1.0);
+                    let ray = Ray {
+                        origin: pose.translation.vector,
+                        dir: rotation * d_cam,
+                    };
+                    let t = scene
+                        .objects
+                        .iter()
+                        .filter_map(|o| o.intersect(&ray, 1e-9))
+                        .map(|h| h.t)
+                        .fold(scene.room.intersect(&ray).t, f64::min);
+                    assert_eq!(raw.z[row * width + col], t, "pixel ({row}, {col})");
+                }
+            }
+        }
+        assert!(
+            straddling > 20,
+            "only {straddling} views exercise the clipping"
+        );
+    }
 }
