@@ -30,19 +30,20 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
     }
 }
 
-/// Tile of the product that one thread computes in a parallel GEMM: rows × columns of dst,
-/// and the depth of each faer call on it. faer's own split of a large product sizes its blocks
-/// from the cache sizes the OS reports, and this VM reports a 300 MB L3 (the host's, shared by
-/// every tenant): on 1024³–2048³ products with A transposed it ran at 66–93 GFLOP/s against
-/// 115–140 for these tiles (nn and nt: equal or better, 133–200 vs 119–200; 2 threads,
-/// `cargo bench -p autodiff --bench gemm` shapes). A tile keeps dst (256 KB) and the A and B
-/// panels it reads in the 2 MB L2.
+/// Tile of the product that one thread computes in a parallel GEMM whose A is stored
+/// transposed (every weight gradient Xᵀ·dY). faer's own split of a large product sizes its
+/// blocks from the cache sizes the OS reports, and this VM reports a 300 MB L3 (the host's,
+/// shared by every tenant); with A transposed that ran at 43–71 GFLOP/s on the bench shapes
+/// against 65–104 for these tiles, while for untransposed A faer's own split was as fast or
+/// faster (1024³ nn 143 vs 118), so only that layout is tiled (2 threads, same run of
+/// `cargo bench -p autodiff --bench gemm`). A tile keeps dst (256 KB) and the panels of A and
+/// B it reads in the 2 MB L2.
 const TILE_ROWS: usize = 128;
 const TILE_COLS: usize = 512;
 const TILE_DEPTH: usize = 256;
 
-/// `dst (+)= a · b` with an explicit parallelism: sequential faer, or faer on tiles of dst
-/// spread over the rayon threads.
+/// `dst (+)= a · b` with an explicit parallelism: sequential faer, faer's parallel product, or
+/// (row-major dst, A stored transposed) faer on tiles of dst spread over the rayon threads.
 pub fn gemm_with(
     dst: MatMut<'_, f32>,
     accumulate: bool,
@@ -61,8 +62,9 @@ pub fn gemm_with(
     }
     let depth = a.ncols();
     let tiles = dst.nrows().div_ceil(TILE_ROWS) * dst.ncols().div_ceil(TILE_COLS);
-    if tiles < 2 * rayon::current_num_threads() {
-        // Too few tiles to balance (say a weight gradient, small m·n and a long depth).
+    let a_transposed = dst.col_stride() == 1 && a.row_stride() == 1 && a.col_stride() != 1;
+    // With too few tiles to balance (small m·n, long depth) faer's split is better too.
+    if !a_transposed || tiles < 2 * rayon::current_num_threads() {
         faer::linalg::matmul::matmul(dst, first_beta, a, b, 1.0f32, par);
         return;
     }
@@ -449,14 +451,16 @@ mod tests {
         }
     }
 
-    /// The tiled parallel product over partial tiles in every direction, a depth split into
-    /// partial steps, both dst layouts, accumulation, an empty depth and the few-tiles fallback.
+    /// Parallel products: the tiled one (row-major dst, A transposed) over partial tiles in every
+    /// direction and a depth split into partial steps, with and without accumulation; faer's own
+    /// for the other layouts, an empty depth and too few tiles.
     #[test]
     fn parallel_tiles_match_naive() {
         let mut rng = SplitMix64::new(3);
         for &(m, k, n) in &[(300, 300, 1100), (5, 300, 7), (300, 0, 1100)] {
             for (ta, tb, dst_col_major, accumulate) in [
                 (false, false, false, false),
+                (true, false, false, false),
                 (true, false, false, true),
                 (false, true, true, false),
                 (true, true, true, true),
