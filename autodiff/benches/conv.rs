@@ -28,7 +28,7 @@ fn main() {
     let upstream = random(&mut rng, &X_SHAPE, 1.0);
     let cfg = Conv2d::new(1, 1, 1);
 
-    let forward_ms = common::median_ms(runs, || {
+    let forward_ms = common::best_ms(runs, || {
         let mut tape = Tape::inference();
         let (xv, wv, bv) = (
             tape.constant(x.clone()),
@@ -37,7 +37,7 @@ fn main() {
         );
         common::time_ms(|| tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d")).1
     });
-    let backward_ms = common::median_ms(runs, || {
+    let backward_ms = common::best_ms(runs, || {
         let mut tape = Tape::new();
         let (xv, wv, bv) = (
             tape.input(x.clone()),
@@ -57,7 +57,7 @@ fn main() {
     // MACs of the forward: every output pixel × out channels × in channels × 9 taps.
     let gmacs = (240.0 * 320.0 * 128.0 * 128.0 * 9.0) / 1e9;
     println!(
-        "conv2d 3×3 128→128 pad 1 on 1×128×240×320 ({:.1} GFLOP forward), median of {runs} runs, \
+        "conv2d 3×3 128→128 pad 1 on 1×128×240×320 ({:.1} GFLOP forward), best of {runs} runs, \
          {} rayon threads",
         2.0 * gmacs,
         rayon::current_num_threads()

@@ -42,7 +42,7 @@ fn main() {
         println!("matr only: {why}");
     }
     println!(
-        "f32 GEMM through Tape::matmul, median of {runs} runs after a warm-up, {} rayon threads; \
+        "f32 GEMM through Tape::matmul, best of {runs} runs after a warm-up, {} rayon threads; \
          peak {PEAK_GFLOPS} GFLOP/s",
         rayon::current_num_threads()
     );
@@ -66,13 +66,13 @@ fn main() {
             let mut tape = Tape::inference();
             let a = tape.constant(random(&mut rng, &a_shape));
             let b = tape.constant(random(&mut rng, &b_shape));
-            let ms = common::median_ms(runs, || {
+            let ms = common::best_ms(runs, || {
                 let (product, ms) =
                     common::time_ms(|| tape.matmul(a, b, trans_a, trans_b).expect("matmul"));
                 tape.release(product);
                 ms
             });
-            let faer_ms = common::median_ms(runs, || {
+            let faer_ms = common::best_ms(runs, || {
                 let mut c = vec![0.0f32; m * n];
                 let (av, bv) = (tape.value(a), tape.value(b));
                 let av = view(av.data(), a_shape[0], a_shape[1], trans_a);

@@ -1,4 +1,5 @@
-"""PyTorch companion of the autodiff benches: same shapes, 2 threads, median wall time.
+"""PyTorch companion of the autodiff benches: same shapes, 2 threads, best wall time of RUNS
+(see best_ms in common/mod.rs for why the best).
 
 Usage: torch_ref.py gemm|conv RUNS. Prints one `key milliseconds` line per measurement; the Rust
 benches (gemm.rs, conv.rs) run this and print both figures side by side.
@@ -13,14 +14,14 @@ torch.set_num_threads(2)
 torch.manual_seed(0)
 
 
-def median_ms(fn, runs):
+def best_ms(fn, runs):
     fn()  # warm-up
     times = []
     for _ in range(runs):
         start = time.perf_counter()
         fn()
         times.append((time.perf_counter() - start) * 1e3)
-    return sorted(times)[len(times) // 2]
+    return min(times)
 
 
 def gemm(runs):
@@ -30,7 +31,7 @@ def gemm(runs):
             b = torch.randn((n, k) if variant[1] == "t" else (k, n))
             op_a = a.t() if variant[0] == "t" else a
             op_b = b.t() if variant[1] == "t" else b
-            print(f"gemm_{m}x{k}x{n}_{variant} {median_ms(lambda: op_a @ op_b, runs):.4f}", flush=True)
+            print(f"gemm_{m}x{k}x{n}_{variant} {best_ms(lambda: op_a @ op_b, runs):.4f}", flush=True)
 
 
 def conv(runs):
@@ -39,13 +40,13 @@ def conv(runs):
     b = torch.zeros(128, requires_grad=True)
     upstream = torch.randn(1, 128, 240, 320)
     with torch.no_grad():
-        print(f"conv_forward {median_ms(lambda: torch.conv2d(x, w, b, padding=1), runs):.4f}", flush=True)
+        print(f"conv_forward {best_ms(lambda: torch.conv2d(x, w, b, padding=1), runs):.4f}", flush=True)
 
     def forward_backward():
         y = torch.conv2d(x, w, b, padding=1)
         torch.autograd.grad(y, [x, w, b], upstream)
 
-    print(f"conv_forward_backward {median_ms(forward_backward, runs):.4f}", flush=True)
+    print(f"conv_forward_backward {best_ms(forward_backward, runs):.4f}", flush=True)
 
 
 if __name__ == "__main__":

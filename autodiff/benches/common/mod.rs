@@ -14,14 +14,15 @@ pub fn runs() -> usize {
         .unwrap_or(5)
 }
 
-/// Median wall time in milliseconds of `runs` calls of `measure`, after one warm-up call.
+/// Best (least) wall time in milliseconds of `runs` calls of `measure`, after one warm-up call.
+/// The best rather than the median because this VM shares its host: other tenants slow single
+/// runs by up to 2× (seen: the same conv forward 159–323 ms within minutes), and the least
+/// disturbed run is the figure that repeats.
 /// `measure` does its own setup and returns the milliseconds of the part being measured, so
 /// per-run setup (building inputs) stays out of the figure.
-pub fn median_ms(runs: usize, mut measure: impl FnMut() -> f64) -> f64 {
+pub fn best_ms(runs: usize, mut measure: impl FnMut() -> f64) -> f64 {
     measure();
-    let mut times: Vec<f64> = (0..runs).map(|_| measure()).collect();
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    (0..runs).map(|_| measure()).fold(f64::INFINITY, f64::min)
 }
 
 /// Milliseconds taken by `f`.

@@ -237,10 +237,11 @@ fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo
     }
 }
 
-/// Output pixels per block of the shifted forward. Measured on the 3×3 128→128 240×320 case
-/// (whole forward, 2 threads): one padded row (322 px) 126–138 ms, two rows 128–138 ms, four
-/// 139–148 ms, eight 162–170 ms; the product stays in L2 and 240 blocks balance the threads.
-const SHIFT_BLOCK_PIXELS: usize = 320;
+/// Output pixels per block of the shifted forward (3 padded rows of 322 at 320 columns).
+/// Measured on the 3×3 128→128 240×320 case, whole forward, 2 threads, interleaved runs, best
+/// of 15: 1 row 162 ms, 2 rows 154, 3 rows 151, 4 rows 157, 8 rows 181. Fewer rows re-pad
+/// the kernel's halo rows more often; more rows push the block out of L2.
+const SHIFT_BLOCK_PIXELS: usize = 1000;
 
 /// Output pixels per block of the shifted dW: dW_tap += dY · windowᵀ has the block's pixels as
 /// its depth, so blocks are longer than in the forward.
