@@ -31,17 +31,8 @@ fn time_ms<T>(runs: usize, mut f: impl FnMut() -> T) -> (f64, T) {
     (times[runs / 2], last.expect("runs > 0"))
 }
 
-fn data_root() -> Option<PathBuf> {
-    // MATR_DATA, when set, replaces the default locations rather than adding to them.
-    let candidates = match std::env::var_os("MATR_DATA") {
-        Some(dir) => vec![PathBuf::from(dir)],
-        None => vec![
-            PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
-            PathBuf::from("/work/shared/data"),
-        ],
-    };
-    candidates.into_iter().find(|p| p.is_dir())
-}
+#[path = "../tests/shared_data/mod.rs"]
+mod shared_data;
 
 fn read_pose(path: &std::path::Path) -> Result<Rigid, String> {
     let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -67,7 +58,7 @@ fn read_pose(path: &std::path::Path) -> Result<Rigid, String> {
 type Labelled = (Vec<[f32; 3]>, String);
 
 fn real_fragment() -> Option<Result<Labelled, String>> {
-    let seq = data_root()?.join("7scenes/redkitchen/seq-01");
+    let seq = shared_data::redkitchen_seq01()?;
     if !seq.is_dir() {
         return None;
     }

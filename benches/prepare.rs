@@ -4,25 +4,13 @@
 
 use matr::data::prepare::{prepare, DatasetKind, PrepareOptions};
 use matr::data::sequence::find_seven_scenes_sequences;
-use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-fn real_sequence() -> Option<PathBuf> {
-    let bases = std::env::var_os("MATR_DATA")
-        .map(PathBuf::from)
-        .into_iter()
-        .chain([
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
-            PathBuf::from("/work/shared/data"),
-        ]);
-    bases
-        .map(|b| b.join("7scenes/redkitchen/seq-01"))
-        .find(|s| s.join("frame-000000.depth.png").is_file())
-}
+#[path = "../tests/shared_data/mod.rs"]
+mod shared_data;
 
 fn main() {
-    let Some(seq) = real_sequence() else {
-        println!("prepare bench SKIPPED: real 7-Scenes data not found (set MATR_DATA or provide ../shared/data/7scenes/redkitchen/seq-01)");
+    let Some(seq) = shared_data::redkitchen_seq01() else {
         return;
     };
     let out = std::env::temp_dir().join(format!("matr-bench-prepare-{}", std::process::id()));

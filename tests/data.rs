@@ -1,6 +1,7 @@
 //! Readers and colour handling against independent references.
 
 mod data_support;
+mod shared_data;
 
 use data_support::*;
 use image::{DynamicImage, GrayImage, Rgb, RgbImage, Rgba, RgbaImage};
@@ -134,7 +135,9 @@ fn synthetic_seven_scenes_listing() {
 
 #[test]
 fn real_seven_scenes_sequence_reads() {
-    let Some(dir) = real_sequence() else { return };
+    let Some(dir) = shared_data::redkitchen_seq01() else {
+        return;
+    };
     let seqs = find_seven_scenes_sequences(&dir).unwrap();
     assert_eq!(seqs.len(), 1);
     let seq = &seqs[0];

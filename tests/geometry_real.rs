@@ -2,29 +2,13 @@
 //! pose convention (camera-to-world) checked through the overlap of back-projected frames.
 //! Skips with a message when the data folder is absent (MATR_DATA, ../shared/data, /work/shared/data).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use matr::geometry::camera::back_project;
 use matr::geometry::{DepthImage, Intrinsics, PointIndex, Rigid};
 
-fn sequence() -> Option<PathBuf> {
-    // MATR_DATA, when set, replaces the default locations rather than adding to them.
-    let roots = match std::env::var_os("MATR_DATA") {
-        Some(dir) => vec![PathBuf::from(dir)],
-        None => vec![
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
-            PathBuf::from("/work/shared/data"),
-        ],
-    };
-    let found = roots
-        .into_iter()
-        .map(|r| r.join("7scenes/redkitchen/seq-01"))
-        .find(|s| s.join("frame-000000.depth.png").is_file());
-    if found.is_none() {
-        eprintln!("SKIPPED: 7-Scenes redkitchen seq-01 not found (set MATR_DATA)");
-    }
-    found
-}
+mod shared_data;
+use shared_data::redkitchen_seq01 as sequence;
 
 /// Far enough from frame 0 that the wrong convention visibly fails (0.93 vs 0.07 overlap).
 const FRAME: usize = 40;

@@ -2,6 +2,7 @@
 //! generator, overlaps by brute force), determinism, bad input, and the RGB-D Scenes V2 reader.
 
 mod data_support;
+mod shared_data;
 
 use data_support::*;
 use nalgebra::Matrix4;
@@ -374,7 +375,9 @@ fn rgbd_v2_reader_and_prepare() {
 /// pairs checked against a brute-force overlap on a pixel subsample.
 #[test]
 fn real_sequence_overlaps_match_brute_force() {
-    let Some(seq) = real_sequence() else { return };
+    let Some(seq) = shared_data::redkitchen_seq01() else {
+        return;
+    };
     let tmp = TempDir::new("prep-real");
     let out = tmp.path().join("out");
     prepare(&seq, &out, &["--dataset", "7scenes"]);

@@ -186,26 +186,6 @@ pub fn write_rgbd_v2(root: &Path, scene_number: u32, frames: usize) {
     .unwrap();
 }
 
-/// The real 7-Scenes excerpt: `$MATR_DATA`, else `../shared/data`, else `/work/shared/data`;
-/// `None` (after saying so) when absent.
-pub fn real_sequence() -> Option<PathBuf> {
-    let base = std::env::var_os("MATR_DATA")
-        .map(PathBuf::from)
-        .into_iter()
-        .chain([
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"),
-            PathBuf::from("/work/shared/data"),
-        ]);
-    for b in base {
-        let seq = b.join("7scenes/redkitchen/seq-01");
-        if seq.join("frame-000000.depth.png").is_file() {
-            return Some(seq);
-        }
-    }
-    eprintln!("SKIPPED: real 7-Scenes data not found (set MATR_DATA or provide ../shared/data/7scenes/redkitchen/seq-01)");
-    None
-}
-
 /// Reads a (N, 3) float32 .npy with npyz directly.
 pub fn read_cloud(path: &Path) -> Vec<[f32; 3]> {
     let bytes = std::fs::read(path).unwrap();
