@@ -30,20 +30,64 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
     }
 }
 
-/// Tile of the product that one thread computes in a parallel GEMM whose A is stored
-/// transposed (every weight gradient Xᵀ·dY). faer's own split of a large product sizes its
-/// blocks from the cache sizes the OS reports, and this VM reports a 300 MB L3 (the host's,
-/// shared by every tenant); with A transposed that ran at 43–71 GFLOP/s on the bench shapes
-/// against 65–104 for these tiles, while for untransposed A faer's own split was as fast or
-/// faster (1024³ nn 143 vs 118), so only that layout is tiled (2 threads, same run of
-/// `cargo bench -p autodiff --bench gemm`). A tile keeps dst (256 KB) and the panels of A and
-/// B it reads in the 2 MB L2.
+/// How a parallel product is split over the rayon threads, by the layouts faer's kernel
+/// (private-gemm-x86 in faer 0.24) runs fast and slow on this machine. faer's own parallel
+/// split sizes its blocks from the cache sizes the OS reports, and this VM reports a 480 MB L3
+/// (the host's, shared by every tenant); one sequential faer product per thread on its own band
+/// of dst runs at faer's single-core speed on each core instead. Measured with 2 threads, best
+/// of 10, faer's own split → one band per thread (GFLOP/s; the machine's peak is about 305):
+/// A·B 1024³ 253 → 276, 2048³ 230 → 284, 16384×1152×128 216 → 258.
+///
+/// With A stored transposed (every weight gradient Xᵀ·dY) faer does not pack A and runs at half
+/// speed even on one core (1024³ 84 vs 149). Copying each band's rows of A into a row-major
+/// buffer, `TRANSPOSE_DEPTH` columns at a time, costs m·k moves against 2·m·k·n flops: it pays
+/// for wide products (1024³ 158 → 251, 2048³ 145 → 262). For narrow ones (16384×1152×128, where
+/// A is 75 MB and n only 128) tiles of dst read A in place and do better (126 → 200, against
+/// 170 copying), so n picks the scheme.
+///
+/// A·Bᵀ stays with faer's split: bands were faster at 1024³ (169 → 243) but much slower at
+/// 2048³ (207 → 98).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Split {
+    FaerParallel,
+    Bands,
+    TransposedBands,
+    Tiles,
+}
+
+/// Narrowest dst (columns) for which copying transposed A into bands beats tiles.
+const TRANSPOSE_MIN_COLS: usize = 512;
+/// Columns of A copied per step of a transposed band (its buffer is band rows × this).
+const TRANSPOSE_DEPTH: usize = 512;
+/// Tile of dst, and depth step, in the tiled scheme: dst tile (256 KB) and the panels of A and B
+/// it reads stay in the 2 MB L2.
 const TILE_ROWS: usize = 128;
 const TILE_COLS: usize = 512;
 const TILE_DEPTH: usize = 256;
 
-/// `dst (+)= a · b` with an explicit parallelism: sequential faer, faer's parallel product, or
-/// (row-major dst, A stored transposed) faer on tiles of dst spread over the rayon threads.
+fn split_for(dst: &MatMut<'_, f32>, a: &MatRef<'_, f32>, b: &MatRef<'_, f32>) -> Split {
+    let threads = rayon::current_num_threads();
+    let (m, n) = (dst.nrows(), dst.ncols());
+    let row_major = |rs: isize, cs: isize| cs == 1 && rs != 1;
+    let dst_rm = dst.col_stride() == 1;
+    let b_rm = row_major(b.row_stride(), b.col_stride());
+    let a_rm = row_major(a.row_stride(), a.col_stride());
+    let a_tr = a.row_stride() == 1 && a.col_stride() != 1;
+    if threads < 2 || !dst_rm || !b_rm || m.max(n) < 2 * threads {
+        Split::FaerParallel
+    } else if a_rm {
+        Split::Bands
+    } else if a_tr && n >= TRANSPOSE_MIN_COLS && m >= 2 * threads {
+        Split::TransposedBands
+    } else if a_tr && m.div_ceil(TILE_ROWS) * n.div_ceil(TILE_COLS) >= 2 * threads {
+        Split::Tiles
+    } else {
+        Split::FaerParallel
+    }
+}
+
+/// `dst (+)= a · b` with an explicit parallelism: sequential faer, or one of the [`Split`]s
+/// over the rayon threads.
 pub fn gemm_with(
     dst: MatMut<'_, f32>,
     accumulate: bool,
@@ -51,23 +95,79 @@ pub fn gemm_with(
     b: MatRef<'_, f32>,
     par: Par,
 ) {
-    let first_beta = if accumulate {
+    let beta = if accumulate {
         Accum::Add
     } else {
         Accum::Replace
     };
     if par == Par::Seq {
-        faer::linalg::matmul::matmul(dst, first_beta, a, b, 1.0f32, Par::Seq);
+        faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, Par::Seq);
         return;
     }
+    match split_for(&dst, &a, &b) {
+        Split::FaerParallel => faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par),
+        Split::Bands => bands(dst, beta, a, b),
+        Split::TransposedBands => transposed_bands(dst, beta, a, b),
+        Split::Tiles => tiles(dst, beta, a, b),
+    }
+}
+
+/// One band of dst per thread (rows, or columns when dst is wider than tall), sequential faer.
+fn bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let threads = rayon::current_num_threads();
+    let seq = |d: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>| {
+        faer::linalg::matmul::matmul(d, beta, a, b, 1.0f32, Par::Seq)
+    };
+    if dst.nrows() >= dst.ncols() {
+        let rows = dst.nrows().div_ceil(threads);
+        dst.par_row_chunks_mut(rows).enumerate().for_each(|(i, d)| {
+            let a = a.subrows(i * rows, d.nrows());
+            seq(d, a, b)
+        });
+    } else {
+        let cols = dst.ncols().div_ceil(threads);
+        dst.par_col_chunks_mut(cols).enumerate().for_each(|(j, d)| {
+            let b = b.subcols(j * cols, d.ncols());
+            seq(d, a, b)
+        });
+    }
+}
+
+/// Bands of dst rows, each copying its rows of (transposed) A into a row-major buffer
+/// `TRANSPOSE_DEPTH` columns at a time before a sequential product.
+fn transposed_bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let rows = dst.nrows().div_ceil(rayon::current_num_threads());
     let depth = a.ncols();
-    let tiles = dst.nrows().div_ceil(TILE_ROWS) * dst.ncols().div_ceil(TILE_COLS);
-    let a_transposed = dst.col_stride() == 1 && a.row_stride() == 1 && a.col_stride() != 1;
-    // With too few tiles to balance (small m·n, long depth) faer's split is better too.
-    if !a_transposed || tiles < 2 * rayon::current_num_threads() {
-        faer::linalg::matmul::matmul(dst, first_beta, a, b, 1.0f32, par);
-        return;
-    }
+    dst.par_row_chunks_mut(rows)
+        .enumerate()
+        .for_each(|(i, mut d)| {
+            let band = a.subrows(i * rows, d.nrows());
+            let mut buf = vec![0.0f32; d.nrows() * TRANSPOSE_DEPTH.min(depth)];
+            if depth == 0 && beta == Accum::Replace {
+                d.fill(0.0);
+            }
+            for k0 in (0..depth).step_by(TRANSPOSE_DEPTH) {
+                let k = TRANSPOSE_DEPTH.min(depth - k0);
+                let mut panel =
+                    MatMut::from_row_major_slice_mut(&mut buf[..d.nrows() * k], d.nrows(), k);
+                panel.copy_from(band.subcols(k0, k));
+                let step = if k0 == 0 { beta } else { Accum::Add };
+                let bk = b.subrows(k0, k);
+                faer::linalg::matmul::matmul(
+                    d.as_mut(),
+                    step,
+                    panel.as_ref(),
+                    bk,
+                    1.0f32,
+                    Par::Seq,
+                );
+            }
+        });
+}
+
+/// Tiles of dst spread over the threads, each a sequential product in `TILE_DEPTH` steps.
+fn tiles(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let depth = a.ncols();
     dst.par_row_chunks_mut(TILE_ROWS)
         .enumerate()
         .flat_map(|(bi, rows)| {
@@ -77,14 +177,14 @@ pub fn gemm_with(
         })
         .for_each(|(i0, j0, mut tile)| {
             let (m, n) = (tile.nrows(), tile.ncols());
-            if depth == 0 && !accumulate {
+            if depth == 0 && beta == Accum::Replace {
                 tile.fill(0.0);
             }
             for k0 in (0..depth).step_by(TILE_DEPTH) {
                 let k = TILE_DEPTH.min(depth - k0);
-                let beta = if k0 == 0 { first_beta } else { Accum::Add };
+                let step = if k0 == 0 { beta } else { Accum::Add };
                 let (at, bt) = (a.submatrix(i0, k0, m, k), b.submatrix(k0, j0, k, n));
-                faer::linalg::matmul::matmul(tile.as_mut(), beta, at, bt, 1.0f32, Par::Seq);
+                faer::linalg::matmul::matmul(tile.as_mut(), step, at, bt, 1.0f32, Par::Seq);
             }
         });
 }
@@ -451,20 +551,36 @@ mod tests {
         }
     }
 
-    /// Parallel products: the tiled one (row-major dst, A transposed) over partial tiles in every
-    /// direction and a depth split into partial steps, with and without accumulation; faer's own
-    /// for the other layouts, an empty depth and too few tiles.
+    /// Every parallel split against the naive product: each (m, k, n, layout) case names the
+    /// split it must take, so a change of policy cannot silently skip a scheme. Depths cover
+    /// one and several steps of the banded and tiled schemes, and an empty one; with and
+    /// without accumulation.
     #[test]
-    fn parallel_tiles_match_naive() {
+    fn parallel_splits_match_naive() {
         let mut rng = SplitMix64::new(3);
-        for &(m, k, n) in &[(300, 300, 1100), (5, 300, 7), (300, 0, 1100)] {
-            for (ta, tb, dst_col_major, accumulate) in [
-                (false, false, false, false),
-                (true, false, false, false),
-                (true, false, false, true),
-                (false, true, true, false),
-                (true, true, true, true),
-            ] {
+        let cases = [
+            // (m, k, n), (trans a, trans b, column-major dst), split
+            ((300, 300, 1100), (false, false, false), Split::Bands),
+            ((1100, 300, 30), (false, false, false), Split::Bands),
+            ((300, 0, 1100), (false, false, false), Split::Bands),
+            (
+                (300, 1100, 600),
+                (true, false, false),
+                Split::TransposedBands,
+            ),
+            ((300, 0, 600), (true, false, false), Split::TransposedBands),
+            ((700, 600, 200), (true, false, false), Split::Tiles),
+            ((700, 0, 200), (true, false, false), Split::Tiles),
+            ((5, 300, 7), (true, false, false), Split::FaerParallel),
+            ((300, 300, 1100), (false, true, false), Split::FaerParallel),
+            ((300, 300, 1100), (false, false, true), Split::FaerParallel),
+        ];
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        for ((m, k, n), (ta, tb, dst_col_major), split) in cases {
+            for accumulate in [false, true] {
                 let a_shape = if ta { [k, m] } else { [m, k] };
                 let b_shape = if tb { [n, k] } else { [k, n] };
                 let (a, b) = (rand(&a_shape, &mut rng), rand(&b_shape, &mut rng));
@@ -488,14 +604,17 @@ mod tests {
                     view(a.data(), a.shape()[0], a.shape()[1], ta),
                     view(b.data(), b.shape()[0], b.shape()[1], tb),
                 );
-                gemm_with(dst, accumulate, av, bv, Par::rayon(0));
+                pool.install(|| {
+                    assert_eq!(split_for(&dst, &av, &bv), split, "{m}×{k}×{n} {ta} {tb}");
+                    gemm_with(dst, accumulate, av, bv, Par::rayon(0));
+                });
                 let got = if dst_col_major {
                     transpose_last2(&buf, 1, n, m)
                 } else {
                     buf
                 };
                 // f32 sums of k products of magnitude ≤ 1, in faer's blocked order: the
-                // rounding grows with k, so the bound is 1e-7·k (3e-5 at k = 300).
+                // rounding grows with k, so the bound is 1e-7·k (1.1e-4 at k = 1100).
                 assert_close(&got, &want, 1e-7 * k.max(100) as f32);
             }
         }
