@@ -17,6 +17,7 @@ pub mod gradcheck;
 pub mod ops;
 mod optim;
 mod params;
+pub mod pool;
 pub mod rng;
 mod tape;
 mod tensor;

@@ -9,6 +9,13 @@ pub struct Tensor {
     data: Vec<f32>,
 }
 
+/// Large buffers go back to the [`crate::pool`] for the next tensor of that size.
+impl Drop for Tensor {
+    fn drop(&mut self) {
+        crate::pool::recycle(std::mem::take(&mut self.data));
+    }
+}
+
 impl Tensor {
     /// Wraps `data` as a tensor of `shape`; the lengths must agree.
     pub fn new(shape: &[usize], data: Vec<f32>) -> Result<Tensor, Error> {
@@ -49,7 +56,7 @@ impl Tensor {
     pub fn full(shape: &[usize], v: f32) -> Tensor {
         Tensor {
             shape: shape.to_vec(),
-            data: vec![v; shape.iter().product()],
+            data: crate::pool::filled(shape.iter().product(), v),
         }
     }
 
@@ -80,13 +87,13 @@ impl Tensor {
         self.data.len()
     }
 
-    pub fn into_data(self) -> Vec<f32> {
-        self.data
+    pub fn into_data(mut self) -> Vec<f32> {
+        std::mem::take(&mut self.data)
     }
 
     /// The same buffer under another shape with the same number of elements.
     pub fn reshaped(self, shape: &[usize]) -> Result<Tensor, Error> {
-        Tensor::new(shape, self.data)
+        Tensor::new(shape, self.into_data())
     }
 
     /// `self += other` element-wise; shapes must be equal.

@@ -359,7 +359,7 @@ fn pack_taps(w: &[f32], o: usize, c: usize, kh: usize, kw: usize, flip: bool) ->
 /// `pack_taps(.., flip = false)` for this `s`.
 fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
     let (oh, ow, wp, chw) = (s.oh(), s.ow(), s.wp(), s.c * s.h * s.w);
-    let mut out = vec![0.0; n * s.o * oh * ow];
+    let mut out = crate::pool::filled(n * s.o * oh * ow, 0.0);
     let blocks = s.blocks(n, SHIFT_BLOCK_PIXELS);
     let mut jobs = Vec::with_capacity(blocks.len());
     let mut next = 0;
@@ -455,7 +455,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
         return Ok(Tensor::from_parts(shape, out));
     }
     let (ohw, chw) = (g.oh * g.ow, g.c * g.h * g.w);
-    let mut out = vec![0.0; g.n * g.o * ohw];
+    let mut out = crate::pool::filled(g.n * g.o * ohw, 0.0);
     let wv = view(w.data(), g.o, g.ckk(), false);
     // Split the output into one column block per job (disjoint faer views of each sample).
     let mut jobs = Vec::new();
@@ -619,7 +619,7 @@ pub(crate) fn conv2d_backward(
     let dx = need_x.then(|| {
         let slabs: Vec<&(usize, usize, Vec<f32>)> =
             partials.iter().flat_map(|p| &p.slabs).collect();
-        let mut dx = vec![0.0; x.numel()];
+        let mut dx = crate::pool::filled(x.numel(), 0.0);
         let plane = g.h * g.w;
         dx.par_chunks_mut(plane.max(1))
             .enumerate()

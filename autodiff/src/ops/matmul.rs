@@ -256,7 +256,13 @@ pub fn matmul(a: &Tensor, b: &Tensor, trans_a: bool, trans_b: bool) -> Result<Te
     let d = dims(a.shape(), b.shape(), trans_a, trans_b)?;
     let mut shape = d.batch.clone();
     shape.extend([d.m, d.n]);
-    let mut out = vec![0.0; shape.iter().product()];
+    // Every element is written by a product that replaces dst, unless the depth is empty.
+    let numel = shape.iter().product();
+    let mut out = if d.k > 0 {
+        crate::pool::overwritten(numel)
+    } else {
+        crate::pool::filled(numel, 0.0)
+    };
     let (asz, bsz) = (d.a_rc.0 * d.a_rc.1, d.b_rc.0 * d.b_rc.1);
     // Threads go either across batches (small products) or inside each product (see per_batch).
     let par_inner = d.batch.iter().product::<usize>() == 1 || d.m * d.n * d.k >= PAR_MIN_MACS;
