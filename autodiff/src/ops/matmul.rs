@@ -148,9 +148,9 @@ fn transposed_bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Ma
             }
             for k0 in (0..depth).step_by(TRANSPOSE_DEPTH) {
                 let k = TRANSPOSE_DEPTH.min(depth - k0);
-                let mut panel =
-                    MatMut::from_row_major_slice_mut(&mut buf[..d.nrows() * k], d.nrows(), k);
-                panel.copy_from(band.subcols(k0, k));
+                let panel = &mut buf[..d.nrows() * k];
+                copy_to_row_major(band.subcols(k0, k), panel);
+                let panel = MatRef::from_row_major_slice(panel, d.nrows(), k);
                 let step = if k0 == 0 { beta } else { Accum::Add };
                 let bk = b.subrows(k0, k);
                 faer::linalg::matmul::matmul(d.as_mut(), step, panel, bk, 1.0f32, Par::Seq);
