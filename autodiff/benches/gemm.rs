@@ -1,7 +1,7 @@
 //! f32 GEMM throughput through the engine's `matmul` (`cargo bench -p autodiff --bench gemm`):
 //! square sizes and the im2col shape of a 3×3 conv at 1/8 resolution, each with the operand
-//! transpositions the backward pass uses. Prints ms, GFLOP/s, % of the machine's 305 GFLOP/s
-//! peak, the same product through faer's own parallel matmul (what the engine's tiling adds or
+//! transpositions the backward pass uses. Prints ms, GFLOP/s, % of the machine's f32 peak
+//! (measured first by an FMA loop on every thread), the same product through faer's own parallel matmul (what the engine's tiling adds or
 //! costs) and, when `.venv/bin/python` exists, PyTorch's figures for the same products.
 
 mod common;
@@ -12,9 +12,52 @@ use autodiff::{Tape, Tensor};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, Par};
 
-/// Peak f32 throughput of the 2-core target machine (AVX-512 FMA), GFLOP/s: an FMA-only loop
-/// on 12 independent zmm accumulators per core measured 289–307.
-const PEAK_GFLOPS: f64 = 305.0;
+/// The machine's f32 peak on `threads` threads, GFLOP/s: each runs 12 independent chains of
+/// 512-bit FMAs (enough to cover the FMA latency on two ports) for about 0.3 s; best of 3.
+/// `None` without AVX-512F. The figure moves with the host: 289–307 on the VM of 2026-12-13,
+/// 417 on that of 2026-12-16 (same 2-core Xeon kind).
+fn measured_peak_gflops(threads: usize) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::*;
+        #[target_feature(enable = "avx512f")]
+        fn chains(iters: usize) -> f32 {
+            let mut acc = [_mm512_set1_ps(0.0); 12];
+            let (a, b) = (_mm512_set1_ps(1.000_000_1), _mm512_set1_ps(0.999_999_9));
+            for _ in 0..iters {
+                for x in acc.iter_mut() {
+                    *x = _mm512_fmadd_ps(*x, a, b);
+                }
+            }
+            acc.iter().map(|&x| _mm512_reduce_add_ps(x)).sum()
+        }
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            return None;
+        }
+        const ITERS: usize = 30_000_000;
+        let best = (0..3)
+            .map(|_| {
+                let start = std::time::Instant::now();
+                let handles: Vec<_> = (0..threads)
+                    // SAFETY: AVX-512F was detected at run time just above.
+                    .map(|_| std::thread::spawn(|| unsafe { chains(ITERS) }))
+                    .collect();
+                let sum: f32 = handles
+                    .into_iter()
+                    .map(|h| h.join().expect("fma thread"))
+                    .sum();
+                std::hint::black_box(sum);
+                start.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min);
+        Some((threads * ITERS * 12 * 16 * 2) as f64 / best / 1e9)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = threads;
+        None
+    }
+}
 
 /// M×K×N products: squares, then the im2col GEMM of a 3×3 conv (16384 pixels, 128·9 taps, 128 out).
 const SHAPES: [(usize, usize, usize); 4] = [
@@ -41,10 +84,14 @@ fn main() {
     if let Err(why) = &torch {
         println!("matr only: {why}");
     }
+    let threads = rayon::current_num_threads();
+    let peak = measured_peak_gflops(threads);
     println!(
-        "f32 GEMM through Tape::matmul, best of {runs} runs after a warm-up, {} rayon threads; \
-         peak {PEAK_GFLOPS} GFLOP/s",
-        rayon::current_num_threads()
+        "f32 GEMM through Tape::matmul, best of {runs} runs after a warm-up, {threads} rayon \
+         threads; peak by an AVX-512 FMA loop: {}",
+        peak.map_or("not measured (no AVX-512F)".into(), |p| format!(
+            "{p:.0} GFLOP/s"
+        ))
     );
     println!(
         "{:<18} {:>4} {:>9} {:>8} {:>7} {:>11} {:>9} {:>8} {:>13}",
@@ -92,7 +139,7 @@ fn main() {
                 name,
                 ms,
                 gflops(ms),
-                100.0 * gflops(ms) / PEAK_GFLOPS,
+                peak.map_or(f64::NAN, |p| 100.0 * gflops(ms) / p),
                 gflops(faer_ms),
                 torch_ms.map_or("-".into(), |t| format!("{t:.3}")),
                 torch_ms.map_or("-".into(), |t| format!("{:.1}", gflops(t))),
