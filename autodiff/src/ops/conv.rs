@@ -1,12 +1,16 @@
 //! 2-D convolution on faer GEMM, parallel over blocks of output rows, by one of two schemes.
 //!
 //! Stride 1 (every 3×3 of the backbone's blocks): shifted GEMMs. Each block's input rows are
-//! zero-padded into a per-thread buffer; over the padded width Wp, output pixel q = oy·Wp + ox reads input q + (i·d·Wp + j·d) at tap
-//! (i, j), so a block of output rows is Σ_taps W_tap · (a contiguous window of the padded
-//! planes): kh·kw GEMMs on strided views, nothing materialised. The Wp − OW columns past each
-//! row are computed and thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the
-//! same forward with the taps flipped and transposed (padding d·(k−1) − p), dW_tap += dY ·
-//! windowᵀ with dY widened to Wp by zero columns, so the thrown-away columns contribute nothing.
+//! zero-padded into a per-thread buffer, pixel-major (each pixel's C values together). Over the
+//! padded width Wp, output pixel q = oy·Wp + ox reads padded pixel q + (i·Wp + j)·d at tap (i, j),
+//! so a block of output rows is Σ_taps W_tap · (a window of the buffer): strided views, nothing
+//! materialised. With d = 1 the kw taps of a kernel row read kw·C consecutive values, so each
+//! kernel row is one GEMM of depth kw·C (3 GEMMs of depth 384 for a 3×3 on 128 channels, against
+//! 9 of depth 128 in a channel-major buffer: per block 1.84 against 1.96 ms, and faer reads the
+//! window in place instead of packing it). The Wp − OW columns past each row are computed and
+//! thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the same forward with the
+//! kernel flipped and transposed (padding d·(k−1) − p), dW_group += dY · windowᵀ with dY widened
+//! to Wp by zero columns, so the thrown-away columns contribute nothing.
 //!
 //! Other strides: im2col. For a block of output rows of one sample, `cols` is the
 //! `[C·kh·kw, rows·OW]` matrix whose column (oy, ox) holds the receptive field of that output
@@ -238,9 +242,10 @@ fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo
 }
 
 /// Output pixels per block of the shifted forward (3 padded rows of 322 at 320 columns).
-/// Measured on the 3×3 128→128 240×320 case, whole forward, 2 threads, interleaved runs, best
-/// of 15: 1 row 162 ms, 2 rows 154, 3 rows 151, 4 rows 157, 8 rows 181. Fewer rows re-pad
-/// the kernel's halo rows more often; more rows push the block out of L2.
+/// Whole forward of the 3×3 128→128 240×320 case, 2 threads, best of 15, two runs each:
+/// 2 rows 91.6 / 92.1 ms, 3 rows 92.1 / 103.3, 4 rows 89.3 / 91.3, 6 rows 94.0 / 90.6: flat
+/// within the host's noise; fewer rows re-pad the kernel's halo rows more often, more push the
+/// block (824 KB at 3 rows) and its accumulator (494 KB) out of the 2 MB L2.
 const SHIFT_BLOCK_PIXELS: usize = 1000;
 
 /// Output pixels per block of the shifted dW: dW_tap += dY · windowᵀ has the block's pixels as
@@ -283,29 +288,51 @@ impl Shift {
         r1 - r0 + self.d * (self.kh - 1)
     }
 
-    fn taps(&self) -> usize {
-        self.kh * self.kw
+    /// Kernel taps `(i, j0, count)` taken together by one GEMM. A block stores each pixel's C
+    /// values contiguously, so with d = 1 the kw taps of a kernel row read kw·C consecutive values
+    /// per output pixel: one operand of depth kw·C. Dilated taps are d·C apart, so one per GEMM.
+    fn groups(&self) -> Vec<(usize, usize, usize)> {
+        let row: Vec<(usize, usize)> = if self.d == 1 {
+            vec![(0, self.kw)]
+        } else {
+            (0..self.kw).map(|j| (j, 1)).collect()
+        };
+        (0..self.kh)
+            .flat_map(|i| row.iter().map(move |&(j0, count)| (i, j0, count)))
+            .collect()
     }
 
     /// Fills `buf` with the zero-padded input rows that output rows r0..r1 of sample `xs`
-    /// (`[C, H, W]`) read: `[C, block_rows, Wp]`, followed by the (kw − 1)·d zeros that the
-    /// thrown-away columns of the last row read past the end. Padding per block keeps the
-    /// input of the block's GEMMs in L2 and allocates nothing per call.
+    /// (`[C, H, W]`) read, pixel-major: `[block_rows, Wp, C]`, followed by the (kw − 1)·d·C
+    /// zeros that the thrown-away columns of the last row read past the end. Padding per block
+    /// keeps the input of the block's GEMMs in L2 and allocates nothing per call.
     fn pad_block(&self, xs: &[f32], r0: usize, r1: usize, buf: &mut Vec<f32>) {
-        let (wp, rows) = (self.wp(), self.block_rows(r0, r1));
+        let (wp, rows, c) = (self.wp(), self.block_rows(r0, r1), self.c);
         buf.clear();
-        buf.resize(self.c * rows * wp + (self.kw - 1) * self.d, 0.0);
-        for (dst, src) in buf
-            .chunks_mut(rows * wp)
-            .zip(xs.chunks_exact(self.h * self.w))
-        {
+        buf.resize((rows * wp + (self.kw - 1) * self.d) * c, 0.0);
+        for r in 0..rows {
             // Padded row r0 + r holds input row r0 + r − ph, when that is inside the image.
-            for r in 0..rows {
-                let Some(y) = (r0 + r).checked_sub(self.ph).filter(|&y| y < self.h) else {
-                    continue;
-                };
-                let at = r * wp + self.pw;
-                dst[at..at + self.w].copy_from_slice(&src[y * self.w..(y + 1) * self.w]);
+            let Some(y) = (r0 + r).checked_sub(self.ph).filter(|&y| y < self.h) else {
+                continue;
+            };
+            let row = &mut buf[(r * wp + self.pw) * c..][..self.w * c];
+            // 16 pixels × 16 channels at a time, transposed through a local tile.
+            for x0 in (0..self.w).step_by(16) {
+                let x1 = (x0 + 16).min(self.w);
+                let pixels = &mut row[x0 * c..x1 * c];
+                for c0 in (0..c).step_by(16) {
+                    let c1 = (c0 + 16).min(c);
+                    let mut t = [[0.0f32; 16]; 16];
+                    for (tc, ch) in t.iter_mut().zip(c0..c1) {
+                        let src = &xs[(ch * self.h + y) * self.w..][x0..x1];
+                        tc[..x1 - x0].copy_from_slice(src);
+                    }
+                    for (k, px) in pixels.chunks_exact_mut(c).enumerate() {
+                        for (d, tc) in px[c0..c1].iter_mut().zip(&t) {
+                            *d = tc[k];
+                        }
+                    }
+                }
             }
         }
     }
@@ -322,32 +349,44 @@ impl Shift {
             .collect()
     }
 
-    /// The `[C, rows·Wp]` window that tap t reads in `block` (from `pad_block(.., r0, r1, ..)`).
-    fn window<'a>(&self, block: &'a [f32], t: usize, r0: usize, r1: usize) -> MatRef<'a, f32> {
-        let (i, j) = (t / self.kw, t % self.kw);
-        let (wp, plane) = (self.wp(), self.block_rows(r0, r1) * self.wp());
-        let (len, start) = ((r1 - r0) * wp, (i * wp + j) * self.d);
-        let last = start + (self.c - 1) * plane + len;
-        assert!(last <= block.len(), "window past the padded block");
-        // SAFETY: rows start `plane` apart and hold `len` elements; the last one ends inside
-        // `block` (checked above), so every element of the view lies in the slice.
-        unsafe { MatRef::from_raw_parts(block.as_ptr().add(start), self.c, len, plane as isize, 1) }
+    /// The `[count·C, rows·Wp]` operand that taps (i, j0..j0 + count) read in `block` (from
+    /// `pad_block(.., r0, r1, ..)`): output pixel q reads block pixel q + (i·Wp + j)·d.
+    fn window<'a>(
+        &self,
+        block: &'a [f32],
+        (i, j0, count): (usize, usize, usize),
+        r0: usize,
+        r1: usize,
+    ) -> MatRef<'a, f32> {
+        let (c, len) = (self.c, (r1 - r0) * self.wp());
+        let start = (i * self.wp() + j0) * self.d * c;
+        let end = start + (len - 1) * c + count * c;
+        assert!(
+            (self.d == 1 || count == 1) && end <= block.len(),
+            "window past the padded block"
+        );
+        // SAFETY: column q is the count·C values from start + q·C on; the last column ends at
+        // `end`, inside `block` (checked above), so every element of the view lies in the slice.
+        unsafe { MatRef::from_raw_parts(block.as_ptr().add(start), count * c, len, 1, c as isize) }
     }
 }
 
-/// Weights `[O, C, kh, kw]` as contiguous per-tap `[O, C]` matrices, or as `[C, O]` matrices
-/// of the flipped kernel (tap (i, j) ← (kh−1−i, kw−1−j)) for the backward dX.
-fn pack_taps(w: &[f32], o: usize, c: usize, kh: usize, kw: usize, flip: bool) -> Vec<f32> {
-    let taps = kh * kw;
-    let mut packed = vec![0.0; taps * o * c];
-    for oi in 0..o {
-        for ci in 0..c {
-            for t in 0..taps {
-                let v = w[(oi * c + ci) * taps + t];
-                if flip {
-                    packed[((taps - 1 - t) * c + ci) * o + oi] = v;
-                } else {
-                    packed[(t * o + oi) * c + ci] = v;
+/// Weights `[O, C, kh, kw]` as one row-major `[out, count·in]` matrix per group of
+/// `s.groups()` (column jj·in + ch for tap (i, j0 + jj)), in group order; with `flip`, those of
+/// the adjoint convolution that gives dX (`s` is then the adjoint: in and out swapped, and the
+/// kernel turned by 180°, tap (i, j) ← (kh−1−i, kw−1−j)).
+fn pack_groups(w: &[f32], s: &Shift, flip: bool) -> Vec<f32> {
+    let (kh, kw, out, inp) = (s.kh, s.kw, s.o, s.c);
+    let mut packed = Vec::with_capacity(kh * kw * out * inp);
+    for (i, j0, count) in s.groups() {
+        for o in 0..out {
+            for j in j0..j0 + count {
+                for ch in 0..inp {
+                    packed.push(if flip {
+                        w[((ch * out + o) * kh + kh - 1 - i) * kw + kw - 1 - j]
+                    } else {
+                        w[((o * inp + ch) * kh + i) * kw + j]
+                    });
                 }
             }
         }
@@ -355,12 +394,14 @@ fn pack_taps(w: &[f32], o: usize, c: usize, kh: usize, kw: usize, flip: bool) ->
     packed
 }
 
-/// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` by shifted GEMMs; `taps` as from
-/// `pack_taps(.., flip = false)` for this `s`.
-fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+/// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` by shifted GEMMs; `weights` as from
+/// `pack_groups` for this `s`.
+fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
     let (oh, ow, wp, chw) = (s.oh(), s.ow(), s.wp(), s.c * s.h * s.w);
-    let mut out = crate::pool::filled(n * s.o * oh * ow, 0.0);
+    // Every element is written once, by the block that holds its row.
+    let mut out = crate::pool::overwritten(n * s.o * oh * ow);
     let blocks = s.blocks(n, SHIFT_BLOCK_PIXELS);
+    let groups = s.groups();
     let mut jobs = Vec::with_capacity(blocks.len());
     let mut next = 0;
     for (sample, out_n) in out.chunks_mut(s.o * oh * ow).enumerate() {
@@ -375,24 +416,49 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]
     }
     jobs.into_par_iter().for_each_init(
         || (Vec::new(), Vec::new()),
-        |(block, wide), ((sample, r0, r1), mut dst)| {
+        |(block, acc), ((sample, r0, r1), dst)| {
             s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, block);
             let len = (r1 - r0) * wp;
-            wide.resize(s.o * len, 0.0);
-            let mut acc = MatMut::from_row_major_slice_mut(&mut wide[..s.o * len], s.o, len);
-            for t in 0..s.taps() {
-                let beta = if t == 0 { Accum::Replace } else { Accum::Add };
-                let wt = view(&taps[t * s.o * s.c..][..s.o * s.c], s.o, s.c, false);
-                let win = s.window(block, t, r0, r1);
-                faer::linalg::matmul::matmul(acc.as_mut(), beta, wt, win, 1.0f32, Par::Seq);
+            acc.resize(len * s.o, 0.0);
+            // Pixel-major ([O, len] column-major), so each window is the product's right
+            // operand, read in place; faer packs only the small weight matrix.
+            let mut accm = MatMut::from_column_major_slice_mut(&mut acc[..len * s.o], s.o, len);
+            let mut at = 0;
+            for (gi, &group) in groups.iter().enumerate() {
+                let depth = group.2 * s.c;
+                let wg = view(&weights[at..][..s.o * depth], s.o, depth, false);
+                at += s.o * depth;
+                let beta = if gi == 0 { Accum::Replace } else { Accum::Add };
+                let win = s.window(block, group, r0, r1);
+                faer::linalg::matmul::matmul(accm.as_mut(), beta, wg, win, 1.0f32, Par::Seq);
             }
-            for o in 0..s.o {
-                let src = &wide[o * len..(o + 1) * len];
-                let row = dst.as_mut().row_mut(o).try_as_row_major_mut();
-                let row = row.expect("output rows are contiguous").as_slice_mut();
-                let b = bias.map_or(0.0, |b| b[o]);
-                for (d, s) in row.chunks_exact_mut(ow).zip(src.chunks_exact(wp)) {
-                    d.iter_mut().zip(s).for_each(|(d, &v)| *d = v + b);
+            // Back to channel-major, 16 pixels at a time (their O values stay in L1).
+            let mut rows: Vec<&mut [f32]> = dst
+                .row_iter_mut()
+                .map(|r| {
+                    r.try_as_row_major_mut()
+                        .expect("output rows are contiguous")
+                })
+                .map(|r| r.as_slice_mut())
+                .collect();
+            for oy in 0..r1 - r0 {
+                for x0 in (0..ow).step_by(16) {
+                    let x1 = (x0 + 16).min(ow);
+                    let tile = &acc[(oy * wp + x0) * s.o..(oy * wp + x1) * s.o];
+                    for o0 in (0..s.o).step_by(16) {
+                        let o1 = (o0 + 16).min(s.o);
+                        let mut t = [[0.0f32; 16]; 16];
+                        for (tp, px) in t.iter_mut().zip(tile.chunks_exact(s.o)) {
+                            tp[..o1 - o0].copy_from_slice(&px[o0..o1]);
+                        }
+                        for (k, row) in rows[o0..o1].iter_mut().enumerate() {
+                            let b = bias.map_or(0.0, |b| b[o0 + k]);
+                            let out = &mut row[oy * ow + x0..oy * ow + x1];
+                            for (d, tp) in out.iter_mut().zip(&t) {
+                                *d = tp[k] + b;
+                            }
+                        }
+                    }
                 }
             }
         },
@@ -400,12 +466,13 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, taps: &[f32], bias: Option<&[f32]
     out
 }
 
-/// dW of a stride-1 convolution by shifted GEMMs, as per-tap `[O, C]` matrices summed over
-/// blocks: dW_tap += dY_wide · window_tapᵀ.
+/// dW of a stride-1 convolution by shifted GEMMs, laid out as `pack_groups(.., flip = false)`:
+/// per group dW_g += dY_wide · window_gᵀ, summed over blocks.
 fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
     let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
-    let per_tap = s.o * s.c;
+    let size = s.kh * s.kw * s.o * s.c;
     let blocks = s.blocks(n, SHIFT_DW_BLOCK_PIXELS);
+    let groups = s.groups();
     let chw = s.c * s.h * s.w;
     let partials: Vec<Vec<f32>> = blocks
         .par_iter()
@@ -413,7 +480,7 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
             || (Vec::new(), Vec::new(), Vec::new()),
             |(mut dw, mut wide, mut block), &(sample, r0, r1)| {
                 if dw.is_empty() {
-                    dw = vec![0.0; s.taps() * per_tap];
+                    dw = vec![0.0; size];
                 }
                 s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, &mut block);
                 let len = (r1 - r0) * wp;
@@ -428,9 +495,13 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
                     }
                 }
                 let gv = view(&wide, s.o, len, false);
-                for (t, dwt) in dw.chunks_exact_mut(per_tap).enumerate() {
-                    let dst = MatMut::from_row_major_slice_mut(dwt, s.o, s.c);
-                    let win = s.window(&block, t, r0, r1).transpose();
+                let mut at = 0;
+                for &group in &groups {
+                    let depth = group.2 * s.c;
+                    let dwg = &mut dw[at..][..s.o * depth];
+                    at += s.o * depth;
+                    let dst = MatMut::from_row_major_slice_mut(dwg, s.o, depth);
+                    let win = s.window(&block, group, r0, r1).transpose();
                     faer::linalg::matmul::matmul(dst, Accum::Add, gv, win, 1.0f32, Par::Seq);
                 }
                 (dw, wide, block)
@@ -438,7 +509,7 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
         )
         .map(|(dw, _, _)| dw)
         .collect();
-    let mut dw = vec![0.0; s.taps() * per_tap];
+    let mut dw = vec![0.0; size];
     for p in partials.iter().filter(|p| !p.is_empty()) {
         dw.iter_mut().zip(p).for_each(|(a, &b)| *a += b);
     }
@@ -450,8 +521,8 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
     let g = Geom::new(x.shape(), w.shape(), b.map(Tensor::shape), cfg)?;
     let shape = vec![g.n, g.o, g.oh, g.ow];
     if let Some(s) = g.shifted() {
-        let taps = pack_taps(w.data(), g.o, g.c, g.kh, g.kw, false);
-        let out = shifted_conv(x.data(), g.n, s, &taps, b.map(Tensor::data));
+        let weights = pack_groups(w.data(), &s, false);
+        let out = shifted_conv(x.data(), g.n, s, &weights, b.map(Tensor::data));
         return Ok(Tensor::from_parts(shape, out));
     }
     let (ohw, chw) = (g.oh * g.ow, g.c * g.h * g.w);
@@ -538,16 +609,22 @@ pub(crate) fn conv2d_backward(
     let db = need_b.then(|| bias_gradient(gy, g.o, ohw));
     if let (Some(s), Some(adjoint)) = (g.shifted(), g.shifted_adjoint()) {
         let dx = need_x.then(|| {
-            let flipped = pack_taps(w.data(), g.o, g.c, g.kh, g.kw, true);
+            let flipped = pack_groups(w.data(), &adjoint, true);
             let dx = shifted_conv(gy.data(), g.n, adjoint, &flipped, None);
             Tensor::from_parts(x.shape().to_vec(), dx)
         });
         let dw = need_w.then(|| {
-            let per_tap = shifted_dw(x.data(), gy.data(), g.n, s);
+            let grouped = shifted_dw(x.data(), gy.data(), g.n, s);
             let mut dw = vec![0.0; g.o * ckk];
-            for (t, tap) in per_tap.chunks_exact(g.o * g.c).enumerate() {
-                for (oc, &v) in tap.iter().enumerate() {
-                    dw[oc * s.taps() + t] = v;
+            let mut values = grouped.iter();
+            for (i, j0, count) in s.groups() {
+                for o in 0..g.o {
+                    for j in j0..j0 + count {
+                        for ch in 0..g.c {
+                            let v = values.next().expect("one value per weight");
+                            dw[((o * g.c + ch) * g.kh + i) * g.kw + j] = *v;
+                        }
+                    }
                 }
             }
             Tensor::from_parts(w.shape().to_vec(), dw)
