@@ -8,7 +8,7 @@ use rayon::prelude::*;
 /// `f` applied to every element (in parallel for large tensors).
 pub(crate) fn map(x: &Tensor, f: impl Fn(f32) -> f32 + Sync) -> Tensor {
     let src = x.data();
-    let mut out = vec![0.0; src.len()];
+    let mut out = crate::pool::overwritten(src.len());
     if src.len() >= PAR_ELEMENTS {
         out.par_chunks_mut(PAR_ELEMENTS / 4)
             .zip(src.par_chunks(PAR_ELEMENTS / 4))
@@ -27,7 +27,7 @@ pub(crate) fn zip_map(
     f: impl Fn(f32, f32) -> f32 + Sync,
 ) -> Tensor {
     debug_assert_eq!(a.len(), b.len());
-    let mut out = vec![0.0; a.len()];
+    let mut out = crate::pool::overwritten(a.len());
     if a.len() >= PAR_ELEMENTS {
         let c = PAR_ELEMENTS / 4;
         out.par_chunks_mut(c)

@@ -53,7 +53,7 @@ pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result
     })?;
     check_affine("layer_norm", x, c, w, b)?;
     let rows = x.numel() / c.max(1);
-    let mut y = vec![0.0; x.numel()];
+    let mut y = crate::pool::filled(x.numel(), 0.0);
     let (mut means, mut rstds) = (Vec::with_capacity(rows), Vec::with_capacity(rows));
     for (src, dst) in x.data().chunks(c.max(1)).zip(y.chunks_mut(c.max(1))) {
         let (mean, rstd) = stats(src.iter().copied(), eps);
@@ -75,7 +75,7 @@ pub(crate) fn layer_norm_backward(
     rstd: &[f32],
 ) -> [Tensor; 3] {
     let c = w.numel();
-    let mut dx = vec![0.0; x.numel()];
+    let mut dx = crate::pool::filled(x.numel(), 0.0);
     let (mut dw, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
     for (r, ((xs, gs), dxs)) in x
         .data()
@@ -150,7 +150,7 @@ pub(crate) fn group_norm(
     check_affine(op, x, c, w, b)?;
     let cpg = c / groups;
     let (wd, bd) = (w.data(), b.data());
-    let mut y = vec![0.0; x.numel()];
+    let mut y = crate::pool::filled(x.numel(), 0.0);
     let (mut means, mut rstds) = (vec![0.0; n * groups], vec![0.0; n * groups]);
     match layout {
         GroupLayout::Nchw => {
@@ -213,7 +213,7 @@ pub(crate) fn group_norm_backward(
     let cpg = c / groups;
     let wd = w.data();
     let count = (cpg * p) as f64;
-    let mut dx = vec![0.0; x.numel()];
+    let mut dx = crate::pool::filled(x.numel(), 0.0);
     let (mut dw, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
     match layout {
         GroupLayout::Nchw => {
@@ -308,7 +308,7 @@ mod tests {
         w: &[f32],
         b: &[f32],
     ) -> Vec<f32> {
-        let mut y = vec![0.0; x.len()];
+        let mut y = crate::pool::filled(x.len(), 0.0);
         for set in sets {
             let n = set.len() as f64;
             let mean = set.iter().map(|&i| x[i] as f64).sum::<f64>() / n;

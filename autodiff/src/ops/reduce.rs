@@ -138,7 +138,7 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
 pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let (d, l, gd) = (x.data(), lse.data(), g.data());
-    let mut dx = vec![0.0; x.numel()];
+    let mut dx = crate::pool::filled(x.numel(), 0.0);
     for o in 0..outer {
         for i in 0..inner {
             let r = o * inner + i;
@@ -159,7 +159,7 @@ pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
     check_axis("softmax", axis, x.ndim())?;
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
-    let mut y = vec![0.0; x.numel()];
+    let mut y = crate::pool::filled(x.numel(), 0.0);
     for o in 0..outer {
         for i in 0..inner {
             let at = |k: usize| o * n * inner + k * inner + i;
@@ -183,7 +183,7 @@ pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
 pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     let (outer, n, inner) = split_axis(y.shape(), axis);
     let (yd, gd) = (y.data(), g.data());
-    let mut dx = vec![0.0; y.numel()];
+    let mut dx = crate::pool::filled(y.numel(), 0.0);
     for o in 0..outer {
         for i in 0..inner {
             let at = |k: usize| o * n * inner + k * inner + i;
@@ -240,7 +240,7 @@ pub(crate) fn l2_normalize_backward(
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let nrm = norms(x, axis);
     let (yd, gd) = (y.data(), g.data());
-    let mut dx = vec![0.0; x.numel()];
+    let mut dx = crate::pool::filled(x.numel(), 0.0);
     for o in 0..outer {
         for i in 0..inner {
             let at = |k: usize| o * n * inner + k * inner + i;
