@@ -1,15 +1,26 @@
-//! conv2d 3×3, 128→128 channels, padding 1 on a 1×128×240×320 input (the E2 blocks of SPEC §2)
+//! conv2d at the shapes of the image backbone (SPEC §2.1, 480×640 input)
 //! (`cargo bench -p autodiff --bench conv`): forward on an inference tape, and forward + backward
-//! (gradients for input, weight and bias) on a training tape. Prints ms and, when
-//! `.venv/bin/python` exists, PyTorch's times for the same convolution.
+//! (gradients for input, weight and bias) on a training tape. The first row, 3×3 128→128 on
+//! 240×320 (the E2 blocks), is the one with a target (≤ 1.0× PyTorch); the others show the
+//! strided (im2col) path, other widths and the full-resolution D1 convs. Prints ms, GFLOP/s and,
+//! when `.venv/bin/python` exists, PyTorch's times for the same convolutions.
 
 mod common;
 
 use autodiff::rng::SplitMix64;
 use autodiff::{Conv2d, ParamStore, Tape, Tensor};
 
-const X_SHAPE: [usize; 4] = [1, 128, 240, 320];
-const W_SHAPE: [usize; 4] = [128, 128, 3, 3];
+/// (key, x [N, C, H, W], out channels, kernel, stride, padding): the keys are shared with
+/// torch_ref.py, which lists the same shapes.
+const CASES: [(&str, [usize; 4], usize, usize, usize, usize); 7] = [
+    ("e2_3x3_128_240x320", [1, 128, 240, 320], 128, 3, 1, 1),
+    ("e1_7x7s2_1_480x640", [1, 1, 480, 640], 128, 7, 2, 3),
+    ("e3a_3x3s2_128_240x320", [1, 128, 240, 320], 256, 3, 2, 1),
+    ("e3b_3x3_256_120x160", [1, 256, 120, 160], 256, 3, 1, 1),
+    ("e4b_3x3_512_60x80", [1, 512, 60, 80], 512, 3, 1, 1),
+    ("d4_1x1_512_60x80", [1, 512, 60, 80], 512, 1, 1, 0),
+    ("d1_3x3_128_480x640", [1, 128, 480, 640], 128, 3, 1, 1),
+];
 
 fn random(rng: &mut SplitMix64, shape: &[usize], bound: f32) -> Tensor {
     Tensor::uniform(shape, -bound, bound, rng)
@@ -21,68 +32,76 @@ fn main() {
     if let Err(why) = &torch {
         println!("matr only: {why}");
     }
-    let mut rng = SplitMix64::new(7351);
-    let x = random(&mut rng, &X_SHAPE, 1.0);
-    let w = random(&mut rng, &W_SHAPE, 1.0 / 34.0);
-    let b = random(&mut rng, &[128], 0.1);
-    let upstream = random(&mut rng, &X_SHAPE, 1.0);
-    let cfg = Conv2d::new(1, 1, 1);
-
-    let forward_ms = common::best_ms(runs, || {
-        let mut tape = Tape::inference();
-        let (xv, wv, bv) = (
-            tape.constant(x.clone()),
-            tape.constant(w.clone()),
-            tape.constant(b.clone()),
-        );
-        common::time_ms(|| tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d")).1
-    });
-    let backward_ms = common::best_ms(runs, || {
-        let mut tape = Tape::new();
-        let (xv, wv, bv) = (
-            tape.input(x.clone()),
-            tape.input(w.clone()),
-            tape.input(b.clone()),
-        );
-        let upstream = upstream.clone();
-        let mut store = ParamStore::new();
-        common::time_ms(|| {
-            let y = tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d");
-            tape.backward_with(y, upstream, &mut store)
-                .expect("backward")
-        })
-        .1
-    });
-
-    // MACs of the forward: every output pixel × out channels × in channels × 9 taps.
-    let gmacs = (240.0 * 320.0 * 128.0 * 128.0 * 9.0) / 1e9;
     println!(
-        "conv2d 3×3 128→128 pad 1 on 1×128×240×320 ({:.1} GFLOP forward), best of {runs} runs, \
-         {} rayon threads",
-        2.0 * gmacs,
+        "conv2d, best of {runs} runs, {} rayon threads; fwd = forward, f+b = forward + backward",
         rayon::current_num_threads()
     );
     println!(
-        "{:<22} {:>10} {:>9} {:>10} {:>13}",
-        "", "matr ms", "GFLOP/s", "torch ms", "matr/torch t"
+        "{:<24} {:>6} {:>9} {:>8} {:>9} {:>10} {:>9} {:>8} {:>9}",
+        "case",
+        "GFLOP",
+        "fwd ms",
+        "GFLOP/s",
+        "torch ms",
+        "matr/torch",
+        "f+b ms",
+        "torch ms",
+        "matr/torch"
     );
-    for (label, key, ms, flop_factor) in [
-        ("forward", "conv_forward", forward_ms, 1.0),
-        (
-            "forward+backward",
-            "conv_forward_backward",
-            backward_ms,
-            3.0,
-        ),
-    ] {
-        let torch_ms = torch.as_ref().ok().and_then(|t| t.get(key).copied());
+    let mut rng = SplitMix64::new(7351);
+    for (key, x_shape, o, k, stride, pad) in CASES {
+        let c = x_shape[1];
+        let x = random(&mut rng, &x_shape, 1.0);
+        let w = random(&mut rng, &[o, c, k, k], 1.0 / ((c * k * k) as f32).sqrt());
+        let b = random(&mut rng, &[o], 0.1);
+        let cfg = Conv2d::new(stride, pad, 1);
+        let forward_ms = common::best_ms(runs, || {
+            let mut tape = Tape::inference();
+            let (xv, wv, bv) = (
+                tape.constant(x.clone()),
+                tape.constant(w.clone()),
+                tape.constant(b.clone()),
+            );
+            common::time_ms(|| tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d")).1
+        });
+        let mut out_shape = Vec::new();
+        let backward_ms = common::best_ms(runs, || {
+            let mut tape = Tape::new();
+            let (xv, wv, bv) = (
+                tape.input(x.clone()),
+                tape.input(w.clone()),
+                tape.input(b.clone()),
+            );
+            let mut store = ParamStore::new();
+            common::time_ms(|| {
+                let y = tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d");
+                out_shape = tape.value(y).shape().to_vec();
+                // A fixed upstream of ones keeps its construction out of the comparison's
+                // noise; the backward does the same work for any values.
+                let upstream = Tensor::full(&out_shape, 1.0);
+                tape.backward_with(y, upstream, &mut store)
+                    .expect("backward")
+            })
+            .1
+        });
+        // MACs of the forward: output pixels × out channels × in channels × taps.
+        let gflop = 2.0 * (out_shape[2] * out_shape[3] * o * c * k * k) as f64 / 1e9;
+        let t = |suffix: &str| {
+            (torch.as_ref().ok()).and_then(|t| t.get(&format!("{key}_{suffix}")).copied())
+        };
+        let (tf, tb) = (t("forward"), t("forward_backward"));
+        let show = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1}"));
         println!(
-            "{:<22} {:>10.1} {:>9.1} {:>10} {:>13}",
-            label,
-            ms,
-            flop_factor * 2.0 * gmacs / (ms * 1e-3),
-            torch_ms.map_or("-".into(), |t| format!("{t:.1}")),
-            common::ratio(ms, torch_ms),
+            "{:<24} {:>6.1} {:>9.1} {:>8.1} {:>9} {:>10} {:>9.1} {:>8} {:>9}",
+            key,
+            gflop,
+            forward_ms,
+            gflop / (forward_ms * 1e-3),
+            show(tf),
+            common::ratio(forward_ms, tf),
+            backward_ms,
+            show(tb),
+            common::ratio(backward_ms, tb),
         );
     }
 }

@@ -34,19 +34,33 @@ def gemm(runs):
             print(f"gemm_{m}x{k}x{n}_{variant} {best_ms(lambda: op_a @ op_b, runs):.4f}", flush=True)
 
 
+# (key, x shape, out channels, kernel, stride, padding): the same list as CASES in conv.rs.
+CONV_CASES = [
+    ("e2_3x3_128_240x320", (1, 128, 240, 320), 128, 3, 1, 1),
+    ("e1_7x7s2_1_480x640", (1, 1, 480, 640), 128, 7, 2, 3),
+    ("e3a_3x3s2_128_240x320", (1, 128, 240, 320), 256, 3, 2, 1),
+    ("e3b_3x3_256_120x160", (1, 256, 120, 160), 256, 3, 1, 1),
+    ("e4b_3x3_512_60x80", (1, 512, 60, 80), 512, 3, 1, 1),
+    ("d4_1x1_512_60x80", (1, 512, 60, 80), 512, 1, 1, 0),
+    ("d1_3x3_128_480x640", (1, 128, 480, 640), 128, 3, 1, 1),
+]
+
+
 def conv(runs):
-    x = torch.randn(1, 128, 240, 320, requires_grad=True)
-    w = (torch.randn(128, 128, 3, 3) / 34.0).requires_grad_()
-    b = torch.zeros(128, requires_grad=True)
-    upstream = torch.randn(1, 128, 240, 320)
-    with torch.no_grad():
-        print(f"conv_forward {best_ms(lambda: torch.conv2d(x, w, b, padding=1), runs):.4f}", flush=True)
+    for key, x_shape, o, k, stride, pad in CONV_CASES:
+        c = x_shape[1]
+        x = torch.randn(*x_shape, requires_grad=True)
+        w = (torch.randn(o, c, k, k) / (c * k * k) ** 0.5).requires_grad_()
+        b = torch.zeros(o, requires_grad=True)
+        with torch.no_grad():
+            ms = best_ms(lambda: torch.conv2d(x, w, b, stride=stride, padding=pad), runs)
+            print(f"{key}_forward {ms:.4f}", flush=True)
 
-    def forward_backward():
-        y = torch.conv2d(x, w, b, padding=1)
-        torch.autograd.grad(y, [x, w, b], upstream)
+        def forward_backward():
+            y = torch.conv2d(x, w, b, stride=stride, padding=pad)
+            torch.autograd.grad(y, [x, w, b], torch.ones_like(y))
 
-    print(f"conv_forward_backward {best_ms(forward_backward, runs):.4f}", flush=True)
+        print(f"{key}_forward_backward {best_ms(forward_backward, runs):.4f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -17,10 +17,10 @@
 //! pixel (zeros in the padding). Then forward: Y_block = W · cols; backward: dW += dY_block ·
 //! colsᵀ and d cols = Wᵀ · dY_block, which col2im scatters into a slab of dX rows owned by the
 //! thread (consecutive blocks extend the same slab; slabs of different threads overlap by the
-//! kernel halo and are summed at the end). A 1×1, stride-1, unpadded convolution skips im2col
-//! in the forward and the dW product: cols is x itself.
+//! kernel halo and are summed at the end). A 1×1, stride-1, unpadded convolution is neither:
+//! one GEMM per sample, split over the threads inside.
 
-use super::matmul::{gemm_with, view};
+use super::matmul::{gemm, gemm_with, view};
 use crate::{Conv2d, Error, Tensor};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -337,8 +337,12 @@ impl Shift {
         }
     }
 
-    /// Output-row blocks `(sample, first row, end row)` of about `pixels` padded pixels each.
+    /// Output-row blocks `(sample, first row, end row)` of about `pixels` padded pixels each at
+    /// 128 channels, proportionally fewer for wider layers so that the block and its
+    /// accumulator keep their size in bytes (3×3 512→512 at 60×80 took 166 ms in 5 blocks of
+    /// 12 rows, 2.3 MB of input each; PyTorch 91 ms).
     fn blocks(&self, n: usize, pixels: usize) -> Vec<(usize, usize, usize)> {
+        let pixels = pixels * 128 / self.c.max(self.o).max(128);
         let (oh, rows) = (self.oh(), (pixels / self.wp()).max(1));
         (0..n)
             .flat_map(|s| {
@@ -525,6 +529,9 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
         let out = shifted_conv(x.data(), g.n, s, &weights, b.map(Tensor::data));
         return Ok(Tensor::from_parts(shape, out));
     }
+    if g.is_pointwise() {
+        return Ok(Tensor::from_parts(shape, pointwise(x, w, b, &g)));
+    }
     let (ohw, chw) = (g.oh * g.ow, g.c * g.h * g.w);
     let mut out = crate::pool::filled(g.n * g.o * ohw, 0.0);
     let wv = view(w.data(), g.o, g.ckk(), false);
@@ -553,22 +560,75 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
                     dst.as_mut().row_mut(o).fill(bias);
                 }
             }
-            let accumulate = b.is_some();
-            if g.is_pointwise() {
-                let xv = view(xs, g.c, g.h * g.w, false).subcols(r0 * g.ow, nb);
-                gemm_with(dst, accumulate, wv, xv, Par::Seq);
-            } else {
-                im2col(&g, xs, r0, r1, cols);
-                gemm_with(
-                    dst,
-                    accumulate,
-                    wv,
-                    view(cols, g.ckk(), nb, false),
-                    Par::Seq,
-                );
-            }
+            im2col(&g, xs, r0, r1, cols);
+            let cols = view(cols, g.ckk(), nb, false);
+            gemm_with(dst, b.is_some(), wv, cols, Par::Seq);
         });
     Ok(Tensor::from_parts(shape, out))
+}
+
+/// A 1×1, stride-1, unpadded convolution is one product per sample, Y_n = W · X_n (+ b), each
+/// split over the threads by `gemm` (one sequential product per block of pixels ran at 200
+/// GFLOP/s on 512→512 at 60×80, PyTorch 280).
+fn pointwise(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: &Geom) -> Vec<f32> {
+    let (hw, wv) = (g.h * g.w, view(w.data(), g.o, g.c, false));
+    let mut out = crate::pool::overwritten(g.n * g.o * hw);
+    for (xs, out_n) in x
+        .data()
+        .chunks_exact(g.c * hw)
+        .zip(out.chunks_exact_mut(g.o * hw))
+    {
+        if let Some(b) = b {
+            for (row, &bias) in out_n.chunks_exact_mut(hw).zip(b.data()) {
+                row.fill(bias);
+            }
+        }
+        let dst = MatMut::from_row_major_slice_mut(out_n, g.o, hw);
+        gemm(dst, b.is_some(), wv, view(xs, g.c, hw, false));
+    }
+    out
+}
+
+/// dX and dW of [`pointwise`]: dX_n = Wᵀ · dY_n, dW = Σ_n dY_n · X_nᵀ.
+fn pointwise_backward(
+    x: &Tensor,
+    w: &Tensor,
+    gy: &Tensor,
+    g: &Geom,
+    [need_x, need_w]: [bool; 2],
+) -> (Option<Tensor>, Option<Tensor>) {
+    let hw = g.h * g.w;
+    let samples = || {
+        x.data()
+            .chunks_exact(g.c * hw)
+            .zip(gy.data().chunks_exact(g.o * hw))
+    };
+    let dx = need_x.then(|| {
+        let mut dx = crate::pool::overwritten(x.numel());
+        let wt = view(w.data(), g.o, g.c, true);
+        for (dx_n, gy_n) in dx
+            .chunks_exact_mut(g.c * hw)
+            .zip(gy.data().chunks_exact(g.o * hw))
+        {
+            let dst = MatMut::from_row_major_slice_mut(dx_n, g.c, hw);
+            gemm(dst, false, wt, view(gy_n, g.o, hw, false));
+        }
+        Tensor::from_parts(x.shape().to_vec(), dx)
+    });
+    let dw = need_w.then(|| {
+        let mut dw = vec![0.0; g.o * g.c];
+        for (i, (xs, gy_n)) in samples().enumerate() {
+            let dst = MatMut::from_row_major_slice_mut(&mut dw, g.o, g.c);
+            gemm(
+                dst,
+                i > 0,
+                view(gy_n, g.o, hw, false),
+                view(xs, g.c, hw, true),
+            );
+        }
+        Tensor::from_parts(w.shape().to_vec(), dw)
+    });
+    (dx, dw)
 }
 
 /// db: the sum of dY over samples and pixels, per output channel (in f64).
@@ -631,6 +691,10 @@ pub(crate) fn conv2d_backward(
         });
         return (dx, dw, db);
     }
+    if g.is_pointwise() {
+        let (dx, dw) = pointwise_backward(x, w, gy, &g, [need_x, need_w]);
+        return (dx, dw, db);
+    }
     let wt = view(w.data(), g.o, ckk, true);
     let blocks = g.blocks(BLOCK_PIXELS);
     let partials: Vec<Partial> = if need_x || need_w {
@@ -651,13 +715,8 @@ pub(crate) fn conv2d_backward(
                         acc.dw = vec![0.0; g.o * ckk];
                     }
                     let dw = MatMut::from_row_major_slice_mut(&mut acc.dw, g.o, ckk);
-                    if g.is_pointwise() {
-                        let xv = view(xs, g.c, g.h * g.w, false).subcols(r0 * g.ow, nb);
-                        gemm_with(dw, true, gv, xv.transpose(), Par::Seq);
-                    } else {
-                        im2col(&g, xs, r0, r1, &mut acc.cols);
-                        gemm_with(dw, true, gv, view(&acc.cols, ckk, nb, true), Par::Seq);
-                    }
+                    im2col(&g, xs, r0, r1, &mut acc.cols);
+                    gemm_with(dw, true, gv, view(&acc.cols, ckk, nb, true), Par::Seq);
                 }
                 if need_x {
                     acc.dcols.resize(ckk * nb, 0.0);

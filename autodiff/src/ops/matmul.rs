@@ -47,13 +47,21 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
 ///
 /// A·Bᵀ stays with faer's split: bands were faster at 1024³ (169 → 243) but much slower at
 /// 2048³ (207 → 98).
+///
+/// Deep products with a small dst (every weight gradient: dY·Xᵀ over all pixels or points) are
+/// split along the depth instead, one partial dst per thread summed at the end (m·n adds against
+/// 2·m·n·k flops): A·Bᵀ 128×76800×128 127 → 233, 256×19200×256 191 → 234, 512×4800×512 247 → 272.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Split {
     FaerParallel,
     Bands,
     TransposedBands,
     Tiles,
+    Depth,
 }
+
+/// A product is deep, and split along its depth, from this many times its larger dst side on.
+const DEPTH_SPLIT_RATIO: usize = 4;
 
 /// Narrowest dst (columns) for which copying transposed A into bands beats tiles.
 const TRANSPOSE_MIN_COLS: usize = 512;
@@ -73,7 +81,10 @@ fn split_for(dst: &MatMut<'_, f32>, a: &MatRef<'_, f32>, b: &MatRef<'_, f32>) ->
     let b_rm = row_major(b.row_stride(), b.col_stride());
     let a_rm = row_major(a.row_stride(), a.col_stride());
     let a_tr = a.row_stride() == 1 && a.col_stride() != 1;
-    if threads < 2 || !dst_rm || !b_rm || m.max(n) < 2 * threads {
+    let k = a.ncols();
+    if threads >= 2 && k >= DEPTH_SPLIT_RATIO * m.max(n) && k >= 2 * threads {
+        Split::Depth
+    } else if threads < 2 || !dst_rm || !b_rm || m.max(n) < 2 * threads {
         Split::FaerParallel
     } else if a_rm {
         Split::Bands
@@ -109,6 +120,34 @@ pub fn gemm_with(
         Split::Bands => bands(dst, beta, a, b),
         Split::TransposedBands => transposed_bands(dst, beta, a, b),
         Split::Tiles => tiles(dst, beta, a, b),
+        Split::Depth => depth_parts(dst, beta, a, b),
+    }
+}
+
+/// One slice of the depth per thread: the first adds into dst, the others into zeroed buffers
+/// that are then added to it.
+fn depth_parts(mut dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let (m, n, k) = (dst.nrows(), dst.ncols(), a.ncols());
+    let parts = rayon::current_num_threads();
+    let step = k.div_ceil(parts);
+    let slice = |p: usize| (p * step, step.min(k - p * step));
+    let mut partials: Vec<Vec<f32>> = (1..parts).map(|_| vec![0.0; m * n]).collect();
+    rayon::scope(|scope| {
+        for (p, buf) in (1..).zip(partials.iter_mut()) {
+            let (k0, kk) = slice(p);
+            scope.spawn(move |_| {
+                let part = MatMut::from_row_major_slice_mut(buf, m, n);
+                let (ap, bp) = (a.subcols(k0, kk), b.subrows(k0, kk));
+                faer::linalg::matmul::matmul(part, Accum::Replace, ap, bp, 1.0f32, Par::Seq);
+            });
+        }
+        let (k0, kk) = slice(0);
+        let (ap, bp) = (a.subcols(k0, kk), b.subrows(k0, kk));
+        faer::linalg::matmul::matmul(dst.as_mut(), beta, ap, bp, 1.0f32, Par::Seq);
+    });
+    for buf in &partials {
+        let part = MatRef::from_row_major_slice(buf, m, n);
+        faer::zip!(dst.as_mut(), part).for_each(|faer::unzip!(d, p)| *d += *p);
     }
 }
 
@@ -588,7 +627,11 @@ mod tests {
             ((300, 0, 600), (true, false, false), Split::TransposedBands),
             ((700, 600, 200), (true, false, false), Split::Tiles),
             ((700, 0, 200), (true, false, false), Split::Tiles),
-            ((5, 300, 7), (true, false, false), Split::FaerParallel),
+            ((5, 20, 7), (true, false, false), Split::FaerParallel),
+            ((40, 2001, 30), (false, false, false), Split::Depth),
+            ((40, 2001, 30), (true, false, false), Split::Depth),
+            ((30, 2001, 40), (false, true, false), Split::Depth),
+            ((30, 2001, 40), (false, false, true), Split::Depth),
             ((300, 300, 1100), (false, true, false), Split::FaerParallel),
             ((300, 300, 1100), (false, false, true), Split::FaerParallel),
         ];
