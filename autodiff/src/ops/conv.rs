@@ -337,13 +337,19 @@ impl Shift {
         }
     }
 
-    /// Output-row blocks `(sample, first row, end row)` of about `pixels` padded pixels each at
-    /// 128 channels, proportionally fewer for wider layers so that the block and its
-    /// accumulator keep their size in bytes (3×3 512→512 at 60×80 took 166 ms in 5 blocks of
-    /// 12 rows, 2.3 MB of input each; PyTorch 91 ms).
+    /// Output-row blocks `(sample, first row, end row)` of at most about `pixels` padded pixels,
+    /// as many per sample as a multiple of the thread count when there is one sample (3×3
+    /// 512→512 at 60×80 took 166 ms in 5 blocks of 12 rows, one thread doing three; per-block
+    /// GEMM speed hardly depends on the rows: 140–148 GFLOP/s for 3 to 12 rows at 512 channels).
     fn blocks(&self, n: usize, pixels: usize) -> Vec<(usize, usize, usize)> {
-        let pixels = pixels * 128 / self.c.max(self.o).max(128);
-        let (oh, rows) = (self.oh(), (pixels / self.wp()).max(1));
+        let oh = self.oh();
+        let mut per_sample = oh.div_ceil((pixels / self.wp()).max(1));
+        if n == 1 {
+            per_sample = per_sample
+                .next_multiple_of(rayon::current_num_threads())
+                .min(oh);
+        }
+        let rows = oh.div_ceil(per_sample.max(1)).max(1);
         (0..n)
             .flat_map(|s| {
                 (0..oh)
