@@ -130,7 +130,10 @@ fn depth_parts(mut dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Mat
     let (m, n, k) = (dst.nrows(), dst.ncols(), a.ncols());
     let parts = rayon::current_num_threads();
     let step = k.div_ceil(parts);
-    let slice = |p: usize| (p * step, step.min(k - p * step));
+    let slice = |p: usize| {
+        let k0 = (p * step).min(k);
+        (k0, step.min(k - k0))
+    };
     let mut partials: Vec<Vec<f32>> = (1..parts).map(|_| vec![0.0; m * n]).collect();
     rayon::scope(|scope| {
         for (p, buf) in (1..).zip(partials.iter_mut()) {
@@ -639,6 +642,20 @@ mod tests {
             .num_threads(2)
             .build()
             .unwrap();
+        // More threads than depth steps fit: the last slices are empty (4×17×4 on 8 threads).
+        let wide_pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(8)
+            .build()
+            .unwrap();
+        let (a, b) = (rand(&[4, 17], &mut rng), rand(&[17, 4], &mut rng));
+        let mut got = vec![0.0; 16];
+        wide_pool.install(|| {
+            let dst = MatMut::from_row_major_slice_mut(&mut got, 4, 4);
+            let (av, bv) = (view(a.data(), 4, 17, false), view(b.data(), 17, 4, false));
+            assert_eq!(split_for(&dst, &av, &bv), Split::Depth);
+            gemm_with(dst, false, av, bv, Par::rayon(0));
+        });
+        assert_close(&got, &naive(&a, &b, false, false), 1e-5);
         for ((m, k, n), (ta, tb, dst_col_major), split) in cases {
             for accumulate in [false, true] {
                 let a_shape = if ta { [k, m] } else { [m, k] };
