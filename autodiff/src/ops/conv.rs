@@ -485,38 +485,40 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
     let groups = s.groups();
     let chw = s.c * s.h * s.w;
     let partials: Vec<Vec<f32>> = blocks
-        .par_iter()
-        .fold(
-            || (Vec::new(), Vec::new(), Vec::new()),
-            |(mut dw, mut wide, mut block), &(sample, r0, r1)| {
-                if dw.is_empty() {
-                    dw = vec![0.0; size];
-                }
-                s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, &mut block);
-                let len = (r1 - r0) * wp;
-                wide.clear();
-                wide.resize(s.o * len, 0.0);
-                let gs = &gy[sample * s.o * oh * ow..][..s.o * oh * ow];
-                for o in 0..s.o {
-                    let src = &gs[o * oh * ow + r0 * ow..][..(r1 - r0) * ow];
-                    let dst = &mut wide[o * len..(o + 1) * len];
-                    for (d, g) in dst.chunks_exact_mut(wp).zip(src.chunks_exact(ow)) {
-                        d[..ow].copy_from_slice(g);
+        .par_chunks(chunk_per_thread(blocks.len()))
+        .map(|chunk| {
+            chunk.iter().fold(
+                (Vec::new(), Vec::new(), Vec::new()),
+                |(mut dw, mut wide, mut block), &(sample, r0, r1)| {
+                    if dw.is_empty() {
+                        dw = vec![0.0; size];
                     }
-                }
-                let gv = view(&wide, s.o, len, false);
-                let mut at = 0;
-                for &group in &groups {
-                    let depth = group.2 * s.c;
-                    let dwg = &mut dw[at..][..s.o * depth];
-                    at += s.o * depth;
-                    let dst = MatMut::from_row_major_slice_mut(dwg, s.o, depth);
-                    let win = s.window(&block, group, r0, r1).transpose();
-                    faer::linalg::matmul::matmul(dst, Accum::Add, gv, win, 1.0f32, Par::Seq);
-                }
-                (dw, wide, block)
-            },
-        )
+                    s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, &mut block);
+                    let len = (r1 - r0) * wp;
+                    wide.clear();
+                    wide.resize(s.o * len, 0.0);
+                    let gs = &gy[sample * s.o * oh * ow..][..s.o * oh * ow];
+                    for o in 0..s.o {
+                        let src = &gs[o * oh * ow + r0 * ow..][..(r1 - r0) * ow];
+                        let dst = &mut wide[o * len..(o + 1) * len];
+                        for (d, g) in dst.chunks_exact_mut(wp).zip(src.chunks_exact(ow)) {
+                            d[..ow].copy_from_slice(g);
+                        }
+                    }
+                    let gv = view(&wide, s.o, len, false);
+                    let mut at = 0;
+                    for &group in &groups {
+                        let depth = group.2 * s.c;
+                        let dwg = &mut dw[at..][..s.o * depth];
+                        at += s.o * depth;
+                        let dst = MatMut::from_row_major_slice_mut(dwg, s.o, depth);
+                        let win = s.window(&block, group, r0, r1).transpose();
+                        faer::linalg::matmul::matmul(dst, Accum::Add, gv, win, 1.0f32, Par::Seq);
+                    }
+                    (dw, wide, block)
+                },
+            )
+        })
         .map(|(dw, _, _)| dw)
         .collect();
     let mut dw = vec![0.0; size];
@@ -524,6 +526,13 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
         dw.iter_mut().zip(p).for_each(|(a, &b)| *a += b);
     }
     dw
+}
+
+/// Consecutive blocks per partial sum in the backward passes: one chunk per thread, fixed by
+/// the block count, so that partials are summed in the same grouping and order on every run
+/// (rayon's own `fold` groups by how work happened to be stolen, which changes the bits).
+fn chunk_per_thread(blocks: usize) -> usize {
+    blocks.div_ceil(rayon::current_num_threads()).max(1)
 }
 
 /// Convolution forward: `[N, O, OH, OW]`.
@@ -705,47 +714,54 @@ pub(crate) fn conv2d_backward(
     let blocks = g.blocks(BLOCK_PIXELS);
     let partials: Vec<Partial> = if need_x || need_w {
         blocks
-            .par_iter()
-            .fold(Partial::default, |mut acc, &(n, r0, r1)| {
-                let xs = &x.data()[n * chw..(n + 1) * chw];
-                let nb = (r1 - r0) * g.ow;
-                let gv = view(
-                    &gy.data()[n * g.o * ohw..(n + 1) * g.o * ohw],
-                    g.o,
-                    ohw,
-                    false,
-                )
-                .subcols(r0 * g.ow, nb);
-                if need_w {
-                    if acc.dw.is_empty() {
-                        acc.dw = vec![0.0; g.o * ckk];
-                    }
-                    let dw = MatMut::from_row_major_slice_mut(&mut acc.dw, g.o, ckk);
-                    im2col(&g, xs, r0, r1, &mut acc.cols);
-                    gemm_with(dw, true, gv, view(&acc.cols, ckk, nb, true), Par::Seq);
-                }
-                if need_x {
-                    acc.dcols.resize(ckk * nb, 0.0);
-                    let dcols =
-                        MatMut::from_row_major_slice_mut(&mut acc.dcols[..ckk * nb], ckk, nb);
-                    gemm_with(dcols, false, wt, gv, Par::Seq);
-                    let (lo, hi) = g.input_rows(r0, r1);
-                    let row_len = g.c * g.w;
-                    // Blocks arrive in order within a fold: extend the current slab if this
-                    // block's rows start inside or right after it, else open a new one.
-                    let extends = acc.slabs.last().is_some_and(|(sn, slo, slab)| {
-                        *sn == n && lo >= *slo && lo <= slo + slab.len() / row_len
-                    });
-                    if !extends {
-                        acc.slabs.push((n, lo, Vec::new()));
-                    }
-                    let (_, slo, slab) = acc.slabs.last_mut().expect("just ensured");
-                    if slab.len() < (hi - *slo) * row_len {
-                        slab.resize((hi - *slo) * row_len, 0.0);
-                    }
-                    col2im(&g, &acc.dcols[..ckk * nb], r0, r1, slab, *slo);
-                }
-                acc
+            .par_chunks(chunk_per_thread(blocks.len()))
+            .map(|chunk| {
+                chunk
+                    .iter()
+                    .fold(Partial::default(), |mut acc, &(n, r0, r1)| {
+                        let xs = &x.data()[n * chw..(n + 1) * chw];
+                        let nb = (r1 - r0) * g.ow;
+                        let gv = view(
+                            &gy.data()[n * g.o * ohw..(n + 1) * g.o * ohw],
+                            g.o,
+                            ohw,
+                            false,
+                        )
+                        .subcols(r0 * g.ow, nb);
+                        if need_w {
+                            if acc.dw.is_empty() {
+                                acc.dw = vec![0.0; g.o * ckk];
+                            }
+                            let dw = MatMut::from_row_major_slice_mut(&mut acc.dw, g.o, ckk);
+                            im2col(&g, xs, r0, r1, &mut acc.cols);
+                            gemm_with(dw, true, gv, view(&acc.cols, ckk, nb, true), Par::Seq);
+                        }
+                        if need_x {
+                            acc.dcols.resize(ckk * nb, 0.0);
+                            let dcols = MatMut::from_row_major_slice_mut(
+                                &mut acc.dcols[..ckk * nb],
+                                ckk,
+                                nb,
+                            );
+                            gemm_with(dcols, false, wt, gv, Par::Seq);
+                            let (lo, hi) = g.input_rows(r0, r1);
+                            let row_len = g.c * g.w;
+                            // Blocks arrive in order within a fold: extend the current slab if this
+                            // block's rows start inside or right after it, else open a new one.
+                            let extends = acc.slabs.last().is_some_and(|(sn, slo, slab)| {
+                                *sn == n && lo >= *slo && lo <= slo + slab.len() / row_len
+                            });
+                            if !extends {
+                                acc.slabs.push((n, lo, Vec::new()));
+                            }
+                            let (_, slo, slab) = acc.slabs.last_mut().expect("just ensured");
+                            if slab.len() < (hi - *slo) * row_len {
+                                slab.resize((hi - *slo) * row_len, 0.0);
+                            }
+                            col2im(&g, &acc.dcols[..ckk * nb], r0, r1, slab, *slo);
+                        }
+                        acc
+                    })
             })
             .collect()
     } else {
@@ -922,6 +938,30 @@ mod tests {
                         .sum::<f32>();
                 }
                 assert!((db.data()[oc] - s).abs() < 1e-4);
+            }
+        }
+    }
+
+    /// The backward sums per-block partials; the grouping must not follow rayon's work
+    /// stealing, so repeated runs on a busy pool give the same bits (both schemes).
+    #[test]
+    fn backward_is_bit_reproducible() {
+        let mut rng = SplitMix64::new(8);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap();
+        for cfg in [Conv2d::new(1, 1, 1), Conv2d::new(2, 1, 1)] {
+            let x = rand(&[2, 6, 40, 50], &mut rng);
+            let w = rand(&[5, 6, 3, 3], &mut rng);
+            let gy = rand(conv2d(&x, &w, None, cfg).unwrap().shape(), &mut rng);
+            let run = || {
+                let (dx, dw, _) = conv2d_backward(&x, &w, &gy, cfg, [true, true, false]);
+                (dx.unwrap(), dw.unwrap())
+            };
+            let first = pool.install(run);
+            for _ in 0..4 {
+                assert_eq!(pool.install(run), first, "{cfg:?}");
             }
         }
     }
