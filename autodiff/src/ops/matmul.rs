@@ -35,7 +35,7 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
 /// split sizes its blocks from the cache sizes the OS reports, and this VM reports a 480 MB L3
 /// (the host's, shared by every tenant); one sequential faer product per thread on its own band
 /// of dst runs at faer's single-core speed on each core instead. Measured with 2 threads, best
-/// of 10, faer's own split → one band per thread (GFLOP/s; the machine's peak is about 305):
+/// of 10, faer's own split → one band per thread (GFLOP/s; an FMA loop reads 402–418 here):
 /// A·B 1024³ 253 → 276, 2048³ 230 → 284, 16384×1152×128 216 → 258.
 ///
 /// With A stored transposed (every weight gradient Xᵀ·dY) faer does not pack A and runs at half
@@ -50,7 +50,7 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
 ///
 /// Deep products with a small dst (every weight gradient: dY·Xᵀ over all pixels or points) are
 /// split along the depth instead, one partial dst per thread summed at the end (m·n adds against
-/// 2·m·n·k flops): A·Bᵀ 128×76800×128 127 → 233, 256×19200×256 191 → 234, 512×4800×512 247 → 272.
+/// 2·m·n·k flops): A·Bᵀ 128×76800×128 127 → 248, 256×19200×256 191 → 271, 512×4800×512 247 → 282.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Split {
     FaerParallel,
