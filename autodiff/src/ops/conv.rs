@@ -442,7 +442,8 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
                 let win = s.window(block, group, r0, r1);
                 faer::linalg::matmul::matmul(accm.as_mut(), beta, wg, win, 1.0f32, Par::Seq);
             }
-            // Back to channel-major, 16 pixels at a time (their O values stay in L1).
+            // Back to channel-major with the bias, 16 pixels × 16 channels at a time through a
+            // local tile.
             let mut rows: Vec<&mut [f32]> = dst
                 .row_iter_mut()
                 .map(|r| {
