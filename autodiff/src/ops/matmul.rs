@@ -6,9 +6,10 @@ use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
 /// Products with fewer multiply-adds than this run on one thread.
-/// Measured with faer 0.24 on this machine (2 cores, AVX-512; best of 200 runs while shared with
-/// other jobs): n³ products take seq/par 38/49 µs at n = 128, 109/117 µs at 192, 257/198 µs at
-/// 256, 936/602 µs at 384. Splitting pays from about 192³ multiply-adds on.
+/// Measured with faer 0.24 on this machine (2 cores, AVX-512; best of 300 interleaved runs,
+/// 2026-12-16, parallel = the bands of `gemm_with`): n³ products take seq/par 29/24 µs at
+/// n = 128, 54/63 at 160, 91/85 at 192, 216/155 at 256, 733/406 at 384. Splitting pays
+/// steadily from about 192³ multiply-adds on.
 pub const PAR_MIN_MACS: usize = 192 * 192 * 192;
 
 /// The parallelism faer should use for an m×n×k product.
