@@ -27,13 +27,25 @@ fn random(rng: &mut SplitMix64, shape: &[usize], bound: f32) -> Tensor {
 }
 
 fn main() {
-    let runs = common::runs();
-    let torch = common::torch_reference("conv", runs);
+    let (runs, rounds) = (common::runs(), common::rounds());
+    let mut torch = Err("no round ran".to_string());
+    // Best forward and forward + backward times per case over the rounds, and the GFLOP.
+    let mut best = [(f64::INFINITY, f64::INFINITY, 0.0); CASES.len()];
+    let mut rng = SplitMix64::new(7351);
+    for _ in 0..rounds {
+        common::torch_round(&mut torch, "conv", runs);
+        for ((_, x_shape, o, k, stride, pad), slot) in CASES.into_iter().zip(best.iter_mut()) {
+            let (forward_ms, backward_ms, gflop) =
+                measure(&mut rng, runs, x_shape, o, k, stride, pad);
+            *slot = (slot.0.min(forward_ms), slot.1.min(backward_ms), gflop);
+        }
+    }
     if let Err(why) = &torch {
         println!("matr only: {why}");
     }
     println!(
-        "conv2d, best of {runs} runs, {} rayon threads; fwd = forward, f+b = forward + backward",
+        "conv2d, best of {rounds} rounds × {runs} runs, {} rayon threads; fwd = forward, \
+         f+b = forward + backward",
         rayon::current_num_threads()
     );
     println!(
@@ -48,44 +60,7 @@ fn main() {
         "torch ms",
         "matr/torch"
     );
-    let mut rng = SplitMix64::new(7351);
-    for (key, x_shape, o, k, stride, pad) in CASES {
-        let c = x_shape[1];
-        let x = random(&mut rng, &x_shape, 1.0);
-        let w = random(&mut rng, &[o, c, k, k], 1.0 / ((c * k * k) as f32).sqrt());
-        let b = random(&mut rng, &[o], 0.1);
-        let cfg = Conv2d::new(stride, pad, 1);
-        let forward_ms = common::best_ms(runs, || {
-            let mut tape = Tape::inference();
-            let (xv, wv, bv) = (
-                tape.constant(x.clone()),
-                tape.constant(w.clone()),
-                tape.constant(b.clone()),
-            );
-            common::time_ms(|| tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d")).1
-        });
-        let mut out_shape = Vec::new();
-        let backward_ms = common::best_ms(runs, || {
-            let mut tape = Tape::new();
-            let (xv, wv, bv) = (
-                tape.input(x.clone()),
-                tape.input(w.clone()),
-                tape.input(b.clone()),
-            );
-            let mut store = ParamStore::new();
-            common::time_ms(|| {
-                let y = tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d");
-                out_shape = tape.value(y).shape().to_vec();
-                // A fixed upstream of ones keeps its construction out of the comparison's
-                // noise; the backward does the same work for any values.
-                let upstream = Tensor::full(&out_shape, 1.0);
-                tape.backward_with(y, upstream, &mut store)
-                    .expect("backward")
-            })
-            .1
-        });
-        // MACs of the forward: output pixels × out channels × in channels × taps.
-        let gflop = 2.0 * (out_shape[2] * out_shape[3] * o * c * k * k) as f64 / 1e9;
+    for ((key, ..), (forward_ms, backward_ms, gflop)) in CASES.into_iter().zip(best) {
         let t = |suffix: &str| {
             (torch.as_ref().ok()).and_then(|t| t.get(&format!("{key}_{suffix}")).copied())
         };
@@ -104,4 +79,53 @@ fn main() {
             common::ratio(backward_ms, tb),
         );
     }
+}
+
+/// Best forward and forward + backward milliseconds of one case, and its forward GFLOP.
+fn measure(
+    rng: &mut SplitMix64,
+    runs: usize,
+    x_shape: [usize; 4],
+    o: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+) -> (f64, f64, f64) {
+    let c = x_shape[1];
+    let x = random(rng, &x_shape, 1.0);
+    let w = random(rng, &[o, c, k, k], 1.0 / ((c * k * k) as f32).sqrt());
+    let b = random(rng, &[o], 0.1);
+    let cfg = Conv2d::new(stride, pad, 1);
+    let forward_ms = common::best_ms(runs, || {
+        let mut tape = Tape::inference();
+        let (xv, wv, bv) = (
+            tape.constant(x.clone()),
+            tape.constant(w.clone()),
+            tape.constant(b.clone()),
+        );
+        common::time_ms(|| tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d")).1
+    });
+    let mut out_shape = Vec::new();
+    let backward_ms = common::best_ms(runs, || {
+        let mut tape = Tape::new();
+        let (xv, wv, bv) = (
+            tape.input(x.clone()),
+            tape.input(w.clone()),
+            tape.input(b.clone()),
+        );
+        let mut store = ParamStore::new();
+        common::time_ms(|| {
+            let y = tape.conv2d(xv, wv, Some(bv), cfg).expect("conv2d");
+            out_shape = tape.value(y).shape().to_vec();
+            // A fixed upstream of ones keeps its construction out of the comparison's noise;
+            // the backward does the same work for any values.
+            let upstream = Tensor::full(&out_shape, 1.0);
+            tape.backward_with(y, upstream, &mut store)
+                .expect("backward")
+        })
+        .1
+    });
+    // MACs of the forward: output pixels × out channels × in channels × taps.
+    let gflop = 2.0 * (out_shape[2] * out_shape[3] * o * c * k * k) as f64 / 1e9;
+    (forward_ms, backward_ms, gflop)
 }

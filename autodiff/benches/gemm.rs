@@ -79,35 +79,19 @@ fn random(rng: &mut SplitMix64, shape: &[usize]) -> Tensor {
 }
 
 fn main() {
-    let runs = common::runs();
-    let torch = common::torch_reference("gemm", runs);
-    if let Err(why) = &torch {
-        println!("matr only: {why}");
-    }
+    let (runs, rounds) = (common::runs(), common::rounds());
     let threads = rayon::current_num_threads();
     let peak = measured_peak_gflops(threads);
-    println!(
-        "f32 GEMM through Tape::matmul, best of {runs} runs after a warm-up, {threads} rayon \
-         threads; peak by an AVX-512 FMA loop: {}",
-        peak.map_or("not measured (no AVX-512F)".into(), |p| format!(
-            "{p:.0} GFLOP/s"
-        ))
-    );
-    println!(
-        "{:<18} {:>4} {:>9} {:>8} {:>7} {:>11} {:>9} {:>8} {:>13}",
-        "M×K×N",
-        "op",
-        "matr ms",
-        "GFLOP/s",
-        "% peak",
-        "faer GFLOP/s",
-        "torch ms",
-        "GFLOP/s",
-        "matr/torch t"
-    );
+    let mut torch = Err("no round ran".to_string());
+    // Best matr and faer-alone times per (shape, variant), over the rounds.
+    let mut best = vec![(f64::INFINITY, f64::INFINITY); SHAPES.len() * VARIANTS.len()];
     let mut rng = SplitMix64::new(7351);
-    for (m, k, n) in SHAPES {
-        for (name, trans_a, trans_b) in VARIANTS {
+    for _ in 0..rounds {
+        common::torch_round(&mut torch, "gemm", runs);
+        let cases = SHAPES
+            .iter()
+            .flat_map(|&s| VARIANTS.iter().map(move |&v| (s, v)));
+        for (((m, k, n), (_, trans_a, trans_b)), slot) in cases.zip(best.iter_mut()) {
             let a_shape = if trans_a { [k, m] } else { [m, k] };
             let b_shape = if trans_b { [n, k] } else { [k, n] };
             let mut tape = Tape::inference();
@@ -128,23 +112,51 @@ fn main() {
                 let one = 1.0f32;
                 common::time_ms(|| matmul(dst, Accum::Replace, av, bv, one, Par::rayon(0))).1
             });
-            let gflops = |ms: f64| 2.0 * (m * k * n) as f64 / (ms * 1e6);
-            let torch_ms = torch
-                .as_ref()
-                .ok()
-                .and_then(|t| t.get(&format!("gemm_{m}x{k}x{n}_{name}")).copied());
-            println!(
-                "{:<18} {:>4} {:>9.3} {:>8.1} {:>6.1}% {:>11.1} {:>9} {:>8} {:>13}",
-                format!("{m}×{k}×{n}"),
-                name,
-                ms,
-                gflops(ms),
-                peak.map_or(f64::NAN, |p| 100.0 * gflops(ms) / p),
-                gflops(faer_ms),
-                torch_ms.map_or("-".into(), |t| format!("{t:.3}")),
-                torch_ms.map_or("-".into(), |t| format!("{:.1}", gflops(t))),
-                common::ratio(ms, torch_ms),
-            );
+            *slot = (slot.0.min(ms), slot.1.min(faer_ms));
         }
+    }
+    if let Err(why) = &torch {
+        println!("matr only: {why}");
+    }
+    println!(
+        "f32 GEMM through Tape::matmul, best of {rounds} rounds × {runs} runs after a warm-up, \
+         {threads} rayon threads; peak by an AVX-512 FMA loop: {}",
+        peak.map_or("not measured (no AVX-512F)".into(), |p| format!(
+            "{p:.0} GFLOP/s"
+        ))
+    );
+    println!(
+        "{:<18} {:>4} {:>9} {:>8} {:>7} {:>11} {:>9} {:>8} {:>13}",
+        "M×K×N",
+        "op",
+        "matr ms",
+        "GFLOP/s",
+        "% peak",
+        "faer GFLOP/s",
+        "torch ms",
+        "GFLOP/s",
+        "matr/torch t"
+    );
+    let cases = SHAPES
+        .iter()
+        .flat_map(|&s| VARIANTS.iter().map(move |&v| (s, v)));
+    for (((m, k, n), (name, _, _)), &(ms, faer_ms)) in cases.zip(&best) {
+        let gflops = |ms: f64| 2.0 * (m * k * n) as f64 / (ms * 1e6);
+        let torch_ms = torch
+            .as_ref()
+            .ok()
+            .and_then(|t| t.get(&format!("gemm_{m}x{k}x{n}_{name}")).copied());
+        println!(
+            "{:<18} {:>4} {:>9.3} {:>8.1} {:>6.1}% {:>11.1} {:>9} {:>8} {:>13}",
+            format!("{m}×{k}×{n}"),
+            name,
+            ms,
+            gflops(ms),
+            peak.map_or(f64::NAN, |p| 100.0 * gflops(ms) / p),
+            gflops(faer_ms),
+            torch_ms.map_or("-".into(), |t| format!("{t:.3}")),
+            torch_ms.map_or("-".into(), |t| format!("{:.1}", gflops(t))),
+            common::ratio(ms, torch_ms),
+        );
     }
 }

@@ -67,6 +67,32 @@ pub fn torch_reference(kind: &str, runs: usize) -> Result<HashMap<String, f64>, 
     Ok(figures)
 }
 
+/// Rounds of a whole comparison (`MATR_BENCH_ROUNDS`, default 2): each round runs the PyTorch
+/// side and then matr's, and every figure is the best over the rounds, so that a burst of load
+/// on the shared host during one side's turn does not decide the ratio.
+pub fn rounds() -> usize {
+    std::env::var("MATR_BENCH_ROUNDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&n: &usize| n > 0)
+        .unwrap_or(2)
+}
+
+/// `torch_reference` once per round, merged to the best time per key (the first failure, if
+/// every round failed).
+pub fn torch_round(best: &mut Result<HashMap<String, f64>, String>, kind: &str, runs: usize) {
+    match (torch_reference(kind, runs), &mut *best) {
+        (Ok(new), Ok(old)) => {
+            for (key, ms) in new {
+                let slot = old.entry(key).or_insert(f64::INFINITY);
+                *slot = slot.min(ms);
+            }
+        }
+        (Ok(new), Err(_)) => *best = Ok(new),
+        (Err(_), _) => {}
+    }
+}
+
 /// "x.xx" for the ratio matr / PyTorch of two times (above 1 = matr is slower), or "-".
 pub fn ratio(matr_ms: f64, torch_ms: Option<f64>) -> String {
     torch_ms.map_or_else(|| "-".to_string(), |t| format!("{:.2}", matr_ms / t))
