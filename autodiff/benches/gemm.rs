@@ -13,9 +13,9 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, Par};
 
 /// The machine's f32 peak on `threads` threads, GFLOP/s: each runs 12 independent chains of
-/// 512-bit FMAs (enough to cover the FMA latency on two ports) for about 0.3 s; best of 3.
-/// `None` without AVX-512F. The figure moves with the host: 289–307 on the VM of 2026-12-13,
-/// 417 on that of 2026-12-16 (same 2-core Xeon kind).
+/// 512-bit FMAs (enough to cover the FMA latency on two ports) for about 0.3 s; best of 5.
+/// `None` without AVX-512F. The figure moves with the host's load: session 2's loop read
+/// 289–307 on 2026-12-13, this one 402–418 on 2026-12-16 (and 272 once, during a busy spell).
 fn measured_peak_gflops(threads: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
@@ -35,7 +35,7 @@ fn measured_peak_gflops(threads: usize) -> Option<f64> {
             return None;
         }
         const ITERS: usize = 30_000_000;
-        let best = (0..3)
+        let best = (0..5)
             .map(|_| {
                 let start = std::time::Instant::now();
                 let handles: Vec<_> = (0..threads)
@@ -81,12 +81,14 @@ fn random(rng: &mut SplitMix64, shape: &[usize]) -> Tensor {
 fn main() {
     let (runs, rounds) = (common::runs(), common::rounds());
     let threads = rayon::current_num_threads();
-    let peak = measured_peak_gflops(threads);
+    let mut peak: Option<f64> = None;
     let mut torch = Err("no round ran".to_string());
     // Best matr and faer-alone times per (shape, variant), over the rounds.
     let mut best = vec![(f64::INFINITY, f64::INFINITY); SHAPES.len() * VARIANTS.len()];
     let mut rng = SplitMix64::new(7351);
     for _ in 0..rounds {
+        // Like every figure, the peak is the best over the rounds (one loaded round read 272).
+        peak = measured_peak_gflops(threads).map(|p| peak.map_or(p, |q| q.max(p)));
         common::torch_round(&mut torch, "gemm", runs);
         let cases = SHAPES
             .iter()
