@@ -5,13 +5,18 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
-/// Timed runs per measurement (after one untimed warm-up); `MATR_BENCH_RUNS` overrides.
-pub fn runs() -> usize {
-    std::env::var("MATR_BENCH_RUNS")
+/// A positive count from the environment variable `name`, else `default`.
+fn count_from_env(name: &str, default: usize) -> usize {
+    std::env::var(name)
         .ok()
         .and_then(|s| s.parse().ok())
         .filter(|&n: &usize| n > 0)
-        .unwrap_or(5)
+        .unwrap_or(default)
+}
+
+/// Timed runs per measurement (after one untimed warm-up); `MATR_BENCH_RUNS` overrides.
+pub fn runs() -> usize {
+    count_from_env("MATR_BENCH_RUNS", 5)
 }
 
 /// Best (least) wall time in milliseconds of `runs` calls of `measure`, after one warm-up call.
@@ -71,11 +76,7 @@ pub fn torch_reference(kind: &str, runs: usize) -> Result<HashMap<String, f64>, 
 /// side and then matr's, and every figure is the best over the rounds, so that a burst of load
 /// on the shared host during one side's turn does not decide the ratio.
 pub fn rounds() -> usize {
-    std::env::var("MATR_BENCH_ROUNDS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .filter(|&n: &usize| n > 0)
-        .unwrap_or(2)
+    count_from_env("MATR_BENCH_ROUNDS", 2)
 }
 
 /// `torch_reference` once per round, merged to the best time per key (the first failure, if
