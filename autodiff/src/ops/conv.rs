@@ -381,27 +381,33 @@ impl Shift {
     }
 }
 
-/// Weights `[O, C, kh, kw]` as one row-major `[out, count·in]` matrix per group of
-/// `s.groups()` (column jj·in + ch for tap (i, j0 + jj)), in group order; with `flip`, those of
-/// the adjoint convolution that gives dX (`s` is then the adjoint: in and out swapped, and the
-/// kernel turned by 180°, tap (i, j) ← (kh−1−i, kw−1−j)).
-fn pack_groups(w: &[f32], s: &Shift, flip: bool) -> Vec<f32> {
+/// Where each value of the grouped weight layout comes from in `[O, C, kh, kw]` weights: one
+/// row-major `[out, count·in]` matrix per group of `s.groups()` (column jj·in + ch for tap
+/// (i, j0 + jj)), in group order. With `flip`, the layout of the adjoint convolution that gives
+/// dX (`s` is then the adjoint: in and out swapped, and the kernel turned by 180°, tap (i, j) ←
+/// (kh−1−i, kw−1−j)). The forward packs by it and the dW of `shifted_dw` unpacks by it.
+fn group_layout(s: &Shift, flip: bool) -> Vec<usize> {
     let (kh, kw, out, inp) = (s.kh, s.kw, s.o, s.c);
-    let mut packed = Vec::with_capacity(kh * kw * out * inp);
+    let mut source = Vec::with_capacity(kh * kw * out * inp);
     for (i, j0, count) in s.groups() {
         for o in 0..out {
             for j in j0..j0 + count {
                 for ch in 0..inp {
-                    packed.push(if flip {
-                        w[((ch * out + o) * kh + kh - 1 - i) * kw + kw - 1 - j]
+                    source.push(if flip {
+                        ((ch * out + o) * kh + kh - 1 - i) * kw + kw - 1 - j
                     } else {
-                        w[((o * inp + ch) * kh + i) * kw + j]
+                        ((o * inp + ch) * kh + i) * kw + j
                     });
                 }
             }
         }
     }
-    packed
+    source
+}
+
+/// Weights `[O, C, kh, kw]` in the layout of [`group_layout`].
+fn pack_groups(w: &[f32], s: &Shift, flip: bool) -> Vec<f32> {
+    group_layout(s, flip).into_iter().map(|at| w[at]).collect()
 }
 
 /// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` by shifted GEMMs; `weights` as from
@@ -477,7 +483,7 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
     out
 }
 
-/// dW of a stride-1 convolution by shifted GEMMs, laid out as `pack_groups(.., flip = false)`:
+/// dW of a stride-1 convolution by shifted GEMMs, laid out as `group_layout(.., flip = false)`:
 /// per group dW_g += dY_wide · window_gᵀ, summed over blocks.
 fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
     let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
@@ -614,11 +620,6 @@ fn pointwise_backward(
     [need_x, need_w]: [bool; 2],
 ) -> (Option<Tensor>, Option<Tensor>) {
     let hw = g.h * g.w;
-    let samples = || {
-        x.data()
-            .chunks_exact(g.c * hw)
-            .zip(gy.data().chunks_exact(g.o * hw))
-    };
     let dx = need_x.then(|| {
         let mut dx = crate::pool::overwritten(x.numel());
         let wt = view(w.data(), g.o, g.c, true);
@@ -633,7 +634,11 @@ fn pointwise_backward(
     });
     let dw = need_w.then(|| {
         let mut dw = vec![0.0; g.o * g.c];
-        for (i, (xs, gy_n)) in samples().enumerate() {
+        let samples = x
+            .data()
+            .chunks_exact(g.c * hw)
+            .zip(gy.data().chunks_exact(g.o * hw));
+        for (i, (xs, gy_n)) in samples.enumerate() {
             let dst = MatMut::from_row_major_slice_mut(&mut dw, g.o, g.c);
             gemm(
                 dst,
@@ -692,16 +697,8 @@ pub(crate) fn conv2d_backward(
         let dw = need_w.then(|| {
             let grouped = shifted_dw(x.data(), gy.data(), g.n, s);
             let mut dw = vec![0.0; g.o * ckk];
-            let mut values = grouped.iter();
-            for (i, j0, count) in s.groups() {
-                for o in 0..g.o {
-                    for j in j0..j0 + count {
-                        for ch in 0..g.c {
-                            let v = values.next().expect("one value per weight");
-                            dw[((o * g.c + ch) * g.kh + i) * g.kw + j] = *v;
-                        }
-                    }
-                }
+            for (at, v) in group_layout(&s, false).into_iter().zip(grouped) {
+                dw[at] = v;
             }
             Tensor::from_parts(w.shape().to_vec(), dw)
         });
