@@ -135,7 +135,11 @@ fn depth_parts(mut dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Mat
         let k0 = (p * step).min(k);
         (k0, step.min(k - k0))
     };
-    let mut partials: Vec<Vec<f32>> = (1..parts).map(|_| vec![0.0; m * n]).collect();
+    // Written in full by their products: faer replaces dst even for an empty slice of the
+    // depth (zeros; the k = 0 cases of `parallel_splits_match_naive` check it).
+    let mut partials: Vec<Vec<f32>> = (1..parts)
+        .map(|_| crate::pool::overwritten(m * n))
+        .collect();
     rayon::scope(|scope| {
         for (p, buf) in (1..).zip(partials.iter_mut()) {
             let (k0, kk) = slice(p);
@@ -149,9 +153,10 @@ fn depth_parts(mut dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Mat
         let (ap, bp) = (a.subcols(k0, kk), b.subrows(k0, kk));
         faer::linalg::matmul::matmul(dst.as_mut(), beta, ap, bp, 1.0f32, Par::Seq);
     });
-    for buf in &partials {
-        let part = MatRef::from_row_major_slice(buf, m, n);
+    for buf in partials {
+        let part = MatRef::from_row_major_slice(&buf, m, n);
         faer::zip!(dst.as_mut(), part).for_each(|faer::unzip!(d, p)| *d += *p);
+        crate::pool::recycle(buf);
     }
 }
 
@@ -185,7 +190,8 @@ fn transposed_bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Ma
         .enumerate()
         .for_each(|(i, mut d)| {
             let band = a.subrows(i * rows, d.nrows());
-            let mut buf = vec![0.0f32; d.nrows() * TRANSPOSE_DEPTH.min(depth)];
+            // Each panel is written in full before it is read.
+            let mut buf = crate::pool::overwritten(d.nrows() * TRANSPOSE_DEPTH.min(depth));
             if depth == 0 && beta == Accum::Replace {
                 d.fill(0.0);
             }
@@ -198,6 +204,7 @@ fn transposed_bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Ma
                 let bk = b.subrows(k0, k);
                 faer::linalg::matmul::matmul(d.as_mut(), step, panel, bk, 1.0f32, Par::Seq);
             }
+            crate::pool::recycle(buf);
         });
 }
 
