@@ -332,6 +332,18 @@ fn rule(tape: &Tape, op: &Op, y: &Tensor, g: Tensor) -> Result<Vec<(Var, Tensor)
             *x,
             Some(index::gather_max_backward(&g, argmax, val(*x)?.shape())),
         ),
+        Op::NeighborSum {
+            x,
+            table,
+            k,
+            weights,
+        } => {
+            let n = val(*x)?.shape()[0];
+            give(
+                *x,
+                Some(index::neighbor_sum_backward(&g, table, *k, weights, n)),
+            )
+        }
     }
     Ok(out)
 }

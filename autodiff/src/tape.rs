@@ -189,6 +189,13 @@ pub(crate) enum Op {
         x: Var,
         argmax: Vec<usize>,
     },
+    /// Weighted neighbour sums; the weights are constants (geometry), only x gets a gradient.
+    NeighborSum {
+        x: Var,
+        table: std::sync::Arc<[u32]>,
+        k: usize,
+        weights: std::sync::Arc<Tensor>,
+    },
     L2Normalize {
         x: Var,
         axis: usize,
@@ -245,6 +252,7 @@ impl Op {
             | Permute { x, .. }
             | GatherRows { x, .. }
             | GatherMax { x, .. }
+            | NeighborSum { x, .. }
             | L2Normalize { x, .. }
             | Clamp { x, .. }
             | MaskedFill { x, .. } => vec![*x],
@@ -881,5 +889,29 @@ impl Tape {
     pub fn gather_max(&mut self, x: Var, table: &[usize], k: usize) -> Result<Var, Error> {
         let (y, argmax) = index::gather_max(self.get(x, "gather_max")?, table, k)?;
         Ok(self.push(y, Op::GatherMax { x, argmax }))
+    }
+
+    /// For x `[N, C]`, an M×K neighbour `table` (row-major; entries equal to N are sentinels,
+    /// docs/method/03-point-backbone.md §3.1) and constant `weights` `[M, K, P]`, the `[M, P, C]`
+    /// sums `out[m, p] = Σ_k weights[m, k, p] · x[table[m, k]]`: the KPConv aggregation with P
+    /// kernel points (§3.3) and, with P = 1, the decoder's interpolation (§3.5). The gathered
+    /// neighbour rows are never materialised. The table and weights are shared, not copied.
+    pub fn neighbor_sum(
+        &mut self,
+        x: Var,
+        table: std::sync::Arc<[u32]>,
+        k: usize,
+        weights: std::sync::Arc<Tensor>,
+    ) -> Result<Var, Error> {
+        let y = index::neighbor_sum(self.get(x, "neighbor_sum")?, &table, k, &weights)?;
+        Ok(self.push(
+            y,
+            Op::NeighborSum {
+                x,
+                table,
+                k,
+                weights,
+            },
+        ))
     }
 }

@@ -222,6 +222,12 @@ fn index_ops() {
     let x = away_from_zero(&[6, 4], 0.05, 30);
     let table = [0, 1, 2, 6, 3, 3, 4, 5, 6, 6, 6, 6, 5, 1, 0, 2];
     check("gather_max", vec![x], |t, v| t.gather_max(v[0], &table, 4));
+    let x = rand(&[5, 3], -1.0, 1.0, 31);
+    let table: std::sync::Arc<[u32]> = vec![0, 1, 5, 5, 4, 4, 2, 3, 5, 5, 5, 5].into();
+    let weights = std::sync::Arc::new(rand(&[3, 4, 2], 0.0, 1.0, 32));
+    check("neighbor_sum", vec![x], |t, v| {
+        t.neighbor_sum(v[0], table.clone(), 4, weights.clone())
+    });
 }
 
 /// A rigid-KPConv-shaped composite (SPEC §3.3): gather neighbour features with sentinels,

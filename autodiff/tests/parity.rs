@@ -353,6 +353,19 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
             }
             tape.gather_max(x()?, &table, k).map_err(e)?
         }
+        "neighbor_sum" => {
+            let (shape, table) = case.indices("table")?;
+            let k = case.usize_attr("k")?;
+            if shape.get(1) != Some(&k) {
+                return Err(format!(
+                    "table shape {shape:?} does not have k = {k} columns"
+                ));
+            }
+            let table: Vec<u32> = table.iter().map(|&i| i as u32).collect();
+            let weights = std::sync::Arc::new(case.input("weights")?);
+            tape.neighbor_sum(x()?, table.into(), k, weights)
+                .map_err(e)?
+        }
         "l2_normalize" => tape
             .l2_normalize(x()?, case.usize_attr("axis")?, case.f32_attr("eps")?)
             .map_err(e)?,
@@ -574,6 +587,7 @@ const COVERED_OPS: &[&str] = &[
     "index_select",
     "gather_rows",
     "gather_max",
+    "neighbor_sum",
     "l2_normalize",
     "clamp",
     "masked_fill",

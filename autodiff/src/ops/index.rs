@@ -147,6 +147,123 @@ pub(crate) fn gather_max_backward(g: &Tensor, argmax: &[usize], shape: &[usize])
     Tensor::from_parts(shape.to_vec(), out)
 }
 
+/// Checks an M×K neighbour table against `n` support rows (sentinel = `n`).
+fn check_table(table: &[u32], k: usize, n: usize, op: &'static str) -> Result<usize, Error> {
+    if k == 0 || table.len() % k != 0 {
+        return Err(Error::Shape {
+            op,
+            detail: format!("table of {} entries is not M×K with K = {k}", table.len()),
+        });
+    }
+    if let Some(bad) = table.iter().find(|&&i| i as usize > n) {
+        return Err(Error::Index {
+            op,
+            detail: format!("neighbour {bad} for {n} support rows (sentinel is {n})"),
+        });
+    }
+    Ok(table.len() / k)
+}
+
+/// Weighted neighbour sums, the core of KPConv and of the decoder's interpolation: for x
+/// `[N, C]`, an M×K table (sentinel N) and weights `[M, K, P]`, the output `[M, P, C]` holds
+/// `out[m, p] = Σ_k w[m, k, p] · x[table[m, k]]`. The K gathered rows are never stored: each
+/// query accumulates straight from x (the gathered `[M, K, C]` tensor would be K/P times the
+/// output).
+pub(crate) fn neighbor_sum(
+    x: &Tensor,
+    table: &[u32],
+    k: usize,
+    weights: &Tensor,
+) -> Result<Tensor, Error> {
+    const OP: &str = "neighbor_sum";
+    if x.ndim() != 2 {
+        return Err(Error::Shape {
+            op: OP,
+            detail: format!("x must be [N, C], got {:?}", x.shape()),
+        });
+    }
+    let (n, c) = (x.shape()[0], x.shape()[1]);
+    let m = check_table(table, k, n, OP)?;
+    if weights.ndim() != 3 || weights.shape()[0] != m || weights.shape()[1] != k {
+        return Err(Error::Shape {
+            op: OP,
+            detail: format!(
+                "weights must be [M, K, P] = [{m}, {k}, P] for the table, got {:?}",
+                weights.shape()
+            ),
+        });
+    }
+    let p = weights.shape()[2];
+    let mut out = crate::pool::filled(m * p * c, 0.0);
+    let (xd, wd) = (x.data(), weights.data());
+    let query = |(q, o): (usize, &mut [f32])| {
+        for (slot, &j) in table[q * k..(q + 1) * k].iter().enumerate() {
+            let j = j as usize;
+            if j >= n {
+                continue;
+            }
+            let src = &xd[j * c..(j + 1) * c];
+            let w = &wd[(q * k + slot) * p..(q * k + slot + 1) * p];
+            for (dst, &wp) in o.chunks_exact_mut(c).zip(w) {
+                if wp != 0.0 {
+                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d += wp * s);
+                }
+            }
+        }
+    };
+    if p * c > 0 {
+        out.par_chunks_mut(p * c).enumerate().for_each(query);
+    }
+    Ok(Tensor::from_parts(vec![m, p, c], out))
+}
+
+/// Adjoint of `neighbor_sum` with respect to x: `dx[j] = Σ_{(m, k): table[m, k] = j} Σ_p
+/// w[m, k, p] · g[m, p]`. The table is inverted first (entries grouped by source row, in
+/// table order), so every source row is summed by one thread in a fixed order: bit-reproducible
+/// for any thread count, and no per-thread copies of dx.
+pub(crate) fn neighbor_sum_backward(
+    g: &Tensor,
+    table: &[u32],
+    k: usize,
+    weights: &Tensor,
+    n: usize,
+) -> Tensor {
+    let (m, p) = (weights.shape()[0], weights.shape()[2]);
+    let c = if m * p == 0 { 0 } else { g.numel() / (m * p) };
+    // Counting sort of the table entries by source row: `start[j]..start[j + 1]` in `entries`.
+    let mut start = vec![0usize; n + 2];
+    for &j in table {
+        start[j as usize + 1] += 1;
+    }
+    for j in 0..=n {
+        start[j + 1] += start[j];
+    }
+    let mut fill = start.clone();
+    let mut entries = vec![0usize; table.len()];
+    for (e, &j) in table.iter().enumerate() {
+        entries[fill[j as usize]] = e;
+        fill[j as usize] += 1;
+    }
+    let mut out = crate::pool::filled(n * c, 0.0);
+    let (gd, wd) = (g.data(), weights.data());
+    let row = |(j, dst): (usize, &mut [f32])| {
+        for &e in &entries[start[j]..start[j + 1]] {
+            let q = e / k;
+            let w = &wd[e * p..(e + 1) * p];
+            for (pi, &wp) in w.iter().enumerate() {
+                if wp != 0.0 {
+                    let src = &gd[(q * p + pi) * c..(q * p + pi + 1) * c];
+                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d += wp * s);
+                }
+            }
+        }
+    };
+    if c > 0 {
+        out.par_chunks_mut(c).enumerate().for_each(row);
+    }
+    Tensor::from_parts(vec![n, c], out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -179,5 +296,57 @@ mod tests {
         );
         assert!(gather_max(&x, &[0, 3], 2).is_err());
         assert!(gather_max(&x, &[0, 1, 1], 2).is_err());
+    }
+
+    /// Naive neighbour sum through an explicit gather, for the kernel test.
+    fn neighbor_sum_naive(x: &Tensor, table: &[u32], k: usize, w: &Tensor) -> Vec<f32> {
+        let (n, c) = (x.shape()[0], x.shape()[1]);
+        let (m, p) = (w.shape()[0], w.shape()[2]);
+        let mut out = vec![0.0f32; m * p * c];
+        for q in 0..m {
+            for s in 0..k {
+                let j = table[q * k + s] as usize;
+                for pi in 0..p {
+                    for ch in 0..c {
+                        let v = if j < n { x.data()[j * c + ch] } else { 0.0 };
+                        out[(q * p + pi) * c + ch] += w.data()[(q * k + s) * p + pi] * v;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn neighbor_sum_matches_naive_and_its_adjoint() {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let (n, c, m, k, p) = (7, 3, 5, 4, 2);
+        let x = Tensor::uniform(&[n, c], -1.0, 1.0, &mut rng);
+        let w = Tensor::uniform(&[m, k, p], -1.0, 1.0, &mut rng);
+        let table: Vec<u32> = (0..m * k).map(|_| rng.below(n + 1) as u32).collect();
+        let y = neighbor_sum(&x, &table, k, &w).unwrap();
+        assert_eq!(y.shape(), &[m, p, c]);
+        let want = neighbor_sum_naive(&x, &table, k, &w);
+        for (a, b) in y.data().iter().zip(&want) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        // <g, A x> = <Aᵀ g, x> for the adjoint.
+        let g = Tensor::uniform(&[m, p, c], -1.0, 1.0, &mut rng);
+        let dx = neighbor_sum_backward(&g, &table, k, &w, n);
+        let lhs: f64 = g
+            .data()
+            .iter()
+            .zip(y.data())
+            .map(|(&a, &b)| a as f64 * b as f64)
+            .sum();
+        let rhs: f64 = dx
+            .data()
+            .iter()
+            .zip(x.data())
+            .map(|(&a, &b)| a as f64 * b as f64)
+            .sum();
+        assert!((lhs - rhs).abs() < 1e-5, "{lhs} vs {rhs}");
+        assert!(neighbor_sum(&x, &[0, 8, 0, 0], 4, &Tensor::zeros(&[1, 4, 1])).is_err());
+        assert!(neighbor_sum(&x, &table, k, &Tensor::zeros(&[m, k + 1, p])).is_err());
     }
 }
