@@ -12,6 +12,7 @@
 pub mod cli;
 pub mod data;
 pub mod geometry;
+pub mod model;
 pub mod pnp;
 pub mod progress;
 pub mod synth;

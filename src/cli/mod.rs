@@ -1,5 +1,6 @@
 //! The `matr` command line: one file per command, each with its clap arguments and a `run`.
 
+pub mod info;
 mod pnp;
 mod prepare;
 mod synth;
@@ -22,6 +23,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// A model's configuration and parameter table, or a check of a weights file.
+    Info(info::InfoArgs),
     /// PnP-RANSAC on an (M, 5) correspondence array: row, col, x, y, z.
     Pnp(pnp::PnpArgs),
     /// Build a benchmark folder (metadata.jsonl, images, depths, fragments) from RGB-D sequences.
@@ -32,6 +35,7 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> Result<(), CliError> {
     match cli.command {
+        Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),
         Command::Prepare(args) => prepare::run(&args),
         Command::Synth(args) => synth::run(&args),

@@ -1,0 +1,132 @@
+//! The image backbone (docs/method/02-image-backbone.md): a ResNet encoder (7×7 stem, two
+//! BasicBlocks per stage, strides 2 at E1, E3, E4) and an FPN decoder with align-corners
+//! bilinear upsampling. Input: the grey, mean-removed image `[1, 1, H, W]`. Outputs: the coarse
+//! map L4 `[1, 4b, H/8, W/8]` and the fine map F_img `[1, out, H, W]` (b = base width).
+
+use super::layers::{BasicBlock, Conv, ConvGn};
+use super::preset::Preset;
+use super::weights::{Builder, Weights};
+use autodiff::{Error, Tape, Var};
+
+#[derive(Clone, Debug)]
+pub struct ImageBackbone {
+    encoder1: ConvGn,
+    encoder2: [BasicBlock; 2],
+    encoder3: [BasicBlock; 2],
+    encoder4: [BasicBlock; 2],
+    decoder4_1: Conv,
+    decoder3_1: Conv,
+    decoder3_2: (ConvGn, Conv),
+    decoder2_1: Conv,
+    decoder2_2: (ConvGn, Conv),
+    decoder1_1: Conv,
+    decoder1_2: (ConvGn, Conv),
+    out_proj: Conv,
+}
+
+/// Every named intermediate of one forward pass (for `matr features` and the parity tests).
+#[derive(Clone, Copy, Debug)]
+pub struct ImageFeatures {
+    pub e1: Var,
+    pub e2: Var,
+    pub e3: Var,
+    pub e4: Var,
+    /// Coarse output, `[1, 4b, H/8, W/8]`.
+    pub l4: Var,
+    pub l3: Var,
+    pub l2: Var,
+    /// Fine output, `[1, out, H, W]`.
+    pub f_img: Var,
+}
+
+/// A "ConvGN 3×3 then plain 3×3" decoder pair, `name.0.{conv,norm}.*` and `name.1.conv.*`.
+fn decoder_pair(b: &mut Builder, cin: usize, cmid: usize, cout: usize) -> (ConvGn, Conv) {
+    (
+        ConvGn::new(&mut b.scope("0"), cin, cmid, 3, 1, true),
+        Conv::new(&mut b.scope("1").scope("conv"), cmid, cout, 3, 1),
+    )
+}
+
+impl ImageBackbone {
+    /// Declares the parameters under `b`'s scope (`img_backbone.` in the model).
+    pub fn new(b: &mut Builder, preset: &Preset) -> ImageBackbone {
+        let [c1, c2, c3] = preset.image_stage_channels();
+        let cin = preset.image.input_channels;
+        let out = preset.image.output_channels;
+        let pair = |b: &mut Builder, name: &str, cin, cout, s| -> [BasicBlock; 2] {
+            let mut stage = b.scope(name);
+            [
+                BasicBlock::new(&mut stage.scope("0"), cin, cout, s),
+                BasicBlock::new(&mut stage.scope("1"), cout, cout, 1),
+            ]
+        };
+        ImageBackbone {
+            encoder1: ConvGn::new(&mut b.scope("encoder1"), cin, c1, 7, 2, true),
+            encoder2: pair(b, "encoder2", c1, c1, 1),
+            encoder3: pair(b, "encoder3", c1, c2, 2),
+            encoder4: pair(b, "encoder4", c2, c3, 2),
+            decoder4_1: Conv::new(&mut b.scope("decoder4_1").scope("conv"), c3, c3, 1, 1),
+            decoder3_1: Conv::new(&mut b.scope("decoder3_1").scope("conv"), c2, c3, 1, 1),
+            decoder3_2: decoder_pair(&mut b.scope("decoder3_2"), c3, c3, c2),
+            decoder2_1: Conv::new(&mut b.scope("decoder2_1").scope("conv"), c1, c2, 1, 1),
+            decoder2_2: decoder_pair(&mut b.scope("decoder2_2"), c2, c2, c1),
+            decoder1_1: Conv::new(&mut b.scope("decoder1_1").scope("conv"), c1, c1, 1, 1),
+            decoder1_2: decoder_pair(&mut b.scope("decoder1_2"), c1, c1, out),
+            out_proj: Conv::new(&mut b.scope("out_proj").scope("conv"), out, out, 1, 1),
+        }
+    }
+
+    /// `image`: `[1, 1, H, W]` with H, W multiples of 8.
+    pub fn forward(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        image: Var,
+    ) -> Result<ImageFeatures, Error> {
+        let shape = tape.get(image, "image_backbone")?.shape().to_vec();
+        let (h, wd) = (shape[2], shape[3]);
+        let e1 = self.encoder1.forward(tape, w, image)?;
+        let mut e2 = e1;
+        for block in &self.encoder2 {
+            e2 = block.forward(tape, w, e2)?;
+        }
+        let mut e3 = e2;
+        for block in &self.encoder3 {
+            e3 = block.forward(tape, w, e3)?;
+        }
+        let mut e4 = e3;
+        for block in &self.encoder4 {
+            e4 = block.forward(tape, w, e4)?;
+        }
+        let l4 = self.decoder4_1.forward(tape, w, e4)?;
+        // D3: up(L4) + lateral(E3) → ConvGN → plain conv.
+        let up = tape.resize_bilinear(l4, h / 4, wd / 4)?;
+        let lateral = self.decoder3_1.forward(tape, w, e3)?;
+        let l3 = tape.add(up, lateral)?;
+        let l3 = self.decoder3_2.0.forward(tape, w, l3)?;
+        let l3 = self.decoder3_2.1.forward(tape, w, l3)?;
+        // D2, the same at half resolution.
+        let up = tape.resize_bilinear(l3, h / 2, wd / 2)?;
+        let lateral = self.decoder2_1.forward(tape, w, e2)?;
+        let l2 = tape.add(up, lateral)?;
+        let l2 = self.decoder2_2.0.forward(tape, w, l2)?;
+        let l2 = self.decoder2_2.1.forward(tape, w, l2)?;
+        // D1: lateral(E1) + L2 at half resolution, then up to full resolution.
+        let lateral = self.decoder1_1.forward(tape, w, e1)?;
+        let l1 = tape.add(lateral, l2)?;
+        let l1 = tape.resize_bilinear(l1, h, wd)?;
+        let l1 = self.decoder1_2.0.forward(tape, w, l1)?;
+        let l1 = self.decoder1_2.1.forward(tape, w, l1)?;
+        let f_img = self.out_proj.forward(tape, w, l1)?;
+        Ok(ImageFeatures {
+            e1,
+            e2,
+            e3,
+            e4,
+            l4,
+            l3,
+            l2,
+            f_img,
+        })
+    }
+}

@@ -1,0 +1,157 @@
+//! The 2D3D-MATR network (docs/method/): one file per part, each a struct of parameter ids
+//! declared under the official PyTorch names and a `forward` on an engine tape.
+//!
+//! - [`preset`]: every constant of a model, from `presets/`;
+//! - [`weights`] and [`npz`]: parameters and buffers, `.npz` files with a `matr_config` entry;
+//! - [`layers`]: convolutions, linear maps, group norms, BasicBlock, Unary;
+//! - [`image_backbone`]: ResNet-FPN → L4 and F_img;
+//! - [`kpconv`] and [`point_backbone`]: rigid KPConv, KPFCNN → S1..S4 and F_pcd;
+//! - [`transformer`]: the fusion transformer;
+//! - [`patch_pyramid`]: the three-level image node features.
+
+pub mod image_backbone;
+pub mod kpconv;
+pub mod layers;
+pub mod npz;
+pub mod patch_pyramid;
+pub mod point_backbone;
+pub mod preset;
+pub mod transformer;
+pub mod weights;
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use crate::rng::SplitMix64;
+pub use image_backbone::{ImageBackbone, ImageFeatures};
+pub use patch_pyramid::PatchPyramid;
+pub use point_backbone::{PointBackbone, PointFeatures, PointGraph};
+pub use preset::Preset;
+pub use transformer::FusionTransformer;
+pub use weights::{Builder, Weights};
+
+/// Everything that can go wrong building, loading or saving a model.
+#[derive(Debug)]
+pub enum ModelError {
+    Preset(preset::PresetError),
+    Npz(npz::NpzError),
+    /// A weights file that does not fit its preset (the message names the tensor and shapes).
+    Weights {
+        path: PathBuf,
+        problem: String,
+    },
+    /// An engine error inside a forward pass (names the op and shapes).
+    Engine(autodiff::Error),
+}
+
+impl ModelError {
+    pub(crate) fn weights(path: &Path, problem: impl Into<String>) -> Self {
+        ModelError::Weights {
+            path: path.to_path_buf(),
+            problem: problem.into(),
+        }
+    }
+}
+
+impl fmt::Display for ModelError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            ModelError::Preset(e) => write!(f, "{e}"),
+            ModelError::Npz(e) => write!(f, "{e}"),
+            ModelError::Weights { path, problem } => write!(f, "{}: {problem}", path.display()),
+            ModelError::Engine(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for ModelError {}
+
+impl From<autodiff::Error> for ModelError {
+    fn from(e: autodiff::Error) -> Self {
+        ModelError::Engine(e)
+    }
+}
+
+/// The four top-level modules under their official prefixes, in `state_dict` order.
+pub const MODULES: [&str; 4] = ["img_backbone", "pcd_backbone", "transformer", "img_pyramid"];
+
+/// The whole network: its preset, weights and parts.
+#[derive(Clone, Debug)]
+pub struct Model {
+    pub preset: Preset,
+    pub weights: Weights,
+    /// Calibrated neighbour limits, when known (stored with the weights).
+    pub neighbor_limits: Option<Vec<usize>>,
+    pub image: ImageBackbone,
+    pub point: PointBackbone,
+    pub transformer: FusionTransformer,
+    pub pyramid: PatchPyramid,
+}
+
+impl Model {
+    /// A freshly initialised model (seeded, PyTorch's default initialisation).
+    pub fn new(preset: &Preset, seed: u64) -> Model {
+        let mut weights = Weights::default();
+        let mut rng = SplitMix64::new(seed);
+        let mut b = Builder::new(&mut weights, &mut rng);
+        let image = ImageBackbone::new(&mut b.scope(MODULES[0]), preset);
+        let point = PointBackbone::new(&mut b.scope(MODULES[1]), preset);
+        let transformer = FusionTransformer::new(&mut b.scope(MODULES[2]), preset);
+        let pyramid = PatchPyramid::new(&mut b.scope(MODULES[3]), preset);
+        Model {
+            preset: preset.clone(),
+            weights,
+            neighbor_limits: None,
+            image,
+            point,
+            transformer,
+            pyramid,
+        }
+    }
+
+    /// Loads a weights file; `preset` (a name or path) is needed only for files without a
+    /// `matr_config` entry, and overrides the file's preset otherwise.
+    pub fn load(path: &Path, preset: Option<&str>) -> Result<Model, ModelError> {
+        let file = weights::read(path, preset)?;
+        let mut model = Model::new(&file.preset, 0);
+        model.neighbor_limits = file.neighbor_limits.clone();
+        file.load_into(path, &mut model.weights)?;
+        Ok(model)
+    }
+
+    /// Saves the weights with the preset and neighbour limits (atomically).
+    pub fn save(&self, path: &Path) -> Result<(), ModelError> {
+        weights::save(
+            path,
+            &self.weights,
+            &self.preset,
+            self.neighbor_limits.as_deref(),
+        )
+    }
+
+    /// The neighbour limits to build pyramids with: calibrated ones, else the preset's default.
+    pub fn limits(&self) -> &[usize] {
+        self.neighbor_limits
+            .as_deref()
+            .unwrap_or(&self.preset.default_neighbor_limits)
+    }
+
+    /// Trainable scalars per (module, part), in declaration order: the first two components of
+    /// each parameter name (`img_backbone` / `encoder1`, …).
+    pub fn parameter_table(&self) -> Vec<(String, String, usize)> {
+        let mut rows: Vec<(String, String, usize)> = Vec::new();
+        for (name, t, trainable) in self.weights.entries() {
+            if !trainable {
+                continue;
+            }
+            let mut parts = name.splitn(3, '.');
+            let module = parts.next().unwrap_or_default().to_string();
+            let part = parts.next().unwrap_or_default().to_string();
+            match rows.last_mut() {
+                Some(last) if last.0 == module && last.1 == part => last.2 += t.numel(),
+                _ => rows.push((module, part, t.numel())),
+            }
+        }
+        rows
+    }
+}
