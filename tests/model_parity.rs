@@ -1,0 +1,278 @@
+//! Parity of the network with our PyTorch implementation of the reference model
+//! (`fixtures/reference/gen_model.py`, tiny preset `fixtures/model/tiny.json`): on a real grey
+//! crop and ~700 real points of the 7-Scenes sample with their pyramid, every block's output of
+//! the image backbone, the point backbone, the fusion transformer and the patch pyramid, and the
+//! gradient of a fixed scalar of the outputs with respect to every parameter. The weights file
+//! is a plain `numpy.savez` of the PyTorch state_dict, loaded as a converted checkpoint.
+
+use autodiff::{Tape, Tensor, Var};
+use matr::model::{npz, Model, PointGraph};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+fn dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny")
+}
+
+/// The arrays of an `.npz`: float arrays as tensors, integer arrays as i64.
+struct Arrays {
+    floats: BTreeMap<String, Tensor>,
+    ints: BTreeMap<String, (Vec<usize>, Vec<i64>)>,
+}
+
+fn arrays(name: &str) -> Arrays {
+    let path = dir().join(name);
+    let mut out = Arrays {
+        floats: BTreeMap::new(),
+        ints: BTreeMap::new(),
+    };
+    for (key, bytes) in npz::read(&path).unwrap_or_else(|e| panic!("{e}")) {
+        let file = npyz::NpyFile::new(&bytes[..]).unwrap();
+        let shape: Vec<usize> = file.shape().iter().map(|&s| s as usize).collect();
+        let npyz::DType::Plain(t) = file.dtype() else {
+            panic!("{key}: structured dtype")
+        };
+        assert!(
+            matches!(file.order(), npyz::Order::C),
+            "{name}/{key}: not C order"
+        );
+        match t.type_char() {
+            npyz::TypeChar::Float => {
+                let data: Vec<f32> = file.into_vec().unwrap();
+                out.floats.insert(key, Tensor::new(&shape, data).unwrap());
+            }
+            _ => {
+                let data: Vec<i64> = file.into_vec().unwrap();
+                out.ints.insert(key, (shape, data));
+            }
+        }
+    }
+    out
+}
+
+fn table(inputs: &Arrays, name: &str) -> (Arc<[u32]>, usize) {
+    let (shape, data) = &inputs.ints[name];
+    (
+        data.iter().map(|&i| i as u32).collect::<Vec<_>>().into(),
+        shape[1],
+    )
+}
+
+fn graph(inputs: &Arrays) -> PointGraph {
+    let points = (0..4)
+        .map(|l| {
+            let t = &inputs.floats[&format!("points_{l}")];
+            t.data()
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect()
+        })
+        .collect();
+    PointGraph {
+        points,
+        neighbors: (0..4)
+            .map(|l| table(inputs, &format!("neighbors_{l}")))
+            .collect(),
+        subsampling: (0..3)
+            .map(|l| table(inputs, &format!("subsampling_{l}")))
+            .collect(),
+        upsampling: (0..3)
+            .map(|l| table(inputs, &format!("upsampling_{l}")))
+            .collect(),
+    }
+}
+
+/// `|got − want| ≤ rel·|want| + abs·max|want|`: relative for ordinary entries, relative to the
+/// tensor's scale for entries that are small by cancellation.
+fn check(what: &str, got: &Tensor, want: &Tensor, rel: f32, abs: f32) -> Result<(), String> {
+    if got.shape() != want.shape() {
+        return Err(format!(
+            "{what}: shape {:?}, expected {:?}",
+            got.shape(),
+            want.shape()
+        ));
+    }
+    let scale = want.data().iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let mut worst = (0.0f32, 0usize);
+    for (i, (g, w)) in got.data().iter().zip(want.data()).enumerate() {
+        let ratio = (g - w).abs() / (rel * w.abs() + abs * scale + f32::MIN_POSITIVE);
+        if !(ratio <= 1.0) && ratio > worst.0 || ratio.is_nan() {
+            worst = (if ratio.is_nan() { f32::INFINITY } else { ratio }, i);
+        }
+    }
+    if worst.0 > 1.0 {
+        let i = worst.1;
+        return Err(format!(
+            "{what}: entry {i} is {}, expected {} ({:.1}× the tolerance; scale {scale})",
+            got.data()[i],
+            want.data()[i],
+            worst.0
+        ));
+    }
+    Ok(())
+}
+
+#[test]
+fn tiny_model_matches_pytorch_forward_and_gradients() {
+    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
+    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap()))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let inputs = arrays("inputs.npz");
+    let want = arrays("outputs.npz").floats;
+    let want_grads = arrays("grads.npz").floats;
+    let graph = graph(&inputs);
+    let w = &model.weights;
+
+    let mut tape = Tape::new();
+    let image = tape.constant(inputs.floats["image"].clone());
+    let img = model.image.forward(&mut tape, w, image).unwrap();
+    let pcd = model.point.forward(&mut tape, w, &graph).unwrap();
+    let fused = model
+        .transformer
+        .forward(&mut tape, w, img.l4, pcd.stages[3], &graph.points[3])
+        .unwrap();
+    let nodes = model.pyramid.forward(&mut tape, w, fused.image).unwrap();
+
+    let mut named: Vec<(String, Var)> = vec![
+        ("img.e1".into(), img.e1),
+        ("img.e2".into(), img.e2),
+        ("img.e3".into(), img.e3),
+        ("img.e4".into(), img.e4),
+        ("img.l4".into(), img.l4),
+        ("img.l3".into(), img.l3),
+        ("img.l2".into(), img.l2),
+        ("img.f_img".into(), img.f_img),
+        ("pcd.f_pcd".into(), pcd.f_pcd),
+        ("fusion.image".into(), fused.image),
+        ("fusion.points".into(), fused.points),
+        ("pyramid.nodes".into(), nodes),
+    ];
+    let block_names = [
+        "encoder1_1",
+        "encoder1_2",
+        "encoder2_1",
+        "encoder2_2",
+        "encoder2_3",
+        "encoder3_1",
+        "encoder3_2",
+        "encoder3_3",
+        "encoder4_1",
+        "encoder4_2",
+        "encoder4_3",
+    ];
+    named.extend(
+        block_names
+            .iter()
+            .zip(&pcd.blocks)
+            .map(|(n, v)| (format!("pcd.{n}"), *v)),
+    );
+    named.extend((0..4).map(|i| (format!("pcd.s{}", i + 1), pcd.stages[i])));
+    named.extend(
+        ["decoder3", "decoder2", "decoder1"]
+            .iter()
+            .zip(pcd.decoders)
+            .map(|(n, v)| (format!("pcd.{n}"), v)),
+    );
+    for (b, (ti, tp)) in fused.blocks.iter().enumerate() {
+        named.push((format!("fusion.block{b}.image"), *ti));
+        named.push((format!("fusion.block{b}.points"), *tp));
+    }
+    let mut failures = Vec::new();
+    let mut checked = 0;
+    for (name, v) in &named {
+        let reference = want
+            .get(name)
+            .unwrap_or_else(|| panic!("no reference output {name}"));
+        // Forward values: 1e-4 relative, with 1e-5 of the tensor's scale for entries that
+        // cancel (GroupNorm outputs near zero); the reference is float64 rounded once.
+        if let Err(e) = check(name, tape.value(*v), reference, 1e-4, 1e-5) {
+            failures.push(e);
+        }
+        checked += 1;
+    }
+    let expected_outputs = want
+        .keys()
+        .filter(|k| !k.starts_with("u_") && *k != "loss")
+        .count();
+    assert_eq!(
+        checked, expected_outputs,
+        "every reference output is compared"
+    );
+
+    // L = Σ_k sum(output_k · u_k), as in the generator.
+    let mut loss: Option<Var> = None;
+    for name in [
+        "img.l4",
+        "img.f_img",
+        "pcd.s4",
+        "pcd.f_pcd",
+        "fusion.points",
+        "pyramid.nodes",
+    ] {
+        let v = named.iter().find(|(n, _)| n == name).unwrap().1;
+        let u = tape.constant(want[&format!("u_{name}")].clone());
+        let p = tape.mul(v, u).unwrap();
+        let s = tape.sum(p, &[], false).unwrap();
+        loss = Some(match loss {
+            Some(l) => tape.add(l, s).unwrap(),
+            None => s,
+        });
+    }
+    let loss = loss.unwrap();
+    let got_loss = tape.value(loss).data()[0];
+    let want_loss = want["loss"].data()[0];
+    if (got_loss - want_loss).abs() > 1e-4 * want_loss.abs() {
+        failures.push(format!("loss {got_loss}, expected {want_loss}"));
+    }
+    let mut store = model.weights.params.clone();
+    tape.backward(loss, &mut store).unwrap();
+    assert_eq!(
+        want_grads.len(),
+        store.len(),
+        "a reference gradient for every parameter"
+    );
+    for id in store.ids() {
+        let name = store.name(id).to_string();
+        let reference = want_grads
+            .get(&name)
+            .unwrap_or_else(|| panic!("no reference gradient for {name}"));
+        if let Some(layer) = name.strip_suffix("k_token_layer.bias") {
+            // Exactly zero in exact arithmetic (softmax is invariant to a per-row shift of the
+            // scores, which is all a key bias adds), so the reference is float64 round-off and
+            // ours float32 round-off: both must be tiny against the key weights' gradient.
+            let weight_scale = store
+                .grad(store.find(&format!("{layer}k_token_layer.weight")).unwrap())
+                .data()
+                .iter()
+                .fold(0.0f32, |m, v| m.max(v.abs()));
+            let max_abs = |t: &Tensor| t.data().iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(max_abs(reference) < 1e-12, "{name}: reference not zero");
+            if max_abs(store.grad(id)) > 1e-5 * weight_scale {
+                failures.push(format!(
+                    "{name}: {} is not ≈ 0 (key weights' gradient scale {weight_scale})",
+                    max_abs(store.grad(id))
+                ));
+            }
+            continue;
+        }
+        // Gradients: 1e-4 relative plus 1e-4 of the tensor's scale. They sum over every pixel
+        // and point, through up to 60 layers, so entries far below the tensor's largest are
+        // differences of large terms; 1e-4 of the scale is ~20 float32 roundings of it.
+        if let Err(e) = check(
+            &format!("grad {name}"),
+            store.grad(id),
+            reference,
+            1e-4,
+            1e-4,
+        ) {
+            failures.push(e);
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} mismatches:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+}
