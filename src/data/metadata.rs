@@ -1,4 +1,5 @@
-//! `metadata.jsonl`: one image–fragment pair per line, every field of CONTRACTS.md.
+//! `metadata.jsonl`: one image–fragment pair per line, every field of CONTRACTS.md (plus optional
+//! timestamps).
 
 use super::DataError;
 use serde::{Deserialize, Serialize};
@@ -23,6 +24,14 @@ pub struct PairRecord {
     /// Fragment frame → image camera frame, row-major.
     pub cloud_to_image: [[f64; 4]; 4],
     pub overlap: f64,
+    /// Capture times in seconds of the image and of the fragment's first and last frames, for
+    /// datasets listed by time (TUM RGB-D); absent otherwise. Optional extensions of CONTRACTS.md.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_timestamp: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fragment_first_timestamp: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fragment_last_timestamp: Option<f64>,
 }
 
 impl PairRecord {

@@ -1,6 +1,7 @@
 //! Dataset readers, the benchmark builder (`matr prepare`) and the training / evaluation loader.
 //!
 //! - [`sequence`]: 7-Scenes-style RGB-D sequences (also SUN3D / 3DMatch frames) and RGB-D Scenes V2;
+//! - [`tum`]: TUM RGB-D sequences (listed by timestamp, associated, poses interpolated);
 //! - [`splits`]: the official 7-Scenes sequence split and the train / val rule;
 //! - [`colour`]: the 7-Scenes 585/525 colour zoom and the grayscale conversion of SPEC.md §1.2;
 //! - [`metadata`]: the `metadata.jsonl` records of CONTRACTS.md;
@@ -13,6 +14,7 @@ pub mod metadata;
 pub mod prepare;
 pub mod sequence;
 pub mod splits;
+pub mod tum;
 
 use std::fmt;
 use std::path::{Path, PathBuf};

@@ -7,13 +7,17 @@
 //! considered: 7-Scenes poses of different sequences share a scene frame, but the number of pairs
 //! grows with the square of the scene size and the paper's counts do not say whether it did.
 //!
+//! Depth PNGs in other units than millimetres (TUM RGB-D: metres × 5000) are converted to
+//! millimetres when read, value·1000/scale rounded (0 stays invalid), so fragments, overlaps and
+//! the written `depth` files all see the same millimetre depth.
+//!
 //! The folder is built in a sibling `OUT.tmp-<pid>` and renamed onto `OUT` at the end, so an
 //! interrupted run never leaves a partial `OUT` (at worst a stale `OUT.tmp-*`).
 
 use super::colour::seven_scenes_zoom;
 use super::metadata::{write_atomically, write_metadata, PairRecord};
-use super::sequence::{Frame, Sequence};
-use super::splits::{rgbd_v2_split, seven_scenes_split, Split};
+use super::sequence::{Frame, Sequence, MILLIMETRES};
+use super::splits::{rgbd_v2_split, seven_scenes_split, tum_split, Split};
 use super::DataError;
 use crate::geometry::camera::{back_project, depth_is_valid};
 use crate::geometry::search::dist2;
@@ -28,13 +32,15 @@ use std::path::{Path, PathBuf};
 pub enum DatasetKind {
     SevenScenes,
     RgbdV2,
+    Tum,
 }
 
 impl DatasetKind {
-    /// The paper's pair threshold: 0.5 for 7-Scenes, 0.3 for RGB-D Scenes V2.
+    /// The paper's pair threshold: 0.5 for 7-Scenes, 0.3 for RGB-D Scenes V2; TUM RGB-D (Kinect
+    /// v1 indoors, like 7-Scenes) takes 7-Scenes'.
     pub fn default_min_overlap(self) -> f64 {
         match self {
-            DatasetKind::SevenScenes => 0.5,
+            DatasetKind::SevenScenes | DatasetKind::Tum => 0.5,
             DatasetKind::RgbdV2 => 0.3,
         }
     }
@@ -81,10 +87,16 @@ pub struct Fragment {
     pub points: Vec<[f32; 3]>,
 }
 
-/// Reads a depth PNG and checks its size against the sequence's.
-fn read_depth(frame: &Frame, size: Option<(u32, u32)>) -> Result<DepthImage, DataError> {
-    let depth =
+/// Reads a depth PNG in millimetres (converted from `depth_scale` units per metre) and checks its
+/// size against the sequence's.
+fn read_depth(
+    frame: &Frame,
+    size: Option<(u32, u32)>,
+    depth_scale: f64,
+) -> Result<DepthImage, DataError> {
+    let mut depth =
         DepthImage::read_png(&frame.depth).map_err(|e| DataError::about(&frame.depth, e))?;
+    to_millimetres(&mut depth.mm, depth_scale);
     let found = (depth.width as u32, depth.height as u32);
     if let Some(expected) = size {
         if found != expected {
@@ -96,6 +108,18 @@ fn read_depth(frame: &Frame, size: Option<(u32, u32)>) -> Result<DepthImage, Dat
         }
     }
     Ok(depth)
+}
+
+/// Converts depth values from `depth_scale` units per metre to millimetres, rounded; values past
+/// the 16-bit range saturate to 65535, which is invalid (and beyond 6 m) anyway.
+pub fn to_millimetres(values: &mut [u16], depth_scale: f64) {
+    if depth_scale == MILLIMETRES {
+        return;
+    }
+    let factor = MILLIMETRES / depth_scale;
+    for v in values {
+        *v = (*v as f64 * factor).round().min(u16::MAX as f64) as u16;
+    }
 }
 
 /// The valid points of `back_project(depth, k).compact()` moved by `to_fragment`, in one pass
@@ -125,7 +149,7 @@ pub fn fuse_fragment(
     let per_frame = run
         .par_iter()
         .map(|frame| {
-            let depth = read_depth(frame, Some(size))?;
+            let depth = read_depth(frame, Some(size), sequence.depth_scale)?;
             let to_fragment = world_to_frame.compose(&frame.camera_to_world);
             let points = moved_valid_points(&depth, &sequence.intrinsics, &to_fragment);
             if let Some(p) = progress {
@@ -442,13 +466,15 @@ fn split_of(dataset: DatasetKind, seq: &Sequence, fragment_index: usize) -> Spli
     match dataset {
         DatasetKind::SevenScenes => seven_scenes_split(&seq.scene, &seq.name, fragment_index),
         DatasetKind::RgbdV2 => rgbd_v2_split(&seq.scene),
+        DatasetKind::Tum => tum_split(fragment_index),
     }
 }
 
-/// Reads, zooms and writes the image of `frame`, and copies its depth.
+/// Reads, zooms and writes the image of `frame`, and writes its depth (`depth`, in millimetres).
 fn write_image(
     seq: &Sequence,
     frame: &Frame,
+    depth: &DepthImage,
     size: (u32, u32),
     options: &PrepareOptions,
     tmp: &Path,
@@ -473,8 +499,15 @@ fn write_image(
         .save(&image_path)
         .map_err(|e| DataError::format(&image_path, format!("cannot write: {e}")))?;
     let depth_path = tmp.join(depth_file(seq, frame.number));
-    // The depth was decoded and checked (16-bit, right size) when its overlaps were computed.
-    std::fs::copy(&frame.depth, &depth_path).map_err(|e| DataError::io(&depth_path, e))?;
+    if seq.depth_scale == MILLIMETRES {
+        // The depth was decoded and checked (16-bit, right size) when its overlaps were computed;
+        // a copy keeps the file byte for byte.
+        std::fs::copy(&frame.depth, &depth_path).map_err(|e| DataError::io(&depth_path, e))?;
+    } else {
+        depth
+            .write_png(&depth_path)
+            .map_err(|e| DataError::about(&depth_path, e))?;
+    }
     Ok(())
 }
 
@@ -501,7 +534,7 @@ fn prepare_sequence(
     }
     let first = &seq.frames[0];
     let size = {
-        let d = read_depth(first, None)?;
+        let d = read_depth(first, None, seq.depth_scale)?;
         (d.width as u32, d.height as u32)
     };
     let label = format!("{}/{} frames", seq.scene, seq.name);
@@ -534,7 +567,7 @@ fn prepare_sequence(
         .par_iter()
         .map(|&i| {
             let frame = &seq.frames[i];
-            let depth = read_depth(frame, Some(size))?;
+            let depth = read_depth(frame, Some(size), seq.depth_scale)?;
             let points = ImagePoints::from_depth(&depth, &seq.intrinsics);
             let world_to_camera = frame.camera_to_world.inverse();
             let mut pairs = Vec::new();
@@ -558,7 +591,7 @@ fn prepare_sequence(
                 progress.tick(1);
             }
             if !pairs.is_empty() {
-                write_image(seq, frame, size, options, tmp)?;
+                write_image(seq, frame, &depth, size, options, tmp)?;
             }
             Ok((frame, pairs))
         })
@@ -570,6 +603,7 @@ fn prepare_sequence(
     for (frame, pairs) in &per_image {
         for &(fragment_index, cloud_to_image, value) in pairs {
             let fragment = &fragments[fragment_index];
+            let run = &seq.frames[fragment_index * FRAMES_PER_FRAGMENT..];
             used[fragment_index] = true;
             let record = PairRecord {
                 id: PairRecord::make_id(&seq.scene, &seq.name, frame.number, fragment.first_frame),
@@ -584,6 +618,9 @@ fn prepare_sequence(
                 intrinsics: seq.intrinsics.to_array(),
                 cloud_to_image: cloud_to_image.to_rows(),
                 overlap: value,
+                image_timestamp: frame.timestamp,
+                fragment_first_timestamp: run[0].timestamp,
+                fragment_last_timestamp: run[FRAMES_PER_FRAGMENT - 1].timestamp,
             };
             records.push((split_of(options.dataset, seq, fragment_index), record));
         }

@@ -6,6 +6,8 @@
 //!   matrix in metres, and a `camera-intrinsics.txt` in the folder or its parent (default: the
 //!   7-Scenes depth camera 585, 585, 320, 240).
 //! - **RGB-D Scenes V2**: `imgs/scene_XX/NNNNN-color.png`, `NNNNN-depth.png` and `pc/XX.pose`.
+//!
+//! (TUM RGB-D sequences, listed by timestamp, are read by [`super::tum`] into the same types.)
 
 use super::DataError;
 use crate::geometry::{Intrinsics, Rigid};
@@ -20,6 +22,9 @@ pub struct Frame {
     pub colour: PathBuf,
     pub depth: PathBuf,
     pub camera_to_world: Rigid,
+    /// Capture time in seconds, for datasets that list frames by time (TUM RGB-D: the colour
+    /// image's timestamp); `None` for datasets numbered by file name.
+    pub timestamp: Option<f64>,
 }
 
 /// The frames of one sequence in increasing frame number, all seen by one camera.
@@ -29,8 +34,14 @@ pub struct Sequence {
     pub name: String,
     pub dir: PathBuf,
     pub intrinsics: Intrinsics,
+    /// Depth PNG units per metre: [`MILLIMETRES`] for 7-Scenes and RGB-D Scenes V2, 5000 for TUM
+    /// RGB-D. `matr prepare` converts other scales to the millimetres of CONTRACTS.md.
+    pub depth_scale: f64,
     pub frames: Vec<Frame>,
 }
+
+/// Depth units per metre of millimetre depth PNGs (the prepared folder's unit).
+pub const MILLIMETRES: f64 = 1000.0;
 
 /// Name of the intrinsics file of 7-Scenes-style sequences.
 pub const INTRINSICS_FILE: &str = "camera-intrinsics.txt";
@@ -71,19 +82,29 @@ pub fn read_pose_txt(path: &Path) -> Result<Rigid, DataError> {
 /// The intrinsics of a 7-Scenes-style sequence: `camera-intrinsics.txt` in `dir` or its parent, else
 /// `default`.
 pub fn find_intrinsics(dir: &Path, default: Intrinsics) -> Result<Intrinsics, DataError> {
-    let candidates = [
-        Some(dir.join(INTRINSICS_FILE)),
-        dir.parent().map(|p| p.join(INTRINSICS_FILE)),
-    ];
-    for path in candidates.into_iter().flatten() {
-        if path.is_file() {
-            return Intrinsics::read_file(&path).map_err(|e| DataError::about(&path, e));
-        }
+    match intrinsics_file(dir) {
+        Some(path) => read_intrinsics(&path),
+        None => Ok(default),
     }
-    Ok(default)
 }
 
-fn list_dir(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+/// The `camera-intrinsics.txt` of the sequence folder `dir`, else of its parent, if either exists.
+pub fn intrinsics_file(dir: &Path) -> Option<PathBuf> {
+    [
+        Some(dir.join(INTRINSICS_FILE)),
+        dir.parent().map(|p| p.join(INTRINSICS_FILE)),
+    ]
+    .into_iter()
+    .flatten()
+    .find(|path| path.is_file())
+}
+
+/// Reads a `camera-intrinsics.txt` (a 3×3 K).
+pub fn read_intrinsics(path: &Path) -> Result<Intrinsics, DataError> {
+    Intrinsics::read_file(path).map_err(|e| DataError::about(path, e))
+}
+
+pub(crate) fn list_dir(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut entries = std::fs::read_dir(dir)
         .map_err(|e| DataError::io(dir, e))?
         .map(|entry| entry.map(|e| e.path()).map_err(|e| DataError::io(dir, e)))
@@ -92,7 +113,7 @@ fn list_dir(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     Ok(entries)
 }
 
-fn file_name(path: &Path) -> String {
+pub(crate) fn file_name(path: &Path) -> String {
     path.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default()
@@ -177,6 +198,7 @@ pub fn read_seven_scenes_sequence(
             colour,
             depth,
             camera_to_world: read_pose_txt(&pose)?,
+            timestamp: None,
         });
     }
     Ok(Sequence {
@@ -184,6 +206,7 @@ pub fn read_seven_scenes_sequence(
         name: file_name(dir),
         dir: dir.to_path_buf(),
         intrinsics: find_intrinsics(dir, default)?,
+        depth_scale: MILLIMETRES,
         frames,
     })
 }
@@ -295,9 +318,7 @@ pub fn find_rgbd_v2_sequences(root: &Path) -> Result<Vec<Sequence>, DataError> {
         ));
     }
     let intrinsics = match root.join(INTRINSICS_FILE) {
-        path if path.is_file() => {
-            Intrinsics::read_file(&path).map_err(|e| DataError::about(&path, e))?
-        }
+        path if path.is_file() => read_intrinsics(&path)?,
         _ => Intrinsics::from_array(RGBD_V2_INTRINSICS).expect("valid constant"),
     };
     let mut sequences = Vec::new();
@@ -358,6 +379,7 @@ pub fn find_rgbd_v2_sequences(root: &Path) -> Result<Vec<Sequence>, DataError> {
                 colour,
                 depth,
                 camera_to_world,
+                timestamp: None,
             });
         }
         sequences.push(Sequence {
@@ -365,6 +387,7 @@ pub fn find_rgbd_v2_sequences(root: &Path) -> Result<Vec<Sequence>, DataError> {
             name: scene,
             dir,
             intrinsics,
+            depth_scale: MILLIMETRES,
             frames,
         });
     }

@@ -11,6 +11,9 @@
 //! and val fragments are spread over the whole trajectory.
 //!
 //! RGB-D Scenes V2 (SPEC.md §14.1): by scene, 1–8 train, 9–10 val, 11–14 test.
+//!
+//! TUM RGB-D has no registration split: its sequences train, with val by the fragment rule above
+//! (so nothing goes to test; evaluate on another dataset or prepare a held-out sequence apart).
 
 /// A pair's split.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -62,7 +65,19 @@ pub fn is_seven_scenes_test(scene: &str, sequence: &str) -> bool {
 pub fn seven_scenes_split(scene: &str, sequence: &str, fragment_index: usize) -> Split {
     if is_seven_scenes_test(scene, sequence) {
         Split::Test
-    } else if fragment_index % VAL_EVERY_NTH_FRAGMENT == VAL_EVERY_NTH_FRAGMENT - 1 {
+    } else {
+        train_or_val(fragment_index)
+    }
+}
+
+/// The split of a TUM RGB-D pair whose fragment is the `fragment_index`-th of its sequence.
+pub fn tum_split(fragment_index: usize) -> Split {
+    train_or_val(fragment_index)
+}
+
+/// The train / val rule of the module doc.
+fn train_or_val(fragment_index: usize) -> Split {
+    if fragment_index % VAL_EVERY_NTH_FRAGMENT == VAL_EVERY_NTH_FRAGMENT - 1 {
         Split::Val
     } else {
         Split::Train
@@ -101,6 +116,8 @@ mod tests {
         assert_eq!(rgbd_v2_split("scene_08"), Split::Train);
         assert_eq!(rgbd_v2_split("scene_10"), Split::Val);
         assert_eq!(rgbd_v2_split("scene_14"), Split::Test);
+        assert_eq!(tum_split(3), Split::Train);
+        assert_eq!(tum_split(9), Split::Val);
         // Every sequence number appears once per scene.
         for (scene, train, test) in SEVEN_SCENES_SPLIT {
             assert!(train.iter().all(|s| !test.contains(s)), "{scene}");
