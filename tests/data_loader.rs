@@ -49,7 +49,7 @@ fn image_depth_and_label_as_in_the_files() {
     let r = &ds.records[1];
     assert_eq!((s.height, s.width), (HEIGHT as usize, WIDTH as usize));
     // Grayscale: skimage weights on [0, 1] values, then the mean removed (f64 reference).
-    let rgb = image::open(ds.root.join(&r.image)).unwrap().into_rgb8();
+    let rgb = image::open(ds.roots[0].join(&r.image)).unwrap().into_rgb8();
     let gray: Vec<f64> = rgb
         .pixels()
         .map(|p| (0.2125 * p[0] as f64 + 0.7154 * p[1] as f64 + 0.0721 * p[2] as f64) / 255.0)
@@ -58,9 +58,9 @@ fn image_depth_and_label_as_in_the_files() {
     for (got, g) in s.image.iter().zip(&gray) {
         assert!((*got as f64 - (g - mean)).abs() < 1e-6);
     }
-    let (_, _, mm) = read_depth_mm(&ds.root.join(&r.depth));
+    let (_, _, mm) = read_depth_mm(&ds.roots[0].join(&r.depth));
     assert!(s.depth.iter().zip(&mm).all(|(a, b)| *a == *b as f32));
-    assert_eq!(s.points, read_cloud(&ds.root.join(&r.cloud)));
+    assert_eq!(s.points, read_cloud(&ds.roots[0].join(&r.cloud)));
     assert_eq!(s.transform.to_rows(), r.cloud_to_image);
     assert_eq!(s.intrinsics.to_array(), K);
 }
@@ -68,7 +68,7 @@ fn image_depth_and_label_as_in_the_files() {
 #[test]
 fn max_points_takes_a_seeded_random_subset() {
     let ds = dataset();
-    let all = read_cloud(&ds.root.join(&ds.records[0].cloud));
+    let all = read_cloud(&ds.roots[0].join(&ds.records[0].cloud));
     let cap = LoaderConfig {
         max_points: Some(500),
         ..plain()
@@ -182,7 +182,7 @@ fn ground_truth_correspondences_match_brute_force() {
     for index in [0, 3] {
         let s = load_sample(ds, index, &config, 0).unwrap();
         let r = &ds.records[index];
-        let (w, h, mm) = read_depth_mm(&ds.root.join(&r.depth));
+        let (w, h, mm) = read_depth_mm(&ds.roots[0].join(&r.depth));
         let pixels = back_project_brute(w, h, &mm, K);
         let t = s.transform.to_matrix();
         let cam: Vec<[f64; 3]> = s
@@ -280,8 +280,8 @@ fn background_loader_yields_the_sequential_samples() {
 #[test]
 fn splits_and_missing_files() {
     let ds = dataset();
-    let train = PreparedDataset::open_split(&ds.root, Split::Train).unwrap();
-    let val = PreparedDataset::open_split(&ds.root, Split::Val).unwrap();
+    let train = PreparedDataset::open_split(&ds.roots[0], Split::Train).unwrap();
+    let val = PreparedDataset::open_split(&ds.roots[0], Split::Val).unwrap();
     assert_eq!(train.len() + val.len(), ds.len());
     let mut filtered = ds.clone();
     filtered.filter_min_overlap(0.9);

@@ -47,8 +47,8 @@ pub struct PrepareArgs {
     pub no_rescale: bool,
     /// tum: intrinsics "fx,fy,cx,cy" of every sequence (default: a camera-intrinsics.txt in the
     /// sequence folder or its parent, else the dataset's 525,525,319.5,239.5).
-    #[arg(long, value_parser = parse_intrinsics)]
-    pub intrinsics: Option<Intrinsics>,
+    #[arg(long)]
+    pub intrinsics: Option<String>,
     /// tum: depth PNG units per metre (default 5000, the Kinect sequences of TUM RGB-D).
     #[arg(long)]
     pub depth_scale: Option<f64>,
@@ -117,7 +117,7 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
 
 /// `--intrinsics fx,fy,cx,cy`.
 fn parse_intrinsics(text: &str) -> Result<Intrinsics, String> {
-    let expected = || format!("{text:?}: expected four numbers fx,fy,cx,cy");
+    let expected = || format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy");
     let values: Vec<f64> = text
         .split(',')
         .map(|v| v.trim().parse::<f64>())
@@ -126,7 +126,7 @@ fn parse_intrinsics(text: &str) -> Result<Intrinsics, String> {
     let [fx, fy, cx, cy] = values[..] else {
         return Err(expected());
     };
-    Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("{text:?}: {e}"))
+    Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("--intrinsics {text:?}: {e}"))
 }
 
 /// Reads the TUM sequences of `--root` and says on stderr, per sequence, how its frames were
@@ -137,7 +137,11 @@ fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
         return Err(format!("--depth-scale {depth_scale}: expected a positive number").into());
     }
     let options = TumOptions {
-        intrinsics: args.intrinsics,
+        intrinsics: args
+            .intrinsics
+            .as_deref()
+            .map(parse_intrinsics)
+            .transpose()?,
         depth_scale,
     };
     let sequences = find_tum_sequences(&args.root, &options)?;

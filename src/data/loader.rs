@@ -1,6 +1,7 @@
 //! Prepared folder → training / evaluation samples (SPEC.md §1.2, §6.6).
 //!
-//! A [`PreparedDataset`] is the list of pair records of a folder (optionally one split of it).
+//! A [`PreparedDataset`] is the list of pair records of a folder (optionally one split of it), or
+//! of several folders concatenated.
 //! [`load_sample`] turns record `i` into a [`Sample`]: grayscale image with its mean removed,
 //! depth, intrinsics, cloud (capped at `max_points` by a seeded random permutation), ground truth,
 //! the training-time augmentation, and the pixel–point ground-truth correspondences.
@@ -18,16 +19,23 @@ use crate::geometry::camera::back_project;
 use crate::geometry::{DepthImage, Intrinsics, PointIndex, Rigid};
 use crate::rng::SplitMix64;
 use nalgebra::{Matrix3, Vector3};
+use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::sync::mpsc::{sync_channel, Receiver};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 
-/// The records of a prepared folder; paths in them are relative to `root`.
+/// The records of one or more prepared folders (7-Scenes, TUM, generated scenes … trained
+/// together); the paths of a record are relative to its folder, [`Self::root_of`].
 #[derive(Clone, Debug)]
 pub struct PreparedDataset {
-    pub root: PathBuf,
+    /// The folders, in the order given (one for [`Self::open`]).
+    pub roots: Vec<PathBuf>,
+    /// The pairs, folder by folder in the order of `roots`. They may be edited in place; adding
+    /// or removing goes through the methods here, which keep `folders` in step.
     pub records: Vec<PairRecord>,
+    /// `records[i]` comes from `roots[folders[i]]`.
+    folders: Vec<usize>,
 }
 
 impl PreparedDataset {
@@ -35,7 +43,8 @@ impl PreparedDataset {
     pub fn open(root: &Path) -> Result<Self, DataError> {
         let records = read_metadata(&root.join("metadata.jsonl"))?;
         Ok(PreparedDataset {
-            root: root.to_path_buf(),
+            roots: vec![root.to_path_buf()],
+            folders: vec![0; records.len()],
             records,
         })
     }
@@ -46,26 +55,104 @@ impl PreparedDataset {
         let mut dataset = Self::open(root)?;
         let path = root.join("splits").join(format!("{}.txt", split.name()));
         let text = std::fs::read_to_string(&path).map_err(|e| DataError::io(&path, e))?;
-        let ids: std::collections::HashSet<&str> = text
+        let listed: Vec<&str> = text
             .lines()
             .map(str::trim)
             .filter(|l| !l.is_empty())
             .collect();
-        for id in &ids {
-            if !dataset.records.iter().any(|r| r.id == *id) {
-                return Err(DataError::format(
-                    &path,
-                    format!("id {id} is not in metadata.jsonl"),
-                ));
-            }
+        let known: HashSet<&str> = dataset.records.iter().map(|r| r.id.as_str()).collect();
+        if let Some(id) = listed.iter().find(|id| !known.contains(*id)) {
+            return Err(DataError::format(
+                &path,
+                format!("id {id} is not in metadata.jsonl"),
+            ));
         }
-        dataset.records.retain(|r| ids.contains(r.id.as_str()));
+        let ids: HashSet<&str> = listed.into_iter().collect();
+        dataset.retain(|r| ids.contains(r.id.as_str()));
         Ok(dataset)
+    }
+
+    /// Every pair of several folders, one after the other. With more than one folder every id
+    /// is prefixed by its folder's name, `<folder name>/<id>`, since two folders may hold the
+    /// same scene names (two generated scenes are both `room/seq-01`); a folder given twice, or
+    /// two folders of one name whose ids meet, is an error. A single folder keeps its ids.
+    pub fn open_all(roots: &[PathBuf]) -> Result<Self, DataError> {
+        Self::concat(
+            roots
+                .iter()
+                .map(|r| Self::open(r))
+                .collect::<Result<_, _>>()?,
+        )
+    }
+
+    /// One split of several folders, one after the other, ids as in [`Self::open_all`].
+    pub fn open_split_all(roots: &[PathBuf], split: Split) -> Result<Self, DataError> {
+        Self::concat(
+            roots
+                .iter()
+                .map(|r| Self::open_split(r, split))
+                .collect::<Result<_, _>>()?,
+        )
+    }
+
+    /// Single-folder datasets one after the other (see [`Self::open_all`]).
+    fn concat(parts: Vec<PreparedDataset>) -> Result<Self, DataError> {
+        let mut all = PreparedDataset {
+            roots: Vec::new(),
+            records: Vec::new(),
+            folders: Vec::new(),
+        };
+        let several = parts.len() > 1;
+        // Each id and the folder it came from.
+        let mut seen: HashMap<String, PathBuf> = HashMap::new();
+        for part in parts {
+            let offset = all.roots.len();
+            for (mut record, folder) in part.records.into_iter().zip(part.folders) {
+                let root = &part.roots[folder];
+                if several {
+                    let name = root.file_name().map_or_else(
+                        || root.display().to_string(),
+                        |n| n.to_string_lossy().into_owned(),
+                    );
+                    record.id = format!("{name}/{}", record.id);
+                }
+                if let Some(other) = seen.insert(record.id.clone(), root.clone()) {
+                    return Err(DataError::format(
+                        &root.join("metadata.jsonl"),
+                        format!(
+                            "pair {} is also in {} (the same folder twice, or two folders of \
+                             one name)",
+                            record.id,
+                            other.display()
+                        ),
+                    ));
+                }
+                all.records.push(record);
+                all.folders.push(offset + folder);
+            }
+            all.roots.extend(part.roots);
+        }
+        Ok(all)
+    }
+
+    /// The folder the paths of record `index` are relative to.
+    pub fn root_of(&self, index: usize) -> &Path {
+        &self.roots[self.folders[index]]
     }
 
     /// Keeps the pairs with overlap ≥ `min_overlap` (the 7-Scenes loader's filter, SPEC.md §0).
     pub fn filter_min_overlap(&mut self, min_overlap: f64) {
-        self.records.retain(|r| r.overlap >= min_overlap);
+        self.retain(|r| r.overlap >= min_overlap);
+    }
+
+    fn retain(&mut self, keep: impl Fn(&PairRecord) -> bool) {
+        let records = std::mem::take(&mut self.records);
+        let folders = std::mem::take(&mut self.folders);
+        (self.records, self.folders) = records
+            .into_iter()
+            .zip(folders)
+            .filter(|(r, _)| keep(r))
+            .unzip();
     }
 
     pub fn len(&self) -> usize {
@@ -252,20 +339,18 @@ pub fn load_sample(
     epoch: u64,
 ) -> Result<Sample, DataError> {
     let record = &dataset.records[index];
+    let root = dataset.root_of(index);
     let mut rng = SplitMix64::for_item(config.seed, epoch, index as u64);
-    let image_path = dataset.root.join(&record.image);
-    let depth_path = dataset.root.join(&record.depth);
-    let cloud_path = dataset.root.join(&record.cloud);
+    let image_path = root.join(&record.image);
+    let depth_path = root.join(&record.depth);
+    let cloud_path = root.join(&record.cloud);
 
     let intrinsics = Intrinsics::from_array(record.intrinsics).map_err(|e| {
-        DataError::format(
-            &dataset.root.join("metadata.jsonl"),
-            format!("{}: {e}", record.id),
-        )
+        DataError::format(&root.join("metadata.jsonl"), format!("{}: {e}", record.id))
     })?;
     let mut transform =
         Rigid::from_rows(&record.cloud_to_image).map_err(|e| DataError::NotRigid {
-            path: dataset.root.join("metadata.jsonl"),
+            path: root.join("metadata.jsonl"),
             problem: format!("{}: {e}", record.id),
         })?;
 

@@ -1,6 +1,6 @@
 //! Test support for the data tests: a small analytic RGB-D sequence (the inside of a textured box
-//! room rendered by ray casting) written in the 7-Scenes or RGB-D Scenes V2 layout, the real-data
-//! locator, and brute-force references that share no code with the library.
+//! room rendered by ray casting) written in the 7-Scenes, RGB-D Scenes V2 or TUM RGB-D layout,
+//! and brute-force references that share no code with the library.
 #![allow(dead_code)]
 
 use nalgebra::{Matrix3, Matrix4, Rotation3, UnitQuaternion, Vector3};
@@ -40,10 +40,16 @@ impl Drop for TempDir {
 /// Camera-to-world pose of synthetic frame `i`: the camera turns slowly about the vertical axis
 /// while drifting sideways (0.012 rad and 4 mm per frame), tilted a little.
 pub fn pose(i: usize) -> Matrix4<f64> {
-    let yaw = 0.012 * i as f64;
+    pose_at(i as f64)
+}
+
+/// [`pose`] between frames: yaw and position are linear in the frame position `x`.
+pub fn pose_at(x: f64) -> Matrix4<f64> {
+    let i = x;
+    let yaw = 0.012 * i;
     let r = Rotation3::from_axis_angle(&Vector3::y_axis(), yaw)
         * Rotation3::from_axis_angle(&Vector3::x_axis(), 0.1);
-    let t = Vector3::new(-0.3 + 0.004 * i as f64, 0.1, -0.4 + 0.002 * i as f64);
+    let t = Vector3::new(-0.3 + 0.004 * i, 0.1, -0.4 + 0.002 * i);
     let mut m = Matrix4::identity();
     m.fixed_view_mut::<3, 3>(0, 0).copy_from(r.matrix());
     m.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
@@ -184,6 +190,74 @@ pub fn write_rgbd_v2(root: &Path, scene_number: u32, frames: usize) {
         lines,
     )
     .unwrap();
+}
+
+/// Timestamp of the first synthetic TUM frame (the magnitude of real TUM timestamps).
+pub const TUM_T0: f64 = 1305031229.5;
+/// Frame rate of the synthetic TUM sequence.
+pub const TUM_HZ: f64 = 30.0;
+
+/// Colour timestamp of synthetic TUM frame `i` as written to `rgb.txt` (6 decimals, as TUM).
+pub fn tum_time(i: usize) -> f64 {
+    format!("{:.6}", TUM_T0 + i as f64 / TUM_HZ)
+        .parse()
+        .unwrap()
+}
+
+/// Writes `frames` synthetic frames as a TUM RGB-D sequence `<root>/<name>`: `rgb/<t>.png`,
+/// `depth/<t>.png` in metres × 5000 (each value off the exact 5·mm by −2…2, which rounds back to
+/// the mm), `rgb.txt` / `depth.txt` (depth 4 ms before, at, or after its colour, with comments
+/// and a blank line), and `groundtruth.txt` sampled at 100 Hz, off the frame times, from
+/// [`pose_at`] over the frames' span and one second either side. Returns the sequence folder.
+pub fn write_tum(root: &Path, name: &str, frames: usize) -> PathBuf {
+    let dir = root.join(name);
+    std::fs::create_dir_all(dir.join("rgb")).unwrap();
+    std::fs::create_dir_all(dir.join("depth")).unwrap();
+    let mut rgb_txt = String::from("# color images\n# timestamp filename\n");
+    let mut depth_txt = String::from("# depth maps\n\n# timestamp filename\n");
+    for i in 0..frames {
+        let (mm, rgb) = render(i);
+        let t = format!("{:.6}", tum_time(i));
+        let td = format!("{:.6}", tum_time(i) + 0.004 * ((i % 3) as f64 - 1.0));
+        write_rgb(&dir.join(format!("rgb/{t}.png")), &rgb, WIDTH, HEIGHT);
+        let units: Vec<u16> = mm
+            .iter()
+            .enumerate()
+            .map(|(p, &d)| match d {
+                0 => 0,
+                d => (5 * d as i32 + (p % 5) as i32 - 2) as u16,
+            })
+            .collect();
+        write_depth(&dir.join(format!("depth/{td}.png")), &units, WIDTH, HEIGHT);
+        rgb_txt.push_str(&format!("{t} rgb/{t}.png\n"));
+        depth_txt.push_str(&format!("{td} depth/{td}.png\n"));
+    }
+    std::fs::write(dir.join("rgb.txt"), rgb_txt).unwrap();
+    std::fs::write(dir.join("depth.txt"), depth_txt).unwrap();
+    let mut gt = String::from("# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n");
+    let end = TUM_T0 + frames as f64 / TUM_HZ + 1.0;
+    let mut k = 0;
+    loop {
+        let s = TUM_T0 - 1.0 + 0.0037 + 0.01 * k as f64;
+        if s > end {
+            break;
+        }
+        let m = pose_at((s - TUM_T0) * TUM_HZ);
+        let q = UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+        gt.push_str(&format!(
+            "{s} {} {} {} {} {} {} {}\n",
+            m[(0, 3)],
+            m[(1, 3)],
+            m[(2, 3)],
+            q.i,
+            q.j,
+            q.k,
+            q.w
+        ));
+        k += 1;
+    }
+    std::fs::write(dir.join("groundtruth.txt"), gt).unwrap();
+    dir
 }
 
 /// Reads a (N, 3) float32 .npy with npyz directly.
