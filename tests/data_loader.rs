@@ -297,3 +297,103 @@ fn splits_and_missing_files() {
         .to_string();
     assert!(err.contains("metadata.jsonl"), "{err}");
 }
+
+/// 7-Scenes-style, TUM and a second copy of the 7-Scenes folder (the same ids inside) load as one
+/// dataset: every record as its own folder loads it, ids unique, splits and the overlap filter
+/// kept in step with the folders.
+#[test]
+fn several_prepared_folders_load_together() {
+    let seven = dataset();
+    let tmp = TempDir::new("loader-many");
+    let tum_seq = write_tum(tmp.path(), "desk", 30);
+    std::fs::write(
+        tum_seq.join("camera-intrinsics.txt"),
+        format!("{} 0 {}\n0 {} {}\n0 0 1\n", K[0], K[2], K[1], K[3]),
+    )
+    .unwrap();
+    let tum = tmp.path().join("tum");
+    prepare(
+        &tum_seq,
+        &tum,
+        &[
+            "--dataset",
+            "tum",
+            "--image-stride",
+            "10",
+            "--min-overlap",
+            "0.3",
+        ],
+    );
+    let copy = tmp.path().join("synth2");
+    prepare(
+        &seven.roots[0].parent().unwrap().join("room"),
+        &copy,
+        &[
+            "--dataset",
+            "7scenes",
+            "--image-stride",
+            "10",
+            "--min-overlap",
+            "0.3",
+        ],
+    );
+    let roots = vec![seven.roots[0].clone(), tum.clone(), copy.clone()];
+    let parts: Vec<PreparedDataset> = roots
+        .iter()
+        .map(|r| PreparedDataset::open(r).unwrap())
+        .collect();
+    let all = PreparedDataset::open_all(&roots).unwrap();
+    assert_eq!(all.roots, roots);
+    assert_eq!(all.len(), parts.iter().map(|p| p.len()).sum::<usize>());
+    assert!(parts[1].len() >= 2, "{} TUM pairs", parts[1].len());
+    let mut ids: Vec<&str> = all.records.iter().map(|r| r.id.as_str()).collect();
+    ids.sort();
+    ids.dedup();
+    assert_eq!(ids.len(), all.len(), "ids are unique");
+    // Folder by folder, in order: each record is its folder's, id prefixed by the folder name.
+    let mut i = 0;
+    for (root, part) in roots.iter().zip(&parts) {
+        let name = root.file_name().unwrap().to_str().unwrap();
+        for (j, record) in part.records.iter().enumerate() {
+            assert_eq!(all.root_of(i), root.as_path());
+            assert_eq!(all.records[i].id, format!("{name}/{}", record.id));
+            // The same sample as from the folder alone (id and index aside).
+            let mut from_all = load_sample(&all, i, &plain(), 0).unwrap();
+            let alone = load_sample(part, j, &plain(), 0).unwrap();
+            assert_eq!(from_all.id, format!("{name}/{}", alone.id));
+            (from_all.id, from_all.index) = (alone.id.clone(), alone.index);
+            assert_eq!(from_all, alone);
+            i += 1;
+        }
+    }
+    // Splits of several folders partition their ids; the filter keeps records with their folders.
+    let split_ids: Vec<String> = [Split::Train, Split::Val, Split::Test]
+        .iter()
+        .flat_map(|&s| PreparedDataset::open_split_all(&roots, s).unwrap().records)
+        .map(|r| r.id)
+        .collect();
+    let mut sorted = split_ids.clone();
+    sorted.sort();
+    assert_eq!(sorted, ids);
+    let mut overlaps: Vec<f64> = all.records.iter().map(|r| r.overlap).collect();
+    overlaps.sort_by(f64::total_cmp);
+    let median = overlaps[overlaps.len() / 2];
+    let mut filtered = all.clone();
+    filtered.filter_min_overlap(median);
+    assert!(filtered.len() < all.len() && !filtered.is_empty());
+    for (k, r) in filtered.records.iter().enumerate() {
+        let original = all.records.iter().position(|o| o.id == r.id).unwrap();
+        assert_eq!(filtered.root_of(k), all.root_of(original));
+        assert!(r.overlap >= median);
+    }
+    // One folder keeps its ids; the same folder twice is an error naming it.
+    let one = PreparedDataset::open_all(&roots[1..2]).unwrap();
+    assert_eq!(one.records, parts[1].records);
+    let err = PreparedDataset::open_all(&[tum.clone(), tum.clone()])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&tum.join("metadata.jsonl").display().to_string()) && err.contains("also in"),
+        "{err}"
+    );
+}
