@@ -23,7 +23,11 @@ const CAP: usize = 20_000;
 const CHILD: &str = "MATR_BENCH_BACKBONE";
 
 fn runs() -> usize {
-    std::env::var("MATR_BENCH_RUNS").ok().and_then(|s| s.parse().ok()).filter(|&n| n > 0).unwrap_or(2)
+    std::env::var("MATR_BENCH_RUNS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or(2)
 }
 
 /// Peak resident set of this process (VmHWM), MiB.
@@ -39,7 +43,12 @@ fn peak_mib() -> f64 {
 fn npy_f32(shape: &[u64], data: &[f32]) -> Vec<u8> {
     use npyz::WriterBuilder;
     let mut out = Vec::new();
-    let mut w = npyz::WriteOptions::new().default_dtype().shape(shape).writer(&mut out).begin_nd().unwrap();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(&mut out)
+        .begin_nd()
+        .unwrap();
     w.extend(data.iter().copied()).unwrap();
     w.finish().unwrap();
     out
@@ -48,7 +57,12 @@ fn npy_f32(shape: &[u64], data: &[f32]) -> Vec<u8> {
 fn npy_i64(shape: &[u64], data: &[u32]) -> Vec<u8> {
     use npyz::WriterBuilder;
     let mut out = Vec::new();
-    let mut w = npyz::WriteOptions::new().default_dtype().shape(shape).writer(&mut out).begin_nd().unwrap();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(shape)
+        .writer(&mut out)
+        .begin_nd()
+        .unwrap();
     w.extend(data.iter().map(|&v| v as i64)).unwrap();
     w.finish().unwrap();
     out
@@ -73,30 +87,58 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
     let mut members = Vec::new();
     for (l, pts) in pyramid.points.iter().enumerate() {
         let flat: Vec<f32> = pts.iter().flatten().copied().collect();
-        members.push((format!("points_{l}"), npy_f32(&[pts.len() as u64, 3], &flat)));
+        members.push((
+            format!("points_{l}"),
+            npy_f32(&[pts.len() as u64, 3], &flat),
+        ));
     }
-    for (kind, tables) in [("neighbors", &pyramid.neighbors), ("subsampling", &pyramid.subsampling), ("upsampling", &pyramid.upsampling)] {
+    for (kind, tables) in [
+        ("neighbors", &pyramid.neighbors),
+        ("subsampling", &pyramid.subsampling),
+        ("upsampling", &pyramid.upsampling),
+    ] {
         for (l, t) in tables.iter().enumerate() {
-            members.push((format!("{kind}_{l}"), npy_i64(&[t.rows as u64, t.width as u64], &t.indices)));
+            members.push((
+                format!("{kind}_{l}"),
+                npy_i64(&[t.rows as u64, t.width as u64], &t.indices),
+            ));
         }
     }
     npz::write(out, &members).map_err(|e| e.to_string())?;
     let sizes: Vec<usize> = pyramid.points.iter().map(Vec::len).collect();
     let widths: Vec<usize> = pyramid.neighbors.iter().map(|t| t.width).collect();
-    Ok(format!("fragment of {full} points capped at {CAP}; levels {sizes:?}, neighbour widths {widths:?}"))
+    Ok(format!(
+        "fragment of {full} points capped at {CAP}; levels {sizes:?}, neighbour widths {widths:?}"
+    ))
 }
 
 fn read_graph(path: &Path) -> PointGraph {
-    let members: std::collections::HashMap<String, Vec<u8>> = npz::read(path).unwrap().into_iter().collect();
-    let floats = |k: &str| -> Vec<f32> { npyz::NpyFile::new(&members[k][..]).unwrap().into_vec().unwrap() };
+    let members: std::collections::HashMap<String, Vec<u8>> =
+        npz::read(path).unwrap().into_iter().collect();
+    let floats = |k: &str| -> Vec<f32> {
+        npyz::NpyFile::new(&members[k][..])
+            .unwrap()
+            .into_vec()
+            .unwrap()
+    };
     let table = |k: &str| {
         let f = npyz::NpyFile::new(&members[k][..]).unwrap();
         let width = f.shape()[1] as usize;
         let v: Vec<i64> = f.into_vec().unwrap();
-        (v.iter().map(|&i| i as u32).collect::<Vec<_>>().into(), width)
+        (
+            v.iter().map(|&i| i as u32).collect::<Vec<_>>().into(),
+            width,
+        )
     };
     PointGraph {
-        points: (0..4).map(|l| floats(&format!("points_{l}")).chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect(),
+        points: (0..4)
+            .map(|l| {
+                floats(&format!("points_{l}"))
+                    .chunks_exact(3)
+                    .map(|c| [c[0], c[1], c[2]])
+                    .collect()
+            })
+            .collect(),
         neighbors: (0..4).map(|l| table(&format!("neighbors_{l}"))).collect(),
         subsampling: (0..3).map(|l| table(&format!("subsampling_{l}"))).collect(),
         upsampling: (0..3).map(|l| table(&format!("upsampling_{l}"))).collect(),
@@ -113,18 +155,28 @@ fn child(spec: &str, inputs: &Path) {
     let image = autodiff::Tensor::uniform(&[1, 1, 480, 640], -0.5, 0.5, &mut rng);
     let once = || -> f64 {
         let start = Instant::now();
-        let mut tape = if mode == "train" { autodiff::Tape::new() } else { autodiff::Tape::inference() };
+        let mut tape = if mode == "train" {
+            autodiff::Tape::new()
+        } else {
+            autodiff::Tape::inference()
+        };
         let w = &model.weights;
         let outs = if part == "image" {
             let x = tape.constant(image.clone());
             let f = model.image.forward(&mut tape, w, x).unwrap();
             vec![f.l4, f.f_img]
         } else {
-            let f = model.point.forward(&mut tape, w, graph.as_ref().unwrap()).unwrap();
+            let f = model
+                .point
+                .forward(&mut tape, w, graph.as_ref().unwrap())
+                .unwrap();
             vec![f.stages[3], f.f_pcd]
         };
         if mode == "train" {
-            let sums: Vec<_> = outs.iter().map(|&o| tape.sum(o, &[], false).unwrap()).collect();
+            let sums: Vec<_> = outs
+                .iter()
+                .map(|&o| tape.sum(o, &[], false).unwrap())
+                .collect();
             let loss = tape.add(sums[0], sums[1]).unwrap();
             let mut store = model.weights.params.clone();
             tape.backward(loss, &mut store).unwrap();
@@ -151,12 +203,15 @@ fn measure(cmd: &mut Command) -> Result<(f64, f64), String> {
 }
 
 fn main() {
-    let inputs = std::env::temp_dir().join(format!("matr-bench-backbones-{}.npz", std::process::id()));
+    let inputs =
+        std::env::temp_dir().join(format!("matr-bench-backbones-{}.npz", std::process::id()));
     if let Ok(spec) = std::env::var(CHILD) {
         let path = PathBuf::from(std::env::var("MATR_BENCH_INPUTS").unwrap());
         return child(&spec, &path);
     }
-    let Some(seq) = shared_data::redkitchen_seq01() else { return };
+    let Some(seq) = shared_data::redkitchen_seq01() else {
+        return;
+    };
     match prepare_inputs(&seq, &inputs) {
         Ok(what) => println!("point input: {what}"),
         Err(e) => return eprintln!("cannot build the point input: {e}"),
@@ -165,7 +220,10 @@ fn main() {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/backbones_torch.py");
     let threads = rayon::current_num_threads();
     println!("paper-7scenes, {threads} threads, best of {} runs after a warm-up; peak RSS of the measuring process", runs());
-    println!("{:<34} {:>11} {:>9} {:>11} {:>9} {:>7}", "", "matr ms", "MiB", "torch ms", "MiB", "ratio");
+    println!(
+        "{:<34} {:>11} {:>9} {:>11} {:>9} {:>7}",
+        "", "matr ms", "MiB", "torch ms", "MiB", "ratio"
+    );
     for (part, mode, label) in [
         ("image", "eval", "image backbone 480x640 forward"),
         ("image", "train", "image backbone forward+backward"),
@@ -179,7 +237,14 @@ fn main() {
                 .env("MATR_BENCH_INPUTS", &inputs),
         );
         let theirs = if python.exists() {
-            measure(Command::new(&python).arg(&script).arg(&spec).arg(&inputs).arg(runs().to_string()).arg(threads.to_string()))
+            measure(
+                Command::new(&python)
+                    .arg(&script)
+                    .arg(&spec)
+                    .arg(&inputs)
+                    .arg(runs().to_string())
+                    .arg(threads.to_string()),
+            )
         } else {
             Err("no .venv/bin/python".into())
         };

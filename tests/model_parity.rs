@@ -276,3 +276,29 @@ fn tiny_model_matches_pytorch_forward_and_gradients() {
         failures.join("\n")
     );
 }
+
+/// An inference tape frees intermediates as it goes; the outputs must be the same bits as on a
+/// training tape (and no freed value may be read again).
+#[test]
+fn inference_tape_gives_the_same_outputs() {
+    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
+    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap())).unwrap();
+    let inputs = arrays("inputs.npz");
+    let graph = graph(&inputs);
+    let run = |mut tape: Tape| -> Vec<Tensor> {
+        let image = tape.constant(inputs.floats["image"].clone());
+        let img = model
+            .image
+            .forward(&mut tape, &model.weights, image)
+            .unwrap();
+        let pcd = model
+            .point
+            .forward(&mut tape, &model.weights, &graph)
+            .unwrap();
+        [img.l4, img.f_img, pcd.stages[3], pcd.f_pcd]
+            .iter()
+            .map(|&v| tape.value(v).clone())
+            .collect()
+    };
+    assert_eq!(run(Tape::inference()), run(Tape::new()));
+}

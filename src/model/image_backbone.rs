@@ -3,7 +3,7 @@
 //! bilinear upsampling. Input: the grey, mean-removed image `[1, 1, H, W]`. Outputs: the coarse
 //! map L4 `[1, 4b, H/8, W/8]` and the fine map F_img `[1, out, H, W]` (b = base width).
 
-use super::layers::{BasicBlock, Conv, ConvGn};
+use super::layers::{free, BasicBlock, Conv, ConvGn};
 use super::preset::Preset;
 use super::weights::{Builder, Weights};
 use autodiff::{Error, Tape, Var};
@@ -24,7 +24,8 @@ pub struct ImageBackbone {
     out_proj: Conv,
 }
 
-/// Every named intermediate of one forward pass (for `matr features` and the parity tests).
+/// The named intermediates of one forward pass (for `matr features` and the parity tests). On an
+/// inference tape everything else is freed as soon as it is consumed; these stay.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageFeatures {
     pub e1: Var,
@@ -86,38 +87,63 @@ impl ImageBackbone {
         let shape = tape.get(image, "image_backbone")?.shape().to_vec();
         let (h, wd) = (shape[2], shape[3]);
         let e1 = self.encoder1.forward(tape, w, image)?;
-        let mut e2 = e1;
-        for block in &self.encoder2 {
-            e2 = block.forward(tape, w, e2)?;
-        }
-        let mut e3 = e2;
-        for block in &self.encoder3 {
-            e3 = block.forward(tape, w, e3)?;
-        }
-        let mut e4 = e3;
-        for block in &self.encoder4 {
-            e4 = block.forward(tape, w, e4)?;
-        }
+        let stage = |tape: &mut Tape, blocks: &[BasicBlock; 2], x: Var| -> Result<Var, Error> {
+            let mid = blocks[0].forward(tape, w, x)?;
+            let out = blocks[1].forward(tape, w, mid)?;
+            free(tape, &[mid]);
+            Ok(out)
+        };
+        let e2 = stage(tape, &self.encoder2, e1)?;
+        let e3 = stage(tape, &self.encoder3, e2)?;
+        let e4 = stage(tape, &self.encoder4, e3)?;
         let l4 = self.decoder4_1.forward(tape, w, e4)?;
-        // D3: up(L4) + lateral(E3) → ConvGN → plain conv.
-        let up = tape.resize_bilinear(l4, h / 4, wd / 4)?;
-        let lateral = self.decoder3_1.forward(tape, w, e3)?;
-        let l3 = tape.add(up, lateral)?;
-        let l3 = self.decoder3_2.0.forward(tape, w, l3)?;
-        let l3 = self.decoder3_2.1.forward(tape, w, l3)?;
-        // D2, the same at half resolution.
-        let up = tape.resize_bilinear(l3, h / 2, wd / 2)?;
-        let lateral = self.decoder2_1.forward(tape, w, e2)?;
-        let l2 = tape.add(up, lateral)?;
-        let l2 = self.decoder2_2.0.forward(tape, w, l2)?;
-        let l2 = self.decoder2_2.1.forward(tape, w, l2)?;
+        // Each decoder level: up(coarser) + lateral(skip) → ConvGN → plain conv; on an inference
+        // tape every intermediate is freed as soon as it is consumed.
+        let level = |tape: &mut Tape,
+                     coarse: Var,
+                     skip: Var,
+                     lateral: &Conv,
+                     pair: &(ConvGn, Conv),
+                     size: (usize, usize)|
+         -> Result<Var, Error> {
+            let up = tape.resize_bilinear(coarse, size.0, size.1)?;
+            let lat = lateral.forward(tape, w, skip)?;
+            let sum = tape.add(up, lat)?;
+            free(tape, &[up, lat]);
+            let a = pair.0.forward(tape, w, sum)?;
+            free(tape, &[sum]);
+            let out = pair.1.forward(tape, w, a)?;
+            free(tape, &[a]);
+            Ok(out)
+        };
+        let l3 = level(
+            tape,
+            l4,
+            e3,
+            &self.decoder3_1,
+            &self.decoder3_2,
+            (h / 4, wd / 4),
+        )?;
+        let l2 = level(
+            tape,
+            l3,
+            e2,
+            &self.decoder2_1,
+            &self.decoder2_2,
+            (h / 2, wd / 2),
+        )?;
         // D1: lateral(E1) + L2 at half resolution, then up to full resolution.
         let lateral = self.decoder1_1.forward(tape, w, e1)?;
-        let l1 = tape.add(lateral, l2)?;
-        let l1 = tape.resize_bilinear(l1, h, wd)?;
-        let l1 = self.decoder1_2.0.forward(tape, w, l1)?;
-        let l1 = self.decoder1_2.1.forward(tape, w, l1)?;
-        let f_img = self.out_proj.forward(tape, w, l1)?;
+        let sum = tape.add(lateral, l2)?;
+        free(tape, &[lateral]);
+        let up = tape.resize_bilinear(sum, h, wd)?;
+        free(tape, &[sum]);
+        let a = self.decoder1_2.0.forward(tape, w, up)?;
+        free(tape, &[up]);
+        let b = self.decoder1_2.1.forward(tape, w, a)?;
+        free(tape, &[a]);
+        let f_img = self.out_proj.forward(tape, w, b)?;
+        free(tape, &[b]);
         Ok(ImageFeatures {
             e1,
             e2,

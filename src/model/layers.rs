@@ -12,6 +12,14 @@ pub const LEAKY_SLOPE: f32 = 0.2;
 /// GroupNorm / LayerNorm epsilon.
 pub const NORM_EPS: f32 = 1e-5;
 
+/// Frees intermediates on an inference tape once their consumers exist (a training tape keeps
+/// them: backward reads them), so a forward pass holds only a few maps at a time.
+pub fn free(tape: &mut Tape, vars: &[Var]) {
+    if !tape.is_training() {
+        vars.iter().for_each(|&v| tape.release(v));
+    }
+}
+
 /// The group count of a GroupNorm over `channels`: the largest of 32, 16, 8, 4, 2 that divides
 /// it with at least 8 channels per group. Below 16 channels no such count exists and the
 /// reference would fail; matr then uses one group (a decision: presets never go that narrow).
@@ -124,10 +132,13 @@ impl ConvGn {
     }
 
     pub fn forward(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
-        let y = self.conv.forward(tape, w, x)?;
-        let y = self.norm.forward(tape, w, y)?;
+        let c = self.conv.forward(tape, w, x)?;
+        let y = self.norm.forward(tape, w, c)?;
+        free(tape, &[c]);
         if self.act {
-            tape.leaky_relu(y, LEAKY_SLOPE)
+            let a = tape.leaky_relu(y, LEAKY_SLOPE)?;
+            free(tape, &[y]);
+            Ok(a)
         } else {
             Ok(y)
         }
@@ -157,14 +168,21 @@ impl BasicBlock {
     }
 
     pub fn forward(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
-        let r = self.conv1.forward(tape, w, x)?;
-        let r = self.conv2.forward(tape, w, r)?;
+        let r1 = self.conv1.forward(tape, w, x)?;
+        let r = self.conv2.forward(tape, w, r1)?;
+        free(tape, &[r1]);
         let s = match &self.shortcut {
             Some(proj) => proj.forward(tape, w, x)?,
             None => x,
         };
         let y = tape.add(r, s)?;
-        tape.leaky_relu(y, LEAKY_SLOPE)
+        free(tape, &[r]);
+        if s != x {
+            free(tape, &[s]);
+        }
+        let out = tape.leaky_relu(y, LEAKY_SLOPE)?;
+        free(tape, &[y]);
+        Ok(out)
     }
 }
 
