@@ -4,6 +4,7 @@
 //! - [`preset`]: every constant of a model, from `presets/`;
 //! - [`weights`] and [`npz`]: parameters and buffers, `.npz` files with a `matr_config` entry;
 //! - [`layers`]: convolutions, linear maps, group norms, BasicBlock, Unary;
+//! - [`loss`]: the circle losses (coarse, overlap-scaled; fine, on sampled pairs);
 //! - [`image_backbone`]: ResNet-FPN → L4 and F_img;
 //! - [`kpconv`] and [`point_backbone`]: rigid KPConv, KPFCNN → S1..S4 and F_pcd;
 //! - [`transformer`]: the fusion transformer;
@@ -12,6 +13,7 @@
 pub mod image_backbone;
 pub mod kpconv;
 pub mod layers;
+pub mod loss;
 pub mod npz;
 pub mod patch_pyramid;
 pub mod point_backbone;
