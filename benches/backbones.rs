@@ -6,6 +6,10 @@
 //! wall time of MATR_BENCH_RUNS (default 2) after a warm-up, and the peak resident memory of the
 //! process that ran it (each measurement runs in a fresh child process, so peaks do not mix).
 //!
+//! A last row times all four networks together (both backbones, the fusion transformer and the
+//! patch pyramid; no matching or losses), matr only. `MATR_BENCH_PRESET=cpu` measures another
+//! preset (default paper-7scenes; the PyTorch side reads the same preset file).
+//!
 //! Run: `cargo bench --bench backbones` (needs the shared data; PyTorch side when .venv exists).
 
 use matr::data::prepare::fuse_fragment;
@@ -21,6 +25,10 @@ mod shared_data;
 
 const CAP: usize = 20_000;
 const CHILD: &str = "MATR_BENCH_BACKBONE";
+
+fn preset_name() -> String {
+    std::env::var("MATR_BENCH_PRESET").unwrap_or_else(|_| "paper-7scenes".into())
+}
 
 fn runs() -> usize {
     std::env::var("MATR_BENCH_RUNS")
@@ -81,7 +89,7 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
         let order = rng.permutation(points.len());
         points = order[..CAP].iter().map(|&i| points[i]).collect();
     }
-    let preset = Preset::load("paper-7scenes").map_err(|e| e.to_string())?;
+    let preset = Preset::load(&preset_name()).map_err(|e| e.to_string())?;
     let config = PyramidConfig::with_limits(preset.default_neighbor_limits.clone());
     let pyramid = build_pyramid(&points, &config).map_err(|e| e.to_string())?;
     let mut members = Vec::new();
@@ -148,11 +156,12 @@ fn read_graph(path: &Path) -> PointGraph {
 /// One measurement in this (child) process: prints `ms peak_mib`.
 fn child(spec: &str, inputs: &Path) {
     let (part, mode) = spec.split_once(':').expect("part:mode");
-    let preset = Preset::load("paper-7scenes").unwrap();
+    let preset = Preset::load(&preset_name()).unwrap();
     let model = Model::new(&preset, 7351);
-    let graph = (part == "point").then(|| read_graph(inputs));
+    let graph = (part != "image").then(|| read_graph(inputs));
     let mut rng = matr::rng::SplitMix64::new(1);
-    let image = autodiff::Tensor::uniform(&[1, 1, 480, 640], -0.5, 0.5, &mut rng);
+    let (h, w) = (preset.image.height, preset.image.width);
+    let image = autodiff::Tensor::uniform(&[1, 1, h, w], -0.5, 0.5, &mut rng);
     let once = || -> f64 {
         let start = Instant::now();
         let mut tape = if mode == "train" {
@@ -219,16 +228,22 @@ fn main() {
     let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/backbones_torch.py");
     let threads = rayon::current_num_threads();
-    println!("paper-7scenes, {threads} threads, best of {} runs after a warm-up; peak RSS of the measuring process", runs());
+    println!(
+        "{}, {threads} threads, best of {} runs after a warm-up; peak RSS of the measuring process",
+        preset_name(),
+        runs()
+    );
     println!(
         "{:<34} {:>11} {:>9} {:>11} {:>9} {:>7}",
         "", "matr ms", "MiB", "torch ms", "MiB", "ratio"
     );
     for (part, mode, label) in [
-        ("image", "eval", "image backbone 480x640 forward"),
+        ("image", "eval", "image backbone forward"),
         ("image", "train", "image backbone forward+backward"),
         ("point", "eval", "point backbone forward"),
         ("point", "train", "point backbone forward+backward"),
+        ("all", "eval", "all four networks forward"),
+        ("all", "train", "all four networks forward+backward"),
     ] {
         let spec = format!("{part}:{mode}");
         let ours = measure(
@@ -236,7 +251,10 @@ fn main() {
                 .env(CHILD, &spec)
                 .env("MATR_BENCH_INPUTS", &inputs),
         );
-        let theirs = if python.exists() {
+        // The PyTorch reference has no "all" measurement (an empty error prints nothing).
+        let theirs = if part == "all" {
+            Err(String::new())
+        } else if python.exists() {
             measure(
                 Command::new(&python)
                     .arg(&script)
@@ -258,8 +276,9 @@ fn main() {
         };
         println!("{label:<34} {} {} {ratio}", cell(&ours), cell(&theirs));
         for (who, r) in [("matr", &ours), ("torch", &theirs)] {
-            if let Err(e) = r {
-                eprintln!("  {who}: {e}");
+            match r {
+                Err(e) if !e.is_empty() => eprintln!("  {who}: {e}"),
+                _ => {}
             }
         }
     }

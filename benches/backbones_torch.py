@@ -20,12 +20,13 @@ spec, inputs, runs, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sy
 part, mode = spec.split(":")
 torch.set_num_threads(threads)
 torch.manual_seed(0)
-text = open(os.path.join(HERE, "..", "presets", "paper-7scenes.json")).read()
+name = os.environ.get("MATR_BENCH_PRESET", "paper-7scenes")
+text = open(os.path.join(HERE, "..", "presets", f"{name}.json")).read()
 preset = json.loads("\n".join("" if l.strip().startswith("//") else l for l in text.splitlines()))
 
 if part == "image":
     net = gm.ImageBackbone(preset["image"])
-    x = torch.rand(1, 1, 480, 640) - 0.5
+    x = torch.rand(1, 1, preset["image"]["height"], preset["image"]["width"]) - 0.5
     run = lambda: sum(t.sum() for t in net(x, lambda n, t: t))
 else:
     net = gm.PointBackbone(preset["point"])
