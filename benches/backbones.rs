@@ -48,7 +48,8 @@ fn peak_mib() -> f64 {
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }
 
-fn npy_f32(shape: &[u64], data: &[f32]) -> Vec<u8> {
+/// `.npy` bytes of `data` with `shape` (f32 points, i64 tables as NumPy expects them).
+fn npy<T: npyz::AutoSerialize>(shape: &[u64], data: impl Iterator<Item = T>) -> Vec<u8> {
     use npyz::WriterBuilder;
     let mut out = Vec::new();
     let mut w = npyz::WriteOptions::new()
@@ -57,21 +58,7 @@ fn npy_f32(shape: &[u64], data: &[f32]) -> Vec<u8> {
         .writer(&mut out)
         .begin_nd()
         .unwrap();
-    w.extend(data.iter().copied()).unwrap();
-    w.finish().unwrap();
-    out
-}
-
-fn npy_i64(shape: &[u64], data: &[u32]) -> Vec<u8> {
-    use npyz::WriterBuilder;
-    let mut out = Vec::new();
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(shape)
-        .writer(&mut out)
-        .begin_nd()
-        .unwrap();
-    w.extend(data.iter().map(|&v| v as i64)).unwrap();
+    w.extend(data).unwrap();
     w.finish().unwrap();
     out
 }
@@ -97,7 +84,7 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
         let flat: Vec<f32> = pts.iter().flatten().copied().collect();
         members.push((
             format!("points_{l}"),
-            npy_f32(&[pts.len() as u64, 3], &flat),
+            npy(&[pts.len() as u64, 3], flat.into_iter()),
         ));
     }
     for (kind, tables) in [
@@ -108,7 +95,10 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
         for (l, t) in tables.iter().enumerate() {
             members.push((
                 format!("{kind}_{l}"),
-                npy_i64(&[t.rows as u64, t.width as u64], &t.indices),
+                npy(
+                    &[t.rows as u64, t.width as u64],
+                    t.indices.iter().map(|&v| v as i64),
+                ),
             ));
         }
     }
