@@ -169,7 +169,6 @@ fn influences_pk(h: &Tensor) -> Tensor {
 struct Geometry {
     k: usize,
     table: Arc<[u32]>,
-    table_usize: Vec<usize>,
     h_mkp: Arc<Tensor>,
     h_mpk: Tensor,
     counts: Tensor,
@@ -190,11 +189,6 @@ impl Geometry {
             .collect();
         Geometry {
             k,
-            table_usize: if composed {
-                table.iter().map(|&j| j as usize).collect()
-            } else {
-                Vec::new()
-            },
             table: table.into(),
             h_mpk: if composed {
                 influences_pk(&h)
@@ -218,7 +212,7 @@ fn kpconv(
 ) -> Result<Var, Error> {
     let (m, cin) = (geo.counts.numel(), t.value(x).shape()[1]);
     let agg = if composed {
-        let f = t.gather_rows(x, &geo.table_usize)?;
+        let f = t.gather_rows(x, geo.table.clone())?;
         let f = t.reshape(f, &[m, geo.k, cin])?;
         let h = t.constant(geo.h_mpk.clone());
         t.matmul(h, f, false, false)?
@@ -384,7 +378,7 @@ impl Residual {
         let r = self.conv.kpconv(t, store, r, geo)?;
         let r = self.unary2.unary(t, store, r, false)?;
         let mut s = if self.strided {
-            t.gather_max(x, &geo.table_usize, geo.k)?
+            t.gather_max(x, &geo.table, geo.k)?
         } else {
             x
         };
@@ -398,18 +392,13 @@ impl Residual {
 
 fn chain_case(retain: bool, runs: usize) -> Result<(f64, f64), Error> {
     let mut rng = SplitMix64::new(21);
-    // neighbors[l] and subsampling[l] (queries l + 1, supports l); gather_max reads the usize
-    // copy of the subsampling tables.
+    // neighbors[l] and subsampling[l] (queries l + 1, supports l).
     let neighbours: Vec<Geometry> = LEVELS
         .iter()
         .map(|&n| Geometry::new(&mut rng, n, n, CHAIN_K, false))
         .collect();
     let subsampling: Vec<Geometry> = (0..3)
-        .map(|l| {
-            let mut g = Geometry::new(&mut rng, LEVELS[l + 1], LEVELS[l], CHAIN_K, false);
-            g.table_usize = g.table.iter().map(|&j| j as usize).collect();
-            g
-        })
+        .map(|l| Geometry::new(&mut rng, LEVELS[l + 1], LEVELS[l], CHAIN_K, false))
         .collect();
     let mut store = ParamStore::new();
     let enc1_1 = Layer::new(&mut store, &mut rng, 64, KERNEL_POINTS);

@@ -21,6 +21,14 @@ pub enum Error {
     Invalid { op: &'static str, detail: String },
     /// A value was released (inference mode) or freed by `backward` and then used again.
     Released { op: &'static str, var: u32 },
+    /// A variable used on a tape that did not make it, or on its tape after the backward pass
+    /// that consumed it (tape ids are never reused).
+    ForeignVar {
+        op: &'static str,
+        var: u32,
+        var_tape: u32,
+        tape: u32,
+    },
 }
 
 impl fmt::Display for Error {
@@ -44,6 +52,16 @@ impl fmt::Display for Error {
             Error::Released { op, var } => write!(
                 f,
                 "{op}: the value of variable {var} was released or consumed by backward"
+            ),
+            Error::ForeignVar {
+                op,
+                var,
+                var_tape,
+                tape,
+            } => write!(
+                f,
+                "{op}: variable {var} belongs to tape {var_tape}, not to this tape ({tape}; \
+                 a tape gets a new id at every backward)"
             ),
         }
     }

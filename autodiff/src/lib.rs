@@ -25,5 +25,7 @@ mod tensor;
 pub use error::Error;
 pub use optim::{Adam, StepLr};
 pub use params::{ParamId, ParamStore};
+#[doc(hidden)]
+pub use tape::recordable_ops;
 pub use tape::{Conv2d, Grads, Tape, Var};
 pub use tensor::Tensor;

@@ -4,18 +4,43 @@
 //! Every op is a method returning `Result<Var, Error>`; its forward kernel lives in `ops/*`,
 //! its derivative in `backward.rs`.
 
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::Arc;
+
 use crate::ops::{conv, elementwise as ew, index, matmul, norm, reduce, resize, shape};
 use crate::{Error, ParamId, ParamStore, Tensor};
 
-/// A node of a [`Tape`]; only meaningful on the tape that created it.
+/// A node of a [`Tape`]. It carries the id of the tape that created it, so using it on another
+/// tape (or on this one after `backward` consumed its pass) is an error instead of a silent
+/// read of whatever node has the same position there.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub struct Var(pub(crate) u32);
+pub struct Var {
+    pub(crate) id: u32,
+    pub(crate) tape: u32,
+}
 
 impl Var {
     /// Position on the tape (creation order).
     pub fn index(self) -> usize {
-        self.0 as usize
+        self.id as usize
     }
+}
+
+/// Ids handed to tapes (and to a tape again after each backward): never reused in a process.
+static NEXT_TAPE_ID: AtomicU32 = AtomicU32::new(1);
+
+/// Names of every op a tape can record for backward (the [`Op`] variants but the leaves), for
+/// the test that every one of them has a PyTorch fixture.
+#[doc(hidden)]
+pub fn recordable_ops() -> impl Iterator<Item = &'static str> {
+    OP_NAMES
+        .iter()
+        .copied()
+        .filter(|n| !["Constant", "Input", "Param"].contains(n))
+}
+
+fn fresh_tape_id() -> u32 {
+    NEXT_TAPE_ID.fetch_add(1, Ordering::Relaxed)
 }
 
 /// Convolution geometry (square stride/padding/dilation on both spatial axes, as in SPEC §2).
@@ -55,166 +80,90 @@ pub(crate) enum GroupLayout {
     Points,
 }
 
-/// The recorded operation of a node: its inputs and whatever its derivative needs besides the
-/// input and output values.
-#[derive(Clone, Debug)]
-pub(crate) enum Op {
+/// Declares [`Op`] and, from the same list, the name of every variant ([`OP_NAMES`],
+/// `Op::name`), so that the fixture-coverage test follows the enum instead of a hand-kept list.
+macro_rules! ops {
+    ($($(#[$meta:meta])* $name:ident $({ $($field:ident: $ty:ty),* $(,)? })?,)*) => {
+        /// The recorded operation of a node: its inputs and exactly the values its derivative
+        /// reads (shared tensors, not copies), so the tape itself may drop any node's value
+        /// once the forward pass no longer needs it.
+        #[derive(Clone, Debug)]
+        pub(crate) enum Op {
+            $($(#[$meta])* $name $({ $($field: $ty),* })?,)*
+        }
+
+        /// Names of all [`Op`] variants, in declaration order.
+        pub(crate) const OP_NAMES: &[&str] = &[$(stringify!($name)),*];
+
+        impl Op {
+            pub(crate) fn name(&self) -> &'static str {
+                match self {
+                    $(Op::$name { .. } => stringify!($name),)*
+                }
+            }
+        }
+    };
+}
+
+ops! {
     /// No gradient flows through (constants, `stop_gradient`, anything on an inference tape).
     Constant,
     /// A leaf whose gradient is returned in [`Grads`].
     Input,
     /// A leaf whose gradient is added to the parameter store.
-    Param(ParamId),
-    MatMul {
-        a: Var,
-        b: Var,
-        trans_a: bool,
-        trans_b: bool,
-    },
-    Linear {
-        x: Var,
-        w: Var,
-        b: Option<Var>,
-    },
-    Conv2d {
-        x: Var,
-        w: Var,
-        b: Option<Var>,
-        cfg: Conv2d,
-    },
-    ResizeBilinear {
-        x: Var,
-    },
-    Add {
-        a: Var,
-        b: Var,
-    },
-    Sub {
-        a: Var,
-        b: Var,
-    },
-    Mul {
-        a: Var,
-        b: Var,
-    },
-    Div {
-        a: Var,
-        b: Var,
-    },
-    Scale {
-        x: Var,
-        factor: f32,
-    },
-    AddScalar {
-        x: Var,
-    },
+    Param { id: ParamId },
+    MatMul { a: Var, b: Var, trans_a: bool, trans_b: bool, a_val: Tensor, b_val: Tensor },
+    Linear { x: Var, w: Var, b: Option<Var>, x_val: Tensor, w_val: Tensor },
+    Conv2d { x: Var, w: Var, b: Option<Var>, cfg: Conv2d, x_val: Tensor, w_val: Tensor },
+    ResizeBilinear { x: Var, in_shape: Vec<usize> },
+    Add { a: Var, b: Var, a_shape: Vec<usize>, b_shape: Vec<usize> },
+    Sub { a: Var, b: Var, a_shape: Vec<usize>, b_shape: Vec<usize> },
+    /// `a_val` is kept only when b needs a gradient, `b_val` only when a does.
+    Mul { a: Var, b: Var, a_shape: Vec<usize>, b_shape: Vec<usize>, a_val: Option<Tensor>, b_val: Option<Tensor> },
+    /// `y` (the quotient) is kept only when b needs a gradient.
+    Div { a: Var, b: Var, a_shape: Vec<usize>, b_val: Tensor, y: Option<Tensor> },
+    Scale { x: Var, factor: f32 },
+    AddScalar { x: Var },
     /// Sum (and mean, with `scale` = 1/count) over `axes`; `keep_shape` is the output shape
     /// with reduced axes kept as 1.
-    Sum {
-        x: Var,
-        keep_shape: Vec<usize>,
-        scale: f32,
-    },
+    Sum { x: Var, in_shape: Vec<usize>, keep_shape: Vec<usize>, scale: f32 },
     /// `argmax[o]` = flat input index chosen for output element `o`.
-    Max {
-        x: Var,
-        argmax: Vec<usize>,
-    },
-    Relu {
-        x: Var,
-    },
-    LeakyRelu {
-        x: Var,
-        slope: f32,
-    },
-    Exp {
-        x: Var,
-    },
-    Log {
-        x: Var,
-    },
-    Sqrt {
-        x: Var,
-    },
-    Softplus {
-        x: Var,
-    },
-    LogSumExp {
-        x: Var,
-        axis: usize,
-    },
-    Softmax {
-        x: Var,
-        axis: usize,
-    },
-    LayerNorm {
-        x: Var,
-        w: Var,
-        b: Var,
-        mean: Vec<f32>,
-        rstd: Vec<f32>,
-    },
+    Max { x: Var, in_shape: Vec<usize>, argmax: Vec<usize> },
+    Relu { x: Var, y: Tensor },
+    LeakyRelu { x: Var, slope: f32, x_val: Tensor },
+    Exp { x: Var, y: Tensor },
+    Log { x: Var, x_val: Tensor },
+    Sqrt { x: Var, y: Tensor },
+    Softplus { x: Var, x_val: Tensor },
+    LogSumExp { x: Var, axis: usize, x_val: Tensor, y: Tensor },
+    Softmax { x: Var, axis: usize, y: Tensor },
+    LayerNorm { x: Var, w: Var, b: Var, x_val: Tensor, w_val: Tensor, mean: Vec<f32>, rstd: Vec<f32> },
     GroupNorm {
         x: Var,
         w: Var,
         b: Var,
         layout: GroupLayout,
         groups: usize,
+        x_val: Tensor,
+        w_val: Tensor,
         mean: Vec<f32>,
         rstd: Vec<f32>,
     },
-    Concat {
-        xs: Vec<Var>,
-        axis: usize,
-    },
-    Slice {
-        x: Var,
-        axis: usize,
-        start: usize,
-    },
-    Reshape {
-        x: Var,
-    },
-    Permute {
-        x: Var,
-        perm: Vec<usize>,
-    },
+    /// `lens[i]` = extent of input i along `axis`.
+    Concat { xs: Vec<Var>, axis: usize, lens: Vec<usize> },
+    Slice { x: Var, axis: usize, start: usize, in_shape: Vec<usize> },
+    Reshape { x: Var, in_shape: Vec<usize> },
+    Permute { x: Var, perm: Vec<usize> },
     /// Row gather; `idx[i] == rows` selects a zero row (sentinel).
-    GatherRows {
-        x: Var,
-        idx: Vec<usize>,
-    },
-    /// `argmax[m·C + c]` = source row, or `usize::MAX` when a sentinel's zero won.
-    GatherMax {
-        x: Var,
-        argmax: Vec<usize>,
-    },
+    GatherRows { x: Var, idx: Arc<[u32]>, in_shape: Vec<usize> },
+    /// `argmax[m·C + c]` = source row, or `index::SENTINEL_WON` when a sentinel's zero won.
+    GatherMax { x: Var, argmax: Vec<u32>, in_shape: Vec<usize> },
     /// Weighted neighbour sums; the weights are constants (geometry), only x gets a gradient.
-    NeighborSum {
-        x: Var,
-        table: std::sync::Arc<[u32]>,
-        k: usize,
-        weights: std::sync::Arc<Tensor>,
-    },
-    L2Normalize {
-        x: Var,
-        axis: usize,
-        eps: f32,
-    },
-    Clamp {
-        x: Var,
-        min: f32,
-        max: f32,
-    },
-    MaskedFill {
-        x: Var,
-        mask: Vec<bool>,
-    },
-    Where {
-        mask: Vec<bool>,
-        a: Var,
-        b: Var,
-    },
+    NeighborSum { x: Var, table: Arc<[u32]>, k: usize, weights: Arc<Tensor>, n: usize },
+    L2Normalize { x: Var, axis: usize, eps: f32, x_val: Tensor, y: Tensor },
+    Clamp { x: Var, min: f32, max: f32, x_val: Tensor },
+    MaskedFill { x: Var, mask: Vec<bool> },
+    Where { mask: Vec<bool>, a: Var, b: Var },
 }
 
 impl Op {
@@ -222,33 +171,35 @@ impl Op {
     pub(crate) fn inputs(&self) -> Vec<Var> {
         use Op::*;
         match self {
-            Constant | Input | Param(_) => vec![],
-            MatMul { a, b, .. } | Add { a, b } | Sub { a, b } | Mul { a, b } | Div { a, b } => {
-                vec![*a, *b]
-            }
-            Where { a, b, .. } => vec![*a, *b],
-            Linear { x, w, b } | Conv2d { x, w, b, .. } => {
+            Constant | Input | Param { .. } => vec![],
+            MatMul { a, b, .. }
+            | Add { a, b, .. }
+            | Sub { a, b, .. }
+            | Mul { a, b, .. }
+            | Div { a, b, .. }
+            | Where { a, b, .. } => vec![*a, *b],
+            Linear { x, w, b, .. } | Conv2d { x, w, b, .. } => {
                 let mut v = vec![*x, *w];
                 v.extend(b);
                 v
             }
             LayerNorm { x, w, b, .. } | GroupNorm { x, w, b, .. } => vec![*x, *w, *b],
             Concat { xs, .. } => xs.clone(),
-            ResizeBilinear { x }
+            ResizeBilinear { x, .. }
             | Scale { x, .. }
             | AddScalar { x }
             | Sum { x, .. }
             | Max { x, .. }
-            | Relu { x }
+            | Relu { x, .. }
             | LeakyRelu { x, .. }
-            | Exp { x }
-            | Log { x }
-            | Sqrt { x }
-            | Softplus { x }
+            | Exp { x, .. }
+            | Log { x, .. }
+            | Sqrt { x, .. }
+            | Softplus { x, .. }
             | LogSumExp { x, .. }
             | Softmax { x, .. }
             | Slice { x, .. }
-            | Reshape { x }
+            | Reshape { x, .. }
             | Permute { x, .. }
             | GatherRows { x, .. }
             | GatherMax { x, .. }
@@ -262,7 +213,7 @@ impl Op {
 
 pub(crate) struct Node {
     pub(crate) op: Op,
-    /// `None` once released (inference) or consumed by backward.
+    /// `None` once released or consumed by backward.
     pub(crate) value: Option<Tensor>,
     /// Whether some gradient-carrying leaf (input or param) is upstream of this node.
     pub(crate) needs_grad: bool,
@@ -270,34 +221,52 @@ pub(crate) struct Node {
 
 /// A recording of one forward pass.
 ///
-/// * [`Tape::new`] (training): every op is recorded with what its derivative needs, and all
-///   values stay alive until [`Tape::backward`], which frees each value as soon as the reverse
-///   walk has passed it and leaves the tape empty (read the loss before calling it).
+/// * [`Tape::new`] (training): every op is recorded with (shared references to) exactly the
+///   values its derivative reads. Node values can be freed at any time with [`Tape::release`],
+///   [`Tape::retain_only`] (keep just a block's outputs and skips) or [`Tape::take`] without
+///   affecting the gradients: what backward needs lives in the ops. [`Tape::backward`] frees
+///   each op as soon as the reverse walk has passed it and leaves the tape empty.
 /// * [`Tape::inference`]: nothing is recorded for backward (every result is a constant, no
-///   saved statistics are kept for gradients) and the caller frees intermediates as early as it
-///   likes with [`Tape::release`], [`Tape::retain_only`] (keep just a block's outputs) or
-///   [`Tape::take`]; using a released variable afterwards is an `Error::Released`.
+///   saved values or statistics), so a released value is gone for good.
+///
+/// Using a released variable afterwards is an `Error::Released`; using a variable of another
+/// tape (or of this one before its last backward) is an `Error::ForeignVar`.
 pub struct Tape {
     pub(crate) nodes: Vec<Node>,
     training: bool,
+    /// Stamped on every `Var` this tape hands out; renewed by backward.
+    id: u32,
 }
 
 /// Gradients of one backward pass with respect to the tape's `input` leaves.
 #[derive(Debug, Default)]
 pub struct Grads {
     pub(crate) grads: Vec<Option<Tensor>>,
+    /// Id of the tape pass the variables belong to.
+    pub(crate) tape: u32,
 }
 
 impl Grads {
     /// The gradient of an `input` leaf; `None` for constants, params (their gradient is in the
-    /// store), intermediates, and inputs the output does not depend on.
+    /// store), intermediates, and inputs the output does not depend on. Panics if `v` is not a
+    /// variable of the pass these gradients came from.
     pub fn wrt(&self, v: Var) -> Option<&Tensor> {
+        self.check(v);
         self.grads.get(v.index()).and_then(Option::as_ref)
     }
 
-    /// Moves a gradient out.
+    /// Moves a gradient out (same conditions as [`Grads::wrt`]).
     pub fn take(&mut self, v: Var) -> Option<Tensor> {
+        self.check(v);
         self.grads.get_mut(v.index()).and_then(Option::take)
+    }
+
+    fn check(&self, v: Var) {
+        assert_eq!(
+            v.tape, self.tape,
+            "Grads: variable {} belongs to tape {}, these gradients to tape {}",
+            v.id, v.tape, self.tape
+        );
     }
 }
 
@@ -313,14 +282,15 @@ impl Tape {
         Tape {
             nodes: Vec::new(),
             training: true,
+            id: fresh_tape_id(),
         }
     }
 
     /// An inference tape: nothing recorded for backward; free intermediates with `release`.
     pub fn inference() -> Tape {
         Tape {
-            nodes: Vec::new(),
             training: false,
+            ..Tape::new()
         }
     }
 
@@ -337,13 +307,56 @@ impl Tape {
         self.nodes.is_empty()
     }
 
+    /// Names of the ops recorded for backward so far, one per node, leaves excluded (what the
+    /// fixture-coverage test collects).
+    #[doc(hidden)]
+    pub fn recorded_ops(&self) -> Vec<&'static str> {
+        let leaf = |op: &Op| matches!(op, Op::Constant | Op::Input | Op::Param { .. });
+        (self.nodes.iter().map(|n| &n.op))
+            .filter(|op| !leaf(op))
+            .map(Op::name)
+            .collect()
+    }
+
+    /// Ends a pass (backward): the nodes go and the id changes, so variables of the pass are
+    /// foreign from now on.
+    pub(crate) fn clear(&mut self) {
+        self.nodes.clear();
+        self.id = fresh_tape_id();
+    }
+
+    pub(crate) fn id(&self) -> u32 {
+        self.id
+    }
+
+    fn var(&self, index: usize) -> Var {
+        Var {
+            id: index as u32,
+            tape: self.id,
+        }
+    }
+
+    /// `Err(ForeignVar)` unless `v` was made by this tape in the current pass.
+    fn check(&self, v: Var, op: &'static str) -> Result<(), Error> {
+        if v.tape == self.id {
+            Ok(())
+        } else {
+            Err(Error::ForeignVar {
+                op,
+                var: v.id,
+                var_tape: v.tape,
+                tape: self.id,
+            })
+        }
+    }
+
     fn leaf(&mut self, t: Tensor, op: Op, needs_grad: bool) -> Var {
         self.nodes.push(Node {
             op,
             value: Some(t),
             needs_grad: needs_grad && self.training,
         });
-        Var((self.nodes.len() - 1) as u32)
+        self.var(self.nodes.len() - 1)
     }
 
     /// A leaf no gradient flows into.
@@ -356,66 +369,91 @@ impl Tape {
         self.leaf(t, Op::Input, true)
     }
 
-    /// A copy of parameter `id` whose gradient `backward` adds into `store`. Using the same
-    /// parameter several times (weight sharing) accumulates all contributions.
+    /// Parameter `id` (sharing the store's buffer, no copy) whose gradient `backward` adds into
+    /// `store`. Using the same parameter several times (weight sharing) accumulates all
+    /// contributions. Changing the store's value meanwhile (an optimiser step) copies it there
+    /// first, so the tape keeps the value it was given.
     pub fn param(&mut self, store: &ParamStore, id: ParamId) -> Var {
-        self.leaf(store.value(id).clone(), Op::Param(id), true)
+        self.leaf(store.value(id).clone(), Op::Param { id }, true)
     }
 
-    /// The value of `v`. Panics if `v` was released or consumed by backward (a programming
-    /// error; ops report it as `Error::Released` instead).
+    /// The value of `v`. Panics if `v` was released, consumed by backward or made by another
+    /// tape (a programming error; ops report it as an `Error` instead).
     pub fn value(&self, v: Var) -> &Tensor {
         self.get(v, "Tape::value").unwrap_or_else(|e| panic!("{e}"))
     }
 
-    /// The value of `v`, or an error naming `op` if it is gone.
+    /// The value of `v`, or an error naming `op` if it is gone or not this tape's.
     pub fn get(&self, v: Var, op: &'static str) -> Result<&Tensor, Error> {
+        self.check(v, op)?;
         self.nodes
             .get(v.index())
             .and_then(|n| n.value.as_ref())
-            .ok_or(Error::Released { op, var: v.0 })
+            .ok_or(Error::Released { op, var: v.id })
     }
 
-    /// Frees the value of `v` (useful on inference tapes). On a training tape this is only safe
-    /// for values no recorded derivative reads; backward reports `Error::Released` otherwise.
+    /// Frees the value of `v`. Safe on both kinds of tape: a training tape's ops keep what
+    /// their derivatives read. Panics if `v` is another tape's.
     pub fn release(&mut self, v: Var) {
+        self.check(v, "Tape::release")
+            .unwrap_or_else(|e| panic!("{e}"));
         if let Some(n) = self.nodes.get_mut(v.index()) {
             n.value = None;
         }
     }
 
-    /// Frees every value except those of `keep` (an inference-time checkpoint: call it after a
-    /// block with the block's outputs and any skip connections still needed).
+    /// Frees every value except those of `keep` (a checkpoint: call it after a block with the
+    /// block's outputs and any skip connections still needed; on a training tape the gradients
+    /// do not change). Panics if a kept variable is another tape's.
     pub fn retain_only(&mut self, keep: &[Var]) {
-        for (i, n) in self.nodes.iter_mut().enumerate() {
-            if !keep.iter().any(|v| v.index() == i) {
+        let mut kept = vec![false; self.nodes.len()];
+        for &v in keep {
+            self.check(v, "Tape::retain_only")
+                .unwrap_or_else(|e| panic!("{e}"));
+            if let Some(k) = kept.get_mut(v.index()) {
+                *k = true;
+            }
+        }
+        for (n, keep) in self.nodes.iter_mut().zip(kept) {
+            if !keep {
                 n.value = None;
             }
         }
     }
 
-    /// Moves the value of `v` out of the tape (same caveats as [`Tape::release`]).
+    /// Moves the value of `v` out of the tape (as [`Tape::release`], but returning it).
     pub fn take(&mut self, v: Var) -> Result<Tensor, Error> {
+        self.check(v, "Tape::take")?;
         self.nodes
             .get_mut(v.index())
             .and_then(|n| n.value.take())
             .ok_or(Error::Released {
                 op: "Tape::take",
-                var: v.0,
+                var: v.id,
             })
     }
 
-    /// Appends a computed node, recording `op` only when a gradient can flow through it.
+    /// Whether a gradient will flow into `v` (checked by a `get` before).
+    fn needs(&self, v: Var) -> bool {
+        self.nodes[v.index()].needs_grad
+    }
+
+    /// A shared handle on the value of `v` for an op to keep (checked by a `get` before).
+    fn keep(&self, v: Var) -> Tensor {
+        self.nodes[v.index()].value.clone().expect("checked by get")
+    }
+
+    /// Appends a computed node, recording `op` only when a gradient can flow through it (else
+    /// the op and the values it kept are dropped here).
     fn push(&mut self, value: Tensor, op: Op) -> Var {
-        let needs_grad =
-            self.training && op.inputs().iter().any(|v| self.nodes[v.index()].needs_grad);
+        let needs_grad = self.training && op.inputs().iter().any(|&v| self.needs(v));
         let op = if needs_grad { op } else { Op::Constant };
         self.nodes.push(Node {
             op,
             value: Some(value),
             needs_grad,
         });
-        Var((self.nodes.len() - 1) as u32)
+        self.var(self.nodes.len() - 1)
     }
 
     /// Backpropagates from a one-element `loss` (seed 1). See [`Tape::backward_with`].
@@ -433,7 +471,7 @@ impl Tape {
 
     /// Backpropagates the gradient `upstream` (same shape as `out`) to every input and param.
     /// Param gradients are added into `store`; input gradients are returned. The walk frees
-    /// every value once passed, so the tape is empty afterwards.
+    /// every op once passed, so the tape is empty afterwards (and its old variables foreign).
     pub fn backward_with(
         &mut self,
         out: Var,
@@ -454,6 +492,7 @@ impl Tape {
             trans_a,
             trans_b,
         )?;
+        let (a_val, b_val) = (self.keep(a), self.keep(b));
         Ok(self.push(
             y,
             Op::MatMul {
@@ -461,6 +500,8 @@ impl Tape {
                 b,
                 trans_a,
                 trans_b,
+                a_val,
+                b_val,
             },
         ))
     }
@@ -472,7 +513,17 @@ impl Tape {
             None => None,
         };
         let y = matmul::linear(self.get(x, "linear")?, self.get(w, "linear")?, bias)?;
-        Ok(self.push(y, Op::Linear { x, w, b }))
+        let (x_val, w_val) = (self.keep(x), self.keep(w));
+        Ok(self.push(
+            y,
+            Op::Linear {
+                x,
+                w,
+                b,
+                x_val,
+                w_val,
+            },
+        ))
     }
 
     /// 2-D convolution (cross-correlation, as PyTorch): x `[N, C, H, W]`, w `[O, C, kh, kw]`,
@@ -483,48 +534,102 @@ impl Tape {
             None => None,
         };
         let y = conv::conv2d(self.get(x, "conv2d")?, self.get(w, "conv2d")?, bias, cfg)?;
-        Ok(self.push(y, Op::Conv2d { x, w, b, cfg }))
+        let (x_val, w_val) = (self.keep(x), self.keep(w));
+        Ok(self.push(
+            y,
+            Op::Conv2d {
+                x,
+                w,
+                b,
+                cfg,
+                x_val,
+                w_val,
+            },
+        ))
     }
 
     /// Bilinear resize of `[N, C, H, W]` to `[N, C, out_h, out_w]`, align_corners = true
     /// (SPEC §2.1: source coordinate i·(n_in − 1)/(n_out − 1)).
     pub fn resize_bilinear(&mut self, x: Var, out_h: usize, out_w: usize) -> Result<Var, Error> {
-        let y = resize::resize_bilinear(self.get(x, "resize_bilinear")?, out_h, out_w)?;
-        Ok(self.push(y, Op::ResizeBilinear { x }))
+        let xv = self.get(x, "resize_bilinear")?;
+        let in_shape = xv.shape().to_vec();
+        let y = resize::resize_bilinear(xv, out_h, out_w)?;
+        Ok(self.push(y, Op::ResizeBilinear { x, in_shape }))
     }
 
     // ------------------------------------------------------------------ element-wise
 
     /// `a + b` with NumPy broadcasting.
     pub fn add(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("add", self.get(a, "add")?, self.get(b, "add")?, |p, q| {
-            p + q
-        })?;
-        Ok(self.push(y, Op::Add { a, b }))
+        let (av, bv) = (self.get(a, "add")?, self.get(b, "add")?);
+        let y = ew::binary("add", av, bv, |p, q| p + q)?;
+        let (a_shape, b_shape) = (av.shape().to_vec(), bv.shape().to_vec());
+        Ok(self.push(
+            y,
+            Op::Add {
+                a,
+                b,
+                a_shape,
+                b_shape,
+            },
+        ))
     }
 
     /// `a − b` with NumPy broadcasting.
     pub fn sub(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("sub", self.get(a, "sub")?, self.get(b, "sub")?, |p, q| {
-            p - q
-        })?;
-        Ok(self.push(y, Op::Sub { a, b }))
+        let (av, bv) = (self.get(a, "sub")?, self.get(b, "sub")?);
+        let y = ew::binary("sub", av, bv, |p, q| p - q)?;
+        let (a_shape, b_shape) = (av.shape().to_vec(), bv.shape().to_vec());
+        Ok(self.push(
+            y,
+            Op::Sub {
+                a,
+                b,
+                a_shape,
+                b_shape,
+            },
+        ))
     }
 
     /// `a · b` with NumPy broadcasting.
     pub fn mul(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("mul", self.get(a, "mul")?, self.get(b, "mul")?, |p, q| {
-            p * q
-        })?;
-        Ok(self.push(y, Op::Mul { a, b }))
+        let (av, bv) = (self.get(a, "mul")?, self.get(b, "mul")?);
+        let y = ew::binary("mul", av, bv, |p, q| p * q)?;
+        let (a_shape, b_shape) = (av.shape().to_vec(), bv.shape().to_vec());
+        // d(ab)/da = b and d(ab)/db = a: each operand is kept for the other's gradient.
+        let a_val = self.needs(b).then(|| self.keep(a));
+        let b_val = self.needs(a).then(|| self.keep(b));
+        Ok(self.push(
+            y,
+            Op::Mul {
+                a,
+                b,
+                a_shape,
+                b_shape,
+                a_val,
+                b_val,
+            },
+        ))
     }
 
     /// `a / b` with NumPy broadcasting.
     pub fn div(&mut self, a: Var, b: Var) -> Result<Var, Error> {
-        let y = ew::binary("div", self.get(a, "div")?, self.get(b, "div")?, |p, q| {
-            p / q
-        })?;
-        Ok(self.push(y, Op::Div { a, b }))
+        let (av, bv) = (self.get(a, "div")?, self.get(b, "div")?);
+        let y = ew::binary("div", av, bv, |p, q| p / q)?;
+        let a_shape = av.shape().to_vec();
+        let b_val = self.keep(b);
+        // d(a/b)/db = −y/b needs the quotient.
+        let y_kept = self.needs(b).then(|| y.clone());
+        Ok(self.push(
+            y,
+            Op::Div {
+                a,
+                b,
+                a_shape,
+                b_val,
+                y: y_kept,
+            },
+        ))
     }
 
     /// `factor · x`.
@@ -542,7 +647,7 @@ impl Tape {
     /// `max(x, 0)`; the derivative at 0 is 0 (PyTorch).
     pub fn relu(&mut self, x: Var) -> Result<Var, Error> {
         let y = ew::map(self.get(x, "relu")?, |v| v.max(0.0));
-        Ok(self.push(y, Op::Relu { x }))
+        Ok(self.push(y.clone(), Op::Relu { x, y }))
     }
 
     /// `x` if `x > 0` else `slope·x`; the derivative at 0 is `slope` (PyTorch).
@@ -554,28 +659,31 @@ impl Tape {
                 v * slope
             }
         });
-        Ok(self.push(y, Op::LeakyRelu { x, slope }))
+        let x_val = self.keep(x);
+        Ok(self.push(y, Op::LeakyRelu { x, slope, x_val }))
     }
 
     pub fn exp(&mut self, x: Var) -> Result<Var, Error> {
         let y = ew::map(self.get(x, "exp")?, f32::exp);
-        Ok(self.push(y, Op::Exp { x }))
+        Ok(self.push(y.clone(), Op::Exp { x, y }))
     }
 
     pub fn log(&mut self, x: Var) -> Result<Var, Error> {
         let y = ew::map(self.get(x, "log")?, f32::ln);
-        Ok(self.push(y, Op::Log { x }))
+        let x_val = self.keep(x);
+        Ok(self.push(y, Op::Log { x, x_val }))
     }
 
     pub fn sqrt(&mut self, x: Var) -> Result<Var, Error> {
         let y = ew::map(self.get(x, "sqrt")?, f32::sqrt);
-        Ok(self.push(y, Op::Sqrt { x }))
+        Ok(self.push(y.clone(), Op::Sqrt { x, y }))
     }
 
     /// `log(1 + eˣ)`, and `x` itself above the threshold 20 (PyTorch's beta 1, threshold 20).
     pub fn softplus(&mut self, x: Var) -> Result<Var, Error> {
         let y = ew::map(self.get(x, "softplus")?, ew::softplus);
-        Ok(self.push(y, Op::Softplus { x }))
+        let x_val = self.keep(x);
+        Ok(self.push(y, Op::Softplus { x, x_val }))
     }
 
     /// `min(max(x, min), max)`; the gradient passes where `min ≤ x ≤ max` (PyTorch). Use
@@ -588,7 +696,8 @@ impl Tape {
             });
         }
         let y = ew::map(self.get(x, "clamp")?, |v| v.max(min).min(max));
-        Ok(self.push(y, Op::Clamp { x, min, max }))
+        let x_val = self.keep(x);
+        Ok(self.push(y, Op::Clamp { x, min, max, x_val }))
     }
 
     /// `value` where `mask` is true, `x` elsewhere; `mask` has one entry per element of `x`.
@@ -637,7 +746,7 @@ impl Tape {
         ))
     }
 
-    /// The same value with no gradient flowing back (PyTorch `detach`).
+    /// The same value (shared, no copy) with no gradient flowing back (PyTorch `detach`).
     pub fn stop_gradient(&mut self, x: Var) -> Result<Var, Error> {
         let y = self.get(x, "stop_gradient")?.clone();
         Ok(self.push(y, Op::Constant))
@@ -647,11 +756,14 @@ impl Tape {
 
     /// Sum over `axes` (any order, no repeats; empty = all axes).
     pub fn sum(&mut self, x: Var, axes: &[usize], keepdim: bool) -> Result<Var, Error> {
-        let (y, keep_shape, _) = reduce::sum(self.get(x, "sum")?, axes, keepdim, "sum")?;
+        let xv = self.get(x, "sum")?;
+        let in_shape = xv.shape().to_vec();
+        let (y, keep_shape, _) = reduce::sum(xv, axes, keepdim, "sum")?;
         Ok(self.push(
             y,
             Op::Sum {
                 x,
+                in_shape,
                 keep_shape,
                 scale: 1.0,
             },
@@ -660,13 +772,16 @@ impl Tape {
 
     /// Mean over `axes` (empty = all axes).
     pub fn mean(&mut self, x: Var, axes: &[usize], keepdim: bool) -> Result<Var, Error> {
-        let (y, keep_shape, count) = reduce::sum(self.get(x, "mean")?, axes, keepdim, "mean")?;
+        let xv = self.get(x, "mean")?;
+        let in_shape = xv.shape().to_vec();
+        let (y, keep_shape, count) = reduce::sum(xv, axes, keepdim, "mean")?;
         let scale = 1.0 / count as f32;
         let y = ew::map(&y, |v| v * scale);
         Ok(self.push(
             y,
             Op::Sum {
                 x,
+                in_shape,
                 keep_shape,
                 scale,
             },
@@ -675,26 +790,46 @@ impl Tape {
 
     /// Maximum along `axis`; the gradient goes to the first maximal element.
     pub fn max(&mut self, x: Var, axis: usize, keepdim: bool) -> Result<Var, Error> {
-        let (y, argmax) = reduce::max(self.get(x, "max")?, axis, keepdim)?;
-        Ok(self.push(y, Op::Max { x, argmax }))
+        let xv = self.get(x, "max")?;
+        let in_shape = xv.shape().to_vec();
+        let (y, argmax) = reduce::max(xv, axis, keepdim)?;
+        Ok(self.push(
+            y,
+            Op::Max {
+                x,
+                in_shape,
+                argmax,
+            },
+        ))
     }
 
     /// `log Σ exp(x)` along `axis`, stabilised by the maximum (−inf if all are −inf).
     pub fn logsumexp(&mut self, x: Var, axis: usize, keepdim: bool) -> Result<Var, Error> {
         let y = reduce::logsumexp(self.get(x, "logsumexp")?, axis, keepdim)?;
-        Ok(self.push(y, Op::LogSumExp { x, axis }))
+        let x_val = self.keep(x);
+        Ok(self.push(y.clone(), Op::LogSumExp { x, axis, x_val, y }))
     }
 
     /// Softmax along `axis`.
     pub fn softmax(&mut self, x: Var, axis: usize) -> Result<Var, Error> {
         let y = reduce::softmax(self.get(x, "softmax")?, axis)?;
-        Ok(self.push(y, Op::Softmax { x, axis }))
+        Ok(self.push(y.clone(), Op::Softmax { x, axis, y }))
     }
 
     /// `x / max(‖x‖₂, eps)` along `axis` (PyTorch `F.normalize`, whose eps default is 1e-12).
     pub fn l2_normalize(&mut self, x: Var, axis: usize, eps: f32) -> Result<Var, Error> {
         let y = reduce::l2_normalize(self.get(x, "l2_normalize")?, axis, eps)?;
-        Ok(self.push(y, Op::L2Normalize { x, axis, eps }))
+        let x_val = self.keep(x);
+        Ok(self.push(
+            y.clone(),
+            Op::L2Normalize {
+                x,
+                axis,
+                eps,
+                x_val,
+                y,
+            },
+        ))
     }
 
     // ------------------------------------------------------------------ normalisation
@@ -707,12 +842,15 @@ impl Tape {
             self.get(b, "layer_norm")?,
             eps,
         )?;
+        let (x_val, w_val) = (self.keep(x), self.keep(w));
         Ok(self.push(
             y,
             Op::LayerNorm {
                 x,
                 w,
                 b,
+                x_val,
+                w_val,
                 mean,
                 rstd,
             },
@@ -772,6 +910,7 @@ impl Tape {
             layout,
             op,
         )?;
+        let (x_val, w_val) = (self.keep(x), self.keep(w));
         Ok(self.push(
             y,
             Op::GroupNorm {
@@ -780,6 +919,8 @@ impl Tape {
                 b,
                 layout,
                 groups,
+                x_val,
+                w_val,
                 mean,
                 rstd,
             },
@@ -795,22 +936,34 @@ impl Tape {
             .map(|&v| self.get(v, "concat"))
             .collect::<Result<Vec<_>, _>>()?;
         let y = shape::concat(&values, axis)?;
+        let lens = values.iter().map(|v| v.shape()[axis]).collect();
         Ok(self.push(
             y,
             Op::Concat {
                 xs: xs.to_vec(),
                 axis,
+                lens,
             },
         ))
     }
 
     /// Elements `start..end` along `axis`.
     pub fn slice(&mut self, x: Var, axis: usize, start: usize, end: usize) -> Result<Var, Error> {
-        let y = shape::slice(self.get(x, "slice")?, axis, start, end)?;
-        Ok(self.push(y, Op::Slice { x, axis, start }))
+        let xv = self.get(x, "slice")?;
+        let in_shape = xv.shape().to_vec();
+        let y = shape::slice(xv, axis, start, end)?;
+        Ok(self.push(
+            y,
+            Op::Slice {
+                x,
+                axis,
+                start,
+                in_shape,
+            },
+        ))
     }
 
-    /// Same elements, new shape (equal element count).
+    /// Same elements, new shape (equal element count); shares x's buffer, no copy.
     pub fn reshape(&mut self, x: Var, new_shape: &[usize]) -> Result<Var, Error> {
         let xv = self.get(x, "reshape")?;
         let n: usize = new_shape.iter().product();
@@ -820,8 +973,9 @@ impl Tape {
                 detail: format!("{:?} -> {new_shape:?}", xv.shape()),
             });
         }
-        let y = Tensor::from_parts(new_shape.to_vec(), xv.data().to_vec());
-        Ok(self.push(y, Op::Reshape { x }))
+        let y = xv.view_as(new_shape);
+        let in_shape = xv.shape().to_vec();
+        Ok(self.push(y, Op::Reshape { x, in_shape }))
     }
 
     /// Axis permutation: output axis i is input axis `perm[i]`.
@@ -855,40 +1009,47 @@ impl Tape {
 
     // ------------------------------------------------------------------ indexing
 
-    /// Rows `idx` of `x` (first axis), every index `< rows`; gradient scatter-adds back.
-    pub fn index_select(&mut self, x: Var, idx: &[usize]) -> Result<Var, Error> {
-        let xv = self.get(x, "index_select")?;
-        let y = index::gather_rows(xv, idx, false, "index_select")?;
-        Ok(self.push(
-            y,
-            Op::GatherRows {
-                x,
-                idx: idx.to_vec(),
-            },
-        ))
+    /// Rows `idx` of `x` (first axis), every index `< rows`; gradient scatter-adds back. Pass
+    /// an `Arc<[u32]>` to share the table, or a `Vec<u32>` / `&[u32]` (moved or copied once).
+    pub fn index_select(&mut self, x: Var, idx: impl Into<Arc<[u32]>>) -> Result<Var, Error> {
+        self.gather_impl(x, idx.into(), false, "index_select")
     }
 
     /// Like `index_select`, but an index equal to the row count (the neighbour-table sentinel,
     /// SPEC §3.1) selects a zero row.
-    pub fn gather_rows(&mut self, x: Var, idx: &[usize]) -> Result<Var, Error> {
-        let xv = self.get(x, "gather_rows")?;
-        let y = index::gather_rows(xv, idx, true, "gather_rows")?;
-        Ok(self.push(
-            y,
-            Op::GatherRows {
-                x,
-                idx: idx.to_vec(),
-            },
-        ))
+    pub fn gather_rows(&mut self, x: Var, idx: impl Into<Arc<[u32]>>) -> Result<Var, Error> {
+        self.gather_impl(x, idx.into(), true, "gather_rows")
+    }
+
+    fn gather_impl(
+        &mut self,
+        x: Var,
+        idx: Arc<[u32]>,
+        sentinel: bool,
+        op: &'static str,
+    ) -> Result<Var, Error> {
+        let xv = self.get(x, op)?;
+        let y = index::gather_rows(xv, &idx, sentinel, op)?;
+        let in_shape = xv.shape().to_vec();
+        Ok(self.push(y, Op::GatherRows { x, idx, in_shape }))
     }
 
     /// For x `[N, C]` and an M×K neighbour `table` (row-major, `table.len() == M·K`), output
     /// `[M, C]` = channel-wise max over each row's neighbours; entries equal to N are sentinels
     /// contributing a zero row (KPConv strided shortcut, SPEC §3.4). The gradient goes to the
-    /// first maximal neighbour.
-    pub fn gather_max(&mut self, x: Var, table: &[usize], k: usize) -> Result<Var, Error> {
-        let (y, argmax) = index::gather_max(self.get(x, "gather_max")?, table, k)?;
-        Ok(self.push(y, Op::GatherMax { x, argmax }))
+    /// first maximal neighbour; the table itself is not kept.
+    pub fn gather_max(&mut self, x: Var, table: &[u32], k: usize) -> Result<Var, Error> {
+        let xv = self.get(x, "gather_max")?;
+        let (y, argmax) = index::gather_max(xv, table, k)?;
+        let in_shape = xv.shape().to_vec();
+        Ok(self.push(
+            y,
+            Op::GatherMax {
+                x,
+                argmax,
+                in_shape,
+            },
+        ))
     }
 
     /// For x `[N, C]`, an M×K neighbour `table` (row-major; entries equal to N are sentinels,
@@ -899,11 +1060,13 @@ impl Tape {
     pub fn neighbor_sum(
         &mut self,
         x: Var,
-        table: std::sync::Arc<[u32]>,
+        table: Arc<[u32]>,
         k: usize,
-        weights: std::sync::Arc<Tensor>,
+        weights: Arc<Tensor>,
     ) -> Result<Var, Error> {
-        let y = index::neighbor_sum(self.get(x, "neighbor_sum")?, &table, k, &weights)?;
+        let xv = self.get(x, "neighbor_sum")?;
+        let y = index::neighbor_sum(xv, &table, k, &weights)?;
+        let n = xv.shape()[0];
         Ok(self.push(
             y,
             Op::NeighborSum {
@@ -911,6 +1074,7 @@ impl Tape {
                 table,
                 k,
                 weights,
+                n,
             },
         ))
     }

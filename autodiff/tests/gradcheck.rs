@@ -213,14 +213,14 @@ fn shape_ops() {
 fn index_ops() {
     let x = rand(&[5, 3], -1.0, 1.0, 29);
     check("index_select", vec![x.clone()], |t, v| {
-        t.index_select(v[0], &[4, 0, 0, 2, 4, 4])
+        t.index_select(v[0], vec![4, 0, 0, 2, 4, 4])
     });
     check("gather_rows sentinel", vec![x], |t, v| {
-        t.gather_rows(v[0], &[5, 1, 5, 3, 1])
+        t.gather_rows(v[0], vec![5, 1, 5, 3, 1])
     });
     // Values ≥ 0.05 from zero so a sentinel's zero never ties with a real neighbour.
     let x = away_from_zero(&[6, 4], 0.05, 30);
-    let table = [0, 1, 2, 6, 3, 3, 4, 5, 6, 6, 6, 6, 5, 1, 0, 2];
+    let table = [0u32, 1, 2, 6, 3, 3, 4, 5, 6, 6, 6, 6, 5, 1, 0, 2];
     check("gather_max", vec![x], |t, v| t.gather_max(v[0], &table, 4));
     let x = rand(&[5, 3], -1.0, 1.0, 31);
     let table: std::sync::Arc<[u32]> = vec![0, 1, 5, 5, 4, 4, 2, 3, 5, 5, 5, 5].into();
@@ -236,7 +236,7 @@ fn index_ops() {
 #[test]
 fn kpconv_like_composite() {
     let (n, m, k, kp, cin, cout) = (6, 4, 3, 2, 3, 2);
-    let table = [0, 1, 6, 2, 2, 5, 4, 6, 6, 3, 0, 1];
+    let table: std::sync::Arc<[u32]> = vec![0, 1, 6, 2, 2, 5, 4, 6, 6, 3, 0, 1].into();
     let influence = rand(&[m, kp, k], 0.0, 1.0, 36);
     let counts = Tensor::new(&[m, 1], vec![2.0, 3.0, 1.0, 3.0]).unwrap();
     let inputs = vec![
@@ -245,7 +245,7 @@ fn kpconv_like_composite() {
         rand(&[cout], -1.0, 1.0, 39),
     ];
     check("kpconv-like", inputs, |t, v| {
-        let f = t.gather_rows(v[0], &table)?;
+        let f = t.gather_rows(v[0], table.clone())?;
         let f = t.reshape(f, &[m, k, cin])?;
         let h = t.constant(influence.clone());
         let agg = t.matmul(h, f, false, false)?; // [m, kp, cin]
@@ -397,14 +397,17 @@ fn circle_loss(
             }
         };
         let other = if axis == 1 { cols } else { rows };
-        let valid: Vec<usize> = (0..n)
-            .filter(|&i| (0..other).any(|j| pos[at(i, j)]) && (0..other).any(|j| neg[at(i, j)]))
+        let valid: Vec<u32> = (0..n as u32)
+            .filter(|&i| {
+                let i = i as usize;
+                (0..other).any(|j| pos[at(i, j)]) && (0..other).any(|j| neg[at(i, j)])
+            })
             .collect();
         assert!(
             !valid.is_empty() && valid.len() < n,
             "test data should have valid and invalid lines"
         );
-        let s = t.index_select(s, &valid)?;
+        let s = t.index_select(s, valid)?;
         halves.push(t.mean(s, &[], false)?);
     }
     let total = t.add(halves[0], halves[1])?;
@@ -558,5 +561,118 @@ fn shape_errors_name_op_and_shapes() {
     assert!(t.group_norm_points(a, 2, b, b, 1e-5).is_err());
     assert!(t.reshape(a, &[5]).is_err());
     assert!(t.masked_fill(a, &[true; 5], 0.0).is_err());
-    assert!(matches!(t.index_select(a, &[2]), Err(Error::Index { .. })));
+    assert!(matches!(
+        t.index_select(a, vec![2]),
+        Err(Error::Index { .. })
+    ));
+}
+
+/// A point-block-shaped chain (neighbour sums, linear, GroupNorm, LeakyReLU, products, divide,
+/// softmax, reductions) that, with `retain`, keeps only the current block output between blocks,
+/// as the model does to bound the training memory.
+fn point_chain(t: &mut Tape, store: &ParamStore, x: Var, retain: bool) -> Result<Var, Error> {
+    let ids: Vec<_> = store.ids().collect();
+    let checkpoint = |t: &mut Tape, v: Var| {
+        if retain {
+            t.retain_only(&[v]);
+        }
+        v
+    };
+    let table: std::sync::Arc<[u32]> = vec![0, 1, 5, 5, 4, 4, 2, 3, 5, 5, 5, 5].into();
+    let weights = std::sync::Arc::new(rand(&[3, 4, 2], 0.0, 1.0, 95));
+    let y = t.neighbor_sum(x, table, 4, weights)?;
+    let y = t.reshape(y, &[3, 6])?;
+    let w = t.param(store, ids[0]);
+    let y = t.linear(y, w, None)?;
+    let y = checkpoint(t, y);
+    let (gw, gb) = (t.param(store, ids[1]), t.param(store, ids[2]));
+    let y = t.group_norm_points(y, 2, gw, gb, 1e-5)?;
+    let y = t.leaky_relu(y, 0.1)?;
+    let y = checkpoint(t, y);
+    let e = t.exp(y)?;
+    let y = t.mul(y, e)?;
+    let d = t.add_scalar(e, 1.0)?;
+    let y = t.div(y, d)?;
+    let y = checkpoint(t, y);
+    let y = t.softmax(y, 1)?;
+    let y = t.gather_rows(y, vec![2, 0, 3, 1])?;
+    let y = checkpoint(t, y);
+    let y = t.sum(y, &[0], false)?;
+    let y = t.sqrt(y)?;
+    let y = t.sum(y, &[], false)?;
+    Ok(checkpoint(t, y))
+}
+
+/// Freeing node values on a training tape (block-boundary checkpoints) leaves every gradient
+/// bit for bit the same: each op keeps what its derivative reads.
+#[test]
+fn retain_only_on_a_training_tape_keeps_gradients_exact() {
+    let x0 = rand(&[5, 3], -1.0, 1.0, 96);
+    let grads = |retain: bool| {
+        let mut store = ParamStore::new();
+        store.add("w", rand(&[4, 6], -0.5, 0.5, 97));
+        store.add("gn_w", rand(&[4], 0.5, 1.5, 98));
+        store.add("gn_b", rand(&[4], -0.5, 0.5, 99));
+        let mut t = Tape::new();
+        let x = t.input(x0.clone());
+        let loss = point_chain(&mut t, &store, x, retain).unwrap();
+        if retain {
+            assert!(t.get(x, "test").is_err(), "the input's value was freed");
+        }
+        let loss_value = t.value(loss).clone();
+        let mut g = t.backward(loss, &mut store).unwrap();
+        let params: Vec<Tensor> = store.ids().map(|id| store.grad(id).clone()).collect();
+        (loss_value, g.take(x).unwrap(), params)
+    };
+    let (plain, checkpointed) = (grads(false), grads(true));
+    assert_eq!(plain, checkpointed);
+    assert!(plain.1.data().iter().any(|&v| v != 0.0));
+}
+
+/// A `Var` is stamped with its tape: using it on another tape, or on its own after backward
+/// consumed the pass, is an error instead of a read of whichever node has that position.
+#[test]
+fn vars_of_another_tape_are_rejected() {
+    let mut a = Tape::new();
+    let mut b = Tape::new();
+    let xa = a.input(Tensor::full(&[2], 1.0));
+    let _xb = b.input(Tensor::full(&[2], 2.0));
+    assert!(matches!(b.relu(xa), Err(Error::ForeignVar { .. })));
+    assert!(matches!(b.get(xa, "test"), Err(Error::ForeignVar { .. })));
+    assert!(matches!(b.take(xa), Err(Error::ForeignVar { .. })));
+    let y = a.sum(xa, &[], false).unwrap();
+    let g = a.backward(y, &mut ParamStore::new()).unwrap();
+    assert_eq!(g.wrt(xa).unwrap().data(), &[1.0, 1.0]);
+    // The tape is reusable, but the old pass's variables are stale.
+    let again = a.input(Tensor::full(&[2], 3.0));
+    assert_eq!(again.index(), xa.index());
+    let e = a.relu(xa).unwrap_err();
+    assert!(
+        matches!(e, Error::ForeignVar { .. }) && e.to_string().starts_with("relu"),
+        "{e}"
+    );
+    let foreign = std::panic::catch_unwind(|| g.wrt(again));
+    assert!(
+        foreign.is_err(),
+        "Grads::wrt rejects another pass's variable"
+    );
+}
+
+/// Parameters, reshapes and stop_gradient share storage instead of copying; writing to a shared
+/// value copies it first.
+#[test]
+fn params_and_views_share_storage() {
+    let mut store = ParamStore::new();
+    let id = store.add("w", rand(&[4, 3], -1.0, 1.0, 100));
+    let mut t = Tape::new();
+    let w = t.param(&store, id);
+    let r = t.reshape(w, &[12]).unwrap();
+    let s = t.stop_gradient(r).unwrap();
+    assert!(t.value(w).shares_data(store.value(id)));
+    assert!(t.value(r).shares_data(store.value(id)));
+    assert!(t.value(s).shares_data(store.value(id)));
+    let before = t.value(w).clone();
+    store.value_mut(id).data_mut()[0] += 1.0;
+    assert!(!t.value(w).shares_data(store.value(id)), "copied on write");
+    assert_eq!(t.value(w), &before);
 }

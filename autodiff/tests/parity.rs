@@ -115,15 +115,16 @@ fn load_f32(path: &Path) -> Result<Tensor, String> {
     Tensor::new(&shape, data).map_err(|e| format!("{}: {e}", path.display()))
 }
 
-fn load_indices(path: &Path) -> Result<(Vec<usize>, Vec<usize>), String> {
+/// An int64 index array as the engine's `u32` tables.
+fn load_indices(path: &Path) -> Result<(Vec<usize>, Vec<u32>), String> {
     let npy = open_npy(path)?;
     let shape = shape_of(&npy);
     let data = npy
         .into_vec::<i64>()
         .map_err(|e| format!("{}: {e}", path.display()))?;
-    let data = data
-        .into_iter()
-        .map(|v| usize::try_from(v).map_err(|_| format!("{}: negative index", path.display())));
+    let data = data.into_iter().map(|v| {
+        u32::try_from(v).map_err(|_| format!("{}: index {v} is not a u32", path.display()))
+    });
     Ok((shape, data.collect::<Result<_, _>>()?))
 }
 
@@ -207,7 +208,7 @@ impl Case {
         load_f32(&self.file("inputs", Some(role))?)
     }
 
-    fn indices(&self, role: &str) -> Result<(Vec<usize>, Vec<usize>), String> {
+    fn table(&self, role: &str) -> Result<(Vec<usize>, Vec<u32>), String> {
         load_indices(&self.file("int_inputs", Some(role))?)
     }
 
@@ -339,12 +340,10 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
         "transpose" => tape
             .transpose(x()?, case.usize_attr("a")?, case.usize_attr("b")?)
             .map_err(e)?,
-        "index_select" => tape
-            .index_select(x()?, &case.indices("idx")?.1)
-            .map_err(e)?,
-        "gather_rows" => tape.gather_rows(x()?, &case.indices("idx")?.1).map_err(e)?,
+        "index_select" => tape.index_select(x()?, case.table("idx")?.1).map_err(e)?,
+        "gather_rows" => tape.gather_rows(x()?, case.table("idx")?.1).map_err(e)?,
         "gather_max" => {
-            let (shape, table) = case.indices("table")?;
+            let (shape, table) = case.table("table")?;
             let k = case.usize_attr("k")?;
             if shape.get(1) != Some(&k) {
                 return Err(format!(
@@ -354,14 +353,13 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
             tape.gather_max(x()?, &table, k).map_err(e)?
         }
         "neighbor_sum" => {
-            let (shape, table) = case.indices("table")?;
+            let (shape, table) = case.table("table")?;
             let k = case.usize_attr("k")?;
             if shape.get(1) != Some(&k) {
                 return Err(format!(
                     "table shape {shape:?} does not have k = {k} columns"
                 ));
             }
-            let table: Vec<u32> = table.iter().map(|&i| i as u32).collect();
             let weights = std::sync::Arc::new(case.input("weights")?);
             tape.neighbor_sum(x()?, table.into(), k, weights)
                 .map_err(e)?
@@ -505,11 +503,14 @@ fn circle_loss(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
             }
         };
         let other = if axis == 1 { cols } else { rows };
-        let valid: Vec<usize> = (0..count)
-            .filter(|&i| (0..other).any(|j| at(&pos, i, j)) && (0..other).any(|j| at(&neg, i, j)))
+        let valid: Vec<u32> = (0..count as u32)
+            .filter(|&i| {
+                let i = i as usize;
+                (0..other).any(|j| at(&pos, i, j)) && (0..other).any(|j| at(&neg, i, j))
+            })
             .collect();
         let t = tape.reshape(t, &[count, 1]).map_err(e)?;
-        let t = tape.index_select(t, &valid).map_err(e)?;
+        let t = tape.index_select(t, valid).map_err(e)?;
         halves.push(tape.mean(t, &[], false).map_err(e)?);
     }
     let loss = tape.add(halves[0], halves[1]).map_err(e)?;
@@ -553,63 +554,34 @@ fn run_case(case: &Case) -> Result<Vec<Check>, String> {
     Ok(checks)
 }
 
-/// Ops of the engine every regeneration of the fixtures must still cover.
-const COVERED_OPS: &[&str] = &[
-    "matmul",
-    "linear",
-    "conv2d",
-    "resize_bilinear",
-    "add",
-    "sub",
-    "mul",
-    "div",
-    "scale",
-    "add_scalar",
-    "sum",
-    "mean",
-    "max",
-    "relu",
-    "leaky_relu",
-    "exp",
-    "log",
-    "sqrt",
-    "softplus",
-    "logsumexp",
-    "softmax",
-    "layer_norm",
-    "group_norm",
-    "group_norm_points",
-    "concat",
-    "slice",
-    "reshape",
-    "permute",
-    "transpose",
-    "index_select",
-    "gather_rows",
-    "gather_max",
-    "neighbor_sum",
-    "l2_normalize",
-    "clamp",
-    "masked_fill",
-    "where",
-    "stop_gradient_product",
-    "conv_gn_lrelu",
-    "attention_layer",
-    "attention_layer_self",
-    "circle_loss",
-    "adam",
-    "step_lr",
-];
-
+/// Every op a tape can record (derived from the engine's `Op` enum, so a new op without a
+/// fixture fails here) is recorded by at least one PyTorch case. `adam` and `step_lr`, which
+/// are not ops, are required by their own tests.
 #[test]
 fn fixtures_cover_every_op() {
-    let cases = load_cases();
-    let missing: Vec<&str> = COVERED_OPS
+    let mut recorded = std::collections::BTreeSet::new();
+    for case in load_cases()
         .iter()
-        .copied()
-        .filter(|op| !cases.iter().any(|c| c.op == *op))
+        .filter(|c| c.op != "adam" && c.op != "step_lr")
+    {
+        let mut tape = Tape::new();
+        let mut vars = Vars::new();
+        for role in case.roles("inputs") {
+            let t = case
+                .input(&role)
+                .unwrap_or_else(|e| panic!("{}: {e}", case.name));
+            vars.insert(role, tape.input(t));
+        }
+        build(&mut tape, case, &vars).unwrap_or_else(|e| panic!("{}: {e}", case.name));
+        recorded.extend(tape.recorded_ops());
+    }
+    let missing: Vec<&str> = autodiff::recordable_ops()
+        .filter(|op| !recorded.contains(op))
         .collect();
-    assert!(missing.is_empty(), "cases.json has no case for {missing:?}");
+    assert!(
+        missing.is_empty(),
+        "no case of cases.json records the ops {missing:?}"
+    );
 }
 
 #[test]

@@ -20,13 +20,13 @@ fn rows_of(x: &Tensor, op: &'static str) -> Result<(usize, usize), Error> {
 /// Rows `idx` of x's first axis; with `sentinel`, index `rows` gives a zero row.
 pub(crate) fn gather_rows(
     x: &Tensor,
-    idx: &[usize],
+    idx: &[u32],
     sentinel: bool,
     op: &'static str,
 ) -> Result<Tensor, Error> {
     let (rows, len) = rows_of(x, op)?;
     let limit = if sentinel { rows + 1 } else { rows };
-    if let Some(bad) = idx.iter().find(|&&i| i >= limit) {
+    if let Some(bad) = idx.iter().find(|&&i| i as usize >= limit) {
         return Err(Error::Index {
             op,
             detail: format!(
@@ -37,11 +37,14 @@ pub(crate) fn gather_rows(
     }
     let mut shape = x.shape().to_vec();
     shape[0] = idx.len();
-    let mut out = vec![0.0; idx.len() * len];
+    let mut out = crate::pool::overwritten(idx.len() * len);
     let d = x.data();
-    let copy = |(dst, &i): (&mut [f32], &usize)| {
+    let copy = |(dst, &i): (&mut [f32], &u32)| {
+        let i = i as usize;
         if i < rows {
             dst.copy_from_slice(&d[i * len..(i + 1) * len]);
+        } else {
+            dst.fill(0.0);
         }
     };
     if len > 0 {
@@ -54,76 +57,93 @@ pub(crate) fn gather_rows(
     Ok(Tensor::from_parts(shape, out))
 }
 
-/// Adjoint of `gather_rows`: adds row `i` of `g` into row `idx[i]` (sentinel rows dropped).
-pub(crate) fn scatter_add_rows(g: &Tensor, idx: &[usize], shape: &[usize]) -> Tensor {
+/// A table's entries grouped by the source row they name: the entries naming row j are
+/// `entries[start[j]..start[j + 1]]`, in table order (a counting sort; sentinels, = `n`, last).
+/// Summing each row's contributions in that order, one row per task, makes the scatter-add
+/// adjoints bit-reproducible for any thread count without per-thread copies of the output.
+fn invert(table: &[u32], n: usize) -> (Vec<usize>, Vec<u32>) {
+    let mut start = vec![0usize; n + 2];
+    for &j in table {
+        start[j as usize + 1] += 1;
+    }
+    for j in 0..=n {
+        start[j + 1] += start[j];
+    }
+    let mut fill = start.clone();
+    let mut entries = vec![0u32; table.len()];
+    for (e, &j) in table.iter().enumerate() {
+        entries[fill[j as usize]] = e as u32;
+        fill[j as usize] += 1;
+    }
+    (start, entries)
+}
+
+/// Adjoint of `gather_rows`: adds row `i` of `g` into row `idx[i]` (sentinel rows dropped),
+/// through the inverted table: each output row sums its sources in increasing i, the order of
+/// the sequential scatter.
+pub(crate) fn scatter_add_rows(g: &Tensor, idx: &[u32], shape: &[usize]) -> Tensor {
     let rows = shape[0];
-    let len = if idx.is_empty() {
-        0
-    } else {
-        g.numel() / idx.len()
+    let total: usize = shape.iter().product();
+    let len = total.checked_div(rows).unwrap_or(0);
+    let (start, entries) = invert(idx, rows);
+    let gd = g.data();
+    let mut out = crate::pool::overwritten(total);
+    let row = |(j, dst): (usize, &mut [f32])| {
+        dst.fill(0.0);
+        for &e in &entries[start[j]..start[j + 1]] {
+            let src = &gd[e as usize * len..(e as usize + 1) * len];
+            dst.iter_mut().zip(src).for_each(|(d, &s)| *d += s);
+        }
     };
-    let mut out = vec![0.0; shape.iter().product()];
-    for (src, &i) in g.data().chunks(len.max(1)).zip(idx) {
-        if i < rows {
-            out[i * len..(i + 1) * len]
-                .iter_mut()
-                .zip(src)
-                .for_each(|(o, &v)| *o += v);
+    if len > 0 {
+        if total >= PAR_ELEMENTS {
+            out.par_chunks_mut(len).enumerate().for_each(row);
+        } else {
+            out.chunks_mut(len).enumerate().for_each(row);
         }
     }
     Tensor::from_parts(shape.to_vec(), out)
 }
 
 /// Marks "the sentinel's zero row won the max" in `gather_max`'s argmax.
-pub(crate) const SENTINEL_WON: usize = usize::MAX;
+pub(crate) const SENTINEL_WON: u32 = u32::MAX;
 
 /// For x `[N, C]` and an M×K table, `[M, C]` maxima over each row's neighbours (sentinel N =
 /// zero vector) and, per output element, the winning source row (first maximum in table
 /// order) or `SENTINEL_WON`.
-pub(crate) fn gather_max(
-    x: &Tensor,
-    table: &[usize],
-    k: usize,
-) -> Result<(Tensor, Vec<usize>), Error> {
+pub(crate) fn gather_max(x: &Tensor, table: &[u32], k: usize) -> Result<(Tensor, Vec<u32>), Error> {
     if x.ndim() != 2 {
         return Err(Error::Shape {
             op: "gather_max",
             detail: format!("x must be [N, C], got {:?}", x.shape()),
         });
     }
-    if k == 0 || table.len() % k != 0 {
-        return Err(Error::Shape {
-            op: "gather_max",
-            detail: format!("table of {} entries is not M×K with K = {k}", table.len()),
-        });
-    }
     let (n, c) = (x.shape()[0], x.shape()[1]);
-    if let Some(bad) = table.iter().find(|&&i| i > n) {
-        return Err(Error::Index {
-            op: "gather_max",
-            detail: format!(
-                "neighbour {bad} for x of shape {:?} (sentinel is {n})",
-                x.shape()
-            ),
-        });
-    }
-    let m = table.len() / k;
-    let mut out = vec![0.0; m * c];
-    let mut arg = vec![0usize; m * c];
+    let m = check_table(table, k, n, "gather_max")?;
+    let mut out = crate::pool::overwritten(m * c);
+    let mut arg = vec![0u32; m * c];
     let d = x.data();
-    let row = |(q, (o, a)): (usize, (&mut [f32], &mut [usize]))| {
-        let neighbours = &table[q * k..(q + 1) * k];
-        for ch in 0..c {
-            let (mut best, mut who) = (f32::NEG_INFINITY, SENTINEL_WON);
-            for &j in neighbours {
-                let v = if j < n { d[j * c + ch] } else { 0.0 };
-                if v > best {
-                    best = v;
-                    who = if j < n { j } else { SENTINEL_WON };
+    let row = |(q, (o, a)): (usize, (&mut [f32], &mut [u32]))| {
+        o.fill(f32::NEG_INFINITY);
+        a.fill(SENTINEL_WON);
+        // Neighbour by neighbour over contiguous rows; a strict > keeps the first maximum.
+        for &j in &table[q * k..(q + 1) * k] {
+            if (j as usize) < n {
+                let src = &d[j as usize * c..(j as usize + 1) * c];
+                for ((best, who), &v) in o.iter_mut().zip(a.iter_mut()).zip(src) {
+                    if v > *best {
+                        *best = v;
+                        *who = j;
+                    }
+                }
+            } else {
+                for (best, who) in o.iter_mut().zip(a.iter_mut()) {
+                    if 0.0 > *best {
+                        *best = 0.0;
+                        *who = SENTINEL_WON;
+                    }
                 }
             }
-            o[ch] = best;
-            a[ch] = who;
         }
     };
     if c > 0 {
@@ -135,13 +155,17 @@ pub(crate) fn gather_max(
     Ok((Tensor::from_parts(vec![m, c], out), arg))
 }
 
-/// Adjoint of `gather_max`: each output gradient goes to its winning row.
-pub(crate) fn gather_max_backward(g: &Tensor, argmax: &[usize], shape: &[usize]) -> Tensor {
-    let c = shape[1];
-    let mut out = vec![0.0; shape[0] * c];
-    for (i, (&v, &who)) in g.data().iter().zip(argmax).enumerate() {
-        if who != SENTINEL_WON {
-            out[who * c + i % c] += v;
+/// Adjoint of `gather_max`: each output gradient goes to its winning row (sequential: one
+/// add per output element, in query order).
+pub(crate) fn gather_max_backward(g: &Tensor, argmax: &[u32], shape: &[usize]) -> Tensor {
+    let (n, c) = (shape[0], shape[1]);
+    let mut out = vec![0.0; n * c];
+    let gd = g.data();
+    for (gs, who) in gd.chunks(c.max(1)).zip(argmax.chunks(c.max(1))) {
+        for (ch, (&v, &w)) in gs.iter().zip(who).enumerate() {
+            if w != SENTINEL_WON {
+                out[w as usize * c + ch] += v;
+            }
         }
     }
     Tensor::from_parts(shape.to_vec(), out)
@@ -218,9 +242,7 @@ pub(crate) fn neighbor_sum(
 }
 
 /// Adjoint of `neighbor_sum` with respect to x: `dx[j] = Σ_{(m, k): table[m, k] = j} Σ_p
-/// w[m, k, p] · g[m, p]`. The table is inverted first (entries grouped by source row, in
-/// table order), so every source row is summed by one thread in a fixed order: bit-reproducible
-/// for any thread count, and no per-thread copies of dx.
+/// w[m, k, p] · g[m, p]`, through the inverted table (see `invert`).
 pub(crate) fn neighbor_sum_backward(
     g: &Tensor,
     table: &[u32],
@@ -229,25 +251,13 @@ pub(crate) fn neighbor_sum_backward(
     n: usize,
 ) -> Tensor {
     let (m, p) = (weights.shape()[0], weights.shape()[2]);
-    let c = if m * p == 0 { 0 } else { g.numel() / (m * p) };
-    // Counting sort of the table entries by source row: `start[j]..start[j + 1]` in `entries`.
-    let mut start = vec![0usize; n + 2];
-    for &j in table {
-        start[j as usize + 1] += 1;
-    }
-    for j in 0..=n {
-        start[j + 1] += start[j];
-    }
-    let mut fill = start.clone();
-    let mut entries = vec![0usize; table.len()];
-    for (e, &j) in table.iter().enumerate() {
-        entries[fill[j as usize]] = e;
-        fill[j as usize] += 1;
-    }
+    let c = g.numel().checked_div(m * p).unwrap_or(0);
+    let (start, entries) = invert(table, n);
     let mut out = crate::pool::filled(n * c, 0.0);
     let (gd, wd) = (g.data(), weights.data());
     let row = |(j, dst): (usize, &mut [f32])| {
         for &e in &entries[start[j]..start[j + 1]] {
+            let e = e as usize;
             let q = e / k;
             let w = &wd[e * p..(e + 1) * p];
             for (pi, &wp) in w.iter().enumerate() {

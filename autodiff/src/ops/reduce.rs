@@ -1,8 +1,8 @@
 //! Reductions (sum/mean over several axes, max, log-sum-exp, softmax and L2 normalisation along
 //! one axis) and the axis-wise loops of their derivatives.
 
-use super::{check_axis, split_axis, Offsets};
-use crate::ops::elementwise::broadcast_strides;
+use super::{check_axis, split_axis};
+use crate::ops::elementwise::sum_to;
 use crate::{Error, Tensor};
 
 /// Output shape after reducing `axes`, with and without the kept unit axes.
@@ -51,22 +51,18 @@ pub(crate) fn sum(
     }
     let (out_shape, keep) = reduced_shapes(x.shape(), axes, keepdim);
     let count = axes.iter().map(|&a| x.shape()[a]).product();
-    let mut acc = vec![0.0f64; keep.iter().product()];
-    for (o, &v) in Offsets::new(x.shape(), &broadcast_strides(&keep, x.shape())).zip(x.data()) {
-        acc[o] += v as f64;
-    }
-    let y = Tensor::from_parts(out_shape, acc.into_iter().map(|v| v as f32).collect());
+    let y = sum_to(x, &keep).view_as(&out_shape);
     Ok((y, keep, count))
 }
 
-/// Broadcasts `g` (with the keep-dim shape `keep`) back to `shape`, times `scale`: the
-/// gradient of sum/mean.
-pub(crate) fn expand(g: &Tensor, keep: &[usize], shape: &[usize], scale: f32) -> Tensor {
-    let gd = g.data();
-    let data = Offsets::new(shape, &broadcast_strides(keep, shape))
-        .map(|o| gd[o] * scale)
-        .collect();
-    Tensor::from_parts(shape.to_vec(), data)
+/// Adjoint of `max`: each output gradient goes to its argmax.
+pub(crate) fn max_backward(g: &Tensor, argmax: &[usize], shape: &[usize]) -> Tensor {
+    let mut dx = Tensor::zeros(shape);
+    let d = dx.data_mut();
+    for (&at, &gv) in argmax.iter().zip(g.data()) {
+        d[at] += gv;
+    }
+    dx
 }
 
 fn axis_output_shape(shape: &[usize], axis: usize, keepdim: bool) -> Vec<usize> {
