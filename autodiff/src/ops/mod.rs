@@ -38,12 +38,26 @@ pub(crate) struct Offsets {
 
 impl Offsets {
     pub(crate) fn new(shape: &[usize], strides: &[usize]) -> Offsets {
+        Offsets::starting_at(shape, strides, 0)
+    }
+
+    /// The walk from position `start` (row-major over `shape`) on, so that parallel tasks can
+    /// each walk their own piece.
+    pub(crate) fn starting_at(shape: &[usize], strides: &[usize], start: usize) -> Offsets {
+        let total: usize = shape.iter().product();
+        let mut index = vec![0; shape.len()];
+        let (mut rest, mut offset) = (start, 0);
+        for d in (0..shape.len()).rev() {
+            index[d] = rest % shape[d].max(1);
+            rest /= shape[d].max(1);
+            offset += index[d] * strides[d];
+        }
         Offsets {
             shape: shape.to_vec(),
             strides: strides.to_vec(),
-            index: vec![0; shape.len()],
-            offset: 0,
-            remaining: shape.iter().product(),
+            index,
+            offset,
+            remaining: total.saturating_sub(start),
         }
     }
 }
@@ -97,5 +111,7 @@ mod tests {
         assert_eq!(o, vec![0, 1, 2, 0, 1, 2]);
         assert_eq!(strides(&[2, 3, 4]), vec![12, 4, 1]);
         assert_eq!(Offsets::new(&[], &[]).collect::<Vec<_>>(), vec![0]);
+        let o: Vec<usize> = Offsets::starting_at(&[3, 2], &[1, 3], 3).collect();
+        assert_eq!(o, vec![4, 2, 5]);
     }
 }

@@ -1,9 +1,10 @@
 //! Reductions (sum/mean over several axes, max, log-sum-exp, softmax and L2 normalisation along
 //! one axis) and the axis-wise loops of their derivatives.
 
-use super::{check_axis, split_axis};
-use crate::ops::elementwise::sum_to;
+use super::{check_axis, split_axis, PAR_ELEMENTS};
+use crate::ops::elementwise::{sum_to, CHUNK};
 use crate::{Error, Tensor};
+use rayon::prelude::*;
 
 /// Output shape after reducing `axes`, with and without the kept unit axes.
 fn reduced_shapes(shape: &[usize], axes: &[usize], keepdim: bool) -> (Vec<usize>, Vec<usize>) {
@@ -69,6 +70,47 @@ fn axis_output_shape(shape: &[usize], axis: usize, keepdim: bool) -> Vec<usize> 
     reduced_shapes(shape, &[axis], keepdim).0
 }
 
+/// Lanes of the axis-wise loops: each pass over the reduced axis k handles up to this many
+/// adjacent inner positions, so a reduction over a leading axis reads contiguous runs and keeps
+/// its running values in registers (and a last-axis reduction is the case of one lane).
+const LANES: usize = 16;
+
+/// Calls `f(o, block)` for every outer index o of a `(outer, n, inner)` split, `dst` being cut
+/// into `out_block` elements per outer index; several outer indices per task, in parallel when
+/// the input is large. Each block depends on its outer index only, so the split never changes
+/// a bit.
+fn per_outer<T: Send>(
+    dst: &mut [T],
+    out_block: usize,
+    in_block: usize,
+    f: impl Fn(usize, &mut [T]) + Sync,
+) {
+    if out_block == 0 {
+        return;
+    }
+    let group = (CHUNK / in_block.max(1)).max(1);
+    let task = |(t, d): (usize, &mut [T])| {
+        for (j, b) in d.chunks_mut(out_block).enumerate() {
+            f(t * group + j, b);
+        }
+    };
+    let outer = dst.len() / out_block;
+    if outer > 1 && outer * in_block >= PAR_ELEMENTS {
+        dst.par_chunks_mut(group * out_block)
+            .enumerate()
+            .for_each(task);
+    } else {
+        dst.chunks_mut(group * out_block).enumerate().for_each(task);
+    }
+}
+
+/// `(i0, width)` of the lane groups covering `inner` positions.
+fn lane_groups(inner: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..inner)
+        .step_by(LANES)
+        .map(move |i0| (i0, LANES.min(inner - i0)))
+}
+
 /// Maximum along `axis` and, per output element, the flat index of the first maximum.
 pub(crate) fn max(x: &Tensor, axis: usize, keepdim: bool) -> Result<(Tensor, Vec<usize>), Error> {
     check_axis("max", axis, x.ndim())?;
@@ -80,22 +122,25 @@ pub(crate) fn max(x: &Tensor, axis: usize, keepdim: bool) -> Result<(Tensor, Vec
         });
     }
     let d = x.data();
-    let mut vals = Vec::with_capacity(outer * inner);
-    let mut arg = Vec::with_capacity(outer * inner);
-    for o in 0..outer {
-        for i in 0..inner {
-            let base = o * n * inner + i;
-            let mut best = base;
+    let mut arg = vec![0usize; outer * inner];
+    per_outer(&mut arg, inner, n * inner, |o, args| {
+        let base = o * n * inner;
+        for (i0, w) in lane_groups(inner) {
+            let best = &mut args[i0..i0 + w];
+            best.iter_mut()
+                .enumerate()
+                .for_each(|(j, b)| *b = base + i0 + j);
             for k in 1..n {
-                let at = base + k * inner;
-                if d[at] > d[best] {
-                    best = at;
+                let row = base + k * inner + i0;
+                for (j, b) in best.iter_mut().enumerate() {
+                    if d[row + j] > d[*b] {
+                        *b = row + j;
+                    }
                 }
             }
-            vals.push(d[best]);
-            arg.push(best);
         }
-    }
+    });
+    let vals = arg.iter().map(|&a| d[a]).collect();
     Ok((
         Tensor::from_parts(axis_output_shape(x.shape(), axis, keepdim), vals),
         arg,
@@ -107,23 +152,31 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     check_axis("logsumexp", axis, x.ndim())?;
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
-    let mut out = Vec::with_capacity(outer * inner);
-    for o in 0..outer {
-        for i in 0..inner {
-            let base = o * n * inner + i;
-            let m = (0..n)
-                .map(|k| d[base + k * inner])
-                .fold(f32::NEG_INFINITY, f32::max);
-            if m == f32::NEG_INFINITY {
-                out.push(m);
-                continue;
+    let mut out = crate::pool::overwritten(outer * inner);
+    per_outer(&mut out, inner, n * inner, |o, dst| {
+        let base = o * n * inner;
+        for (i0, w) in lane_groups(inner) {
+            let mut m = [f32::NEG_INFINITY; LANES];
+            for k in 0..n {
+                let row = &d[base + k * inner + i0..][..w];
+                m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
             }
-            let s: f64 = (0..n)
-                .map(|k| ((d[base + k * inner] - m) as f64).exp())
-                .sum();
-            out.push(m + s.ln() as f32);
+            let mut s = [0.0f64; LANES];
+            for k in 0..n {
+                let row = &d[base + k * inner + i0..][..w];
+                for ((s, &m), &v) in s.iter_mut().zip(&m).zip(row) {
+                    *s += ((v - m) as f64).exp();
+                }
+            }
+            for (j, o) in dst[i0..i0 + w].iter_mut().enumerate() {
+                *o = if m[j] == f32::NEG_INFINITY {
+                    m[j]
+                } else {
+                    m[j] + s[j].ln() as f32
+                };
+            }
         }
-    }
+    });
     Ok(Tensor::from_parts(
         axis_output_shape(x.shape(), axis, keepdim),
         out,
@@ -132,63 +185,82 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
 
 /// d logsumexp: g · exp(x − lse), broadcast along `axis`.
 pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usize) -> Tensor {
-    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let (_, n, inner) = split_axis(x.shape(), axis);
     let (d, l, gd) = (x.data(), lse.data(), g.data());
-    let mut dx = crate::pool::filled(x.numel(), 0.0);
-    for o in 0..outer {
-        for i in 0..inner {
-            let r = o * inner + i;
-            if l[r] == f32::NEG_INFINITY {
-                continue;
-            }
-            for k in 0..n {
-                let at = o * n * inner + k * inner + i;
-                dx[at] = gd[r] * (d[at] - l[r]).exp();
+    let mut dx = crate::pool::overwritten(x.numel());
+    per_outer(&mut dx, n * inner, n * inner, |o, dst| {
+        for k in 0..n {
+            for i in 0..inner {
+                let r = o * inner + i;
+                let at = k * inner + i;
+                dst[at] = if l[r] == f32::NEG_INFINITY {
+                    0.0
+                } else {
+                    gd[r] * (d[o * n * inner + at] - l[r]).exp()
+                };
             }
         }
-    }
+    });
     Tensor::from_parts(x.shape().to_vec(), dx)
 }
 
 /// Softmax along `axis`.
 pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
     check_axis("softmax", axis, x.ndim())?;
-    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let (_, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
-    let mut y = crate::pool::filled(x.numel(), 0.0);
-    for o in 0..outer {
-        for i in 0..inner {
-            let at = |k: usize| o * n * inner + k * inner + i;
-            let m = (0..n).map(|k| d[at(k)]).fold(f32::NEG_INFINITY, f32::max);
-            let mut s = 0.0f32;
+    let mut y = crate::pool::overwritten(x.numel());
+    per_outer(&mut y, n * inner, n * inner, |o, dst| {
+        let src = &d[o * n * inner..(o + 1) * n * inner];
+        for (i0, w) in lane_groups(inner) {
+            let mut m = [f32::NEG_INFINITY; LANES];
             for k in 0..n {
-                let e = (d[at(k)] - m).exp();
-                y[at(k)] = e;
-                s += e;
+                let row = &src[k * inner + i0..][..w];
+                m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
             }
-            let inv = 1.0 / s;
+            let mut s = [0.0f32; LANES];
             for k in 0..n {
-                y[at(k)] *= inv;
+                let at = k * inner + i0;
+                for j in 0..w {
+                    let e = (src[at + j] - m[j]).exp();
+                    dst[at + j] = e;
+                    s[j] += e;
+                }
+            }
+            for k in 0..n {
+                let at = k * inner + i0;
+                for j in 0..w {
+                    dst[at + j] *= 1.0 / s[j];
+                }
             }
         }
-    }
+    });
     Ok(Tensor::from_parts(x.shape().to_vec(), y))
 }
 
 /// d softmax: y ⊙ (g − Σ g⊙y) along `axis`.
 pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
-    let (outer, n, inner) = split_axis(y.shape(), axis);
+    let (_, n, inner) = split_axis(y.shape(), axis);
     let (yd, gd) = (y.data(), g.data());
-    let mut dx = crate::pool::filled(y.numel(), 0.0);
-    for o in 0..outer {
-        for i in 0..inner {
-            let at = |k: usize| o * n * inner + k * inner + i;
-            let dot: f32 = (0..n).map(|k| gd[at(k)] * yd[at(k)]).sum();
+    let mut dx = crate::pool::overwritten(y.numel());
+    per_outer(&mut dx, n * inner, n * inner, |o, dst| {
+        let base = o * n * inner;
+        for (i0, w) in lane_groups(inner) {
+            let mut dot = [0.0f32; LANES];
             for k in 0..n {
-                dx[at(k)] = yd[at(k)] * (gd[at(k)] - dot);
+                let at = base + k * inner + i0;
+                for j in 0..w {
+                    dot[j] += gd[at + j] * yd[at + j];
+                }
+            }
+            for k in 0..n {
+                let at = k * inner + i0;
+                for j in 0..w {
+                    dst[at + j] = yd[base + at + j] * (gd[base + at + j] - dot[j]);
+                }
             }
         }
-    }
+    });
     Tensor::from_parts(y.shape().to_vec(), dx)
 }
 
@@ -196,32 +268,41 @@ pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
 fn norms(x: &Tensor, axis: usize) -> Vec<f32> {
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
-    let mut out = Vec::with_capacity(outer * inner);
-    for o in 0..outer {
-        for i in 0..inner {
-            let s: f64 = (0..n)
-                .map(|k| (d[o * n * inner + k * inner + i] as f64).powi(2))
-                .sum();
-            out.push(s.sqrt() as f32);
+    let mut out = vec![0.0; outer * inner];
+    per_outer(&mut out, inner, n * inner, |o, dst| {
+        let base = o * n * inner;
+        for (i0, w) in lane_groups(inner) {
+            let mut s = [0.0f64; LANES];
+            for k in 0..n {
+                let row = &d[base + k * inner + i0..][..w];
+                s.iter_mut()
+                    .zip(row)
+                    .for_each(|(s, &v)| *s += (v as f64).powi(2));
+            }
+            for (o, s) in dst[i0..i0 + w].iter_mut().zip(s) {
+                *o = s.sqrt() as f32;
+            }
         }
-    }
+    });
     out
 }
 
 /// `x / max(‖x‖, eps)` along `axis`.
 pub(crate) fn l2_normalize(x: &Tensor, axis: usize, eps: f32) -> Result<Tensor, Error> {
     check_axis("l2_normalize", axis, x.ndim())?;
-    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let (_, n, inner) = split_axis(x.shape(), axis);
     let nrm = norms(x, axis);
-    let mut y = x.data().to_vec();
-    for o in 0..outer {
-        for i in 0..inner {
-            let inv = 1.0 / nrm[o * inner + i].max(eps);
-            for k in 0..n {
-                y[o * n * inner + k * inner + i] *= inv;
+    let d = x.data();
+    let mut y = crate::pool::overwritten(x.numel());
+    per_outer(&mut y, n * inner, n * inner, |o, dst| {
+        let src = &d[o * n * inner..(o + 1) * n * inner];
+        for k in 0..n {
+            for i in 0..inner {
+                let inv = 1.0 / nrm[o * inner + i].max(eps);
+                dst[k * inner + i] = src[k * inner + i] * inv;
             }
         }
-    }
+    });
     Ok(Tensor::from_parts(x.shape().to_vec(), y))
 }
 
@@ -233,26 +314,34 @@ pub(crate) fn l2_normalize_backward(
     axis: usize,
     eps: f32,
 ) -> Tensor {
-    let (outer, n, inner) = split_axis(x.shape(), axis);
+    let (_, n, inner) = split_axis(x.shape(), axis);
     let nrm = norms(x, axis);
     let (yd, gd) = (y.data(), g.data());
-    let mut dx = crate::pool::filled(x.numel(), 0.0);
-    for o in 0..outer {
-        for i in 0..inner {
-            let at = |k: usize| o * n * inner + k * inner + i;
-            let r = nrm[o * inner + i];
-            if r > eps {
-                let dot: f32 = (0..n).map(|k| yd[at(k)] * gd[at(k)]).sum();
-                for k in 0..n {
-                    dx[at(k)] = (gd[at(k)] - yd[at(k)] * dot) / r;
+    let mut dx = crate::pool::overwritten(x.numel());
+    per_outer(&mut dx, n * inner, n * inner, |o, dst| {
+        let base = o * n * inner;
+        for (i0, w) in lane_groups(inner) {
+            let mut dot = [0.0f32; LANES];
+            for k in 0..n {
+                let at = base + k * inner + i0;
+                for j in 0..w {
+                    dot[j] += yd[at + j] * gd[at + j];
                 }
-            } else {
-                for k in 0..n {
-                    dx[at(k)] = gd[at(k)] / eps;
+            }
+            for k in 0..n {
+                let at = k * inner + i0;
+                for j in 0..w {
+                    let r = nrm[o * inner + i0 + j];
+                    let (gv, yv) = (gd[base + at + j], yd[base + at + j]);
+                    dst[at + j] = if r > eps {
+                        (gv - yv * dot[j]) / r
+                    } else {
+                        gv / eps
+                    };
                 }
             }
         }
-    }
+    });
     Tensor::from_parts(x.shape().to_vec(), dx)
 }
 

@@ -1,8 +1,10 @@
 //! Axis bookkeeping: concatenation, slicing and permutation (copies into fresh contiguous
 //! buffers), with the splits and pads their gradients need.
 
-use super::{check_axis, split_axis, strides, Offsets};
+use super::{check_axis, split_axis, strides, Offsets, PAR_ELEMENTS};
+use crate::ops::elementwise::CHUNK;
 use crate::{Error, Tensor};
+use rayon::prelude::*;
 
 /// Concatenation along `axis`: copy each input's (axis × inner) block per outer index.
 pub(crate) fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor, Error> {
@@ -91,12 +93,109 @@ pub(crate) fn permute(x: &Tensor, perm: &[usize]) -> Result<Tensor, Error> {
             ),
         });
     }
-    let in_strides = strides(x.shape());
     let shape: Vec<usize> = perm.iter().map(|&p| x.shape()[p]).collect();
-    let read: Vec<usize> = perm.iter().map(|&p| in_strides[p]).collect();
-    let d = x.data();
-    let data = Offsets::new(&shape, &read).map(|o| d[o]).collect();
-    Ok(Tensor::from_parts(shape, data))
+    let mut out = crate::pool::overwritten(x.numel());
+    permute_into(&mut out, x.data(), x.shape(), perm);
+    Ok(Tensor::from_parts(shape, out))
+}
+
+/// Input axes merged where they stay adjacent and in order under `perm`, unit axes dropped:
+/// (collapsed input shape, collapsed permutation). `[L, H, D]` by `[1, 0, 2]` stays 3 axes;
+/// `[B, C, H, W]` by `[0, 2, 3, 1]` becomes `[B, C, HW]` by `[0, 2, 1]`.
+fn collapse(shape: &[usize], perm: &[usize]) -> (Vec<usize>, Vec<usize>) {
+    let perm: Vec<usize> = perm.iter().copied().filter(|&p| shape[p] != 1).collect();
+    // Groups of input axes in output order: a new group unless the axis follows the previous one.
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for &p in &perm {
+        match groups.last_mut() {
+            Some(g) if *g.last().expect("groups are non-empty") + 1 == p => g.push(p),
+            _ => groups.push(vec![p]),
+        }
+    }
+    // Collapsed input axes are the groups sorted by their first input axis.
+    let mut order: Vec<usize> = (0..groups.len()).collect();
+    order.sort_by_key(|&g| groups[g][0]);
+    let in_shape: Vec<usize> = (order.iter())
+        .map(|&g| groups[g].iter().map(|&a| shape[a]).product())
+        .collect();
+    let mut new_perm = vec![0; groups.len()];
+    for (collapsed_axis, &g) in order.iter().enumerate() {
+        new_perm[g] = collapsed_axis;
+    }
+    (in_shape, new_perm)
+}
+
+/// Side of the square tiles of a transpose: 32×32 f32 = 4 KB read and written per tile.
+const TILE: usize = 32;
+
+/// `dst` = `src` (of `shape`) permuted by `perm`, in parallel for large tensors. After
+/// collapsing axes: a permutation that keeps the last axis copies whole runs; a (batched)
+/// transpose of the last two axes goes tile by tile, so that both sides are read and written in
+/// cache lines rather than one element per line; anything else walks offsets.
+fn permute_into(dst: &mut [f32], src: &[f32], shape: &[usize], perm: &[usize]) {
+    let (cs, cp) = collapse(shape, perm);
+    let rank = cs.len();
+    let par = src.len() >= PAR_ELEMENTS;
+    if rank <= 1 {
+        dst.copy_from_slice(src);
+        return;
+    }
+    let in_strides = strides(&cs);
+    let out_shape: Vec<usize> = cp.iter().map(|&p| cs[p]).collect();
+    let read: Vec<usize> = cp.iter().map(|&p| in_strides[p]).collect();
+    if cp[rank - 1] == rank - 1 {
+        // Runs of the last axis, moved whole; the outer axes walk offsets.
+        let run = cs[rank - 1];
+        let block = (CHUNK / run).max(1);
+        let copy = |(b, d): (usize, &mut [f32])| {
+            let walk = Offsets::starting_at(&out_shape[..rank - 1], &read[..rank - 1], b * block);
+            for (row, off) in d.chunks_mut(run).zip(walk) {
+                row.copy_from_slice(&src[off..off + run]);
+            }
+        };
+        if par {
+            dst.par_chunks_mut(block * run).enumerate().for_each(copy);
+        } else {
+            dst.chunks_mut(block * run).enumerate().for_each(copy);
+        }
+    } else if rank == 2 || (rank == 3 && cp == [0, 2, 1]) {
+        let (r, c) = (cs[rank - 2], cs[rank - 1]);
+        // One task per band of TILE output rows (input columns) of one batch entry.
+        let bands = c.div_ceil(TILE);
+        let band = |(i, d): (usize, &mut [f32])| {
+            let (batch, c0) = (i / bands, (i % bands) * TILE);
+            let s = &src[batch * r * c..(batch + 1) * r * c];
+            let width = d.len() / r; // output rows in this band
+            for r0 in (0..r).step_by(TILE) {
+                for cc in 0..width {
+                    let row = &mut d[cc * r..(cc + 1) * r];
+                    for rr in r0..(r0 + TILE).min(r) {
+                        row[rr] = s[rr * c + c0 + cc];
+                    }
+                }
+            }
+        };
+        // Bands of each batch entry: TILE output rows of r elements, the last one shorter.
+        let tasks = dst.chunks_mut(r * c).flat_map(|d| d.chunks_mut(TILE * r));
+        if par {
+            let tasks: Vec<_> = tasks.enumerate().collect();
+            tasks.into_par_iter().for_each(band);
+        } else {
+            tasks.enumerate().for_each(band);
+        }
+    } else {
+        let piece = |(i, d): (usize, &mut [f32])| {
+            let walk = Offsets::starting_at(&out_shape, &read, i * CHUNK);
+            for (o, off) in d.iter_mut().zip(walk) {
+                *o = src[off];
+            }
+        };
+        if par {
+            dst.par_chunks_mut(CHUNK).enumerate().for_each(piece);
+        } else {
+            dst.chunks_mut(CHUNK).enumerate().for_each(piece);
+        }
+    }
 }
 
 /// The inverse permutation (for the gradient of `permute`).
@@ -131,6 +230,39 @@ mod tests {
         let u = unslice(&b, &[2, 3, 3], 1, 2);
         assert_eq!(slice(&u, 1, 2, 3).unwrap(), b);
         assert_eq!(u.data().iter().sum::<f32>(), b.data().iter().sum::<f32>());
+    }
+
+    /// Every path of `permute_into` (runs, tiles, batched tiles, offsets; sequential and
+    /// parallel sizes) against the plain offset walk.
+    #[test]
+    fn permute_paths_match_the_offset_walk() {
+        let cases: [(&[usize], &[usize]); 7] = [
+            (&[37, 45], &[1, 0]),
+            (&[300, 270], &[1, 0]),
+            (&[3, 70, 301], &[0, 2, 1]),
+            (&[64, 8, 130], &[1, 0, 2]),
+            (&[2, 5, 1, 7], &[3, 2, 0, 1]),
+            (&[20, 30, 40, 5], &[2, 0, 3, 1]),
+            (&[1, 64, 33, 40], &[0, 2, 3, 1]),
+        ];
+        for (shape, perm) in cases {
+            let x = iota(shape);
+            let in_strides = strides(shape);
+            let out_shape: Vec<usize> = perm.iter().map(|&p| shape[p]).collect();
+            let read: Vec<usize> = perm.iter().map(|&p| in_strides[p]).collect();
+            let want: Vec<f32> = Offsets::new(&out_shape, &read)
+                .map(|o| x.data()[o])
+                .collect();
+            assert_eq!(
+                permute(&x, perm).unwrap().data(),
+                &want[..],
+                "{shape:?} {perm:?}"
+            );
+        }
+        assert_eq!(
+            collapse(&[2, 3, 4, 5], &[0, 2, 3, 1]),
+            (vec![2, 3, 20], vec![0, 2, 1])
+        );
     }
 
     #[test]
