@@ -86,8 +86,13 @@ fn refill(v: Option<Vec<f32>>, len: usize, value: f32) -> Vec<f32> {
 }
 
 /// `len` values of no particular content (earlier tensors' values, or zeros), for outputs that
-/// the caller overwrites in full. Skips even the fill of [`filled`].
+/// the caller overwrites in full. Skips even the fill of [`filled`]. In debug builds the values
+/// are all NaN, recycled or fresh, so a kernel that leaves elements unwritten fails its tests
+/// instead of returning stale but plausible numbers.
 pub fn overwritten(len: usize) -> Vec<f32> {
+    if cfg!(debug_assertions) {
+        return filled(len, f32::NAN);
+    }
     match take(len) {
         Some(mut v) => {
             if v.len() >= len {
@@ -136,6 +141,15 @@ mod tests {
             pool.free.is_empty(),
             "small buffers are left to the allocator"
         );
+    }
+
+    #[test]
+    #[cfg(debug_assertions)]
+    fn debug_builds_hand_out_nan() {
+        recycle(vec![1.0; MIN_POOLED_LEN]);
+        for len in [10, MIN_POOLED_LEN] {
+            assert!(overwritten(len).iter().all(|v| v.is_nan()));
+        }
     }
 
     #[test]

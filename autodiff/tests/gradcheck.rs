@@ -676,3 +676,59 @@ fn params_and_views_share_storage() {
     assert!(!t.value(w).shares_data(store.value(id)), "copied on write");
     assert_eq!(t.value(w), &before);
 }
+
+/// The parallel sums outside GEMM (broadcast adjoints, sum/mean, LayerNorm and point GroupNorm
+/// statistics and weight gradients, row scatter-adds, neighbour sums) are cut into fixed blocks
+/// added in order: the same bits on 1 and 4 threads, and on repeated runs.
+#[test]
+fn parallel_sums_are_bit_reproducible_across_thread_counts() {
+    let (n, c) = (3000, 64);
+    let x0 = rand(&[n, c], -1.0, 1.0, 110);
+    let bias0 = rand(&[c], -1.0, 1.0, 111);
+    let table: std::sync::Arc<[u32]> = {
+        let mut rng = SplitMix64::new(112);
+        (0..n * 8).map(|_| rng.below(n + 1) as u32).collect()
+    };
+    let weights = std::sync::Arc::new(rand(&[n, 8, 2], 0.0, 1.0, 113));
+    let run = || {
+        let mut store = ParamStore::new();
+        let ids: Vec<_> = ["ln_w", "ln_b", "gn_w", "gn_b"]
+            .iter()
+            .map(|name| store.add(name, rand(&[c], 0.5, 1.5, 114)))
+            .collect();
+        let mut t = Tape::new();
+        let x = t.input(x0.clone());
+        let bias = t.input(bias0.clone());
+        let p: Vec<Var> = ids.iter().map(|&id| t.param(&store, id)).collect();
+        let y = t.add(x, bias).unwrap();
+        let y = t.layer_norm(y, p[0], p[1], 1e-5).unwrap();
+        let y = t.group_norm_points(y, 8, p[2], p[3], 1e-5).unwrap();
+        let y = t.gather_rows(y, table.clone()).unwrap();
+        let y = t.reshape(y, &[n, 8 * c]).unwrap();
+        let y = t.softmax(y, 1).unwrap();
+        let y = t.reshape(y, &[n * 8, c]).unwrap();
+        let y = t.slice(y, 0, 0, n).unwrap();
+        let y = t
+            .neighbor_sum(y, table.clone(), 8, weights.clone())
+            .unwrap();
+        let y = t.mean(y, &[0], false).unwrap();
+        let y = t.mul(y, y).unwrap();
+        let loss = t.sum(y, &[], false).unwrap();
+        let value = t.value(loss).clone();
+        let mut g = t.backward(loss, &mut store).unwrap();
+        let params: Vec<Tensor> = ids.iter().map(|&id| store.grad(id).clone()).collect();
+        (value, g.take(x).unwrap(), g.take(bias).unwrap(), params)
+    };
+    let pool = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+    };
+    let one = pool(1).install(run);
+    let four = pool(4);
+    for _ in 0..3 {
+        assert!(four.install(run) == one, "4 threads differ from 1");
+    }
+    assert!(one.1.data().iter().any(|&v| v != 0.0));
+}

@@ -5,6 +5,8 @@
 //! Derivative over one set of n elements, with ĝ = g·w:
 //! dx = rstd · (ĝ − mean(ĝ) − x̂·mean(ĝ·x̂)); dw = Σ g·x̂; db = Σ g (over all sets).
 
+use super::PAR_ELEMENTS;
+use crate::ops::elementwise::CHUNK;
 use crate::tape::GroupLayout;
 use crate::{Error, Tensor};
 use rayon::prelude::*;
@@ -45,7 +47,51 @@ fn stats(it: impl Iterator<Item = f32> + Clone, eps: f32) -> (f32, f32) {
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
 }
 
-/// LayerNorm over the last axis.
+/// Rows per task of the row-parallel norm loops: a fixed count (about `CHUNK` elements), so
+/// the blocks whose partial sums are added in order never depend on the thread count.
+fn block_rows(c: usize) -> usize {
+    (CHUNK / c.max(1)).max(1)
+}
+
+/// Per-block partial sums `f(first row, rows) -> Vec<f64>` over fixed blocks of rows (in
+/// parallel when large), added in block order.
+fn block_sums(
+    rows: usize,
+    c: usize,
+    len: usize,
+    f: impl Fn(usize, usize) -> Vec<f64> + Sync,
+) -> Vec<f64> {
+    let per = block_rows(c);
+    let blocks: Vec<usize> = (0..rows.div_ceil(per)).collect();
+    let part = |&b: &usize| f(b * per, per.min(rows - b * per));
+    let partials: Vec<Vec<f64>> = if rows * c >= PAR_ELEMENTS {
+        blocks.par_iter().map(part).collect()
+    } else {
+        blocks.iter().map(part).collect()
+    };
+    let mut acc = vec![0.0f64; len];
+    for p in partials {
+        acc.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+    }
+    acc
+}
+
+/// `f(first row, rows of dst)` over fixed blocks of rows of a row-major `[rows, c]` buffer, in
+/// parallel when large.
+fn per_rows(dst: &mut [f32], c: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    let per = block_rows(c);
+    let task = |(b, d): (usize, &mut [f32])| f(b * per, d);
+    if c == 0 {
+        return;
+    }
+    if dst.len() >= PAR_ELEMENTS {
+        dst.par_chunks_mut(per * c).enumerate().for_each(task);
+    } else {
+        dst.chunks_mut(per * c).enumerate().for_each(task);
+    }
+}
+
+/// LayerNorm over the last axis; rows in parallel.
 pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Normed, Error> {
     let c = *x.shape().last().ok_or(Error::Shape {
         op: "layer_norm",
@@ -53,20 +99,40 @@ pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result
     })?;
     check_affine("layer_norm", x, c, w, b)?;
     let rows = x.numel() / c.max(1);
-    let mut y = crate::pool::filled(x.numel(), 0.0);
-    let (mut means, mut rstds) = (Vec::with_capacity(rows), Vec::with_capacity(rows));
-    for (src, dst) in x.data().chunks(c.max(1)).zip(y.chunks_mut(c.max(1))) {
-        let (mean, rstd) = stats(src.iter().copied(), eps);
-        for (i, (d, &s)) in dst.iter_mut().zip(src).enumerate() {
-            *d = (s - mean) * rstd * w.data()[i] + b.data()[i];
+    let mut y = crate::pool::overwritten(x.numel());
+    let (mut means, mut rstds) = (vec![0.0f32; rows], vec![0.0f32; rows]);
+    let (xd, wd, bd) = (x.data(), w.data(), b.data());
+    if c > 0 {
+        let per = block_rows(c);
+        let task = |(blk, (dst, (ms, rs))): (usize, (&mut [f32], (&mut [f32], &mut [f32])))| {
+            for (r, (d, (m, s))) in (dst.chunks_mut(c))
+                .zip(ms.iter_mut().zip(rs.iter_mut()))
+                .enumerate()
+            {
+                let row = blk * per + r;
+                let src = &xd[row * c..(row + 1) * c];
+                (*m, *s) = stats(src.iter().copied(), eps);
+                for (i, (d, &v)) in d.iter_mut().zip(src).enumerate() {
+                    *d = (v - *m) * *s * wd[i] + bd[i];
+                }
+            }
+        };
+        if x.numel() >= PAR_ELEMENTS {
+            let parts = y
+                .par_chunks_mut(per * c)
+                .zip(means.par_chunks_mut(per).zip(rstds.par_chunks_mut(per)));
+            parts.enumerate().for_each(task);
+        } else {
+            let seq = y
+                .chunks_mut(per * c)
+                .zip(means.chunks_mut(per).zip(rstds.chunks_mut(per)));
+            seq.enumerate().for_each(task);
         }
-        means.push(mean);
-        rstds.push(rstd);
     }
     Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
 }
 
-/// Gradients (dx, dw, db) of LayerNorm.
+/// Gradients (dx, dw, db) of LayerNorm: dx row by row, dw and db as per-block partial sums.
 pub(crate) fn layer_norm_backward(
     x: &Tensor,
     w: &Tensor,
@@ -75,33 +141,47 @@ pub(crate) fn layer_norm_backward(
     rstd: &[f32],
 ) -> [Tensor; 3] {
     let c = w.numel();
-    let mut dx = crate::pool::filled(x.numel(), 0.0);
-    let (mut dw, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
-    for (r, ((xs, gs), dxs)) in x
-        .data()
-        .chunks(c)
-        .zip(g.data().chunks(c))
-        .zip(dx.chunks_mut(c))
-        .enumerate()
-    {
-        let (mu, rs) = (mean[r], rstd[r]);
-        let (mut mean_gh, mut mean_ghx) = (0.0f64, 0.0f64);
-        for i in 0..c {
-            let xh = (xs[i] - mu) * rs;
-            let gh = gs[i] * w.data()[i];
-            mean_gh += gh as f64;
-            mean_ghx += (gh * xh) as f64;
-            dw[i] += (gs[i] * xh) as f64;
-            db[i] += gs[i] as f64;
+    let rows = x.numel() / c.max(1);
+    let (xd, gd, wd) = (x.data(), g.data(), w.data());
+    let mut dx = crate::pool::overwritten(x.numel());
+    per_rows(&mut dx, c, |first, d| {
+        for (r, dxs) in d.chunks_mut(c).enumerate() {
+            let row = first + r;
+            let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
+            let (mu, rs) = (mean[row], rstd[row]);
+            let (mut mean_gh, mut mean_ghx) = (0.0f64, 0.0f64);
+            for i in 0..c {
+                let xh = (xs[i] - mu) * rs;
+                let gh = gs[i] * wd[i];
+                mean_gh += gh as f64;
+                mean_ghx += (gh * xh) as f64;
+            }
+            let (mean_gh, mean_ghx) = ((mean_gh / c as f64) as f32, (mean_ghx / c as f64) as f32);
+            for i in 0..c {
+                let xh = (xs[i] - mu) * rs;
+                dxs[i] = rs * (gs[i] * wd[i] - mean_gh - xh * mean_ghx);
+            }
         }
-        let (mean_gh, mean_ghx) = ((mean_gh / c as f64) as f32, (mean_ghx / c as f64) as f32);
-        for i in 0..c {
-            let xh = (xs[i] - mu) * rs;
-            dxs[i] = rs * (gs[i] * w.data()[i] - mean_gh - xh * mean_ghx);
+    });
+    // [dw | db] per block of rows.
+    let sums = block_sums(rows, c, 2 * c, |first, n| {
+        let mut acc = vec![0.0f64; 2 * c];
+        for row in first..first + n {
+            let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
+            let (mu, rs) = (mean[row], rstd[row]);
+            for i in 0..c {
+                acc[i] += (gs[i] * ((xs[i] - mu) * rs)) as f64;
+                acc[c + i] += gs[i] as f64;
+            }
         }
-    }
-    let f = |v: Vec<f64>| Tensor::from_parts(vec![c], v.into_iter().map(|v| v as f32).collect());
-    [Tensor::from_parts(x.shape().to_vec(), dx), f(dw), f(db)]
+        acc
+    });
+    let f = |v: &[f64]| Tensor::from_parts(vec![c], v.iter().map(|&v| v as f32).collect());
+    [
+        Tensor::from_parts(x.shape().to_vec(), dx),
+        f(&sums[..c]),
+        f(&sums[c..]),
+    ]
 }
 
 /// (samples, channels, positions per channel) of a group-norm input.
@@ -179,20 +259,42 @@ pub(crate) fn group_norm(
                 });
         }
         GroupLayout::Points => {
-            let xd = x.data();
-            for g in 0..groups {
-                let cols = g * cpg..(g + 1) * cpg;
-                let it = xd
-                    .chunks(c)
-                    .flat_map(|row| row[cols.clone()].iter().copied());
-                (means[g], rstds[g]) = stats(it, eps);
-            }
-            for (dst, src) in y.chunks_mut(c).zip(xd.chunks(c)) {
-                for ch in 0..c {
-                    let g = ch / cpg;
-                    dst[ch] = (src[ch] - means[g]) * rstds[g] * wd[ch] + bd[ch];
+            // Statistics of each group over all points: block partial sums, then the squared
+            // deviations from the mean the same way (two passes, as `stats`).
+            let (xd, rows) = (x.data(), p);
+            let count = (rows * cpg).max(1) as f64;
+            let sums = block_sums(rows, c, groups, |first, n| {
+                let mut acc = vec![0.0f64; groups];
+                for row in xd[first * c..(first + n) * c].chunks(c) {
+                    for (ch, &v) in row.iter().enumerate() {
+                        acc[ch / cpg] += v as f64;
+                    }
                 }
+                acc
+            });
+            let mu: Vec<f64> = sums.iter().map(|s| s / count).collect();
+            let sq = block_sums(rows, c, groups, |first, n| {
+                let mut acc = vec![0.0f64; groups];
+                for row in xd[first * c..(first + n) * c].chunks(c) {
+                    for (ch, &v) in row.iter().enumerate() {
+                        acc[ch / cpg] += (v as f64 - mu[ch / cpg]).powi(2);
+                    }
+                }
+                acc
+            });
+            for gr in 0..groups {
+                means[gr] = mu[gr] as f32;
+                rstds[gr] = (1.0 / (sq[gr] / count + eps as f64).sqrt()) as f32;
             }
+            per_rows(&mut y, c, |first, d| {
+                for (r, dst) in d.chunks_mut(c).enumerate() {
+                    let src = &xd[(first + r) * c..(first + r + 1) * c];
+                    for ch in 0..c {
+                        let g = ch / cpg;
+                        dst[ch] = (src[ch] - means[g]) * rstds[g] * wd[ch] + bd[ch];
+                    }
+                }
+            });
         }
     }
     Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
@@ -263,14 +365,22 @@ pub(crate) fn group_norm_backward(
             }
         }
         GroupLayout::Points => {
-            let (xd, gd) = (x.data(), g.data());
-            for (xs, gs) in xd.chunks(c).zip(gd.chunks(c)) {
-                for ch in 0..c {
-                    let gr = ch / cpg;
-                    dw[ch] += (gs[ch] * (xs[ch] - mean[gr]) * rstd[gr]) as f64;
-                    db[ch] += gs[ch] as f64;
+            let (xd, gd, rows) = (x.data(), g.data(), p);
+            // [dw | db] per block of rows, added in block order.
+            let sums = block_sums(rows, c, 2 * c, |first, n| {
+                let mut acc = vec![0.0f64; 2 * c];
+                for row in first..first + n {
+                    let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
+                    for ch in 0..c {
+                        let gr = ch / cpg;
+                        acc[ch] += (gs[ch] * (xs[ch] - mean[gr]) * rstd[gr]) as f64;
+                        acc[c + ch] += gs[ch] as f64;
+                    }
                 }
-            }
+                acc
+            });
+            dw.copy_from_slice(&sums[..c]);
+            db.copy_from_slice(&sums[c..]);
             let mut mean_gh = vec![0.0f32; groups];
             let mut mean_ghx = vec![0.0f32; groups];
             for gr in 0..groups {
@@ -282,13 +392,17 @@ pub(crate) fn group_norm_backward(
                 mean_gh[gr] = (a / count) as f32;
                 mean_ghx[gr] = (b / count) as f32;
             }
-            for ((dxs, xs), gs) in dx.chunks_mut(c).zip(xd.chunks(c)).zip(gd.chunks(c)) {
-                for ch in 0..c {
-                    let gr = ch / cpg;
-                    let xh = (xs[ch] - mean[gr]) * rstd[gr];
-                    dxs[ch] = rstd[gr] * (gs[ch] * wd[ch] - mean_gh[gr] - xh * mean_ghx[gr]);
+            per_rows(&mut dx, c, |first, d| {
+                for (r, dxs) in d.chunks_mut(c).enumerate() {
+                    let row = first + r;
+                    let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
+                    for ch in 0..c {
+                        let gr = ch / cpg;
+                        let xh = (xs[ch] - mean[gr]) * rstd[gr];
+                        dxs[ch] = rstd[gr] * (gs[ch] * wd[ch] - mean_gh[gr] - xh * mean_ghx[gr]);
+                    }
                 }
-            }
+            });
         }
     }
     let f = |v: Vec<f64>| Tensor::from_parts(vec![c], v.into_iter().map(|v| v as f32).collect());
