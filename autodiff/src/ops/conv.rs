@@ -121,7 +121,8 @@ impl Geom {
     /// padding that needs, d·(k−1) − p, is not negative.
     fn shifted_adjoint(&self) -> Option<Shift> {
         let (span_h, span_w) = (self.d * (self.kh - 1), self.d * (self.kw - 1));
-        (self.shifted().is_some() && self.p <= span_h.min(span_w)).then_some(Shift {
+        // `then`, not `then_some`: the paddings underflow exactly when the condition is false.
+        (self.shifted().is_some() && self.p <= span_h.min(span_w)).then(|| Shift {
             c: self.o,
             h: self.oh,
             w: self.ow,
