@@ -2,6 +2,7 @@
 //! strided shortcut, with their scatter-add adjoints.
 
 use super::PAR_ELEMENTS;
+use crate::ops::elementwise::CHUNK;
 use crate::{Error, Tensor};
 use rayon::prelude::*;
 
@@ -241,8 +242,17 @@ pub(crate) fn neighbor_sum(
     Ok(Tensor::from_parts(vec![m, p, c], out))
 }
 
+/// Query blocks of `neighbor_sum_backward`: at most this many private copies of dx.
+const SCATTER_BLOCKS: usize = 8;
+
 /// Adjoint of `neighbor_sum` with respect to x: `dx[j] = Σ_{(m, k): table[m, k] = j} Σ_p
-/// w[m, k, p] · g[m, p]`, through the inverted table (see `invert`).
+/// w[m, k, p] · g[m, p]`, walked in query order like the forward (each query's `[P, C]` slice of
+/// g and its weights are read once, contiguously; the scattered accesses go to dx, which is P times
+/// smaller than g when M = N and stays in cache). The queries are cut into a fixed number of blocks
+/// (from the shapes only), each adds into its own copy of dx, and the copies are summed in block
+/// order: bit-reproducible for any thread count. (Walking an inverted table per source row
+/// instead reads g at random: forward + backward of a KPConv at M = N = 20 000, K = 38, P = 15
+/// took 254 → 181 ms at C = 32 and 450 → 316 ms at C = 64 with this walk, best of 3 × 2.)
 pub(crate) fn neighbor_sum_backward(
     g: &Tensor,
     table: &[u32],
@@ -252,25 +262,46 @@ pub(crate) fn neighbor_sum_backward(
 ) -> Tensor {
     let (m, p) = (weights.shape()[0], weights.shape()[2]);
     let c = g.numel().checked_div(m * p).unwrap_or(0);
-    let (start, entries) = invert(table, n);
-    let mut out = crate::pool::filled(n * c, 0.0);
     let (gd, wd) = (g.data(), weights.data());
-    let row = |(j, dst): (usize, &mut [f32])| {
-        for &e in &entries[start[j]..start[j + 1]] {
-            let e = e as usize;
-            let q = e / k;
-            let w = &wd[e * p..(e + 1) * p];
-            for (pi, &wp) in w.iter().enumerate() {
-                if wp != 0.0 {
-                    let src = &gd[(q * p + pi) * c..(q * p + pi + 1) * c];
-                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d += wp * s);
+    // Enough queries per block to outweigh clearing and summing its n·c copy.
+    let blocks = (m * k / n.max(1)).clamp(1, SCATTER_BLOCKS);
+    let per = m.div_ceil(blocks).max(1);
+    let block = |b: usize| {
+        let mut dx = crate::pool::filled(n * c, 0.0);
+        for q in b * per..((b + 1) * per).min(m) {
+            let gq = &gd[q * p * c..(q + 1) * p * c];
+            for (slot, &j) in table[q * k..(q + 1) * k].iter().enumerate() {
+                let j = j as usize;
+                if j >= n {
+                    continue;
+                }
+                let dst = &mut dx[j * c..(j + 1) * c];
+                let w = &wd[(q * k + slot) * p..(q * k + slot + 1) * p];
+                for (src, &wp) in gq.chunks_exact(c).zip(w) {
+                    if wp != 0.0 {
+                        dst.iter_mut().zip(src).for_each(|(d, &s)| *d += wp * s);
+                    }
                 }
             }
         }
+        dx
     };
-    if c > 0 {
-        out.par_chunks_mut(c).enumerate().for_each(row);
+    if c == 0 {
+        return Tensor::zeros(&[n, c]);
     }
+    let mut copies: Vec<Vec<f32>> = if m * k * c >= PAR_ELEMENTS {
+        (0..blocks).into_par_iter().map(block).collect()
+    } else {
+        (0..blocks).map(block).collect()
+    };
+    let mut out = copies.remove(0);
+    let add = |(i, dst): (usize, &mut [f32])| {
+        for copy in &copies {
+            let src = &copy[i * CHUNK..i * CHUNK + dst.len()];
+            dst.iter_mut().zip(src).for_each(|(d, &s)| *d += s);
+        }
+    };
+    out.par_chunks_mut(CHUNK).enumerate().for_each(add);
     Tensor::from_parts(vec![n, c], out)
 }
 
