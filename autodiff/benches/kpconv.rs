@@ -8,7 +8,7 @@
 //!    K = 39, Cin = Cout = 256), 15 kernel points;
 //! 2. the KPFCNN encoder of SPEC §3.5 (levels of 20 000 / 5 600 / 1 500 / 400 points, K = 40,
 //!    random tables with sentinels) forward + backward, with and without `retain_only` at the
-//!    block boundaries.
+//!    block boundaries, and with the buffer pool capped at 256 MiB (`pool::set_max_bytes`).
 //!
 //! Every measurement runs in a child process of its own (this binary, re-run with
 //! `MATR_KPCONV_CHILD`), so its peak resident memory (VmHWM) is its own. Best of
@@ -77,7 +77,7 @@ fn main() {
         "{:<20} {:<12} {:>9} {:>9} {:>9}",
         "chain", "variant", "fwd ms", "f+b ms", "peak MB"
     );
-    for variant in ["plain", "retain_only"] {
+    for variant in ["plain", "retain_only", "retain+pool256M"] {
         let row = spawn(&format!("chain:{variant}"));
         println!("{:<20} {variant:<12} {row}", "encoder");
     }
@@ -128,7 +128,12 @@ fn child(what: &str, runs: usize) -> Result<(f64, f64), Error> {
                 .expect("known case");
             kpconv_case(m, n, k, c, path == "fused", runs)
         }
-        ["chain", variant] => chain_case(variant == "retain_only", runs),
+        ["chain", variant] => {
+            if variant.ends_with("pool256M") {
+                autodiff::pool::set_max_bytes(256 << 20);
+            }
+            chain_case(variant != "plain", runs)
+        }
         _ => panic!("unknown measurement {what}"),
     }
 }

@@ -11,7 +11,10 @@ use std::sync::Mutex;
 
 /// Buffers shorter than this (256 KB of f32) are never pooled.
 pub const MIN_POOLED_LEN: usize = 1 << 16;
-/// Most bytes the pool holds; past it the oldest buffers are freed.
+/// Most bytes the pool holds by default; past it the oldest buffers are freed. Idle pooled
+/// buffers count in the resident memory: the KPFCNN encoder's forward + backward peaks at
+/// about 1.4 GB with this cap and 0.7 GB with 256 MiB (`benches/kpconv.rs`), so a process
+/// that cares more about peak memory than about page faults lowers it with [`set_max_bytes`].
 pub const MAX_POOLED_BYTES: usize = 2 << 30;
 
 struct Pool {
@@ -51,6 +54,11 @@ impl Pool {
         }
         self.bytes += bytes;
         self.free.push(v);
+        self.trim();
+    }
+
+    /// Frees the oldest buffers until the pool is within its cap.
+    fn trim(&mut self) {
         while self.bytes > self.max_bytes {
             let oldest = self.free.remove(0);
             self.bytes -= 4 * oldest.capacity();
@@ -104,6 +112,14 @@ pub fn overwritten(len: usize) -> Vec<f32> {
         }
         None => vec![0.0; len],
     }
+}
+
+/// Sets the most bytes the pool holds (default [`MAX_POOLED_BYTES`]), freeing the oldest
+/// buffers beyond it now; 0 turns pooling off.
+pub fn set_max_bytes(bytes: usize) {
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    pool.max_bytes = bytes;
+    pool.trim();
 }
 
 /// Hands a buffer back (tensors do this when dropped).
@@ -162,5 +178,9 @@ mod tests {
         assert_eq!(pool.bytes, 2 * 4 * len);
         let kept: Vec<_> = pool.free.iter().map(|v| v.as_ptr()).collect();
         assert_eq!(kept, ptrs[1..]);
+        pool.max_bytes = 4 * len;
+        pool.trim();
+        assert_eq!(pool.free.len(), 1);
+        assert_eq!(pool.free[0].as_ptr(), ptrs[2]);
     }
 }
