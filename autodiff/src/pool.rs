@@ -11,7 +11,10 @@ use std::sync::Mutex;
 
 /// Buffers shorter than this (256 KB of f32) are never pooled.
 pub const MIN_POOLED_LEN: usize = 1 << 16;
-/// Most bytes the pool holds; past it the oldest buffers are freed.
+/// Most bytes the pool holds by default; past it the oldest buffers are freed. Idle pooled
+/// buffers count in the resident memory: the KPFCNN encoder's forward + backward peaks at
+/// about 1.4 GB with this cap and 0.7 GB with 256 MiB (`benches/kpconv.rs`), so a process
+/// that cares more about peak memory than about page faults lowers it with [`set_max_bytes`].
 pub const MAX_POOLED_BYTES: usize = 2 << 30;
 
 struct Pool {
@@ -51,6 +54,11 @@ impl Pool {
         }
         self.bytes += bytes;
         self.free.push(v);
+        self.trim();
+    }
+
+    /// Frees the oldest buffers until the pool is within its cap.
+    fn trim(&mut self) {
         while self.bytes > self.max_bytes {
             let oldest = self.free.remove(0);
             self.bytes -= 4 * oldest.capacity();
@@ -86,8 +94,13 @@ fn refill(v: Option<Vec<f32>>, len: usize, value: f32) -> Vec<f32> {
 }
 
 /// `len` values of no particular content (earlier tensors' values, or zeros), for outputs that
-/// the caller overwrites in full. Skips even the fill of [`filled`].
+/// the caller overwrites in full. Skips even the fill of [`filled`]. In debug builds the values
+/// are all NaN, recycled or fresh, so a kernel that leaves elements unwritten fails its tests
+/// instead of returning stale but plausible numbers.
 pub fn overwritten(len: usize) -> Vec<f32> {
+    if cfg!(debug_assertions) {
+        return filled(len, f32::NAN);
+    }
     match take(len) {
         Some(mut v) => {
             if v.len() >= len {
@@ -99,6 +112,14 @@ pub fn overwritten(len: usize) -> Vec<f32> {
         }
         None => vec![0.0; len],
     }
+}
+
+/// Sets the most bytes the pool holds (default [`MAX_POOLED_BYTES`]), freeing the oldest
+/// buffers beyond it now; 0 turns pooling off.
+pub fn set_max_bytes(bytes: usize) {
+    let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+    pool.max_bytes = bytes;
+    pool.trim();
 }
 
 /// Hands a buffer back (tensors do this when dropped).
@@ -139,6 +160,15 @@ mod tests {
     }
 
     #[test]
+    #[cfg(debug_assertions)]
+    fn debug_builds_hand_out_nan() {
+        recycle(vec![1.0; MIN_POOLED_LEN]);
+        for len in [10, MIN_POOLED_LEN] {
+            assert!(overwritten(len).iter().all(|v| v.is_nan()));
+        }
+    }
+
+    #[test]
     fn the_oldest_buffers_go_past_the_byte_cap() {
         let len = MIN_POOLED_LEN;
         let mut pool = Pool::new(2 * 4 * len);
@@ -148,5 +178,9 @@ mod tests {
         assert_eq!(pool.bytes, 2 * 4 * len);
         let kept: Vec<_> = pool.free.iter().map(|v| v.as_ptr()).collect();
         assert_eq!(kept, ptrs[1..]);
+        pool.max_bytes = 4 * len;
+        pool.trim();
+        assert_eq!(pool.free.len(), 1);
+        assert_eq!(pool.free[0].as_ptr(), ptrs[2]);
     }
 }
