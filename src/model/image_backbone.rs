@@ -24,8 +24,8 @@ pub struct ImageBackbone {
     out_proj: Conv,
 }
 
-/// The named intermediates of one forward pass (for `matr features` and the parity tests). On an
-/// inference tape everything else is freed as soon as it is consumed; these stay.
+/// The named intermediates of one forward pass (for `matr features` and the parity tests).
+/// Everything else is freed as soon as it is consumed; these stay.
 #[derive(Clone, Copy, Debug)]
 pub struct ImageFeatures {
     pub e1: Var,
@@ -97,8 +97,8 @@ impl ImageBackbone {
         let e3 = stage(tape, &self.encoder3, e2)?;
         let e4 = stage(tape, &self.encoder4, e3)?;
         let l4 = self.decoder4_1.forward(tape, w, e4)?;
-        // Each decoder level: up(coarser) + lateral(skip) → ConvGN → plain conv; on an inference
-        // tape every intermediate is freed as soon as it is consumed.
+        // Each decoder level: up(coarser) + lateral(skip) → ConvGN → plain conv, every
+        // intermediate freed as soon as it is consumed.
         let level = |tape: &mut Tape,
                      coarse: Var,
                      skip: Var,

@@ -235,8 +235,7 @@ impl KpResidualBlock {
         let r = self.conv.forward(tape, w, r, nb)?;
         let r = self.unary2.forward(tape, w, r)?;
         let mut s = if self.strided {
-            let table: Vec<usize> = nb.table.iter().map(|&j| j as usize).collect();
-            tape.gather_max(x, &table, nb.k)?
+            tape.gather_max(x, &nb.table, nb.k)?
         } else {
             x
         };

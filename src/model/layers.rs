@@ -12,12 +12,11 @@ pub const LEAKY_SLOPE: f32 = 0.2;
 /// GroupNorm / LayerNorm epsilon.
 pub const NORM_EPS: f32 = 1e-5;
 
-/// Frees intermediates on an inference tape once their consumers exist (a training tape keeps
-/// them: backward reads them), so a forward pass holds only a few maps at a time.
+/// Frees the tape's own copy of intermediates once their consumers exist. On an inference tape
+/// that is the whole value; on a training tape the recorded ops still hold what their
+/// derivatives read (autodiff/API.md, "Memory"), so only values no derivative needs go.
 pub fn free(tape: &mut Tape, vars: &[Var]) {
-    if !tape.is_training() {
-        vars.iter().for_each(|&v| tape.release(v));
-    }
+    vars.iter().for_each(|&v| tape.release(v));
 }
 
 /// The group count of a GroupNorm over `channels`: the largest of 32, 16, 8, 4, 2 that divides

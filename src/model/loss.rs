@@ -74,7 +74,7 @@ pub fn circle_loss(
             ),
         });
     }
-    let valid = |along_rows: bool| -> Vec<usize> {
+    let valid = |along_rows: bool| -> Vec<u32> {
         let (count, other) = if along_rows {
             (rows, cols)
         } else {
@@ -91,6 +91,7 @@ pub fn circle_loss(
             .filter(|&i| {
                 (0..other).any(|j| at(positive, i, j)) && (0..other).any(|j| at(negative, i, j))
             })
+            .map(|i| i as u32)
             .collect()
     };
     let (valid_rows, valid_cols) = (valid(true), valid(false));
@@ -126,7 +127,7 @@ pub fn circle_loss(
         let t = tape.softplus(t)?;
         let t = tape.scale(t, 1.0 / c.log_scale)?;
         let t = tape.reshape(t, &[count, 1])?;
-        let t = tape.index_select(t, keep)?;
+        let t = tape.index_select(t, keep.as_slice())?;
         halves.push(tape.mean(t, &[], false)?);
     }
     let sum = tape.add(halves[0], halves[1])?;
