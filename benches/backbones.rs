@@ -272,5 +272,9 @@ fn main() {
             }
         }
     }
-    let _ = std::fs::remove_file(&inputs);
+    if std::env::var_os("MATR_BENCH_KEEP_INPUTS").is_some() {
+        eprintln!("point input kept at {}", inputs.display());
+    } else {
+        let _ = std::fs::remove_file(&inputs);
+    }
 }
