@@ -7,13 +7,18 @@
 //! - [`image_backbone`]: ResNet-FPN → L4 and F_img;
 //! - [`kpconv`] and [`point_backbone`]: rigid KPConv, KPFCNN → S1..S4 and F_pcd;
 //! - [`transformer`]: the fusion transformer;
-//! - [`patch_pyramid`]: the three-level image node features.
+//! - [`patch_pyramid`]: the three-level image node features;
+//! - [`patches`]: back-projection, projection, image and point patches, patch-pair overlaps
+//!   (no parameters);
+//! - [`matching`]: coarse and fine matching at test time (no parameters).
 
 pub mod image_backbone;
 pub mod kpconv;
 pub mod layers;
+pub mod matching;
 pub mod npz;
 pub mod patch_pyramid;
+pub mod patches;
 pub mod point_backbone;
 pub mod preset;
 pub mod transformer;

@@ -1,0 +1,737 @@
+//! The non-learned geometry between the backbones and the matchers: back-projection
+//! (docs/method/06-patches.md §6.1), projection (§6.2), image patches of the three pyramid levels
+//! (§6.3), point patches (§6.4, [`partition_points`](crate::geometry::partition_points)) and the
+//! bilateral patch-pair overlap (§6.5).
+//!
+//! Conventions:
+//! - float32 throughout, as the reference's forward pass; every distance is written out in one
+//!   fixed operation order ([`sq_norm`], [`dot`], [`pair_d2`], [`d2`]) so that
+//!   `fixtures/reference/gen_matching.py` reproduces each bit with NumPy float32 element-wise ops;
+//! - pixels are (row, col), flat index row·W + col; intrinsics are `[fx, fy, cx, cy]` and the
+//!   cloud → camera transform a row-major 4×4, both plain f32 arrays (this is the model's own
+//!   float32 boundary, independent of the f64 [`geometry::Intrinsics`](crate::geometry::Intrinsics));
+//! - image nodes are numbered level by level, finest first (offsets 0, gh·gw, gh·gw + gh·gw/4),
+//!   row-major within a level (docs/method/05-patch-pyramid.md);
+//! - point-patch padding (index N₀) sits at [`SENTINEL`] in 3D and in the image.
+//!
+//! Image patches carry no validity of their own: member validity is the depth's, read through
+//! [`ImagePatches::node_validity`]; without a depth map there are no 3D pixels, so only the
+//! overlaps are impossible and every image node counts as valid for coarse matching.
+
+use std::fmt;
+
+use rayon::prelude::*;
+
+use crate::geometry::{BackProjection, PointPatches};
+
+/// Depth map values are millimetres; the model divides by this.
+pub const DEPTH_SCALE: f32 = 1000.0;
+/// Depths beyond this many metres become 0 (invalid), §6.1.
+pub const MAX_DEPTH: f32 = 6.0;
+/// Projection divides by max(Z, this), §6.2.
+pub const MIN_PROJECTION_DEPTH: f32 = 1e-8;
+/// Coordinates (3D and pixel) of point-patch padding, §6.4.
+pub const SENTINEL: f32 = 1e10;
+/// Patch centres are sum / (count + this) over valid members (docs/method/13-differences.md §15).
+pub const CENTRE_EPS: f32 = 1e-6;
+/// The image pyramid has three levels, each halving the grid (§6.3).
+pub const NUM_LEVELS: usize = 3;
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum PatchError {
+    /// The depth map does not hold height × width values.
+    DepthSize {
+        len: usize,
+        height: usize,
+        width: usize,
+    },
+    /// A depth value is negative or not finite (index into the row-major map).
+    BadDepth { index: usize, value: f32 },
+    /// Focal lengths must be finite and > 0, centres finite.
+    BadIntrinsics([f32; 4]),
+    /// Not a finite 4×4 with last row 0 0 0 1.
+    BadTransform([f32; 16]),
+    /// A point has a NaN or infinite coordinate.
+    NonFinitePoint { index: usize },
+    /// The image cannot be cut into the three levels of patches.
+    BadGrid {
+        height: usize,
+        width: usize,
+        grid: [usize; 2],
+        problem: &'static str,
+    },
+    /// Two inputs that must agree in size do not (`what` names them).
+    Mismatch {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+}
+
+impl fmt::Display for PatchError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            PatchError::DepthSize { len, height, width } => write!(
+                f,
+                "depth map has {len} values, expected {height}×{width} = {}",
+                height * width
+            ),
+            PatchError::BadDepth { index, value } => write!(
+                f,
+                "depth value {value} at pixel {index} is negative or not finite"
+            ),
+            PatchError::BadIntrinsics(k) => write!(
+                f,
+                "invalid intrinsics {k:?}: [fx, fy, cx, cy] must be finite with fx, fy > 0"
+            ),
+            PatchError::BadTransform(t) => write!(
+                f,
+                "invalid transform {t:?}: expected a finite row-major 4×4 with last row 0 0 0 1"
+            ),
+            PatchError::NonFinitePoint { index } => {
+                write!(f, "point {index} has a NaN or infinite coordinate")
+            }
+            PatchError::BadGrid {
+                height,
+                width,
+                grid,
+                problem,
+            } => write!(
+                f,
+                "image {height}×{width} with coarse grid {}×{}: {problem}",
+                grid[0], grid[1]
+            ),
+            PatchError::Mismatch {
+                what,
+                expected,
+                found,
+            } => write!(f, "{what}: expected {expected}, found {found}"),
+        }
+    }
+}
+
+impl std::error::Error for PatchError {}
+
+/// (x·x + y·y) + z·z, in this order.
+#[inline]
+pub fn sq_norm(a: &[f32; 3]) -> f32 {
+    a[0] * a[0] + a[1] * a[1] + a[2] * a[2]
+}
+
+/// (a₀b₀ + a₁b₁) + a₂b₂, in this order.
+#[inline]
+pub fn dot(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// The reference's pairwise squared distance from precomputed squared norms:
+/// max((‖a‖² − 2⟨a, b⟩) + ‖b‖², 0) (§15: near-ties may resolve unlike exact distances).
+#[inline]
+pub fn pair_d2(sq_a: f32, a: &[f32; 3], sq_b: f32, b: &[f32; 3]) -> f32 {
+    (sq_a - 2.0 * dot(a, b) + sq_b).max(0.0)
+}
+
+/// Direct squared distance (Δx² + Δy²) + Δz², for the patch radii.
+#[inline]
+pub fn d2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
+    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    sq_norm(&d)
+}
+
+fn check_intrinsics(k: [f32; 4]) -> Result<(), PatchError> {
+    let ok = k.iter().all(|v| v.is_finite()) && k[0] > 0.0 && k[1] > 0.0;
+    if ok {
+        Ok(())
+    } else {
+        Err(PatchError::BadIntrinsics(k))
+    }
+}
+
+/// Back-projects a depth map in millimetres (§6.1): z = depth/1000, 0 beyond 6 m;
+/// X = ((col − cx)·z)/fx, Y = ((row − cy)·z)/fy, Z = z, in f32 as the model does; a pixel is
+/// valid iff z > 0 and invalid pixels sit at (0, 0, 0). (The data loader's f64
+/// [`crate::geometry::camera::back_project`] fills the same type for the ground truth.)
+pub fn back_project(
+    depth_mm: &[f32],
+    height: usize,
+    width: usize,
+    k: [f32; 4],
+) -> Result<BackProjection, PatchError> {
+    if depth_mm.len() != height * width {
+        return Err(PatchError::DepthSize {
+            len: depth_mm.len(),
+            height,
+            width,
+        });
+    }
+    check_intrinsics(k)?;
+    if let Some(index) = depth_mm.iter().position(|d| !(d.is_finite() && *d >= 0.0)) {
+        return Err(PatchError::BadDepth {
+            index,
+            value: depth_mm[index],
+        });
+    }
+    let [fx, fy, cx, cy] = k;
+    let (points, valid) = depth_mm
+        .par_iter()
+        .enumerate()
+        .map(|(i, &mm)| {
+            let z = mm / DEPTH_SCALE;
+            let z = if z > MAX_DEPTH { 0.0 } else { z };
+            if z > 0.0 {
+                let (row, col) = ((i / width) as f32, (i % width) as f32);
+                ([(col - cx) * z / fx, (row - cy) * z / fy, z], true)
+            } else {
+                ([0.0; 3], false)
+            }
+        })
+        .unzip();
+    Ok(BackProjection {
+        width,
+        height,
+        points,
+        valid,
+    })
+}
+
+/// Fragment points moved to the camera frame, with their pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraPoints {
+    /// x_cam = R·x + t, per axis ((r₀x + r₁y) + r₂z) + t.
+    pub points: Vec<[f32; 3]>,
+    /// (row, col) floats: no rounding, no bounds check (§6.2).
+    pub pixels: Vec<[f32; 2]>,
+}
+
+/// Moves fragment-frame `points` to the camera by `cloud_to_camera` (row-major 4×4) and projects
+/// them (§6.2): row = (fy·Y)/max(Z, 1e-8) + cy, col = (fx·X)/max(Z, 1e-8) + cx.
+pub fn project_points(
+    points: &[[f32; 3]],
+    cloud_to_camera: &[f32; 16],
+    k: [f32; 4],
+) -> Result<CameraPoints, PatchError> {
+    let t = cloud_to_camera;
+    if t.iter().any(|v| !v.is_finite()) || t[12..] != [0.0, 0.0, 0.0, 1.0] {
+        return Err(PatchError::BadTransform(*t));
+    }
+    check_intrinsics(k)?;
+    if let Some(index) = points.iter().position(|p| p.iter().any(|c| !c.is_finite())) {
+        return Err(PatchError::NonFinitePoint { index });
+    }
+    let [fx, fy, cx, cy] = k;
+    let (points, pixels) = points
+        .par_iter()
+        .map(|p| {
+            let q: [f32; 3] = std::array::from_fn(|a| {
+                t[4 * a] * p[0] + t[4 * a + 1] * p[1] + t[4 * a + 2] * p[2] + t[4 * a + 3]
+            });
+            let z = q[2].max(MIN_PROJECTION_DEPTH);
+            (q, [fy * q[1] / z + cy, fx * q[0] / z + cx])
+        })
+        .unzip();
+    Ok(CameraPoints { points, pixels })
+}
+
+/// One pyramid level of image patches (§6.3).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PatchLevel {
+    /// (rows, cols) of patches.
+    pub grid: [usize; 2],
+    /// Block size in pixels (bh, bw) = (H/rows, W/cols).
+    pub block: [usize; 2],
+    /// Index of this level's first image node.
+    pub node_offset: usize,
+    /// Members per patch: (bh/2)·(bw/2).
+    pub patch_size: usize,
+    /// Flat pixel indices, `grid[0]·grid[1] × patch_size`, row-major over patches; patch (i, j)
+    /// holds pixels (i·bh + 2a, j·bw + 2b), a-major then b: the even rows and columns.
+    pub members: Vec<u32>,
+}
+
+impl PatchLevel {
+    pub fn num_patches(&self) -> usize {
+        self.grid[0] * self.grid[1]
+    }
+
+    /// The flat pixel indices of local patch `patch`.
+    pub fn patch(&self, patch: usize) -> &[u32] {
+        &self.members[patch * self.patch_size..(patch + 1) * self.patch_size]
+    }
+}
+
+/// Image patches of the three levels for an H×W image and coarse grid (gh, gw).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImagePatches {
+    pub height: usize,
+    pub width: usize,
+    /// Finest first: grids (gh, gw), (gh/2, gw/2), (gh/4, gw/4).
+    pub levels: [PatchLevel; NUM_LEVELS],
+}
+
+impl ImagePatches {
+    /// Needs gh, gw multiples of 4 that divide H, W with even finest blocks (so every level's
+    /// block has even sides), as the preset validation also demands.
+    pub fn new(height: usize, width: usize, grid: [usize; 2]) -> Result<Self, PatchError> {
+        let bad = |problem| PatchError::BadGrid {
+            height,
+            width,
+            grid,
+            problem,
+        };
+        let [gh, gw] = grid;
+        if gh == 0 || gw == 0 || gh % 4 != 0 || gw % 4 != 0 {
+            return Err(bad(
+                "the grid must be positive multiples of 4 (two halvings)",
+            ));
+        }
+        if height % gh != 0 || width % gw != 0 {
+            return Err(bad("the grid must divide the image"));
+        }
+        if (height / gh) % 2 != 0 || (width / gw) % 2 != 0 {
+            return Err(bad(
+                "the finest blocks must have even sides (even rows/cols are sampled)",
+            ));
+        }
+        if height * width > u32::MAX as usize {
+            return Err(bad("more pixels than a u32 index can address"));
+        }
+        let mut offset = 0;
+        let levels = std::array::from_fn(|l| {
+            let g = [gh >> l, gw >> l];
+            let block = [height / g[0], width / g[1]];
+            let (half_h, half_w) = (block[0] / 2, block[1] / 2);
+            let mut members = Vec::with_capacity(g[0] * g[1] * half_h * half_w);
+            for i in 0..g[0] {
+                for j in 0..g[1] {
+                    for a in 0..half_h {
+                        for b in 0..half_w {
+                            let (row, col) = (i * block[0] + 2 * a, j * block[1] + 2 * b);
+                            members.push((row * width + col) as u32);
+                        }
+                    }
+                }
+            }
+            let level = PatchLevel {
+                grid: g,
+                block,
+                node_offset: offset,
+                patch_size: half_h * half_w,
+                members,
+            };
+            offset += g[0] * g[1];
+            level
+        });
+        Ok(ImagePatches {
+            height,
+            width,
+            levels,
+        })
+    }
+
+    /// Image nodes over the three levels (1008 for a 24×32 grid).
+    pub fn num_nodes(&self) -> usize {
+        self.levels.iter().map(PatchLevel::num_patches).sum()
+    }
+
+    /// (level, local patch index) of image node `node`, None beyond the last level.
+    pub fn locate(&self, node: usize) -> Option<(usize, usize)> {
+        self.levels.iter().enumerate().find_map(|(l, level)| {
+            let local = node.checked_sub(level.node_offset)?;
+            (local < level.num_patches()).then_some((l, local))
+        })
+    }
+
+    /// Flat pixel indices of image node `node` (None beyond the last node).
+    pub fn members(&self, node: usize) -> Option<&[u32]> {
+        let (l, local) = self.locate(node)?;
+        Some(self.levels[l].patch(local))
+    }
+
+    /// Validity of every image node for coarse matching (docs/method/07-coarse-matching.md §7.1):
+    /// with the query's depth map, a patch is valid iff a member has depth, as in the reference
+    /// evaluation; without one, every node is valid (a deployment choice: the reference always
+    /// has the depth).
+    pub fn node_validity(&self, depth: Option<&BackProjection>) -> Result<Vec<bool>, PatchError> {
+        let Some(depth) = depth else {
+            return Ok(vec![true; self.num_nodes()]);
+        };
+        self.check_depth(depth)?;
+        Ok(self
+            .levels
+            .iter()
+            .flat_map(|level| {
+                level
+                    .members
+                    .chunks_exact(level.patch_size)
+                    .map(|m| m.iter().any(|&p| depth.valid[p as usize]))
+            })
+            .collect())
+    }
+
+    fn check_depth(&self, depth: &BackProjection) -> Result<(), PatchError> {
+        let expected = self.height * self.width;
+        for (what, found) in [
+            ("back-projected pixels", depth.points.len()),
+            ("depth validity mask", depth.valid.len()),
+            ("back-projection width × height", depth.width * depth.height),
+        ] {
+            if found != expected {
+                return Err(PatchError::Mismatch {
+                    what,
+                    expected,
+                    found,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One patch pair with overlap on both sides (§6.5 step 6).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PatchOverlap {
+    /// Image node, with its level's offset.
+    pub image_node: u32,
+    pub point_node: u32,
+    /// Overlapped valid pixels / valid pixels.
+    pub ratio_image: f32,
+    /// Overlapped valid points / valid points (the kept members).
+    pub ratio_points: f32,
+}
+
+/// The radii of the overlap test (preset `loss.matching_radius_3d` / `_2d`: 0.0375 m, 8 px).
+/// The candidate test widens the sum of the two patch radii by `radius_3d` as well.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct OverlapRadii {
+    pub radius_3d: f32,
+    pub radius_2d: f32,
+}
+
+/// A patch's bounding sphere over its valid members (§6.5 step 1).
+#[derive(Debug, Clone, Copy)]
+struct Sphere {
+    centre: [f32; 3],
+    /// ‖centre‖², for the candidate test's expanded distance.
+    sq_centre: f32,
+    radius: f32,
+}
+
+/// Centre = Σ valid / (count + 1e-6) (sequential sums in member order), radius = max direct
+/// distance of a valid member to it; None without a valid member.
+fn sphere(members: impl Iterator<Item = ([f32; 3], bool)> + Clone) -> Option<Sphere> {
+    let mut sum = [0f32; 3];
+    let mut count = 0usize;
+    for (p, valid) in members.clone() {
+        if valid {
+            sum = [sum[0] + p[0], sum[1] + p[1], sum[2] + p[2]];
+            count += 1;
+        }
+    }
+    if count == 0 {
+        return None;
+    }
+    let denominator = count as f32 + CENTRE_EPS;
+    let centre = sum.map(|s| s / denominator);
+    let far = members
+        .filter(|(_, v)| *v)
+        .map(|(p, _)| d2(&p, &centre))
+        .fold(0f32, f32::max);
+    Some(Sphere {
+        centre,
+        sq_centre: sq_norm(&centre),
+        radius: far.sqrt(),
+    })
+}
+
+/// A patch's members gathered for the pair search.
+struct Members {
+    points: Vec<[f32; 3]>,
+    sq: Vec<f32>,
+    pixels: Vec<[f32; 2]>,
+    valid: Vec<bool>,
+    valid_count: usize,
+}
+
+impl Members {
+    fn new(points: Vec<[f32; 3]>, pixels: Vec<[f32; 2]>, valid: Vec<bool>) -> Self {
+        Members {
+            sq: points.iter().map(sq_norm).collect(),
+            valid_count: valid.iter().filter(|&&v| v).count(),
+            points,
+            pixels,
+            valid,
+        }
+    }
+}
+
+fn pixel_distance(a: [f32; 2], b: [f32; 2]) -> f32 {
+    let (dr, dc) = (a[0] - b[0], a[1] - b[1]);
+    (dr * dr + dc * dc).sqrt()
+}
+
+/// §6.5 steps 3–5 for one pair: with d²ᵢⱼ = [`pair_d2`](image member i, point member j), each
+/// side's members look up their nearest member of the other side (first index on ties, every
+/// member taking part: invalid pixels at the origin, padding at the sentinel), and count as
+/// overlapped when both ends are valid, the 3D distance is < radius_3d and the pixel distance
+/// < radius_2d. Returns (overlapped pixels, overlapped points).
+fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, usize) {
+    let kp = pcd.points.len();
+    let mut column_best = vec![f32::INFINITY; kp];
+    let mut column_arg = vec![0usize; kp];
+    let mut row = vec![0f32; kp];
+    let mut overlapped_pixels = 0;
+    let close = |i: usize, j: usize, d2: f32| {
+        img.valid[i]
+            && pcd.valid[j]
+            && d2.sqrt() < radii.radius_3d
+            && pixel_distance(img.pixels[i], pcd.pixels[j]) < radii.radius_2d
+    };
+    for i in 0..img.points.len() {
+        let (x, sx) = (&img.points[i], img.sq[i]);
+        for (j, r) in row.iter_mut().enumerate() {
+            *r = pair_d2(sx, x, pcd.sq[j], &pcd.points[j]);
+        }
+        // Strict < keeps the first minimum, on both axes.
+        let mut best = (f32::INFINITY, 0);
+        for (j, &d) in row.iter().enumerate() {
+            if d < best.0 {
+                best = (d, j);
+            }
+            if d < column_best[j] {
+                column_best[j] = d;
+                column_arg[j] = i;
+            }
+        }
+        if close(i, best.1, best.0) {
+            overlapped_pixels += 1;
+        }
+    }
+    let overlapped_points = (0..kp)
+        .filter(|&j| close(column_arg[j], j, column_best[j]))
+        .count();
+    (overlapped_pixels, overlapped_points)
+}
+
+/// The bilateral patch-pair overlaps of all three levels (§6.5), without the dense
+/// nodes × N₃ × members search: per level, the candidate pairs are the (image patch, point
+/// patch) pairs, both valid, whose centres are closer than R_img + R_pcd + radius_3d (expanded
+/// squared distance, then sqrt); only those get the nearest-member search. No other pair can
+/// have an overlapped member, since any valid pixel and valid point of it are then ≥ radius_3d
+/// apart (tests/model_matching.rs checks this against the dense search).
+///
+/// `point_patches` is the partition of the level-0 cloud (§6.4) and `camera` those points moved
+/// by the transform and projected. Pairs with both ratios > 0 are returned level by level, and
+/// within a level row-major over (image patch, point patch), the order in which the reference
+/// enumerates the nonzero entries of its candidate mask.
+pub fn patch_overlaps(
+    image: &ImagePatches,
+    depth: &BackProjection,
+    point_patches: &PointPatches,
+    camera: &CameraPoints,
+    radii: OverlapRadii,
+) -> Result<Vec<PatchOverlap>, PatchError> {
+    image.check_depth(depth)?;
+    let n0 = point_patches.point_to_node.len();
+    for (what, found) in [
+        ("camera points (level-0 points)", camera.points.len()),
+        ("projected pixels (level-0 points)", camera.pixels.len()),
+    ] {
+        if found != n0 {
+            return Err(PatchError::Mismatch {
+                what,
+                expected: n0,
+                found,
+            });
+        }
+    }
+    let width = point_patches.width;
+    let num_nodes = point_patches.num_nodes;
+    for (what, found) in [
+        (
+            "point patch table (nodes × width)",
+            point_patches.indices.len(),
+        ),
+        ("point patch mask (nodes × width)", point_patches.mask.len()),
+    ] {
+        if found != num_nodes * width {
+            return Err(PatchError::Mismatch {
+                what,
+                expected: num_nodes * width,
+                found,
+            });
+        }
+    }
+    if point_patches.node_valid.len() != num_nodes {
+        return Err(PatchError::Mismatch {
+            what: "point node validity",
+            expected: num_nodes,
+            found: point_patches.node_valid.len(),
+        });
+    }
+    if let Some(&bad) = point_patches.indices.iter().find(|&&i| i as usize > n0) {
+        return Err(PatchError::Mismatch {
+            what: "point patch index (at most the sentinel N₀)",
+            expected: n0,
+            found: bad as usize,
+        });
+    }
+
+    let point_members: Vec<Members> = (0..num_nodes)
+        .into_par_iter()
+        .map(|node| {
+            let row = point_patches.row(node);
+            let mask = &point_patches.mask[node * width..(node + 1) * width];
+            let (points, pixels) = row
+                .iter()
+                .map(|&i| match camera.points.get(i as usize) {
+                    Some(&p) => (p, camera.pixels[i as usize]),
+                    None => ([SENTINEL; 3], [SENTINEL; 2]),
+                })
+                .unzip();
+            Members::new(points, pixels, mask.to_vec())
+        })
+        .collect();
+    let point_spheres: Vec<Option<Sphere>> = point_members
+        .iter()
+        .zip(&point_patches.node_valid)
+        .map(|(m, &valid)| {
+            valid
+                .then(|| sphere(m.points.iter().copied().zip(m.valid.iter().copied())))
+                .flatten()
+        })
+        .collect();
+
+    let mut overlaps = Vec::new();
+    for level in &image.levels {
+        let image_spheres: Vec<Option<Sphere>> = (0..level.num_patches())
+            .into_par_iter()
+            .map(|patch| {
+                sphere(
+                    level
+                        .patch(patch)
+                        .iter()
+                        .map(|&p| (depth.points[p as usize], depth.valid[p as usize])),
+                )
+            })
+            .collect();
+        let candidates: Vec<(usize, usize)> = image_spheres
+            .iter()
+            .enumerate()
+            .flat_map(|(i, si)| {
+                point_spheres.iter().enumerate().filter_map(move |(j, sj)| {
+                    let (si, sj) = (si.as_ref()?, sj.as_ref()?);
+                    let d2 = pair_d2(si.sq_centre, &si.centre, sj.sq_centre, &sj.centre);
+                    (d2.sqrt() < si.radius + sj.radius + radii.radius_3d).then_some((i, j))
+                })
+            })
+            .collect();
+        let found: Vec<PatchOverlap> = candidates
+            .par_iter()
+            .filter_map(|&(i, j)| {
+                let pixels = level.patch(i);
+                let img = Members::new(
+                    pixels.iter().map(|&p| depth.points[p as usize]).collect(),
+                    pixels
+                        .iter()
+                        .map(|&p| {
+                            let p = p as usize;
+                            [(p / image.width) as f32, (p % image.width) as f32]
+                        })
+                        .collect(),
+                    pixels.iter().map(|&p| depth.valid[p as usize]).collect(),
+                );
+                let pcd = &point_members[j];
+                let (ov_img, ov_pcd) = pair_overlap(&img, pcd, radii);
+                let ratio_image = ov_img as f32 / img.valid_count as f32;
+                let ratio_points = ov_pcd as f32 / pcd.valid_count as f32;
+                (ratio_image > 0.0 && ratio_points > 0.0).then_some(PatchOverlap {
+                    image_node: (level.node_offset + i) as u32,
+                    point_node: j as u32,
+                    ratio_image,
+                    ratio_points,
+                })
+            })
+            .collect();
+        overlaps.extend(found);
+    }
+    Ok(overlaps)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn patches_sample_even_pixels_level_by_level() {
+        let p = ImagePatches::new(480, 640, [24, 32]).unwrap();
+        assert_eq!(p.num_nodes(), 1008);
+        let sizes: Vec<_> = p.levels.iter().map(|l| l.patch_size).collect();
+        assert_eq!(sizes, [100, 400, 1600]);
+        let offsets: Vec<_> = p.levels.iter().map(|l| l.node_offset).collect();
+        assert_eq!(offsets, [0, 768, 960]);
+        // Node 768 + 16 + 1 = level 1, patch (1, 1): block 40×40 from (40, 40).
+        let m = p.members(768 + 17).unwrap();
+        assert_eq!(m[0], 40 * 640 + 40);
+        assert_eq!(m[1], 40 * 640 + 42);
+        assert_eq!(m[20], 42 * 640 + 40);
+        assert_eq!(p.locate(1007), Some((2, 47)));
+        assert_eq!(p.locate(1008), None);
+        for bad in [[24, 30], [36, 32], [96, 32]] {
+            let e = ImagePatches::new(480, 640, bad).err();
+            assert!(matches!(e, Some(PatchError::BadGrid { .. })), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn back_projection_follows_the_model() {
+        let k = [500.0, 400.0, 1.5, 0.5];
+        let depth = [2000.0, 0.0, 6000.0, 6001.0, 65535.0, 1500.0];
+        let b = back_project(&depth, 2, 3, k).unwrap();
+        assert_eq!(b.valid, [true, false, true, false, false, true]);
+        assert_eq!(
+            b.points[0],
+            [(0.0 - 1.5) * 2.0 / 500.0, -0.5 * 2.0 / 400.0, 2.0]
+        );
+        assert_eq!(b.points[3], [0.0; 3]);
+        assert_eq!(b.points[5][2], 1.5);
+        assert!(matches!(
+            back_project(&depth, 3, 3, k),
+            Err(PatchError::DepthSize { .. })
+        ));
+        assert!(matches!(
+            back_project(&[-1.0], 1, 1, k),
+            Err(PatchError::BadDepth { index: 0, .. })
+        ));
+        assert!(back_project(&depth, 2, 3, [0.0, 1.0, 0.0, 0.0]).is_err());
+        let p = ImagePatches::new(8, 8, [4, 4]).unwrap();
+        assert_eq!(p.node_validity(None).unwrap(), vec![true; 21]);
+        assert!(p.node_validity(Some(&b)).is_err());
+    }
+
+    #[test]
+    fn projection_moves_then_divides() {
+        let mut t = [0f32; 16];
+        for i in [0, 5, 10, 15] {
+            t[i] = 1.0;
+        }
+        t[11] = 1.0; // z + 1
+        let c = project_points(
+            &[[0.5, -0.25, 1.0], [0.0, 0.0, -1.0]],
+            &t,
+            [100.0, 200.0, 3.0, 4.0],
+        )
+        .unwrap();
+        assert_eq!(c.points[0], [0.5, -0.25, 2.0]);
+        assert_eq!(
+            c.pixels[0],
+            [200.0 * -0.25 / 2.0 + 4.0, 100.0 * 0.5 / 2.0 + 3.0]
+        );
+        // On the camera plane: Z clamps to 1e-8, the pixel stays finite.
+        assert!(c.pixels[1].iter().all(|v| v.is_finite()));
+        t[12] = 1.0;
+        assert!(matches!(
+            project_points(&[], &t, [1.0; 4]),
+            Err(PatchError::BadTransform(_))
+        ));
+    }
+}
