@@ -194,9 +194,9 @@ fn dense_overlaps(
 ) -> Vec<PatchOverlap> {
     let mut out = Vec::new();
     let image_valid = s.patches.node_validity(Some(depth)).unwrap();
-    for node in 0..s.patches.num_nodes() {
+    for (node, &node_valid) in image_valid.iter().enumerate() {
         for j in 0..pp.num_nodes {
-            if !image_valid[node] || !pp.node_valid[j] {
+            if !node_valid || !pp.node_valid[j] {
                 continue;
             }
             let mask = &pp.mask[j * pp.width..(j + 1) * pp.width];
@@ -265,7 +265,7 @@ fn no_depth_means_no_overlap_and_valid_nodes_only_without_a_map() {
         pixels: camera.pixels[1..].to_vec(),
     };
     assert!(patch_overlaps(&s.patches, &depth, &pp, &short, RADII).is_err());
-    let small = back_project(&vec![0.0; 4], 2, 2, s.k).unwrap();
+    let small = back_project(&[0.0; 4], 2, 2, s.k).unwrap();
     assert!(patch_overlaps(&s.patches, &small, &pp, &camera, RADII).is_err());
 }
 
@@ -546,4 +546,217 @@ fn fine_matching_guards() {
     assert!(run(&f).is_ok());
     f.point_features = Tensor::zeros(&[3, f.pixel_features.shape()[1]]);
     assert!(run(&f).is_err());
+}
+
+/// The arrays of an `.npz` of `fixtures/model/matching/`: floats as f32, integers as i64.
+struct Npz {
+    floats: BTreeMap<String, (Vec<usize>, Vec<f32>)>,
+    ints: BTreeMap<String, (Vec<usize>, Vec<i64>)>,
+}
+
+fn read_npz(name: &str) -> Npz {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("fixtures/model/matching")
+        .join(name);
+    let mut out = Npz {
+        floats: BTreeMap::new(),
+        ints: BTreeMap::new(),
+    };
+    for (key, bytes) in matr::model::npz::read(&path).unwrap_or_else(|e| panic!("{e}")) {
+        let file = npyz::NpyFile::new(&bytes[..]).unwrap();
+        let shape: Vec<usize> = file.shape().iter().map(|&s| s as usize).collect();
+        let npyz::DType::Plain(t) = file.dtype() else {
+            panic!("{key}: structured dtype")
+        };
+        let ints: Vec<i64> = match (t.type_char(), t.size_field()) {
+            (npyz::TypeChar::Float, 4) => {
+                out.floats.insert(key, (shape, file.into_vec().unwrap()));
+                continue;
+            }
+            (npyz::TypeChar::Uint, 1) => file
+                .into_vec::<u8>()
+                .unwrap()
+                .into_iter()
+                .map(i64::from)
+                .collect(),
+            (npyz::TypeChar::Uint, 2) => file
+                .into_vec::<u16>()
+                .unwrap()
+                .into_iter()
+                .map(i64::from)
+                .collect(),
+            (npyz::TypeChar::Int, 4) => file
+                .into_vec::<i32>()
+                .unwrap()
+                .into_iter()
+                .map(i64::from)
+                .collect(),
+            (npyz::TypeChar::Int, 8) => file.into_vec::<i64>().unwrap(),
+            other => panic!("{key}: dtype {other:?}"),
+        };
+        out.ints.insert(key, (shape, ints));
+    }
+    out
+}
+
+fn points3(v: &[f32]) -> Vec<[f32; 3]> {
+    v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()
+}
+
+fn tensor(n: &Npz, key: &str) -> Tensor {
+    let (shape, data) = &n.floats[key];
+    Tensor::new(shape, data.clone()).unwrap()
+}
+
+fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!((g - w).abs() <= tol, "{what}[{i}]: {g} vs {w}");
+    }
+}
+
+/// fixtures/reference/gen_matching.py on redkitchen frame 0 (depth) and frame 10 (fragment):
+/// overlaps of the three levels, coarse pairs of both paper presets (one decided by the
+/// 96-pair floor, one by the threshold) and their fine correspondences.
+#[test]
+fn parity_with_the_reference_on_a_real_pair() {
+    let inputs = read_npz("inputs.npz");
+    let expected = read_npz("expected.npz");
+    let ints = |n: &Npz, k: &str| n.ints[k].1.clone();
+    let k: [f32; 4] = inputs.floats["intrinsics"].1.clone().try_into().unwrap();
+    let transform: [f32; 16] = inputs.floats["transform"].1.clone().try_into().unwrap();
+    let depth_mm: Vec<f32> = ints(&inputs, "depth").iter().map(|&d| d as f32).collect();
+    let points = points3(&inputs.floats["points"].1);
+    let nodes = points3(&inputs.floats["nodes"].1);
+
+    let depth = back_project(&depth_mm, 480, 640, k).unwrap();
+    let patches = ImagePatches::new(480, 640, [24, 32]).unwrap();
+    let image_valid = patches.node_validity(Some(&depth)).unwrap();
+    let as_bools = |v: Vec<i64>| v.into_iter().map(|b| b != 0).collect::<Vec<_>>();
+    assert_eq!(image_valid, as_bools(ints(&expected, "image_valid")));
+    let pp = partition_points(&points, &nodes, 128).unwrap();
+    let table: Vec<i64> = pp.indices.iter().map(|&i| i as i64).collect();
+    assert_eq!(table, ints(&expected, "patch_table"));
+    assert_eq!(pp.node_valid, as_bools(ints(&expected, "point_valid")));
+
+    let camera = project_points(&points, &transform, k).unwrap();
+    let start = std::time::Instant::now();
+    let overlaps = patch_overlaps(&patches, &depth, &pp, &camera, RADII).unwrap();
+    eprintln!(
+        "overlaps: {} pairs, {} image × {} point patches, {} points, {:.1} ms",
+        overlaps.len(),
+        patches.num_nodes(),
+        pp.num_nodes,
+        points.len(),
+        start.elapsed().as_secs_f64() * 1e3
+    );
+    let column = |f: fn(&PatchOverlap) -> i64| overlaps.iter().map(f).collect::<Vec<_>>();
+    assert_eq!(
+        column(|o| o.image_node as i64),
+        ints(&expected, "overlap_image_node")
+    );
+    assert_eq!(
+        column(|o| o.point_node as i64),
+        ints(&expected, "overlap_point_node")
+    );
+    let ratios = |f: fn(&PatchOverlap) -> f32| overlaps.iter().map(f).collect::<Vec<_>>();
+    assert_close(
+        "ratio_image",
+        &ratios(|o| o.ratio_image),
+        &expected.floats["overlap_ratio_image"].1,
+        1e-6,
+    );
+    assert_close(
+        "ratio_points",
+        &ratios(|o| o.ratio_points),
+        &expected.floats["overlap_ratio_points"].1,
+        1e-6,
+    );
+
+    let image_nodes = tensor(&inputs, "image_nodes");
+    let point_nodes = tensor(&inputs, "point_nodes");
+    let c = inputs.floats["pixel_features"].0[1];
+    let mut dense = vec![0f32; 480 * 640 * c];
+    for (n, &p) in ints(&inputs, "pixel_ids").iter().enumerate() {
+        let p = p as usize;
+        dense[p * c..(p + 1) * c]
+            .copy_from_slice(&inputs.floats["pixel_features"].1[n * c..(n + 1) * c]);
+    }
+    let pixel_features = Tensor::new(&[480 * 640, c], dense).unwrap();
+    let point_features = tensor(&inputs, "point_features");
+    for (name, preset) in [("7scenes", "paper-7scenes"), ("rgbdv2", "paper-rgbdv2")] {
+        let config = matr::model::Preset::load(preset).unwrap().matching;
+        let pairs = coarse_matching(
+            &image_nodes,
+            &point_nodes,
+            &image_valid,
+            &pp.node_valid,
+            &config,
+        )
+        .unwrap();
+        let key = |s: &str| format!("coarse_{name}_{s}");
+        assert_eq!(
+            pairs
+                .iter()
+                .map(|p| p.image_node as i64)
+                .collect::<Vec<_>>(),
+            ints(&expected, &key("image")),
+            "{name}"
+        );
+        assert_eq!(
+            pairs
+                .iter()
+                .map(|p| p.point_node as i64)
+                .collect::<Vec<_>>(),
+            ints(&expected, &key("point")),
+            "{name}"
+        );
+        let distances: Vec<f32> = pairs.iter().map(|p| p.distance).collect();
+        assert_close(
+            &key("distance"),
+            &distances,
+            &expected.floats[&key("distance")].1,
+            1e-6,
+        );
+
+        let fine = fine_matching(
+            &pairs,
+            &patches,
+            &pp,
+            &pixel_features,
+            &point_features,
+            &config,
+        )
+        .unwrap();
+        let key = |s: &str| format!("fine_{name}_{s}");
+        let pixels: Vec<i64> = fine.iter().flat_map(|m| m.pixel.map(i64::from)).collect();
+        assert_eq!(pixels, ints(&expected, &key("pixel")), "{name}");
+        assert_eq!(
+            fine.iter().map(|m| m.point as i64).collect::<Vec<_>>(),
+            ints(&expected, &key("point")),
+            "{name}"
+        );
+        let scores: Vec<f32> = fine.iter().map(|m| m.score).collect();
+        assert_close(
+            &key("score"),
+            &scores,
+            &expected.floats[&key("score")].1,
+            1e-6,
+        );
+        eprintln!(
+            "{name}: {} coarse pairs, {} fine correspondences",
+            pairs.len(),
+            fine.len()
+        );
+
+        // Without a depth map (no pose either), every image node takes part.
+        let all = patches.node_validity(None).unwrap();
+        let blind =
+            coarse_matching(&image_nodes, &point_nodes, &all, &pp.node_valid, &config).unwrap();
+        assert!(
+            blind.len() >= config.min_coarse_pairs,
+            "{name}: {}",
+            blind.len()
+        );
+    }
 }
