@@ -4,7 +4,8 @@
 //! empty-set guard.
 
 use autodiff::{ParamStore, Tape, Tensor};
-use matr::model::loss::{circle_loss, coarse_loss, fine_loss, Circle, FinePairs, PatchOverlap};
+use matr::model::loss::{circle_loss, coarse_loss, fine_loss, Circle, FinePairs};
+use matr::model::patches::PatchOverlap;
 use matr::model::{npz, Preset};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -114,8 +115,8 @@ fn coarse_and_fine_losses_match_pytorch() {
     let overlaps: Vec<PatchOverlap> = rows(&a["coarse_overlaps"], 4)
         .iter()
         .map(|r| PatchOverlap {
-            image_node: r[0] as usize,
-            point_node: r[1] as usize,
+            image_node: r[0] as u32,
+            point_node: r[1] as u32,
             ratio_image: r[2],
             ratio_points: r[3],
         })

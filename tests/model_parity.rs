@@ -43,7 +43,15 @@ fn arrays(name: &str) -> Arrays {
                 out.floats.insert(key, Tensor::new(&shape, data).unwrap());
             }
             _ => {
-                let data: Vec<i64> = file.into_vec().unwrap();
+                let data: Vec<i64> = match t.size_field() {
+                    4 => file
+                        .into_vec::<i32>()
+                        .unwrap()
+                        .into_iter()
+                        .map(i64::from)
+                        .collect(),
+                    _ => file.into_vec().unwrap(),
+                };
                 out.ints.insert(key, (shape, data));
             }
         }
@@ -301,4 +309,121 @@ fn inference_tape_gives_the_same_outputs() {
             .collect()
     };
     assert_eq!(run(Tape::inference()), run(Tape::new()));
+}
+
+/// The whole model at the tiny preset on a real pair (a 48×64 crop with its depth, the points
+/// around it in their own frame, a non-identity transform): overlaps, both losses and the
+/// gradient of their sum for every parameter (training), then coarse and fine matching.
+#[test]
+fn whole_model_matches_pytorch_losses_gradients_and_matches() {
+    use matr::model::network::{forward_eval, forward_train, PairInput};
+    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
+    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap())).unwrap();
+    let inputs = arrays("inputs.npz");
+    let train = arrays("train.npz");
+    let eval = arrays("eval.npz");
+    let want_grads = arrays("grads_train.npz").floats;
+    let graph = graph(&inputs);
+    let k: [f32; 4] = inputs.floats["intrinsics"].data().try_into().unwrap();
+    let t: [f32; 16] = inputs.floats["transform"].data().try_into().unwrap();
+    let (_, samples) = &inputs.ints["samples"];
+    let samples: Vec<(u32, u32)> = samples
+        .chunks(2)
+        .map(|p| (p[0] as u32, p[1] as u32))
+        .collect();
+    let pair = PairInput {
+        image: inputs.floats["image"].data(),
+        depth_mm: Some(inputs.floats["depth"].data()),
+        intrinsics: k,
+        graph: &graph,
+        transform: Some(t),
+    };
+
+    let mut tape = Tape::new();
+    let step = forward_train(&mut tape, &model, &pair, &samples)
+        .unwrap()
+        .expect("both losses exist");
+    let ints = |a: &Arrays, k: &str| a.ints[k].1.clone();
+    let got_pairs: Vec<(i64, i64)> = step
+        .overlaps
+        .iter()
+        .map(|o| (o.image_node as i64, o.point_node as i64))
+        .collect();
+    let want_pairs: Vec<(i64, i64)> = ints(&train, "overlap_image_node")
+        .into_iter()
+        .zip(ints(&train, "overlap_point_node"))
+        .collect();
+    assert_eq!(got_pairs, want_pairs, "overlapping patch pairs");
+    for (o, (a, b)) in step.overlaps.iter().zip(
+        train.floats["overlap_ratio_image"]
+            .data()
+            .iter()
+            .zip(train.floats["overlap_ratio_points"].data()),
+    ) {
+        assert_eq!(
+            (o.ratio_image, o.ratio_points),
+            (*a, *b),
+            "overlap ratios (same float32 operations)"
+        );
+    }
+    for (name, got) in [("coarse_loss", step.coarse), ("fine_loss", step.fine)] {
+        let want = train.floats[name].data()[0];
+        assert!(
+            (got - want).abs() <= 1e-4 * want.abs(),
+            "{name}: {got} vs {want}"
+        );
+    }
+    let mut store = model.weights.params.clone();
+    tape.backward(step.loss, &mut store).unwrap();
+    let mut failures = Vec::new();
+    for id in store.ids() {
+        let name = store.name(id).to_string();
+        let reference = &want_grads[&name];
+        if name.ends_with("k_token_layer.bias") {
+            continue; // exactly zero in exact arithmetic (see the test above)
+        }
+        // As above: 1e-4 relative plus 1e-4 of the tensor's scale.
+        if let Err(e) = check(
+            &format!("grad {name}"),
+            store.grad(id),
+            reference,
+            1e-4,
+            1e-4,
+        ) {
+            failures.push(e);
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} mismatches:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+
+    let out = forward_eval(&model, &pair).unwrap();
+    let coarse: Vec<(i64, i64)> = out
+        .coarse
+        .iter()
+        .map(|c| (c.image_node as i64, c.point_node as i64))
+        .collect();
+    let want: Vec<(i64, i64)> = ints(&eval, "coarse_image")
+        .into_iter()
+        .zip(ints(&eval, "coarse_point"))
+        .collect();
+    assert_eq!(coarse, want, "coarse pairs");
+    let fine: Vec<(i64, i64, i64)> = out
+        .fine
+        .iter()
+        .map(|f| (f.pixel[0] as i64, f.pixel[1] as i64, f.point as i64))
+        .collect();
+    let pix = ints(&eval, "fine_pixel");
+    let want: Vec<(i64, i64, i64)> = pix
+        .chunks(2)
+        .zip(ints(&eval, "fine_point"))
+        .map(|(p, q)| (p[0], p[1], q))
+        .collect();
+    assert_eq!(fine, want, "fine correspondences");
+    for (f, s) in out.fine.iter().zip(eval.floats["fine_score"].data()) {
+        assert!((f.score - s).abs() < 1e-5, "fine score {} vs {s}", f.score);
+    }
 }

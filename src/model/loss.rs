@@ -5,6 +5,7 @@
 //! Where the reference would return NaN (no valid row or no valid column), these return `None`:
 //! the training loop skips such a sample and counts it, instead of propagating NaN.
 
+use super::patches::PatchOverlap;
 use super::preset::LossConfig;
 use autodiff::{Error, Tape, Tensor, Var};
 
@@ -134,16 +135,6 @@ pub fn circle_loss(
     Ok(Some(tape.scale(sum, 0.5)?))
 }
 
-/// One patch pair with a bilateral overlap (docs/method/06-patches.md §6.5).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct PatchOverlap {
-    /// Image node index over all levels (level offset included).
-    pub image_node: usize,
-    pub point_node: usize,
-    pub ratio_image: f32,
-    pub ratio_points: f32,
-}
-
 /// Coarse loss (§9.2) between unit image node features `[R, d]` and unit point node features
 /// `[C, d]`: feature distance sqrt(max(0, 2 − 2⟨f, g⟩) + 1e-8), positives where the smaller
 /// overlap ratio exceeds `coarse_positive_overlap` (scaled by its square root), negatives where it
@@ -160,7 +151,8 @@ pub fn coarse_loss(
     let cols = tape.get(point_nodes, "coarse_loss")?.shape()[0];
     let mut min_overlap = vec![0.0f32; rows * cols];
     for o in overlaps {
-        if o.image_node >= rows || o.point_node >= cols {
+        let (i, j) = (o.image_node as usize, o.point_node as usize);
+        if i >= rows || j >= cols {
             return Err(Error::Index {
                 op: "coarse_loss",
                 detail: format!(
@@ -169,7 +161,7 @@ pub fn coarse_loss(
                 ),
             });
         }
-        min_overlap[o.image_node * cols + o.point_node] = o.ratio_image.min(o.ratio_points);
+        min_overlap[i * cols + j] = o.ratio_image.min(o.ratio_points);
     }
     let positive: Vec<bool> = min_overlap
         .iter()

@@ -11,13 +11,16 @@
 //! - [`patch_pyramid`]: the three-level image node features;
 //! - [`patches`]: back-projection, projection, image and point patches, patch-pair overlaps
 //!   (no parameters);
-//! - [`matching`]: coarse and fine matching at test time (no parameters).
+//! - [`matching`]: coarse and fine matching at test time (no parameters);
+//! - [`network`]: the whole model on one pair, `forward_train` (losses) and `forward_eval`
+//!   (matching).
 
 pub mod image_backbone;
 pub mod kpconv;
 pub mod layers;
 pub mod loss;
 pub mod matching;
+pub mod network;
 pub mod npz;
 pub mod patch_pyramid;
 pub mod patches;
@@ -49,6 +52,10 @@ pub enum ModelError {
     },
     /// An engine error inside a forward pass (names the op and shapes).
     Engine(autodiff::Error),
+    Patches(patches::PatchError),
+    Matching(matching::MatchingError),
+    /// The pair given to the network does not fit it (the message says how).
+    Input(String),
 }
 
 impl ModelError {
@@ -67,6 +74,9 @@ impl fmt::Display for ModelError {
             ModelError::Npz(e) => write!(f, "{e}"),
             ModelError::Weights { path, problem } => write!(f, "{}: {problem}", path.display()),
             ModelError::Engine(e) => write!(f, "{e}"),
+            ModelError::Patches(e) => write!(f, "{e}"),
+            ModelError::Matching(e) => write!(f, "{e}"),
+            ModelError::Input(m) => write!(f, "{m}"),
         }
     }
 }

@@ -1,0 +1,298 @@
+//! The whole network on one image–cloud pair (docs/method/00-overview.md, Appendix B order):
+//! both backbones, the fusion transformer, the patch pyramid, then
+//! - [`forward_train`]: patches, overlaps and the two losses (no matching), on a training tape;
+//! - [`forward_eval`]: coarse and fine matching on an inference tape, the correspondences with
+//!   their scores, and, when a pose is given, the ground-truth overlaps.
+//!
+//! Inputs are the model's own float32 boundary (`[fx, fy, cx, cy]`, a row-major 4×4 cloud →
+//! camera transform), as in [`super::patches`].
+
+use super::loss::{coarse_loss, fine_loss, FinePairs};
+use super::matching::{coarse_matching, fine_matching, CoarsePair, FineMatch};
+use super::patches::{
+    back_project, patch_overlaps, project_points, ImagePatches, OverlapRadii, PatchOverlap,
+};
+use super::{ImageFeatures, Model, ModelError, PointFeatures, PointGraph};
+use crate::geometry::{partition_points, BackProjection, PointPatches};
+use autodiff::{Tape, Tensor, Var};
+
+/// One pair as the network sees it.
+#[derive(Clone, Copy, Debug)]
+pub struct PairInput<'a> {
+    /// Grey image minus its mean, row-major H·W at the preset's size.
+    pub image: &'a [f32],
+    /// Depth in millimetres, H·W, when there is one (training always has one).
+    pub depth_mm: Option<&'a [f32]>,
+    pub intrinsics: [f32; 4],
+    /// The pyramid of the (capped) cloud, fragment frame.
+    pub graph: &'a PointGraph,
+    /// Ground-truth cloud → camera, row-major 4×4, when known.
+    pub transform: Option<[f32; 16]>,
+}
+
+/// Everything the network computed for one pair before matching or losses.
+pub struct Features {
+    pub image: ImageFeatures,
+    pub points: PointFeatures,
+    /// Image tokens and point tokens after each transformer block.
+    pub blocks: Vec<(Var, Var)>,
+    /// Unit image node features `[nodes, d]` and unit point node features `[N3, d]`.
+    pub image_nodes: Var,
+    pub point_nodes: Var,
+    pub patches: ImagePatches,
+    pub point_patches: PointPatches,
+    pub depth: Option<BackProjection>,
+}
+
+fn engine(e: autodiff::Error) -> ModelError {
+    ModelError::Engine(e)
+}
+
+/// Runs the four networks and builds the patches of both sides.
+pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Features, ModelError> {
+    let p = &model.preset;
+    let (h, w) = (p.image.height, p.image.width);
+    if pair.image.len() != h * w {
+        return Err(ModelError::Input(format!(
+            "image of {} pixels for a {h}×{w} preset",
+            pair.image.len()
+        )));
+    }
+    let weights = &model.weights;
+    let image = tape.constant(Tensor::new(&[1, 1, h, w], pair.image.to_vec()).map_err(engine)?);
+    let img = model.image.forward(tape, weights, image).map_err(engine)?;
+    let pcd = model
+        .point
+        .forward(tape, weights, pair.graph)
+        .map_err(engine)?;
+    let fused = model
+        .transformer
+        .forward(tape, weights, img.l4, pcd.stages[3], &pair.graph.points[3])
+        .map_err(engine)?;
+    let image_nodes = model
+        .pyramid
+        .forward(tape, weights, fused.image)
+        .map_err(engine)?;
+    let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
+    let patches = ImagePatches::new(h, w, p.image.coarse_grid).map_err(ModelError::Patches)?;
+    let point_patches = partition_points(
+        &pair.graph.points[0],
+        &pair.graph.points[3],
+        p.point.patch_points,
+    )
+    .map_err(|e| ModelError::Input(format!("point patches: {e}")))?;
+    let depth = match pair.depth_mm {
+        Some(d) => Some(back_project(d, h, w, pair.intrinsics).map_err(ModelError::Patches)?),
+        None => None,
+    };
+    Ok(Features {
+        image: img,
+        points: pcd,
+        blocks: fused.blocks,
+        image_nodes,
+        point_nodes,
+        patches,
+        point_patches,
+        depth,
+    })
+}
+
+/// Unit fine features of the pixels `pixels` (flat indices) from F_img `[1, c, H, W]`.
+fn pixel_features(
+    tape: &mut Tape,
+    f_img: Var,
+    pixels: Option<&[u32]>,
+) -> Result<Var, autodiff::Error> {
+    let shape = tape.get(f_img, "pixel_features")?.shape().to_vec();
+    let (c, hw) = (shape[1], shape[2] * shape[3]);
+    let flat = tape.reshape(f_img, &[c, hw])?;
+    let rows = tape.transpose(flat, 0, 1)?;
+    let rows = match pixels {
+        Some(p) => tape.index_select(rows, p)?,
+        None => rows,
+    };
+    tape.l2_normalize(rows, 1, 1e-12)
+}
+
+/// The losses of one training step.
+pub struct TrainStep {
+    /// weight·coarse + weight·fine, a scalar on the tape.
+    pub loss: Var,
+    pub coarse: f32,
+    pub fine: f32,
+    pub overlaps: Vec<PatchOverlap>,
+}
+
+/// The ground-truth pixel–point pairs the fine loss samples (docs/method/09-losses.md §9.3):
+/// flat pixel index and level-0 point index, already sampled (at most `fine_max_correspondences`).
+pub type FineSamples = [(u32, u32)];
+
+/// Forward pass with both losses (§9). `None` when either loss has no valid row or column (the
+/// reference would produce NaN): the caller skips the sample.
+pub fn forward_train(
+    tape: &mut Tape,
+    model: &Model,
+    pair: &PairInput,
+    samples: &FineSamples,
+) -> Result<Option<TrainStep>, ModelError> {
+    let transform = pair
+        .transform
+        .ok_or_else(|| ModelError::Input("training needs the ground-truth transform".into()))?;
+    let f = features(tape, model, pair)?;
+    let depth = f
+        .depth
+        .as_ref()
+        .ok_or_else(|| ModelError::Input("training needs the depth map".into()))?;
+    let cfg = &model.preset.loss;
+    let camera = project_points(&pair.graph.points[0], &transform, pair.intrinsics)
+        .map_err(ModelError::Patches)?;
+    let radii = OverlapRadii {
+        radius_3d: cfg.matching_radius_3d,
+        radius_2d: cfg.matching_radius_2d,
+    };
+    let overlaps = patch_overlaps(&f.patches, depth, &f.point_patches, &camera, radii)
+        .map_err(ModelError::Patches)?;
+    let Some(coarse) =
+        coarse_loss(tape, f.image_nodes, f.point_nodes, &overlaps, cfg).map_err(engine)?
+    else {
+        return Ok(None);
+    };
+    let n0 = pair.graph.points[0].len();
+    let hw = pair.image.len();
+    if let Some(bad) = samples
+        .iter()
+        .find(|s| s.0 as usize >= hw || s.1 as usize >= n0)
+    {
+        return Err(ModelError::Input(format!(
+            "ground-truth pair (pixel {}, point {}) outside {hw} pixels / {n0} points",
+            bad.0, bad.1
+        )));
+    }
+    let width = model.preset.image.width;
+    let pairs = FinePairs {
+        pixel_points: samples.iter().map(|s| depth.points[s.0 as usize]).collect(),
+        pixels: samples
+            .iter()
+            .map(|s| [(s.0 as usize / width) as f32, (s.0 as usize % width) as f32])
+            .collect(),
+        points: samples
+            .iter()
+            .map(|s| camera.points[s.1 as usize])
+            .collect(),
+        projections: samples
+            .iter()
+            .map(|s| camera.pixels[s.1 as usize])
+            .collect(),
+    };
+    let pixels: Vec<u32> = samples.iter().map(|s| s.0).collect();
+    let points: Vec<u32> = samples.iter().map(|s| s.1).collect();
+    let fi = pixel_features(tape, f.image.f_img, Some(&pixels)).map_err(engine)?;
+    let fp = tape
+        .index_select(f.points.f_pcd, points.as_slice())
+        .map_err(engine)?;
+    let fp = tape.l2_normalize(fp, 1, 1e-12).map_err(engine)?;
+    let Some(fine) = fine_loss(tape, fi, fp, &pairs, cfg).map_err(engine)? else {
+        return Ok(None);
+    };
+    let (coarse_value, fine_value) = (tape.value(coarse).data()[0], tape.value(fine).data()[0]);
+    let c = tape.scale(coarse, cfg.coarse_weight).map_err(engine)?;
+    let fw = tape.scale(fine, cfg.fine_weight).map_err(engine)?;
+    let loss = tape.add(c, fw).map_err(engine)?;
+    Ok(Some(TrainStep {
+        loss,
+        coarse: coarse_value,
+        fine: fine_value,
+        overlaps,
+    }))
+}
+
+/// One fine correspondence with its geometry.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Correspondence {
+    pub pixel: [u32; 2],
+    pub point: u32,
+    /// The pixel's back-projected point (camera frame), zeros without depth.
+    pub pixel_point: [f32; 3],
+    /// The fragment-frame point.
+    pub cloud_point: [f32; 3],
+    /// ⟨f, g⟩ of the unit fine features.
+    pub score: f32,
+}
+
+/// What evaluation gives for one pair.
+pub struct EvalOutput {
+    pub coarse: Vec<CoarsePair>,
+    pub fine: Vec<FineMatch>,
+    pub correspondences: Vec<Correspondence>,
+    /// Ground-truth overlaps, when a pose and a depth map were given.
+    pub overlaps: Option<Vec<PatchOverlap>>,
+}
+
+/// Inference with matching (§7.1, §8): image-node validity from the depth map when there is one,
+/// every node valid otherwise (a deployment choice; the reference always has the depth).
+pub fn forward_eval(model: &Model, pair: &PairInput) -> Result<EvalOutput, ModelError> {
+    let mut tape = Tape::inference();
+    let f = features(&mut tape, model, pair)?;
+    let m = &model.preset.matching;
+    let image_valid = f
+        .patches
+        .node_validity(f.depth.as_ref())
+        .map_err(ModelError::Patches)?;
+    let coarse = coarse_matching(
+        tape.value(f.image_nodes),
+        tape.value(f.point_nodes),
+        &image_valid,
+        &f.point_patches.node_valid,
+        m,
+    )
+    .map_err(ModelError::Matching)?;
+    let fi = pixel_features(&mut tape, f.image.f_img, None).map_err(engine)?;
+    let fp = tape
+        .l2_normalize(f.points.f_pcd, 1, 1e-12)
+        .map_err(engine)?;
+    let fine = fine_matching(
+        &coarse,
+        &f.patches,
+        &f.point_patches,
+        tape.value(fi),
+        tape.value(fp),
+        m,
+    )
+    .map_err(ModelError::Matching)?;
+    let width = model.preset.image.width;
+    let correspondences = fine
+        .iter()
+        .map(|c| {
+            let flat = c.pixel[0] as usize * width + c.pixel[1] as usize;
+            Correspondence {
+                pixel: c.pixel,
+                point: c.point,
+                pixel_point: f.depth.as_ref().map_or([0.0; 3], |d| d.points[flat]),
+                cloud_point: pair.graph.points[0][c.point as usize],
+                score: c.score,
+            }
+        })
+        .collect();
+    let overlaps = match (pair.transform, f.depth.as_ref()) {
+        (Some(t), Some(depth)) => {
+            let camera = project_points(&pair.graph.points[0], &t, pair.intrinsics)
+                .map_err(ModelError::Patches)?;
+            let cfg = &model.preset.loss;
+            let radii = OverlapRadii {
+                radius_3d: cfg.matching_radius_3d,
+                radius_2d: cfg.matching_radius_2d,
+            };
+            Some(
+                patch_overlaps(&f.patches, depth, &f.point_patches, &camera, radii)
+                    .map_err(ModelError::Patches)?,
+            )
+        }
+        _ => None,
+    };
+    Ok(EvalOutput {
+        coarse,
+        fine,
+        correspondences,
+        overlaps,
+    })
+}
