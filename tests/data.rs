@@ -111,19 +111,17 @@ fn synthetic_seven_scenes_listing() {
     write_seven_scenes(tmp.path(), "room", "seq-02", 3);
     write_seven_scenes(tmp.path(), "room", "seq-01", 2);
     // A dataset root, a scene folder and a sequence folder all work.
-    for root in [
-        tmp.path().to_path_buf(),
-        tmp.path().join("room"),
-        tmp.path().join("room/seq-02"),
+    for (root, expected) in [
+        (tmp.path().to_path_buf(), &["seq-01", "seq-02"][..]),
+        (tmp.path().join("room"), &["seq-01", "seq-02"]),
+        (tmp.path().join("room/seq-02"), &["seq-02"]),
     ] {
         let seqs = find_seven_scenes_sequences(&root).unwrap();
         assert!(seqs
             .iter()
             .all(|s| s.scene == "room" && s.intrinsics.to_array() == K));
         let names: Vec<&str> = seqs.iter().map(|s| s.name.as_str()).collect();
-        if seqs.len() == 2 {
-            assert_eq!(names, ["seq-01", "seq-02"]);
-        }
+        assert_eq!(names, expected, "sequences under {}", root.display());
         let last = seqs.last().unwrap();
         assert_eq!(
             last.frames.iter().map(|f| f.number).collect::<Vec<_>>(),

@@ -43,7 +43,7 @@ fn synthetic_sequence_matches_independent_computation() {
     let tmp = TempDir::new("prep-synth");
     write_seven_scenes(tmp.path(), "room", "seq-01", 60);
     let out = tmp.path().join("out");
-    let min_overlap = 0.3;
+    let min_overlap = 0.7;
     prepare(
         &tmp.path().join("room"),
         &out,
@@ -53,7 +53,7 @@ fn synthetic_sequence_matches_independent_computation() {
             "--image-stride",
             "10",
             "--min-overlap",
-            "0.3",
+            "0.7",
         ],
     );
 
@@ -96,20 +96,23 @@ fn synthetic_sequence_matches_independent_computation() {
             )
         })
         .collect();
-    let mut clouds = HashMap::new();
-    for first in [0u64, 25] {
-        let last = first + 24;
-        let path = out.join(format!("room/seq-01/cloud-{first:06}-{last:06}.npy"));
-        if path.exists() {
-            clouds.insert(first, read_cloud(&path));
-        }
-    }
+    // Both complete runs are fragments that some image overlaps well (image 0 is fragment 0's
+    // first frame, image 30 lies inside fragment 1), so both clouds are written.
+    let clouds: HashMap<u64, Vec<[f32; 3]>> = [0u64, 25]
+        .into_iter()
+        .map(|first| {
+            let last = first + 24;
+            let path = out.join(format!("room/seq-01/cloud-{first:06}-{last:06}.npy"));
+            assert!(path.is_file(), "{} missing", path.display());
+            (first, read_cloud(&path))
+        })
+        .collect();
     assert!(
         !out.join("room/seq-01/cloud-000050-000074.npy").exists(),
         "incomplete run must be dropped"
     );
 
-    let mut checked = 0;
+    let (mut kept, mut dropped) = (0, 0);
     for image_frame in (0..60u64).step_by(10) {
         let (depth, _) = render(image_frame as usize);
         let camera_points: Vec<[f64; 3]> = back_project_brute(WIDTH, HEIGHT, &depth, K)
@@ -119,11 +122,7 @@ fn synthetic_sequence_matches_independent_computation() {
         for first in [0u64, 25] {
             // Fragment frame = first camera; cloud_to_image = inverse(pose(image)) · pose(first).
             let expected = pose(image_frame as usize).try_inverse().unwrap() * pose(first as usize);
-            let fragment = match clouds.get(&first) {
-                Some(c) => c.clone(),
-                None => continue,
-            };
-            let brute = SlabSearch::new(&fragment).overlap(
+            let brute = SlabSearch::new(&clouds[&first]).overlap(
                 &camera_points,
                 &expected.try_inverse().unwrap(),
                 0.0375,
@@ -133,19 +132,36 @@ fn synthetic_sequence_matches_independent_computation() {
             match by_pair.get(&(image_frame, first)) {
                 Some(r) => {
                     let got = mat4(&rows(&r["cloud_to_image"]));
-                    assert!((got - expected).amax() < 1e-9, "cloud_to_image of {}", r["id"]);
+                    assert!(
+                        (got - expected).amax() < 1e-9,
+                        "cloud_to_image of {}",
+                        r["id"]
+                    );
                     let overlap = r["overlap"].as_f64().unwrap();
-                    assert!((overlap - brute).abs() <= one_pixel + 1e-12, "{}: overlap {overlap} vs brute force {brute}", r["id"]);
+                    assert!(
+                        (overlap - brute).abs() <= one_pixel + 1e-12,
+                        "{}: overlap {overlap} vs brute force {brute}",
+                        r["id"]
+                    );
                     assert!(overlap >= min_overlap);
                     assert_eq!(r["fragment_last_frame"].as_u64().unwrap(), first + 24);
                     assert_eq!(r["intrinsics"], serde_json::json!(K));
-                    checked += 1;
+                    kept += 1;
                 }
-                None => assert!(brute < min_overlap + one_pixel, "pair img {image_frame} frag {first} has brute-force overlap {brute} but was dropped"),
+                None => {
+                    assert!(brute < min_overlap + one_pixel, "pair img {image_frame} frag {first} has brute-force overlap {brute} but was dropped");
+                    dropped += 1;
+                }
             }
         }
     }
-    assert!(checked >= 3, "only {checked} pairs kept");
+    // Every record is one of the 12 pairs checked above, and both outcomes occur (the two
+    // pairs farthest apart in time overlap by about 0.65).
+    assert_eq!(kept, records.len());
+    assert!(
+        dropped > 0,
+        "all {kept} pairs kept: the dropped branch went untested"
+    );
 
     // Fragments: in world coordinates every barycentre lies on a wall (corners aside).
     for (first, cloud) in &clouds {
@@ -162,8 +178,34 @@ fn synthetic_sequence_matches_independent_computation() {
             "{on_wall} of {} fragment points on a wall",
             cloud.len()
         );
-        // Voxelised at 2.5 cm: no two barycentres share a voxel of the grid anchored at the min corner.
-        assert!(cloud.len() > 1000);
+        // Voxelised at 2.5 cm: no two barycentres share a voxel. The grid's origin is a multiple
+        // of the voxel size (CONTRACTS.md) and a barycentre lies inside its own voxel, so the
+        // voxel of a point p is floor(p / 2.5 cm) whatever the fragment's min corner was. The
+        // library bins in f32, so a barycentre within 1e-4 voxel of a face (its voxel's points
+        // all hug that face) may sit on either side: those are left out of the test.
+        let (mut voxels, mut on_face) = (std::collections::HashSet::new(), 0);
+        for p in cloud {
+            let v = p.map(|c| c as f64 / 0.025);
+            if v.iter().any(|x| (x - x.round()).abs() < 1e-4) {
+                on_face += 1;
+            } else {
+                let cell = v.map(|x| x.floor() as i64);
+                assert!(
+                    voxels.insert(cell),
+                    "fragment {first}: two barycentres in voxel {cell:?}"
+                );
+            }
+        }
+        assert!(
+            on_face * 100 < cloud.len(),
+            "fragment {first}: {on_face} barycentres on a voxel face"
+        );
+        // And the fragment is not degenerate: 25 frames of walls fill well over a thousand voxels.
+        assert!(
+            cloud.len() > 1000,
+            "fragment {first}: {} points",
+            cloud.len()
+        );
     }
 
     // Image and depth files: 8-bit RGB, depth byte-identical to the source.
@@ -191,7 +233,7 @@ fn synthetic_sequence_matches_independent_computation() {
             "--image-stride",
             "10",
             "--min-overlap",
-            "0.3",
+            "0.7",
         ],
     );
     assert_eq!(

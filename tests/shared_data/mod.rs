@@ -5,8 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-/// Set to `1` to make a missing sample a failure rather than a skip (the test passes either way
-/// otherwise, and libtest hides its "SKIPPED" line).
+/// Set to `1` (`.ci/run` does) to make a missing sample a failure rather than a skip (the test
+/// passes either way otherwise, and libtest hides its "SKIPPED" line).
 pub const REQUIRE_DATA_VAR: &str = "MATR_REQUIRE_DATA";
 
 /// The redkitchen seq-01 folder (see [`find`]).
