@@ -13,7 +13,8 @@
 #[path = "../tests/pnp_support/mod.rs"]
 mod pnp_support;
 
-use matr::pnp::{solve_pnp_ransac, Pose, RansacParams};
+use matr::geometry::Rigid;
+use matr::pnp::{solve_pnp_ransac, RansacParams};
 use nalgebra::{Matrix3, Vector3};
 use pnp_support::{pose_errors, scene, Synthetic};
 use std::collections::HashMap;
@@ -38,7 +39,7 @@ fn problem(ratio: f64, seed: u64) -> Synthetic {
     )
 }
 
-fn success(pose: Option<&Pose>, truth: &Pose) -> bool {
+fn success(pose: Option<&Rigid>, truth: &Rigid) -> bool {
     pose.is_some_and(|p| {
         let (r, t) = pose_errors(p, truth);
         r < 2.0 && t < 0.05
@@ -73,8 +74,8 @@ fn run_matr(s: &Synthetic, params: &RansacParams, tally: &mut Tally) {
     let result =
         solve_pnp_ransac(&s.points, &s.pixels, &s.k, params).expect("valid synthetic input");
     tally.seconds.push(start.elapsed().as_secs_f64());
-    tally.iterations.push(result.iterations);
-    tally.ok += success(result.pose.as_ref(), &s.truth) as usize;
+    tally.iterations.push(result.iterations());
+    tally.ok += success(result.transform(), &s.truth) as usize;
 }
 
 fn write_problem(path: &Path, s: &Synthetic) -> std::io::Result<()> {
@@ -94,7 +95,7 @@ fn write_problem(path: &Path, s: &Synthetic) -> std::io::Result<()> {
 /// OpenCV results by problem name: (seconds, pose), or `None` when OpenCV is not available.
 fn run_opencv(
     problems: &[(f64, String, Synthetic)],
-) -> Option<HashMap<String, (f64, Option<Pose>)>> {
+) -> Option<HashMap<String, (f64, Option<Rigid>)>> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let python = root.join(".venv/bin/python");
     if !python.exists() {
@@ -106,7 +107,7 @@ fn run_opencv(
     let k = &problems[0].2.k;
     std::fs::write(
         dir.join("intrinsics.txt"),
-        format!("{} {} {} {}", k.fx, k.fy, k.cx, k.cy),
+        format!("{} {} {} {}", k.fx(), k.fy(), k.cx(), k.cy()),
     )
     .ok()?;
     for (_, name, s) in problems {
@@ -130,10 +131,10 @@ fn run_opencv(
         let v: serde_json::Value = serde_json::from_str(line).ok()?;
         let pose = v["transform"].as_array().map(|rows| {
             let m = |i: usize, j: usize| rows[i][j].as_f64().unwrap_or(f64::NAN);
-            Pose::new(
-                Matrix3::from_fn(&m),
-                Vector3::new(m(0, 3), m(1, 3), m(2, 3)),
-            )
+            Rigid {
+                rotation: Matrix3::from_fn(&m),
+                translation: Vector3::new(m(0, 3), m(1, 3), m(2, 3)),
+            }
         });
         results.insert(
             v["name"].as_str()?.to_string(),

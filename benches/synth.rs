@@ -3,7 +3,8 @@
 
 use std::time::Instant;
 
-use matr::synth::{write_sequence, Intrinsics, Scene, SensorNoise, SynthConfig};
+use matr::geometry::Intrinsics;
+use matr::synth::{write_sequence, Scene, SensorNoise, SynthConfig};
 
 /// CPU seconds used by this process so far (Linux `/proc/self/stat`, 100 Hz ticks), to report
 /// figures that mean something on a shared machine; `None` elsewhere.
@@ -37,7 +38,7 @@ fn main() {
         scene.object_count(),
         t.elapsed().as_secs_f64() * 1e3
     );
-    let k = Intrinsics::for_size(640, 480);
+    let k = Intrinsics::for_size(640, 480).unwrap();
     let sample = poses
         .iter()
         .step_by((frames / 10).max(1))

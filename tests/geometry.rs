@@ -58,8 +58,8 @@ fn rigid_rows_round_trip_exactly_and_compose_inverse() {
         for i in 0..3 {
             assert!((back[i] - p[i]).abs() < 1e-12);
         }
-        let iso = Rigid::from_isometry(&a.to_isometry());
-        assert!((iso.to_matrix() - a.to_matrix()).amax() < 1e-12);
+        let v = a.apply_vector(&nalgebra::Vector3::from(p));
+        assert_eq!([v.x, v.y, v.z], a.apply(&p));
         let pts = a.apply_points(&[[0.3, -1.2, 2.5]]);
         let exact = a.apply(&p);
         for i in 0..3 {
@@ -131,7 +131,15 @@ fn intrinsics_file_is_parsed_and_validated() {
     std::fs::write(&negative, "-585 0 320\n0 585 240\n0 0 1").unwrap();
     assert!(Intrinsics::read_file(&negative).is_err());
     assert!(Intrinsics::read_file(&dir.join("missing.txt")).is_err());
-    assert!(Intrinsics::new(585.0, 0.0, 320.0, 240.0).is_err());
+    for bad in [
+        [585.0, 0.0, 320.0, 240.0],
+        [0.0, 585.0, 320.0, 240.0],
+        [585.0, -1.0, 320.0, 240.0],
+        [585.0, 585.0, f64::NAN, 240.0],
+        [f64::INFINITY, 585.0, 320.0, 240.0],
+    ] {
+        assert!(Intrinsics::from_array(bad).is_err(), "{bad:?}");
+    }
     std::fs::remove_dir_all(dir).unwrap();
 }
 

@@ -2,9 +2,10 @@
 
 mod pnp_support;
 
+use matr::geometry::Rigid;
 use matr::pnp::{
-    epnp, p3p, refine_lm, solve_pnp_ransac, Intrinsics, Loss, NoPose, PnpError, Pose, RansacMode,
-    RansacParams,
+    epnp, p3p, refine_lm, solve_pnp_ransac, sq_error_in_front, Intrinsics, Loss, NoPoseReason,
+    PnpError, PnpOutcome, RansacMode, RansacParams,
 };
 use matr::rng::SplitMix64;
 use nalgebra::{Vector2, Vector3};
@@ -14,12 +15,12 @@ fn normalised(s: &Synthetic) -> Vec<Vector2<f64>> {
     s.pixels.iter().map(|&p| s.k.normalise(p)).collect()
 }
 
-fn sum_sq_reprojection(pose: &Pose, s: &Synthetic) -> f64 {
+fn sum_sq_reprojection(pose: &Rigid, s: &Synthetic) -> f64 {
     let xn = normalised(s);
     s.points
         .iter()
         .zip(&xn)
-        .map(|(p, x)| pose.sq_error_in_front(p, x, s.k.fx, s.k.fy))
+        .map(|(p, x)| sq_error_in_front(pose, p, x, s.k.fx(), s.k.fy()))
         .sum()
 }
 
@@ -42,7 +43,7 @@ fn p3p_recovers_the_truth_and_every_solution_is_exact() {
                     < 1e-9
             );
             for i in 0..3 {
-                let c = pose.transform(&world[i]);
+                let c = pose.apply_vector(&world[i]);
                 assert!(c.z > 0.0);
                 // Angular error of the ray; 1e-9 rad is ~6e-7 px at f = 585.
                 assert!(
@@ -147,11 +148,19 @@ fn lm_lowers_the_reprojection_error() {
         let delta = random_pose(&mut rng);
         let small =
             nalgebra::Rotation3::new(delta.rotation.transpose().column(0) * 0.02).into_inner();
-        let start = Pose::new(
-            small * s.truth.rotation,
-            s.truth.translation + delta.translation * 0.03,
+        let start = Rigid {
+            rotation: small * s.truth.rotation,
+            translation: s.truth.translation + delta.translation * 0.03,
+        };
+        let refined = refine_lm(
+            &s.points,
+            &xn,
+            s.k.fx(),
+            s.k.fy(),
+            &start,
+            Loss::Squared,
+            20,
         );
-        let refined = refine_lm(&s.points, &xn, s.k.fx, s.k.fy, &start, Loss::Squared, 20);
         let (before, after) = (
             sum_sq_reprojection(&start, &s),
             sum_sq_reprojection(&refined, &s),
@@ -165,13 +174,20 @@ fn lm_lowers_the_reprojection_error() {
         assert!(r < 0.5 && t < 0.05, "seed {seed}: {r}° {t} m");
         // From EPnP too (already close): LM must not make it worse.
         let e = epnp(&s.points, &xn).unwrap();
-        let e_refined = refine_lm(&s.points, &xn, s.k.fx, s.k.fy, &e, Loss::Squared, 20);
+        let e_refined = refine_lm(&s.points, &xn, s.k.fx(), s.k.fy(), &e, Loss::Squared, 20);
         assert!(sum_sq_reprojection(&e_refined, &s) <= sum_sq_reprojection(&e, &s));
     }
 }
 
-fn ransac(s: &Synthetic, params: &RansacParams) -> matr::pnp::PnpResult {
+fn ransac(s: &Synthetic, params: &RansacParams) -> PnpOutcome {
     solve_pnp_ransac(&s.points, &s.pixels, &s.k, params).unwrap()
+}
+
+/// The estimated transform, or a panic showing what came back instead.
+fn pose_of(outcome: &PnpOutcome) -> Rigid {
+    *outcome
+        .transform()
+        .unwrap_or_else(|| panic!("no pose: {outcome:?}"))
 }
 
 #[test]
@@ -181,10 +197,15 @@ fn ransac_recovers_the_pose_at_50_30_and_10_percent_inliers() {
             for seed in seeds {
                 let s = scene(seed, 500, ratio, 1.0, false);
                 let result = ransac(&s, &RansacParams { seed, ..params });
-                let pose = result
-                    .pose
-                    .unwrap_or_else(|| panic!("{:?} {ratio} {seed}: {result:?}", params.mode));
-                let (r, t) = pose_errors(&pose, &s.truth);
+                let PnpOutcome::Estimate {
+                    transform: pose,
+                    inliers,
+                    iterations,
+                } = &result
+                else {
+                    panic!("{:?} {ratio} {seed}: {result:?}", params.mode);
+                };
+                let (r, t) = pose_errors(pose, &s.truth);
                 assert!(
                     r < 2.0 && t < 0.05,
                     "{:?} ratio {ratio} seed {seed}: {r}° {t} m",
@@ -192,19 +213,13 @@ fn ransac_recovers_the_pose_at_50_30_and_10_percent_inliers() {
                 );
                 // Most true inliers are found and few outliers are accepted.
                 let true_inliers = s.inlier.iter().filter(|&&x| x).count();
-                let found = (0..500)
-                    .filter(|&i| result.inlier_mask[i] && s.inlier[i])
-                    .count();
+                let found = (0..500).filter(|&i| inliers[i] && s.inlier[i]).count();
                 assert!(
                     found as f64 >= 0.9 * true_inliers as f64,
                     "{:?} {ratio} {seed}",
                     params.mode
                 );
-                assert_eq!(
-                    result.inliers,
-                    result.inlier_mask.iter().filter(|&&m| m).count()
-                );
-                assert!(result.iterations >= 1 && result.iterations <= params.max_iterations);
+                assert!(*iterations >= 1 && *iterations <= params.max_iterations);
             }
         }
     }
@@ -217,7 +232,7 @@ fn ransac_handles_planar_scenes() {
     for params in [RansacParams::default(), RansacParams::reference()] {
         for seed in 30..33 {
             let s = scene(seed, 400, 0.3, 1.0, true);
-            let pose = ransac(&s, &RansacParams { seed, ..params }).pose.unwrap();
+            let pose = pose_of(&ransac(&s, &RansacParams { seed, ..params }));
             let (r, t) = pose_errors(&pose, &s.truth);
             assert!(
                 r < 2.0 && t < 0.05,
@@ -239,8 +254,8 @@ fn lo_ransac_reaches_the_least_squares_fit_to_the_true_inliers() {
             .filter(|&i| s.inlier[i])
             .map(|i| (s.points[i], s.k.normalise(s.pixels[i])))
             .unzip();
-        let oracle = refine_lm(&w, &x, s.k.fx, s.k.fy, &s.truth, Loss::Squared, 50);
-        let lo = ransac(&s, &RansacParams::default()).pose.unwrap();
+        let oracle = refine_lm(&w, &x, s.k.fx(), s.k.fy(), &s.truth, Loss::Squared, 50);
+        let lo = pose_of(&ransac(&s, &RansacParams::default()));
         let (r, t) = pose_errors(&lo, &oracle);
         assert!(
             r < 0.03 && t < 0.002,
@@ -255,16 +270,8 @@ fn lo_ransac_is_more_accurate_than_the_reference() {
     let (mut lo_err, mut ref_err) = (0.0, 0.0);
     for seed in 0..6 {
         let s = scene(seed, 400, 0.5, 1.0, false);
-        lo_err += pose_errors(
-            &ransac(&s, &RansacParams::default()).pose.unwrap(),
-            &s.truth,
-        )
-        .0;
-        ref_err += pose_errors(
-            &ransac(&s, &RansacParams::reference()).pose.unwrap(),
-            &s.truth,
-        )
-        .0;
+        lo_err += pose_errors(&pose_of(&ransac(&s, &RansacParams::default())), &s.truth).0;
+        ref_err += pose_errors(&pose_of(&ransac(&s, &RansacParams::reference())), &s.truth).0;
     }
     assert!(lo_err <= ref_err, "LO {lo_err}° vs reference {ref_err}°");
 }
@@ -279,18 +286,16 @@ fn ransac_is_deterministic_for_a_seed() {
             ..RansacParams::default()
         };
         let (a, b) = (ransac(&s, &params), ransac(&s, &params));
-        let bits = |r: &matr::pnp::PnpResult| {
-            r.transform
-                .unwrap()
+        let bits = |r: &PnpOutcome| {
+            pose_of(r)
+                .to_rows()
+                .as_flattened()
                 .iter()
                 .map(|v| v.to_bits())
                 .collect::<Vec<_>>()
         };
         assert_eq!(bits(&a), bits(&b));
-        assert_eq!(
-            (a.iterations, &a.inlier_mask),
-            (b.iterations, &b.inlier_mask)
-        );
+        assert_eq!(a, b, "same inliers and iterations");
     }
 }
 
@@ -299,9 +304,9 @@ fn four_points_are_solved_directly() {
     let s = scene(8, 4, 1.0, 0.0, false);
     for params in [RansacParams::default(), RansacParams::reference()] {
         let r = ransac(&s, &params);
-        let (rot, t) = pose_errors(&r.pose.unwrap(), &s.truth);
+        let (rot, t) = pose_errors(&pose_of(&r), &s.truth);
         assert!(rot < 1e-6 && t < 1e-8, "{:?}: {rot} {t}", params.mode);
-        assert_eq!((r.inliers, r.iterations), (4, 1));
+        assert_eq!((r.inlier_count(), r.iterations()), (4, 1));
     }
 }
 
@@ -313,33 +318,31 @@ fn ransac_reports_geometric_failures_as_null_with_a_reason() {
         let mut reasons = Vec::new();
         for mode in [RansacMode::LoRansac, RansacMode::Reference] {
             let r = solve_pnp_ransac(points, pixels, &k, &RansacParams { mode, ..params }).unwrap();
-            assert!(
-                r.transform.is_none() && r.pose.is_none() && r.inliers == 0,
-                "{r:?}"
-            );
-            assert_eq!(r.inlier_mask, vec![false; points.len()]);
-            reasons.push(r.failure.unwrap());
+            let PnpOutcome::NoPose { reason, .. } = r else {
+                panic!("{r:?}");
+            };
+            reasons.push(reason);
         }
         reasons
     };
     let s = scene(2, 50, 1.0, 0.0, false);
     assert_eq!(
         run(&s.points[..3], &s.pixels[..3]),
-        [NoPose::TooFewCorrespondences(3); 2]
+        [NoPoseReason::TooFewCorrespondences(3); 2]
     );
-    assert_eq!(run(&[], &[]), [NoPose::TooFewCorrespondences(0); 2]);
+    assert_eq!(run(&[], &[]), [NoPoseReason::TooFewCorrespondences(0); 2]);
     let line: Vec<_> = (0..50)
         .map(|i| Vector3::new(0.1 * i as f64, -0.05 * i as f64, 3.0))
         .collect();
-    assert_eq!(run(&line, &s.pixels), [NoPose::DegeneratePoints; 2]);
+    assert_eq!(run(&line, &s.pixels), [NoPoseReason::DegeneratePoints; 2]);
     // Coordinates whose squares overflow: no pose, no hang, no panic.
     let huge: Vec<_> = s.points.iter().map(|p| p * 1e200).collect();
-    assert_eq!(run(&huge, &s.pixels), [NoPose::DegeneratePoints; 2]);
+    assert_eq!(run(&huge, &s.pixels), [NoPoseReason::DegeneratePoints; 2]);
     let same = vec![Vector3::new(0.3, 0.2, 4.0); 50];
-    assert_eq!(run(&same, &s.pixels), [NoPose::DegeneratePoints; 2]);
+    assert_eq!(run(&same, &s.pixels), [NoPoseReason::DegeneratePoints; 2]);
     assert_eq!(
         run(&s.points, &vec![[100.0, 200.0]; 50]),
-        [NoPose::DegenerateImage; 2]
+        [NoPoseReason::DegenerateImage; 2]
     );
     // Every point behind the camera: the pixels are the projections of points with Z < 0, which
     // no pose with the points in front reproduces (non-planar scene).
@@ -350,7 +353,7 @@ fn ransac_reports_geometric_failures_as_null_with_a_reason() {
     // Few points and a 2 px threshold, so that no spurious 4-inlier consensus can form.
     for _ in 0..8 {
         let (row, col) = (rng.next_f64() * 480.0, rng.next_f64() * 640.0);
-        let camera = -Vector3::new((col - k.cx) / k.fx, (row - k.cy) / k.fy, 1.0)
+        let camera = -Vector3::new((col - k.cx()) / k.fx(), (row - k.cy()) / k.fy(), 1.0)
             * (1.0 + 5.0 * rng.next_f64());
         points.push(truth.rotation.transpose() * (camera - truth.translation));
         pixels.push([row, col]);
@@ -361,10 +364,14 @@ fn ransac_reports_geometric_failures_as_null_with_a_reason() {
     };
     for mode in [RansacMode::LoRansac, RansacMode::Reference] {
         let r = solve_pnp_ransac(&points, &pixels, &k, &RansacParams { mode, ..strict }).unwrap();
-        assert!(r.transform.is_none(), "{r:?}");
-        let reason = r.failure.unwrap();
+        let PnpOutcome::NoPose { reason, .. } = r else {
+            panic!("{r:?}");
+        };
         assert!(
-            matches!(reason, NoPose::NoConsensus | NoPose::BehindCamera),
+            matches!(
+                reason,
+                NoPoseReason::NoConsensus | NoPoseReason::BehindCamera
+            ),
             "{reason:?}"
         );
     }
@@ -397,31 +404,6 @@ fn ransac_rejects_invalid_input_with_typed_errors() {
             pixels: 19
         }
     ));
-    for bad in [
-        Intrinsics {
-            fx: 0.0,
-            fy: 585.0,
-            cx: 320.0,
-            cy: 240.0,
-        },
-        Intrinsics {
-            fx: 585.0,
-            fy: -1.0,
-            cx: 320.0,
-            cy: 240.0,
-        },
-        Intrinsics {
-            fx: 585.0,
-            fy: 585.0,
-            cx: f64::NAN,
-            cy: 240.0,
-        },
-    ] {
-        assert!(matches!(
-            err(&s.points, &s.pixels, bad, p),
-            PnpError::BadIntrinsics(_)
-        ));
-    }
     for bad in [
         RansacParams {
             threshold_px: 0.0,

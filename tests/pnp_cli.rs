@@ -87,10 +87,10 @@ fn prints_the_pose_as_json_for_f64_and_f32_input() {
         let t = &json["transform"];
         let m = |i: usize, j: usize| t[i][j].as_f64().unwrap();
         assert_eq!((m(3, 0), m(3, 1), m(3, 2), m(3, 3)), (0.0, 0.0, 0.0, 1.0));
-        let pose = matr::pnp::Pose::new(
-            nalgebra::Matrix3::from_fn(&m),
-            nalgebra::Vector3::new(m(0, 3), m(1, 3), m(2, 3)),
-        );
+        let pose = matr::geometry::Rigid {
+            rotation: nalgebra::Matrix3::from_fn(&m),
+            translation: nalgebra::Vector3::new(m(0, 3), m(1, 3), m(2, 3)),
+        };
         let (r, tr) = pose_errors(&pose, &s.truth);
         assert!(r < 1.0 && tr < 0.05, "{path:?}: {r}° {tr} m");
         let inliers = json["inliers"].as_u64().unwrap();

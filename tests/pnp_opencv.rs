@@ -3,7 +3,10 @@
 
 mod pnp_support;
 
-use matr::pnp::{epnp, p3p, solve_pnp_ransac, Intrinsics, Pose, RansacParams};
+use matr::geometry::Rigid;
+use matr::pnp::{
+    epnp, p3p, solve_pnp_ransac, sq_error_in_front, Intrinsics, PnpOutcome, RansacParams,
+};
 use nalgebra::{Matrix3, Vector2, Vector3};
 use pnp_support::pose_errors;
 use std::path::PathBuf;
@@ -36,11 +39,11 @@ fn intrinsics() -> Intrinsics {
     Intrinsics::new(k[0], k[1], k[2], k[3]).unwrap()
 }
 
-fn pose34(v: &[f64]) -> Pose {
-    Pose::new(
-        Matrix3::from_fn(|i, j| v[4 * i + j]),
-        Vector3::new(v[3], v[7], v[11]),
-    )
+fn pose34(v: &[f64]) -> Rigid {
+    Rigid {
+        rotation: Matrix3::from_fn(|i, j| v[4 * i + j]),
+        translation: Vector3::new(v[3], v[7], v[11]),
+    }
 }
 
 /// (points, pixels as (row, col)) from an (n, 5) correspondence file.
@@ -57,11 +60,11 @@ fn correspondences(name: &str) -> (Vec<Vector3<f64>>, Vec<[f64; 2]>) {
 }
 
 /// Root-mean-square reprojection error in pixels.
-fn rms_px(pose: &Pose, points: &[Vector3<f64>], pixels: &[[f64; 2]], k: &Intrinsics) -> f64 {
+fn rms_px(pose: &Rigid, points: &[Vector3<f64>], pixels: &[[f64; 2]], k: &Intrinsics) -> f64 {
     let sum: f64 = points
         .iter()
         .zip(pixels)
-        .map(|(p, &px)| pose.sq_error_in_front(p, &k.normalise(px), k.fx, k.fy))
+        .map(|(p, &px)| sq_error_in_front(pose, p, &k.normalise(px), k.fx(), k.fy()))
         .sum();
     (sum / points.len() as f64).sqrt()
 }
@@ -82,7 +85,7 @@ fn p3p_solutions_match_opencv() {
             Vector3::new(x.x, x.y, 1.0)
         });
         let ours = p3p(&w, &rays);
-        let theirs: Vec<Pose> = (0..counts[p] as usize)
+        let theirs: Vec<Rigid> = (0..counts[p] as usize)
             .map(|s| pose34(&solutions[48 * p + 12 * s..48 * p + 12 * s + 12]))
             .collect();
         // Same solution sets, matched both ways. Both solvers are closed-form in f64 on exact
@@ -145,20 +148,26 @@ fn reference_ransac_matches_opencv() {
         let (points, pixels) = correspondences(&format!("ransac_{i:02}_corr.npy"));
         let n = points.len();
         let r = solve_pnp_ransac(&points, &pixels, &k, &RansacParams::reference()).unwrap();
+        let PnpOutcome::Estimate {
+            transform, inliers, ..
+        } = r
+        else {
+            panic!("problem {i}: {r:?}");
+        };
         let (theirs, _) = load(&format!("ransac_{i:02}_pose.npy"));
         let (mask, _) = load(&format!("ransac_{i:02}_inliers.npy"));
         // Different random samples give slightly different winning hypotheses, hence inlier
         // sets that may differ at the 8 px boundary; the EPnP re-fits then differ at noise level.
         let agree = mask
             .iter()
-            .zip(&r.inlier_mask)
+            .zip(&inliers)
             .filter(|(a, b)| (**a > 0.5) == **b)
             .count();
         assert!(agree as f64 >= 0.99 * n as f64, "problem {i}: {agree}/{n}");
-        let (rot, t) = pose_errors(&r.pose.unwrap(), &pose34(&theirs));
+        let (rot, t) = pose_errors(&transform, &pose34(&theirs));
         assert!(rot < 0.25 && t < 0.02, "problem {i}: {rot}° {t} m");
         let lo = solve_pnp_ransac(&points, &pixels, &k, &RansacParams::default()).unwrap();
-        let (rot, t) = pose_errors(&lo.pose.unwrap(), &pose34(&theirs));
+        let (rot, t) = pose_errors(lo.transform().expect("LO finds a pose"), &pose34(&theirs));
         assert!(rot < 0.25 && t < 0.02, "LO, problem {i}: {rot}° {t} m");
     }
 }

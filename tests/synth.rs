@@ -5,10 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use image::{ColorType, GenericImageView};
-use matr::synth::{write_sequence, DepthImage, Intrinsics, Scene, SensorNoise, SynthConfig};
-use nalgebra::{
-    Isometry3, Matrix3, Matrix4, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
-};
+use matr::geometry::{DepthImage, Intrinsics, Rigid};
+use matr::synth::{write_sequence, Scene, SensorNoise, SynthConfig};
+use nalgebra::{Matrix3, Vector3};
 
 const W: u32 = 320;
 const H: u32 = 240;
@@ -21,7 +20,7 @@ fn temp_dir(name: &str) -> PathBuf {
 
 #[test]
 fn same_seed_gives_the_same_bits_and_other_seeds_differ() {
-    let k = Intrinsics::for_size(W, H);
+    let k = Intrinsics::for_size(W, H).unwrap();
     let a = Scene::generate(3);
     let b = Scene::generate(3);
     let pose = a.camera_path(5)[4];
@@ -30,10 +29,10 @@ fn same_seed_gives_the_same_bits_and_other_seeds_differ() {
     let (rgb_a, depth_a) = a.render_noisy(&pose, &k, W, H, &noise, 17);
     let (rgb_b, depth_b) = b.render_noisy(&pose, &k, W, H, &noise, 17);
     assert_eq!(rgb_a.as_raw(), rgb_b.as_raw());
-    assert_eq!(depth_a.as_raw(), depth_b.as_raw());
+    assert_eq!(depth_a.mm, depth_b.mm);
 
     let (_, depth_other_noise) = a.render_noisy(&pose, &k, W, H, &noise, 18);
-    assert_ne!(depth_a.as_raw(), depth_other_noise.as_raw());
+    assert_ne!(depth_a.mm, depth_other_noise.mm);
     let other = Scene::generate(4);
     let (rgb_c, _) = other.render(&other.camera_path(5)[4], &k, W, H);
     assert_ne!(rgb_a.as_raw(), rgb_c.as_raw());
@@ -46,8 +45,8 @@ fn camera_path_moves_like_a_handheld_30hz_recording() {
         let (mut steps, mut angles) = (Vec::new(), Vec::new());
         for pair in poses.windows(2) {
             let delta = pair[0].inverse() * pair[1];
-            steps.push(delta.translation.vector.norm());
-            angles.push(delta.rotation.angle().to_degrees());
+            steps.push(delta.translation.norm());
+            angles.push(delta.rotation_angle().to_degrees());
         }
         let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
         let max = |v: &[f64]| v.iter().cloned().fold(0.0, f64::max);
@@ -77,33 +76,31 @@ fn camera_path_moves_like_a_handheld_30hz_recording() {
     }
 }
 
-fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Point3<f64> {
-    Point3::new(
-        (col as f64 - k.cx) * z / k.fx,
-        (row as f64 - k.cy) * z / k.fy,
+fn back_project(k: &Intrinsics, row: u32, col: u32, z: f64) -> Vector3<f64> {
+    Vector3::new(
+        (col as f64 - k.cx()) * z / k.fx(),
+        (row as f64 - k.cy()) * z / k.fy(),
         z,
     )
+}
+
+/// Depth in metres at pixel (row, col).
+fn depth_m(depth: &DepthImage, row: u32, col: u32) -> f64 {
+    depth.get(row as usize, col as usize) as f64 / 1000.0
 }
 
 /// Colour and depth (m) seen through the *sub-pixel* image point (u, v) of `pose`: a 1×1 render
 /// whose principal point is shifted so its only pixel looks exactly there.
 fn render_at_subpixel(
     scene: &Scene,
-    pose: &Isometry3<f64>,
+    pose: &Rigid,
     k: &Intrinsics,
     u: f64,
     v: f64,
 ) -> ([u8; 3], f64) {
-    let shifted = Intrinsics {
-        cx: k.cx - u,
-        cy: k.cy - v,
-        ..*k
-    };
+    let shifted = Intrinsics::new(k.fx(), k.fy(), k.cx() - u, k.cy() - v).unwrap();
     let (rgb, depth) = scene.render(pose, &shifted, 1, 1);
-    (
-        rgb.get_pixel(0, 0).0,
-        depth.get_pixel(0, 0).0[0] as f64 / 1000.0,
-    )
+    (rgb.get_pixel(0, 0).0, depth_m(&depth, 0, 0))
 }
 
 enum Check {
@@ -115,17 +112,20 @@ enum Check {
 /// Moves depth pixel (row, col) of view i into view j and compares its depth with view j's depth
 /// map around the projection: on one smooth surface the depth at a sub-pixel point lies between
 /// the depths of the 2×2 pixels around it (1/Z is affine on a plane), widened by `tol`.
-fn compare_in_view_j(depth_j: &DepthImage, k: &Intrinsics, p_j: &Point3<f64>, tol: f64) -> Check {
+fn compare_in_view_j(depth_j: &DepthImage, k: &Intrinsics, p_j: &Vector3<f64>, tol: f64) -> Check {
     if p_j.z < 0.2 {
         return Check::Skipped;
     }
-    let (u, v) = (k.fx * p_j.x / p_j.z + k.cx, k.fy * p_j.y / p_j.z + k.cy);
+    let (u, v) = (
+        k.fx() * p_j.x / p_j.z + k.cx(),
+        k.fy() * p_j.y / p_j.z + k.cy(),
+    );
     if u < 0.0 || v < 0.0 || u >= (W - 1) as f64 || v >= (H - 1) as f64 {
         return Check::Skipped;
     }
     let (c, r) = (u.floor() as u32, v.floor() as u32);
-    let around = [(c, r), (c + 1, r), (c, r + 1), (c + 1, r + 1)]
-        .map(|(c, r)| depth_j.get_pixel(c, r).0[0] as f64 / 1000.0);
+    let around =
+        [(c, r), (c + 1, r), (c, r + 1), (c + 1, r + 1)].map(|(c, r)| depth_m(depth_j, r, c));
     if around.contains(&0.0) {
         return Check::Skipped;
     }
@@ -149,7 +149,7 @@ fn compare_in_view_j(depth_j: &DepthImage, k: &Intrinsics, p_j: &Point3<f64>, to
 #[test]
 fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
     let scene = Scene::generate(1);
-    let k = Intrinsics::for_size(W, H);
+    let k = Intrinsics::for_size(W, H).unwrap();
     let poses = scene.camera_path(25);
     for (i, j) in [(0usize, 8usize), (3, 24)] {
         let (rgb_i, depth_i) = scene.render(&poses[i], &k, W, H);
@@ -160,9 +160,9 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
         let mut worst_exact = 0.0f64;
         for row in (2..H - 2).step_by(5) {
             for col in (2..W - 2).step_by(5) {
-                let z = depth_i.get_pixel(col, row).0[0] as f64 / 1000.0;
+                let z = depth_m(&depth_i, row, col);
                 assert!(z > 0.0, "clean render has no holes");
-                let p_j = i_to_j * back_project(&k, row, col, z);
+                let p_j = i_to_j.apply_vector(&back_project(&k, row, col, z));
                 // Tolerance: 0.5 mm rounding in each view plus the 0.5 mm error of z_i carried
                 // through the change of view.
                 match compare_in_view_j(&depth_j, &k, &p_j, 1.5e-3) {
@@ -174,7 +174,10 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
                     Check::Skipped => continue,
                 }
                 // The same point through view j's exact sub-pixel ray.
-                let (u, v) = (k.fx * p_j.x / p_j.z + k.cx, k.fy * p_j.y / p_j.z + k.cy);
+                let (u, v) = (
+                    k.fx() * p_j.x / p_j.z + k.cx(),
+                    k.fy() * p_j.y / p_j.z + k.cy(),
+                );
                 let (colour_j, d) = render_at_subpixel(&scene, &poses[j], &k, u, v);
                 if d < p_j.z - 0.02 {
                     continue; // occluded in view j
@@ -227,7 +230,7 @@ fn clean_depth_agrees_across_views_up_to_mm_quantisation() {
 #[test]
 fn noisy_depth_agrees_across_views_within_the_noise() {
     let scene = Scene::generate(2);
-    let k = Intrinsics::for_size(W, H);
+    let k = Intrinsics::for_size(W, H).unwrap();
     let poses = scene.camera_path(12);
     let noise = SensorNoise::default();
     let (_, depth_i) = scene.render_noisy(&poses[0], &k, W, H, &noise, 100);
@@ -236,11 +239,11 @@ fn noisy_depth_agrees_across_views_within_the_noise() {
     let (mut n, mut ok, mut normalised) = (0, 0, Vec::new());
     for row in (2..H - 2).step_by(4) {
         for col in (2..W - 2).step_by(4) {
-            let z = depth_i.get_pixel(col, row).0[0] as f64 / 1000.0;
+            let z = depth_m(&depth_i, row, col);
             if z == 0.0 {
                 continue;
             }
-            let p_j = i_to_j * back_project(&k, row, col, z);
+            let p_j = i_to_j.apply_vector(&back_project(&k, row, col, z));
             // Per-view σ = 1.5e-3·z² plus disparity quantisation (step z²/351, uniform: /√12).
             let per_view =
                 (1.5e-3f64.powi(2) + (1.0 / 351.0f64).powi(2) / 12.0).sqrt() * p_j.z * p_j.z;
@@ -265,15 +268,14 @@ fn depth_is_measured_along_the_optical_axis() {
     let scene = Scene::generate(5);
     let half_x = scene.room_size()[0] / 2.0;
     let columns = Matrix3::from_columns(&[-Vector3::y(), -Vector3::z(), Vector3::x()]);
-    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(columns));
-    let pose = Isometry3::from_parts(Translation3::new(0.0, 0.0, 2.2), rotation);
-    let k = Intrinsics::for_size(W, H);
+    let pose = Rigid::from_parts(columns, Vector3::new(0.0, 0.0, 2.2)).unwrap();
+    let k = Intrinsics::for_size(W, H).unwrap();
     let (_, depth) = scene.render(&pose, &k, W, H);
     let wall_mm = (half_x * 1000.0).round() as u16;
     let on_wall = |c0: u32, c1: u32, r0: u32, r1: u32| {
         (r0..r1)
             .flat_map(|r| (c0..c1).map(move |c| (c, r)))
-            .filter(|&(c, r)| depth.get_pixel(c, r).0[0] == wall_mm)
+            .filter(|&(c, r)| depth.get(r as usize, c as usize) == wall_mm)
             .count()
     };
     // Pixels exactly at the wall depth in the centre and in both top corners (posters and tall
@@ -311,7 +313,7 @@ fn written_sequence_parses_back() {
     config.frames = 3;
     config.width = 160;
     config.height = 120;
-    config.intrinsics = Intrinsics::for_size(160, 120);
+    config.intrinsics = Intrinsics::for_size(160, 120).unwrap();
     config.noise = None;
     let written = write_sequence(&config, &out).unwrap();
     assert_eq!(written.scene_dir, out.join("synth-6"));
@@ -344,9 +346,9 @@ fn written_sequence_parses_back() {
     for (i, pose) in poses.iter().enumerate() {
         let stem = written.sequence_dirs[0].join(format!("frame-{i:06}"));
         let m = parse_matrix(&stem.with_extension("pose.txt"));
-        let m = Matrix4::from_fn(|r, c| m[r][c]);
+        let m = nalgebra::Matrix4::from_fn(|r, c| m[r][c]);
         // `%.18e` keeps 19 significant digits, enough to round-trip every f64 exactly.
-        assert_eq!(m, pose.to_homogeneous());
+        assert_eq!(m, pose.to_matrix());
         let r = m.fixed_view::<3, 3>(0, 0);
         assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-12);
         assert!((r.determinant() - 1.0).abs() < 1e-12);
@@ -363,7 +365,7 @@ fn written_sequence_parses_back() {
         assert_eq!(depth.dimensions(), (160, 120));
         let (rgb, d) = scene.render(pose, &config.intrinsics, 160, 120);
         assert_eq!(colour.to_rgb8().as_raw(), rgb.as_raw());
-        assert_eq!(depth.to_luma16().as_raw(), d.as_raw());
+        assert_eq!(depth.to_luma16().as_raw(), &d.mm);
     }
     assert!(!written.sequence_dirs[0]
         .join("frame-000003.pose.txt")
@@ -393,7 +395,7 @@ fn several_sequences_share_the_room_but_not_the_path() {
     config.sequences = 2;
     config.width = 48;
     config.height = 36;
-    config.intrinsics = Intrinsics::for_size(48, 36);
+    config.intrinsics = Intrinsics::for_size(48, 36).unwrap();
     let written = write_sequence(&config, &out).unwrap();
     assert_eq!(written.sequence_dirs.len(), 2);
     let read = |s: usize, name: &str| std::fs::read(written.sequence_dirs[s].join(name)).unwrap();
@@ -483,12 +485,12 @@ fn cli_refuses_to_overwrite_without_force() {
 #[test]
 fn frames_have_mostly_valid_depth_and_rich_texture() {
     let scene = Scene::generate(0);
-    let k = Intrinsics::for_size(W, H);
+    let k = Intrinsics::for_size(W, H).unwrap();
     let noise = SensorNoise::default();
     for (n, pose) in scene.camera_path(60).iter().enumerate().step_by(30) {
         let (rgb, depth) = scene.render_noisy(pose, &k, W, H, &noise, n as u64);
         let valid: Vec<f64> = depth
-            .as_raw()
+            .mm
             .iter()
             .filter(|&&d| d > 0)
             .map(|&d| d as f64 / 1000.0)

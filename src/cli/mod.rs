@@ -1,4 +1,9 @@
 //! The `matr` command line: one file per command, each with its clap arguments and a `run`.
+//!
+//! Conventions shared by every command: errors are one line naming the culprit (a file, or the
+//! flag and its value); human summaries and progress go to stderr, and stdout carries only
+//! machine-readable results (`matr pnp`'s JSON). Numeric flags accept values starting with `-`,
+//! so that `--threshold -1` reaches the range check instead of being taken for a flag.
 
 pub mod info;
 mod pnp;
@@ -17,6 +22,10 @@ pub type CliError = Box<dyn std::error::Error + Send + Sync>;
     about = "Detection-free image-to-point-cloud registration (2D3D-MATR)"
 )]
 pub struct Cli {
+    /// Worker threads for the parallel parts [default: all cores].
+    #[arg(long, global = true, value_name = "N", allow_hyphen_values = true,
+          value_parser = clap::value_parser!(u32).range(1..))]
+    pub threads: Option<u32>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -34,6 +43,12 @@ pub enum Command {
 }
 
 pub fn run(cli: Cli) -> Result<(), CliError> {
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n as usize)
+            .build_global()
+            .map_err(|e| format!("--threads {n}: {e}"))?;
+    }
     match cli.command {
         Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),

@@ -13,16 +13,31 @@ pub struct PnpArgs {
     #[arg(long)]
     correspondences: PathBuf,
     /// Camera intrinsics "fx,fy,cx,cy" in pixels.
-    #[arg(long)]
+    #[arg(long, allow_hyphen_values = true)]
     intrinsics: String,
     /// Inlier threshold on the reprojection distance, pixels.
-    #[arg(long, default_value_t = 8.0)]
+    #[arg(
+        long,
+        value_name = "PX",
+        default_value_t = 8.0,
+        allow_hyphen_values = true
+    )]
     threshold: f64,
     /// Maximum number of RANSAC samples.
-    #[arg(long, default_value_t = 50_000)]
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 50_000,
+        allow_hyphen_values = true
+    )]
     iterations: usize,
     /// Seed of the sampler.
-    #[arg(long, default_value_t = 0)]
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 0,
+        allow_hyphen_values = true
+    )]
     seed: u64,
     /// `lo` (LO-RANSAC, default) or `reference` (OpenCV solvePnPRansac semantics, SPEC.md §11.2).
     #[arg(long, value_enum, default_value_t = Mode::Lo)]
@@ -37,6 +52,17 @@ enum Mode {
 
 pub fn run(args: &PnpArgs) -> Result<(), CliError> {
     let k = parse_intrinsics(&args.intrinsics)?;
+    // Checked here, not left to the solver, so the message names the flag.
+    if !(args.threshold.is_finite() && args.threshold > 0.0) {
+        return Err(format!(
+            "--threshold {}: must be a finite number > 0",
+            args.threshold
+        )
+        .into());
+    }
+    if args.iterations == 0 {
+        return Err("--iterations 0: at least one sample is needed".into());
+    }
     let (points, pixels) = read_correspondences(&args.correspondences)?;
     let base = match args.mode {
         Mode::Lo => RansacParams::default(),
@@ -48,18 +74,14 @@ pub fn run(args: &PnpArgs) -> Result<(), CliError> {
         seed: args.seed,
         ..base
     };
-    let result = solve_pnp_ransac(&points, &pixels, &k, &params)
-        .map_err(|e| format!("{}: {e}", args.correspondences.display()))?;
-    let transform = result.transform.map(|m| {
-        (0..4)
-            .map(|i| (0..4).map(|j| m[(i, j)]).collect::<Vec<f64>>())
-            .collect::<Vec<_>>()
-    });
+    // The input was checked above (flags) and by the reader (file), so an error left here is
+    // the solver's own and names neither.
+    let outcome = solve_pnp_ransac(&points, &pixels, &k, &params)?;
     // A struct, not json!{}, so that the keys keep the contract's order.
     let json = serde_json::to_string(&PnpOutput {
-        transform,
-        inliers: result.inliers,
-        iterations: result.iterations,
+        transform: outcome.transform().map(|t| t.to_rows()),
+        inliers: outcome.inlier_count(),
+        iterations: outcome.iterations(),
     })?;
     println!("{json}");
     Ok(())
@@ -67,7 +89,7 @@ pub fn run(args: &PnpArgs) -> Result<(), CliError> {
 
 #[derive(serde::Serialize)]
 struct PnpOutput {
-    transform: Option<Vec<Vec<f64>>>,
+    transform: Option<[[f64; 4]; 4]>,
     inliers: usize,
     iterations: usize,
 }
@@ -81,7 +103,7 @@ fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
     let [fx, fy, cx, cy] = values[..] else {
         return Err(format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy").into());
     };
-    let k = Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("--intrinsics: {e}"))?;
+    let k = Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("--intrinsics {text:?}: {e}"))?;
     Ok(k)
 }
 
@@ -120,6 +142,9 @@ fn read_correspondences(path: &Path) -> Result<Correspondences, CliError> {
             )))
         }
     };
+    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+        return Err(fail(format!("row {} holds a NaN or infinite value", i / 5)));
+    }
     let rows = values.chunks_exact(5);
     let pixels = rows.clone().map(|r| [r[0], r[1]]).collect();
     let points = rows.map(|r| Vector3::new(r[2], r[3], r[4])).collect();

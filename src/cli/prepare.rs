@@ -37,10 +37,11 @@ pub struct PrepareArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Take every N-th frame as an image (default: the first frame of every 25-frame fragment).
-    #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, value_name = "N", allow_hyphen_values = true,
+          value_parser = clap::value_parser!(u32).range(1..))]
     pub image_stride: Option<u32>,
     /// Keep pairs with at least this overlap (default 0.5 for 7scenes and tum, 0.3 for rgbdv2).
-    #[arg(long)]
+    #[arg(long, value_name = "F", allow_hyphen_values = true)]
     pub min_overlap: Option<f64>,
     /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
     #[arg(long)]
@@ -64,6 +65,10 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
         DatasetArg::RgbdV2 => DatasetKind::RgbdV2,
         DatasetArg::Tum => DatasetKind::Tum,
     };
+    let min_overlap = args.min_overlap.unwrap_or(dataset.default_min_overlap());
+    if !(0.0..=1.0).contains(&min_overlap) {
+        return Err(format!("--min-overlap {min_overlap}: must be within [0, 1]").into());
+    }
     if args.out.exists() && !args.force {
         return Err(format!(
             "{}: already exists (use --force to replace it)",
@@ -89,7 +94,7 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
     let options = PrepareOptions {
         dataset,
         image_stride: args.image_stride.map(|n| n as usize),
-        min_overlap: args.min_overlap.unwrap_or(dataset.default_min_overlap()),
+        min_overlap,
         // RGB-D Scenes V2 and TUM RGB-D frames are registered already.
         rescale_colour: dataset == DatasetKind::SevenScenes && !args.no_rescale,
         force: args.force,
@@ -100,7 +105,7 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
         .iter()
         .map(|(name, n)| format!("{name} {n}"))
         .collect();
-    println!(
+    eprintln!(
         "prepared {}: {} sequences, {} fragments, {} images, {} of {} pairs kept at overlap >= {} ({}) in {:.1} s",
         args.out.display(),
         summary.sequences,
@@ -170,10 +175,10 @@ fn describe(s: &TumSequence) -> String {
         s.dropped,
         MAX_GROUND_TRUTH_GAP * 1000.0,
         seq.depth_scale,
-        k.fx,
-        k.fy,
-        k.cx,
-        k.cy,
+        k.fx(),
+        k.fy(),
+        k.cx(),
+        k.cy(),
         s.intrinsics_source
     )
 }

@@ -4,7 +4,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use super::CliError;
-use crate::synth::{write_sequence, Intrinsics, SensorNoise, SynthConfig};
+use crate::geometry::Intrinsics;
+use crate::synth::{write_sequence, SensorNoise, SynthConfig, SynthError};
 
 #[derive(clap::Args, Debug)]
 pub struct SynthArgs {
@@ -12,19 +13,44 @@ pub struct SynthArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Frames per sequence (30 Hz-like spacing).
-    #[arg(long, default_value_t = 100)]
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 100,
+        allow_hyphen_values = true
+    )]
     pub frames: usize,
     /// Sequences (seq-01, seq-02, ...), each along its own camera path through the same room.
-    #[arg(long, default_value_t = 1)]
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 1,
+        allow_hyphen_values = true
+    )]
     pub sequences: usize,
     /// Seed of the scene, camera path and noise.
-    #[arg(long, default_value_t = 0)]
+    #[arg(
+        long,
+        value_name = "S",
+        default_value_t = 0,
+        allow_hyphen_values = true
+    )]
     pub seed: u64,
     /// Image width; the 585 px focal length of 640 px scales with it.
-    #[arg(long, default_value_t = 640)]
+    #[arg(
+        long,
+        value_name = "PX",
+        default_value_t = 640,
+        allow_hyphen_values = true
+    )]
     pub width: u32,
     /// Image height.
-    #[arg(long, default_value_t = 480)]
+    #[arg(
+        long,
+        value_name = "PX",
+        default_value_t = 480,
+        allow_hyphen_values = true
+    )]
     pub height: u32,
     /// Scene folder name [default: synth-<seed>].
     #[arg(long)]
@@ -43,7 +69,8 @@ pub fn run(args: &SynthArgs) -> Result<(), CliError> {
     config.sequences = args.sequences;
     config.width = args.width;
     config.height = args.height;
-    config.intrinsics = Intrinsics::for_size(args.width, args.height);
+    config.intrinsics = Intrinsics::for_size(args.width, args.height)
+        .map_err(|e| format!("--width {} --height {}: {e}", args.width, args.height))?;
     config.noise = (!args.no_noise).then(SensorNoise::default);
     if let Some(name) = &args.scene {
         config.scene_name = name.clone();
@@ -51,7 +78,16 @@ pub fn run(args: &SynthArgs) -> Result<(), CliError> {
     config.force = args.force;
     config.progress = true;
     let start = Instant::now();
-    let out = write_sequence(&config, &args.out)?;
+    let out = write_sequence(&config, &args.out).map_err(|e| -> CliError {
+        match e {
+            SynthError::OutputExists(p) => format!(
+                "{}: already exists (use --force to replace it)",
+                p.display()
+            )
+            .into(),
+            other => other.into(),
+        }
+    })?;
     eprintln!(
         "wrote {} × {} frames to {}/seq-* in {:.1} s",
         out.sequence_dirs.len(),

@@ -20,7 +20,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 /// Everything that can go wrong while reading a dataset or writing a prepared folder.
-/// Every variant names the file (or folder) it is about.
+/// Every variant names the file (or folder) it is about, or the option at fault.
 #[derive(Debug)]
 pub enum DataError {
     /// The operating system refused to read, write, list or rename a path.
@@ -42,8 +42,10 @@ pub enum DataError {
     },
     /// A folder with no usable frames / records.
     Empty { path: PathBuf, what: String },
-    /// The output exists and `--force` was not given.
+    /// The output exists and `force` was not set.
     OutputExists { path: PathBuf },
+    /// An option is out of range (its field name and why); no file is involved.
+    InvalidOption { name: &'static str, problem: String },
 }
 
 impl DataError {
@@ -108,9 +110,10 @@ impl fmt::Display for DataError {
             DataError::Empty { path, what } => write!(f, "{}: {what}", path.display()),
             DataError::OutputExists { path } => write!(
                 f,
-                "{}: already exists (use --force to replace it)",
+                "{}: already exists (set `force` to replace it)",
                 path.display()
             ),
+            DataError::InvalidOption { name, problem } => write!(f, "option {name}: {problem}"),
         }
     }
 }

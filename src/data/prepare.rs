@@ -490,7 +490,7 @@ fn write_image(
         });
     }
     let colour = if options.rescale_colour {
-        seven_scenes_zoom(&colour, seq.intrinsics.cx, seq.intrinsics.cy)
+        seven_scenes_zoom(&colour, seq.intrinsics.cx(), seq.intrinsics.cy())
     } else {
         colour
     };
@@ -655,10 +655,10 @@ pub fn prepare(
         });
     }
     if !(0.0..=1.0).contains(&options.min_overlap) {
-        return Err(DataError::format(
-            out,
-            format!("--min-overlap {} is not in [0, 1]", options.min_overlap),
-        ));
+        return Err(DataError::InvalidOption {
+            name: "min_overlap",
+            problem: format!("{} is not in [0, 1]", options.min_overlap),
+        });
     }
     let tmp = sibling(out, "tmp");
     if tmp.exists() {

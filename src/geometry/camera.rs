@@ -17,13 +17,14 @@ pub const INVALID_DEPTH_MM: u16 = 65535;
 /// Lower bound on Z in projection, so points on or behind the camera plane do not divide by 0.
 pub const MIN_PROJECTION_DEPTH: f64 = 1e-8;
 
-/// Pinhole intrinsics in pixels; always validated (finite, positive focal lengths).
+/// Pinhole intrinsics in pixels: finite values, positive focal lengths. The fields are private so
+/// that every value went through [`Intrinsics::new`]; code taking an `Intrinsics` never re-checks.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
+    fx: f64,
+    fy: f64,
+    cx: f64,
+    cy: f64,
 }
 
 #[derive(Debug)]
@@ -56,6 +57,7 @@ impl fmt::Display for CameraError {
 impl std::error::Error for CameraError {}
 
 impl Intrinsics {
+    /// The one constructor: finite values and fx, fy > 0, or [`CameraError::InvalidIntrinsics`].
     pub fn new(fx: f64, fy: f64, cx: f64, cy: f64) -> Result<Self, CameraError> {
         let ok = fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0;
         if !ok || !cx.is_finite() || !cy.is_finite() {
@@ -64,16 +66,28 @@ impl Intrinsics {
         Ok(Intrinsics { fx, fy, cx, cy })
     }
 
+    pub fn fx(&self) -> f64 {
+        self.fx
+    }
+
+    pub fn fy(&self) -> f64 {
+        self.fy
+    }
+
+    pub fn cx(&self) -> f64 {
+        self.cx
+    }
+
+    pub fn cy(&self) -> f64 {
+        self.cy
+    }
+
     /// The 7-Scenes depth camera (585, 585, 320, 240) scaled to a `width × height` image: focal
     /// length scales with the width (square pixels), the principal point sits at the centre.
-    pub fn for_size(width: u32, height: u32) -> Intrinsics {
+    /// A zero width gives a zero focal length, hence an error.
+    pub fn for_size(width: u32, height: u32) -> Result<Intrinsics, CameraError> {
         let f = 585.0 * width as f64 / 640.0;
-        Intrinsics {
-            fx: f,
-            fy: f,
-            cx: width as f64 / 2.0,
-            cy: height as f64 / 2.0,
-        }
+        Self::new(f, f, width as f64 / 2.0, height as f64 / 2.0)
     }
 
     /// Pixel (row, col) to normalised image coordinates (x, y) with x along columns.

@@ -94,20 +94,25 @@ impl DepthImage {
         }
     }
 
+    /// The depth as a borrowed 16-bit grey `image` buffer, for encoders. Fails only on a
+    /// hand-built value whose `mm` does not match its size.
+    pub fn as_image(&self) -> Result<ImageBuffer<Luma<u16>, &[u16]>, DepthError> {
+        ImageBuffer::from_raw(self.width as u32, self.height as u32, &self.mm[..]).ok_or(
+            DepthError::SizeMismatch {
+                width: self.width,
+                height: self.height,
+                len: self.mm.len(),
+            },
+        )
+    }
+
     /// Writes a 16-bit grayscale PNG (via a temporary file, so no partial file is left behind).
     pub fn write_png(&self, path: &Path) -> Result<(), DepthError> {
         let io = |message: String| DepthError::Io {
             path: path.to_path_buf(),
             message,
         };
-        let buffer: ImageBuffer<Luma<u16>, &[u16]> =
-            ImageBuffer::from_raw(self.width as u32, self.height as u32, &self.mm[..]).ok_or(
-                DepthError::SizeMismatch {
-                    width: self.width,
-                    height: self.height,
-                    len: self.mm.len(),
-                },
-            )?;
+        let buffer = self.as_image()?;
         let mut bytes = Cursor::new(Vec::new());
         buffer
             .write_to(&mut bytes, ImageFormat::Png)

@@ -1,16 +1,16 @@
 //! Rigid transforms (SE(3)) in f64.
 //!
-//! [`Rigid`] stores the rotation matrix and translation as they were given, rather than an
-//! `nalgebra::Isometry3` (which keeps a quaternion): a 4×4 read from JSON and written back is then
-//! bit-identical. Convert with [`Rigid::to_isometry`] / [`Rigid::from_isometry`] when nalgebra's
-//! algebra is handy. Points stay f32 (the network's type); the arithmetic is done in f64.
+//! [`Rigid`] is the project's one transform type (poses, ground truth, PnP estimates, the
+//! renderer's cameras). It stores the rotation matrix and translation as they were given, rather
+//! than an `nalgebra::Isometry3` (which keeps a quaternion): a 4×4 read from JSON and written back
+//! is then bit-identical. Points stay f32 (the network's type); the arithmetic is done in f64.
 
 use std::fmt;
 use std::ops::Mul;
 
 use rayon::prelude::*;
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix3, Matrix4, Vector3};
 
 /// Tolerance of [`Rigid::from_rows`] and friends: max |RᵀR − I| entry, |det R − 1| and the last row.
 /// 1e-3, not tighter: every 7-Scenes redkitchen seq-01 pose deviates by 1.1e-4 to 2.8e-4
@@ -155,21 +155,6 @@ impl Rigid {
         m
     }
 
-    /// The same transform as an nalgebra isometry (the rotation goes through a quaternion, so
-    /// converting back may differ in the last bits).
-    pub fn to_isometry(&self) -> Isometry3<f64> {
-        let rotation =
-            UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(self.rotation));
-        Isometry3::from_parts(Translation3::from(self.translation), rotation)
-    }
-
-    pub fn from_isometry(iso: &Isometry3<f64>) -> Self {
-        Rigid {
-            rotation: *iso.rotation.to_rotation_matrix().matrix(),
-            translation: iso.translation.vector,
-        }
-    }
-
     /// `self ∘ other`: first `other`, then `self` (same as `self * other`).
     pub fn compose(&self, other: &Rigid) -> Rigid {
         Rigid {
@@ -188,8 +173,13 @@ impl Rigid {
     }
 
     pub fn apply(&self, p: &[f64; 3]) -> [f64; 3] {
-        let q = self.rotation * Vector3::from(*p) + self.translation;
+        let q = self.apply_vector(&Vector3::from(*p));
         [q.x, q.y, q.z]
+    }
+
+    /// R·p + t on an nalgebra vector (the type of the PnP solvers and the renderer).
+    pub fn apply_vector(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * p + self.translation
     }
 
     /// Transforms one f32 point with f64 arithmetic.

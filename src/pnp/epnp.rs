@@ -19,12 +19,13 @@
 //! (a 2n×9 system, N ≤ 3). For n < 6 non-planar points P3P candidates also compete (see below).
 
 use super::p3p::p3p;
-use super::{PnpError, Pose};
+use super::PnpError;
+use crate::geometry::Rigid;
 use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen, Vector2, Vector3};
 
 /// EPnP pose from `world` points and their normalised image coordinates. Errors on fewer than
 /// four points, non-finite values or coincident/collinear world points.
-pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose, PnpError> {
+pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Rigid, PnpError> {
     if world.len() != normalised.len() {
         return Err(PnpError::LengthMismatch {
             points: world.len(),
@@ -110,7 +111,7 @@ pub fn epnp(world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> Result<Pose,
     }
     let max_dims = n_control.min(4);
     let distances = Distances::new(&null_vectors[..max_dims], &pairs);
-    let mut best: Option<(f64, Pose)> = None;
+    let mut best: Option<(f64, Rigid)> = None;
     for dims in 1..=max_dims {
         let Some(initial) = distances.initial_betas(dims) else {
             continue;
@@ -335,7 +336,7 @@ impl Distances {
 pub(crate) fn absolute_orientation(
     world: &[Vector3<f64>],
     camera: &[Vector3<f64>],
-) -> Option<Pose> {
+) -> Option<Rigid> {
     let n = world.len() as f64;
     let cw = world.iter().sum::<Vector3<f64>>() / n;
     let cc = camera.iter().sum::<Vector3<f64>>() / n;
@@ -355,18 +356,21 @@ pub(crate) fn absolute_orientation(
         .iter()
         .chain(translation.iter())
         .all(|v| v.is_finite()))
-    .then_some(Pose::new(rotation, translation))
+    .then_some(Rigid {
+        rotation,
+        translation,
+    })
 }
 
 /// Sum of squared reprojection errors in normalised coordinates. Points behind the camera are
 /// projected as they are (their error is large anyway), so that one noisy point cannot make
 /// every candidate unusable.
-fn reprojection_error(pose: &Pose, world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> f64 {
+fn reprojection_error(pose: &Rigid, world: &[Vector3<f64>], normalised: &[Vector2<f64>]) -> f64 {
     world
         .iter()
         .zip(normalised)
         .map(|(w, uv)| {
-            let c = pose.transform(w);
+            let c = pose.apply_vector(w);
             (c.x / c.z - uv.x).powi(2) + (c.y / c.z - uv.y).powi(2)
         })
         .sum()

@@ -3,7 +3,8 @@
 //!
 //! Conventions (CONTRACTS.md): 3D points are in the fragment frame; pixels are given as
 //! (row, col) and converted here to x = col, y = row; intrinsics are `[fx, fy, cx, cy]`; the
-//! estimated [`Pose`] maps fragment points into the camera frame, x_cam = R·x + t.
+//! estimated [`Rigid`] (the project's one transform type) maps fragment points into the camera
+//! frame, x_cam = R·x + t.
 //!
 //! The solvers ([`p3p`], [`epnp`], [`refine_lm`]) work in *normalised* image coordinates
 //! ((x − cx)/fx, (y − cy)/fy); [`solve_pnp_ransac`] is the entry point that takes pixels.
@@ -18,73 +19,43 @@ mod refine;
 
 pub use epnp::epnp;
 pub use p3p::{p3p, P3pSolutions};
-pub use ransac::{solve_pnp_ransac, NoPose, PnpResult, RansacMode, RansacParams};
+pub use ransac::{solve_pnp_ransac, NoPoseReason, PnpOutcome, RansacMode, RansacParams};
 pub use refine::{refine_lm, Loss};
 
-use nalgebra::{Matrix3, Matrix4, Vector2, Vector3};
+use nalgebra::{Vector2, Vector3};
 use std::fmt;
 
 pub use crate::geometry::Intrinsics;
+use crate::geometry::Rigid;
 
-/// Finite values and positive focal lengths, or the reason why not (the fields are public, so a
-/// caller may have built the struct without [`Intrinsics::new`]'s check).
-pub fn check_intrinsics(k: &Intrinsics) -> Result<(), PnpError> {
-    Intrinsics::new(k.fx, k.fy, k.cx, k.cy)
-        .map(|_| ())
-        .map_err(|_| PnpError::BadIntrinsics(*k))
-}
-
-/// A rigid transform x_cam = R·x + t.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Pose {
-    pub rotation: Matrix3<f64>,
-    pub translation: Vector3<f64>,
-}
-
-impl Pose {
-    pub fn new(rotation: Matrix3<f64>, translation: Vector3<f64>) -> Self {
-        Pose {
-            rotation,
-            translation,
-        }
+/// Squared reprojection error in pixels of world point `p` under `pose` against the normalised
+/// observation `xn`, or +∞ when the point is not strictly in front of the camera.
+pub fn sq_error_in_front(
+    pose: &Rigid,
+    p: &Vector3<f64>,
+    xn: &Vector2<f64>,
+    fx: f64,
+    fy: f64,
+) -> f64 {
+    let c = pose.apply_vector(p);
+    if c.z <= 0.0 {
+        return f64::INFINITY;
     }
-
-    pub fn transform(&self, p: &Vector3<f64>) -> Vector3<f64> {
-        self.rotation * p + self.translation
-    }
-
-    /// The homogeneous 4×4 matrix [R t; 0 1].
-    pub fn to_matrix(&self) -> Matrix4<f64> {
-        let mut m = Matrix4::identity();
-        m.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.rotation);
-        m.fixed_view_mut::<3, 1>(0, 3).copy_from(&self.translation);
-        m
-    }
-
-    /// Squared reprojection error in pixels of one correspondence (normalised observation `xn`),
-    /// or +∞ when the point is not strictly in front of the camera.
-    pub fn sq_error_in_front(&self, p: &Vector3<f64>, xn: &Vector2<f64>, fx: f64, fy: f64) -> f64 {
-        let c = self.transform(p);
-        if c.z <= 0.0 {
-            return f64::INFINITY;
-        }
-        let ex = fx * (c.x / c.z - xn.x);
-        let ey = fy * (c.y / c.z - xn.y);
-        ex * ex + ey * ey
-    }
+    let ex = fx * (c.x / c.z - xn.x);
+    let ey = fy * (c.y / c.z - xn.y);
+    ex * ex + ey * ey
 }
 
 /// Invalid input to a PnP routine. Geometric failures on valid input (too few or degenerate
-/// correspondences, no consensus) are not errors of [`solve_pnp_ransac`]: it reports them as a
-/// `None` transform with a [`NoPose`] reason.
+/// correspondences, no consensus) are not errors of [`solve_pnp_ransac`]: it reports them as
+/// [`PnpOutcome::NoPose`] with a [`NoPoseReason`]. (Intrinsics cannot be invalid: see
+/// [`Intrinsics::new`].)
 #[derive(Clone, Debug, PartialEq)]
 pub enum PnpError {
     /// The 3D and 2D slices have different lengths.
     LengthMismatch { points: usize, pixels: usize },
     /// Correspondence `index` holds NaN or ±∞.
     NonFinite { index: usize },
-    /// Non-finite intrinsics or a non-positive focal length.
-    BadIntrinsics(Intrinsics),
     /// A RANSAC parameter is out of range (name and value).
     BadParameter { name: &'static str, value: f64 },
     /// A direct solver got fewer points than it needs.
@@ -102,11 +73,6 @@ impl fmt::Display for PnpError {
             PnpError::NonFinite { index } => {
                 write!(f, "correspondence {index} holds a NaN or infinite value")
             }
-            PnpError::BadIntrinsics(k) => write!(
-                f,
-                "bad intrinsics fx={}, fy={}, cx={}, cy={} (need finite values, fx, fy > 0)",
-                k.fx, k.fy, k.cx, k.cy
-            ),
             PnpError::BadParameter { name, value } => {
                 write!(f, "parameter {name} = {value} is out of range")
             }

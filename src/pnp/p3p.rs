@@ -16,33 +16,36 @@
 //!    maps the world triangle (X₁−X₂, X₁−X₃, their cross product) onto the camera one, and
 //!    t = λ₁y₁ − R·X₁.
 
-use super::Pose;
+use crate::geometry::Rigid;
 use nalgebra::{Matrix3, Vector3};
 
 /// Up to four P3P poses, without allocation (the RANSAC inner loop calls P3P thousands of times).
 #[derive(Clone, Copy, Debug)]
 pub struct P3pSolutions {
-    poses: [Pose; 4],
+    poses: [Rigid; 4],
     len: usize,
 }
 
 impl P3pSolutions {
     fn empty() -> Self {
-        let zero = Pose::new(Matrix3::zeros(), Vector3::zeros());
+        let zero = Rigid {
+            rotation: Matrix3::zeros(),
+            translation: Vector3::zeros(),
+        };
         P3pSolutions {
             poses: [zero; 4],
             len: 0,
         }
     }
 
-    fn push(&mut self, pose: Pose) {
+    fn push(&mut self, pose: Rigid) {
         if self.len < 4 {
             self.poses[self.len] = pose;
             self.len += 1;
         }
     }
 
-    pub fn as_slice(&self) -> &[Pose] {
+    pub fn as_slice(&self) -> &[Rigid] {
         &self.poses[..self.len]
     }
 
@@ -197,7 +200,10 @@ pub fn p3p(world: &[Vector3<f64>; 3], bearings: &[Vector3<f64>; 3]) -> P3pSoluti
             if (rotation.transpose() * rotation - Matrix3::identity()).norm() > 1e-6 {
                 continue;
             }
-            out.push(Pose::new(rotation, c[0] - rotation * world[0]));
+            out.push(Rigid {
+                rotation,
+                translation: c[0] - rotation * world[0],
+            });
         }
     }
     out

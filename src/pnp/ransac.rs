@@ -29,9 +29,10 @@
 use super::epnp::{epnp, principal_axes};
 use super::p3p::p3p;
 use super::refine::{refine_lm, Loss};
-use super::{check_intrinsics, Intrinsics, PnpError, Pose};
+use super::{Intrinsics, PnpError};
+use crate::geometry::Rigid;
 use crate::rng::SplitMix64;
-use nalgebra::{Matrix4, Vector2, Vector3};
+use nalgebra::{Vector2, Vector3};
 use std::fmt;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -82,7 +83,7 @@ impl RansacParams {
 
 /// Why a valid input produced no pose.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum NoPose {
+pub enum NoPoseReason {
     /// Fewer than four correspondences (the count is given).
     TooFewCorrespondences(usize),
     /// All 3D points coincide or lie on one line.
@@ -95,65 +96,80 @@ pub enum NoPose {
     BehindCamera,
 }
 
-impl fmt::Display for NoPose {
+impl fmt::Display for NoPoseReason {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            NoPose::TooFewCorrespondences(n) => write!(f, "{n} correspondences, at least 4 needed"),
-            NoPose::DegeneratePoints => write!(f, "the 3D points are coincident or collinear"),
-            NoPose::DegenerateImage => write!(f, "all pixels coincide"),
-            NoPose::NoConsensus => write!(f, "no hypothesis has more than 3 inliers"),
-            NoPose::BehindCamera => write!(f, "the inliers lie behind the camera"),
+            NoPoseReason::TooFewCorrespondences(n) => {
+                write!(f, "{n} correspondences, at least 4 needed")
+            }
+            NoPoseReason::DegeneratePoints => {
+                write!(f, "the 3D points are coincident or collinear")
+            }
+            NoPoseReason::DegenerateImage => write!(f, "all pixels coincide"),
+            NoPoseReason::NoConsensus => write!(f, "no hypothesis has more than 3 inliers"),
+            NoPoseReason::BehindCamera => write!(f, "the inliers lie behind the camera"),
         }
     }
 }
 
+/// What [`solve_pnp_ransac`] found on valid input: one enum, so a pose cannot come without its
+/// inliers nor a failure with a stale pose.
 #[derive(Clone, Debug, PartialEq)]
-pub struct PnpResult {
-    /// The cloud→camera 4×4 [R t; 0 1], or `None` (then `failure` says why).
-    pub transform: Option<Matrix4<f64>>,
-    pub pose: Option<Pose>,
-    /// Number of `true` entries of `inlier_mask`.
-    pub inliers: usize,
-    pub inlier_mask: Vec<bool>,
-    /// Samples drawn (1 for the direct N = 4 solve, 0 when nothing was tried).
-    pub iterations: usize,
-    pub failure: Option<NoPose>,
+pub enum PnpOutcome {
+    Estimate {
+        /// Cloud → camera, x_cam = R·x + t.
+        transform: Rigid,
+        /// Per correspondence: within the threshold (and, in LO mode, in front of the camera).
+        inliers: Vec<bool>,
+        /// Samples drawn (1 for the direct N = 4 solve).
+        iterations: usize,
+    },
+    NoPose {
+        reason: NoPoseReason,
+        /// Samples drawn (0 when the input was rejected before sampling).
+        iterations: usize,
+    },
 }
 
-impl PnpResult {
-    fn failed(n: usize, iterations: usize, reason: NoPose) -> Self {
-        PnpResult {
-            transform: None,
-            pose: None,
-            inliers: 0,
-            inlier_mask: vec![false; n],
-            iterations,
-            failure: Some(reason),
+impl PnpOutcome {
+    /// The estimated transform, if any.
+    pub fn transform(&self) -> Option<&Rigid> {
+        match self {
+            PnpOutcome::Estimate { transform, .. } => Some(transform),
+            PnpOutcome::NoPose { .. } => None,
         }
     }
 
-    fn success(pose: Pose, inlier_mask: Vec<bool>, iterations: usize) -> Self {
-        PnpResult {
-            transform: Some(pose.to_matrix()),
-            pose: Some(pose),
-            inliers: inlier_mask.iter().filter(|&&m| m).count(),
-            inlier_mask,
-            iterations,
-            failure: None,
+    /// Number of inliers of the estimate (0 without one).
+    pub fn inlier_count(&self) -> usize {
+        match self {
+            PnpOutcome::Estimate { inliers, .. } => inliers.iter().filter(|&&m| m).count(),
+            PnpOutcome::NoPose { .. } => 0,
         }
     }
+
+    pub fn iterations(&self) -> usize {
+        match self {
+            PnpOutcome::Estimate { iterations, .. } | PnpOutcome::NoPose { iterations, .. } => {
+                *iterations
+            }
+        }
+    }
+}
+
+fn no_pose(reason: NoPoseReason, iterations: usize) -> PnpOutcome {
+    PnpOutcome::NoPose { reason, iterations }
 }
 
 /// Robust pose from `points` (fragment frame) and `pixels_row_col` ((row, col) each) with
-/// intrinsics `k`. Invalid input (length mismatch, NaN/∞, bad intrinsics or parameters) is an
-/// error; geometric failure is a result with `transform: None` and a [`NoPose`] reason.
+/// intrinsics `k`. Invalid input (length mismatch, NaN/∞, bad parameters) is an error;
+/// geometric failure is [`PnpOutcome::NoPose`] with its reason.
 pub fn solve_pnp_ransac(
     points: &[Vector3<f64>],
     pixels_row_col: &[[f64; 2]],
     k: &Intrinsics,
     params: &RansacParams,
-) -> Result<PnpResult, PnpError> {
-    check_intrinsics(k)?;
+) -> Result<PnpOutcome, PnpError> {
     if !(params.threshold_px.is_finite() && params.threshold_px > 0.0) {
         return Err(PnpError::BadParameter {
             name: "threshold_px",
@@ -189,18 +205,18 @@ pub fn solve_pnp_ransac(
     }
     let n = points.len();
     if n < 4 {
-        return Ok(PnpResult::failed(n, 0, NoPose::TooFewCorrespondences(n)));
+        return Ok(no_pose(NoPoseReason::TooFewCorrespondences(n), 0));
     }
     if principal_axes(points).is_none() {
-        return Ok(PnpResult::failed(n, 0, NoPose::DegeneratePoints));
+        return Ok(no_pose(NoPoseReason::DegeneratePoints, 0));
     }
     let normalised: Vec<Vector2<f64>> = pixels_row_col.iter().map(|&p| k.normalise(p)).collect();
     let spread = normalised
         .iter()
         .map(|p| (p - normalised[0]).norm())
         .fold(0.0, f64::max);
-    if spread * k.fx.min(k.fy) < 1e-9 {
-        return Ok(PnpResult::failed(n, 0, NoPose::DegenerateImage));
+    if spread * k.fx().min(k.fy()) < 1e-9 {
+        return Ok(no_pose(NoPoseReason::DegenerateImage, 0));
     }
     let problem = Problem {
         world: points,
@@ -209,8 +225,8 @@ pub fn solve_pnp_ransac(
             .map(|p| Vector3::new(p.x, p.y, 1.0))
             .collect(),
         normalised,
-        fx: k.fx,
-        fy: k.fy,
+        fx: k.fx(),
+        fy: k.fy(),
         threshold_sq: params.threshold_px * params.threshold_px,
     };
     Ok(match params.mode {
@@ -236,7 +252,7 @@ impl Problem<'_> {
     /// Inlier test without division: |f·(c_xy − x·c_z)|² ≤ τ²·c_z² equals OpenCV's
     /// |f·c_xy/c_z − f·x|² ≤ τ² for c_z ≠ 0; `in_front` adds cheirality (c_z > 0).
     #[inline]
-    fn is_inlier(&self, pose: &Pose, i: usize, in_front: bool) -> bool {
+    fn is_inlier(&self, pose: &Rigid, i: usize, in_front: bool) -> bool {
         let c = pose.rotation * self.world[i] + pose.translation;
         if in_front && c.z <= 0.0 || c.z == 0.0 {
             return false;
@@ -247,14 +263,14 @@ impl Problem<'_> {
         ex * ex + ey * ey <= self.threshold_sq * c.z * c.z
     }
 
-    fn inlier_mask(&self, pose: &Pose, in_front: bool) -> Vec<bool> {
+    fn inlier_mask(&self, pose: &Rigid, in_front: bool) -> Vec<bool> {
         (0..self.len())
             .map(|i| self.is_inlier(pose, i, in_front))
             .collect()
     }
 
     /// OpenCV-style squared pixel error (no cheirality), for choosing among P3P solutions.
-    fn sq_error(&self, pose: &Pose, i: usize) -> f64 {
+    fn sq_error(&self, pose: &Rigid, i: usize) -> f64 {
         let c = pose.rotation * self.world[i] + pose.translation;
         let uv = &self.normalised[i];
         let e = (self.fx * (c.x / c.z - uv.x)).powi(2) + (self.fy * (c.y / c.z - uv.y)).powi(2);
@@ -266,7 +282,7 @@ impl Problem<'_> {
     }
 
     /// P3P on the first three indices; the fourth picks the solution (as OpenCV's P3P does).
-    fn p3p_with_fourth(&self, s: [usize; 4]) -> Option<Pose> {
+    fn p3p_with_fourth(&self, s: [usize; 4]) -> Option<Rigid> {
         let world = [self.world[s[0]], self.world[s[1]], self.world[s[2]]];
         let rays = [
             self.bearings[s[0]],
@@ -291,7 +307,7 @@ impl Problem<'_> {
 
     /// Robust LM on the masked correspondences. Cauchy with s = τ/2: an outlier that happens
     /// to fall just inside the threshold τ gets a fifth of an inlier's weight.
-    fn refine(&self, pose: &Pose, mask: &[bool], iterations: usize) -> Pose {
+    fn refine(&self, pose: &Rigid, mask: &[bool], iterations: usize) -> Rigid {
         let (w, x) = self.subset(mask);
         let loss = Loss::Cauchy {
             scale_px: 0.5 * self.threshold_sq.sqrt(),
@@ -338,29 +354,33 @@ fn opencv_update_iterations(
 
 /// Final guard of both modes: a pose whose inliers are mostly behind the camera explains the
 /// pixels only through the projection's sign ambiguity and is never returned.
-fn finish(problem: &Problem, pose: Pose, mask: Vec<bool>, iterations: usize) -> PnpResult {
-    let inliers = mask.iter().filter(|&&m| m).count();
+fn finish(problem: &Problem, pose: Rigid, inliers: Vec<bool>, iterations: usize) -> PnpOutcome {
+    let count = inliers.iter().filter(|&&m| m).count();
     let in_front = (0..problem.len())
-        .filter(|&i| mask[i] && pose.transform(&problem.world[i]).z > 0.0)
+        .filter(|&i| inliers[i] && pose.apply_vector(&problem.world[i]).z > 0.0)
         .count();
-    if in_front < 4 || 2 * in_front < inliers {
-        return PnpResult::failed(problem.len(), iterations, NoPose::BehindCamera);
+    if in_front < 4 || 2 * in_front < count {
+        return no_pose(NoPoseReason::BehindCamera, iterations);
     }
-    PnpResult::success(pose, mask, iterations)
+    PnpOutcome::Estimate {
+        transform: pose,
+        inliers,
+        iterations,
+    }
 }
 
-fn reference(problem: &Problem, params: &RansacParams) -> PnpResult {
+fn reference(problem: &Problem, params: &RansacParams) -> PnpOutcome {
     let n = problem.len();
     if n == 4 {
         // OpenCV solves four points directly. Its mask marks all four; ours is honest.
         return match problem.p3p_with_fourth([0, 1, 2, 3]) {
             Some(pose) => finish(problem, pose, problem.inlier_mask(&pose, false), 1),
-            None => PnpResult::failed(n, 1, NoPose::NoConsensus),
+            None => no_pose(NoPoseReason::NoConsensus, 1),
         };
     }
     let mut rng = SplitMix64::new(params.seed);
     let mut budget = params.max_iterations;
-    let mut best: Option<(Pose, usize)> = None;
+    let mut best: Option<(Rigid, usize)> = None;
     let mut iterations = 0;
     while iterations < budget {
         iterations += 1;
@@ -381,7 +401,7 @@ fn reference(problem: &Problem, params: &RansacParams) -> PnpResult {
         }
     }
     let Some((pose, _)) = best else {
-        return PnpResult::failed(n, iterations, NoPose::NoConsensus);
+        return no_pose(NoPoseReason::NoConsensus, iterations);
     };
     let mask = problem.inlier_mask(&pose, false);
     let (w, x) = problem.subset(&mask);
@@ -450,7 +470,7 @@ enum Verdict {
     Counted(usize),
 }
 
-fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
+fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpOutcome {
     let n = problem.len();
     if n == 4 {
         return match problem.p3p_with_fourth([0, 1, 2, 3]) {
@@ -458,7 +478,7 @@ fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
                 let pose = problem.refine(&pose, &[true; 4], 20);
                 finish(problem, pose, problem.inlier_mask(&pose, true), 1)
             }
-            None => PnpResult::failed(n, 1, NoPose::NoConsensus),
+            None => no_pose(NoPoseReason::NoConsensus, 1),
         };
     }
     let mut rng = SplitMix64::new(params.seed);
@@ -470,7 +490,7 @@ fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
     }
     let mut sprt = Sprt::new(smallest_detectable_ratio(params));
     let mut budget = params.max_iterations;
-    let mut best: Option<(Pose, usize)> = None;
+    let mut best: Option<(Rigid, usize)> = None;
     let mut iterations = 0;
     while iterations < budget {
         iterations += 1;
@@ -513,7 +533,7 @@ fn lo_ransac(problem: &Problem, params: &RansacParams) -> PnpResult {
         }
     }
     let Some((pose, _)) = best else {
-        return PnpResult::failed(n, iterations, NoPose::NoConsensus);
+        return no_pose(NoPoseReason::NoConsensus, iterations);
     };
     // The refined pose wins even if a boundary point or two leaves the inlier set: it is the
     // robust fit to the consensus set, the sample-based pose is not.
@@ -543,7 +563,7 @@ fn samples_needed(confidence: f64, good: f64) -> usize {
 /// Counts the inliers of `pose` (with cheirality), or rejects it early by SPRT.
 fn evaluate(
     problem: &Problem,
-    pose: &Pose,
+    pose: &Rigid,
     order: &[usize],
     start: usize,
     sprt: &mut Sprt,
@@ -568,7 +588,7 @@ fn evaluate(
 
 /// Robust LM on the inliers, repeated while the inlier set grows. A re-fit that keeps the
 /// count is still taken (it fits the same consensus better than the minimal sample did).
-fn local_optimisation(problem: &Problem, pose: Pose, count: usize) -> (Pose, usize) {
+fn local_optimisation(problem: &Problem, pose: Rigid, count: usize) -> (Rigid, usize) {
     let (mut best, mut best_count) = (pose, count);
     for _ in 0..4 {
         let mask = problem.inlier_mask(&best, true);

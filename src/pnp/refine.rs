@@ -6,7 +6,8 @@
 //! −fy·c_y/c_z²]. The damped normal equations (JᵀWJ + μ·diag(JᵀWJ))δ = −JᵀWr are solved in 6×6,
 //! with W = I for the squared loss and the IRLS weights ρ'(e²) = 1/(1 + e²/s²) for Cauchy.
 
-use super::Pose;
+use super::sq_error_in_front;
+use crate::geometry::Rigid;
 use nalgebra::{Matrix3, Matrix6, Rotation3, Vector2, Vector3, Vector6};
 
 /// The loss ρ(e²) applied to each squared pixel reprojection error e².
@@ -47,15 +48,15 @@ pub fn refine_lm(
     normalised: &[Vector2<f64>],
     fx: f64,
     fy: f64,
-    pose: &Pose,
+    pose: &Rigid,
     loss: Loss,
     max_iterations: usize,
-) -> Pose {
-    let cost_of = |p: &Pose| -> (f64, usize) {
+) -> Rigid {
+    let cost_of = |p: &Rigid| -> (f64, usize) {
         let mut cost = 0.0;
         let mut in_front = 0;
         for (w, uv) in world.iter().zip(normalised) {
-            let e = p.sq_error_in_front(w, uv, fx, fy);
+            let e = sq_error_in_front(p, w, uv, fx, fy);
             if e.is_finite() {
                 cost += loss.rho(e);
                 in_front += 1;
@@ -104,10 +105,10 @@ pub fn refine_lm(
             };
             let omega = Vector3::new(step[0], step[1], step[2]);
             let rotation: Matrix3<f64> = Rotation3::new(omega).into_inner() * best.rotation;
-            let candidate = Pose::new(
+            let candidate = Rigid {
                 rotation,
-                best.translation + Vector3::new(step[3], step[4], step[5]),
-            );
+                translation: best.translation + Vector3::new(step[3], step[4], step[5]),
+            };
             let (c_cost, c_front) = cost_of(&candidate);
             if c_front >= in_front && c_cost < cost {
                 let relative_gain = (cost - c_cost) / cost.max(f64::MIN_POSITIVE);

@@ -25,11 +25,13 @@
 //! and pixel (row, col) samples the ray through exactly that image point. World: z up, metres.
 //!
 //! ```no_run
-//! use matr::synth::{Intrinsics, Scene};
+//! use matr::geometry::Intrinsics;
+//! use matr::synth::Scene;
 //! let scene = Scene::generate(42);
 //! let poses = scene.camera_path(100);
-//! let (rgb, depth) = scene.render(&poses[0], &Intrinsics::for_size(640, 480), 640, 480);
-//! assert_eq!(depth.dimensions(), rgb.dimensions());
+//! let k = Intrinsics::for_size(640, 480).unwrap();
+//! let (rgb, depth) = scene.render(&poses[0], &k, 640, 480);
+//! assert_eq!((depth.width as u32, depth.height as u32), rgb.dimensions());
 //! ```
 
 mod render;
@@ -38,6 +40,6 @@ mod sequence;
 pub mod shapes;
 pub mod texture;
 
-pub use render::{DepthImage, Intrinsics, SensorNoise};
+pub use render::SensorNoise;
 pub use scene::Scene;
 pub use sequence::{format_matrix, write_sequence, SynthConfig, SynthError, SynthOutput};

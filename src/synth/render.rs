@@ -1,17 +1,12 @@
 //! Ray-cast rendering of colour and depth, and a Kinect-like sensor noise model.
 
-use image::{ImageBuffer, Luma, RgbImage};
-use nalgebra::Isometry3;
+use image::RgbImage;
 use rayon::prelude::*;
 
 use super::scene::Scene;
 use super::shapes::{Ray, V3};
+use crate::geometry::{DepthImage, Intrinsics, Rigid};
 use crate::rng::{approx_normal_from_hash, hash2, unit_f64, SplitMix64};
-
-/// A 16-bit depth map in millimetres along the optical axis; 0 = no measurement.
-pub type DepthImage = ImageBuffer<Luma<u16>, Vec<u16>>;
-
-pub use crate::geometry::Intrinsics;
 
 /// Kinect-v1-like degradations applied by [`Scene::render_noisy`]. All randomness is a hash of
 /// (seed, pixel), so the result does not depend on thread scheduling.
@@ -86,11 +81,11 @@ const AMBIENT: f32 = 0.42;
 const TILE: usize = 16;
 
 impl Scene {
-    /// Renders colour and depth (mm along the optical axis, rounded) from `camera_to_world`, with
-    /// no sensor noise. Pixel (row, col) shows the ray through image point (col, row) exactly.
+    /// Renders colour and depth (mm along the optical axis, rounded; 0 = no measurement) from
+    /// `camera_to_world`, with no sensor noise. Pixel (row, col) shows the ray through image point (col, row) exactly.
     pub fn render(
         &self,
-        camera_to_world: &Isometry3<f64>,
+        camera_to_world: &Rigid,
         intrinsics: &Intrinsics,
         width: u32,
         height: u32,
@@ -108,7 +103,7 @@ impl Scene {
     /// As [`Scene::render`], then degraded by `noise`; `seed` picks the noise realisation.
     pub fn render_noisy(
         &self,
-        camera_to_world: &Isometry3<f64>,
+        camera_to_world: &Rigid,
         intrinsics: &Intrinsics,
         width: u32,
         height: u32,
@@ -155,7 +150,7 @@ impl Scene {
     /// and a pixel's list is short.
     fn tile_lists(
         &self,
-        pose: &Isometry3<f64>,
+        pose: &Rigid,
         k: &Intrinsics,
         width: usize,
         height: usize,
@@ -164,9 +159,7 @@ impl Scene {
         let mut lists = vec![Vec::new(); tiles_x * tiles_y];
         let world_to_camera = pose.inverse();
         for (index, prim) in self.objects.iter().enumerate() {
-            let corners = prim
-                .corners()
-                .map(|c| world_to_camera * nalgebra::Point3::from(c));
+            let corners = prim.corners().map(|c| world_to_camera.apply_vector(&c));
             let near = corners.iter().map(|c| c.z).fold(f64::INFINITY, f64::min);
             let far = corners
                 .iter()
@@ -192,7 +185,7 @@ impl Scene {
                 f64::NEG_INFINITY,
             );
             for c in visible {
-                let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                let (u, v) = (k.fx() * c.x / c.z + k.cx(), k.fy() * c.y / c.z + k.cy());
                 (u_lo, u_hi, v_lo, v_hi) = (u_lo.min(u), u_hi.max(u), v_lo.min(v), v_hi.max(v));
             }
             if visible.is_empty()
@@ -228,13 +221,7 @@ impl Scene {
         lists
     }
 
-    fn trace(
-        &self,
-        pose: &Isometry3<f64>,
-        k: &Intrinsics,
-        width: usize,
-        height: usize,
-    ) -> RawFrame {
+    fn trace(&self, pose: &Rigid, k: &Intrinsics, width: usize, height: usize) -> RawFrame {
         let n = width * height;
         let tiles_x = width.div_ceil(TILE);
         let lists = if n == 0 {
@@ -245,8 +232,8 @@ impl Scene {
         let mut colour = vec![[0.0f32; 3]; n];
         let mut z = vec![0.0f64; n];
         let mut cos_incidence = vec![0.0f32; n];
-        let rotation = pose.rotation.to_rotation_matrix();
-        let origin = pose.translation.vector;
+        let (rotation, origin) = (pose.rotation, pose.translation);
+        let (fx, fy, cx, cy) = (k.fx(), k.fy(), k.cx(), k.cy());
         colour
             .par_chunks_mut(width.max(1))
             .zip(z.par_chunks_mut(width.max(1)))
@@ -255,8 +242,7 @@ impl Scene {
             .for_each(|(row, ((colour_row, z_row), cos_row))| {
                 for col in 0..width {
                     // Camera ray with unit Z component: the hit parameter is the axial depth.
-                    let d_cam =
-                        V3::new((col as f64 - k.cx) / k.fx, (row as f64 - k.cy) / k.fy, 1.0);
+                    let d_cam = V3::new((col as f64 - cx) / fx, (row as f64 - cy) / fy, 1.0);
                     let ray = Ray {
                         origin,
                         dir: rotation * d_cam,
@@ -279,7 +265,7 @@ impl Scene {
                     let p = ray.origin + ray.dir * hit.t;
                     let cos = (hit.normal.dot(&ray.dir) / ray.dir.norm()).abs();
                     // Metres of surface under one pixel, stretched at oblique incidence.
-                    let footprint = (hit.t / k.fx) / cos.max(0.25);
+                    let footprint = (hit.t / fx) / cos.max(0.25);
                     let albedo = self.materials[hit.material as usize].albedo(
                         hit.uv,
                         hit.face,
@@ -317,7 +303,7 @@ const CLIP_Z: f64 = 1e-10;
 /// The vertices of the part of the box spanned by `corners` (bit b of the index selects the side
 /// along the box's axis b, as [`super::shapes::Primitive::corners`] numbers them) at camera depth ≥ [`CLIP_Z`]:
 /// the corners there and the crossings of the twelve edges with that plane.
-fn clip_to_front(corners: &[nalgebra::Point3<f64>; 8]) -> Vec<nalgebra::Point3<f64>> {
+fn clip_to_front(corners: &[V3; 8]) -> Vec<V3> {
     let mut points: Vec<_> = corners.iter().filter(|c| c.z >= CLIP_Z).copied().collect();
     for a in 0..8 {
         for bit in 0..3 {
@@ -335,7 +321,8 @@ fn clip_to_front(corners: &[nalgebra::Point3<f64>; 8]) -> Vec<nalgebra::Point3<f
 
 fn images(width: u32, height: u32, rgb: Vec<u8>, depth: Vec<u16>) -> (RgbImage, DepthImage) {
     let rgb = RgbImage::from_raw(width, height, rgb).expect("one RGB triple per pixel");
-    let depth = DepthImage::from_raw(width, height, depth).expect("one depth per pixel");
+    let depth =
+        DepthImage::new(width as usize, height as usize, depth).expect("one depth per pixel");
     (rgb, depth)
 }
 
@@ -415,6 +402,7 @@ fn hole_mask(raw: &RawFrame, noise: &SensorNoise, seed: u64) -> Vec<bool> {
 
 #[cfg(test)]
 mod tests {
+    use super::super::scene::look_at;
     use super::*;
 
     /// The culled trace finds the same depth as testing the room and every object at every
@@ -424,7 +412,7 @@ mod tests {
     fn culled_trace_matches_testing_every_object() {
         let scene = Scene::generate(3);
         let (width, height) = (160, 120);
-        let k = Intrinsics::for_size(width as u32, height as u32);
+        let k = Intrinsics::for_size(width as u32, height as u32).unwrap();
         let beside = scene.objects.iter().take(40).filter_map(|o| {
             let c = o.corners();
             // 4 cm out from the middle of the face through corners 0, 2, 4, 6 (one side of the
@@ -433,17 +421,9 @@ mod tests {
             let out = (c[0] - c[1]).normalize();
             let eye = face + out * 0.04;
             let along = c[2] - c[0];
-            let target = eye + along;
-            let up = V3::new(0.0, 0.0, -1.0); // image rows run down
-            (along.norm() > 0.1).then(|| {
-                Isometry3::face_towards(
-                    &nalgebra::Point3::from(eye),
-                    &nalgebra::Point3::from(target),
-                    &up,
-                )
-            })
+            (along.norm() > 0.1).then(|| look_at(&eye, &along, 0.0))
         });
-        let poses: Vec<Isometry3<f64>> = scene
+        let poses: Vec<Rigid> = scene
             .camera_path(40)
             .into_iter()
             .step_by(8)
@@ -456,21 +436,21 @@ mod tests {
                 .objects
                 .iter()
                 .filter(|o| {
-                    let z = o
-                        .corners()
-                        .map(|c| (world_to_camera * nalgebra::Point3::from(c)).z);
+                    let z = o.corners().map(|c| world_to_camera.apply_vector(&c).z);
                     z.iter().any(|&z| z <= 1e-6) && z.iter().any(|&z| z > 0.0)
                 })
                 .count();
             let raw = scene.trace(pose, &k, width, height);
-            let rotation = pose.rotation.to_rotation_matrix();
             for row in 0..height {
                 for col in 0..width {
-                    let d_cam =
-                        V3::new((col as f64 - k.cx) / k.fx, (row as f64 - k.cy) / k.fy, 1.0);
+                    let d_cam = V3::new(
+                        (col as f64 - k.cx()) / k.fx(),
+                        (row as f64 - k.cy()) / k.fy(),
+                        1.0,
+                    );
                     let ray = Ray {
-                        origin: pose.translation.vector,
-                        dir: rotation * d_cam,
+                        origin: pose.translation,
+                        dir: pose.rotation * d_cam,
                     };
                     let t = scene
                         .objects

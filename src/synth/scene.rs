@@ -5,10 +5,11 @@
 //! shelves with books, sideboards, bins and lamps line the walls; posters hang on the walls. The
 //! camera circles the table, like the 7-Scenes redkitchen recording.
 
-use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Matrix3, Rotation3, UnitQuaternion};
 
 use super::shapes::{Cuboid, Cylinder, Primitive, Room, Shape, V3};
 use super::texture::{Material, Surface};
+use crate::geometry::Rigid;
 use crate::rng::{hash2, SplitMix64};
 
 /// A generated room: geometry, materials and lighting. Build with [`Scene::generate`].
@@ -295,14 +296,14 @@ impl Scene {
     /// path is a brisk walk, so a 25-frame fragment spans ~0.5 m.) Camera axes follow OpenCV:
     /// x right, y down, z forward. This is the path of sequence 0 (`seq-01`); see
     /// [`Scene::sequence_path`].
-    pub fn camera_path(&self, frames: usize) -> Vec<Isometry3<f64>> {
+    pub fn camera_path(&self, frames: usize) -> Vec<Rigid> {
         self.sequence_path(0, frames)
     }
 
     /// The camera path of sequence `sequence` (0-based; folder `seq-<sequence+1>`): same kind of
     /// motion as [`Scene::camera_path`], with its own start, direction and sway, so several
     /// sequences of one room can serve as separate training and test recordings.
-    pub fn sequence_path(&self, sequence: usize, frames: usize) -> Vec<Isometry3<f64>> {
+    pub fn sequence_path(&self, sequence: usize, frames: usize) -> Vec<Rigid> {
         let mut rng = SplitMix64::new(hash2(self.seed ^ 0xCA3E_7A7B, sequence as u64));
         let tau = std::f64::consts::TAU;
         let direction = if rng.chance(0.5) { 1.0 } else { -1.0 };
@@ -336,14 +337,20 @@ impl Scene {
     }
 }
 
-/// Camera-to-world pose at `eye` looking along `forward` (world z up), rolled by `roll` radians.
-fn look_at(eye: &V3, forward: &V3, roll: f64) -> Isometry3<f64> {
+/// Camera-to-world pose at `eye` looking along `forward` (world z up, so `forward` must not be
+/// vertical), rolled by `roll` radians.
+pub(crate) fn look_at(eye: &V3, forward: &V3, roll: f64) -> Rigid {
     let z = forward.normalize();
     let x = z.cross(&V3::z()).normalize(); // right: horizontal, since the camera never looks straight up
     let y = z.cross(&x); // down
     let r = Matrix3::from_columns(&[x, y, z]) * Rotation3::from_axis_angle(&V3::z_axis(), roll);
+    // Through a unit quaternion and back: projects the product's rounding back onto SO(3), and
+    // keeps the written pose files bit-identical to those of earlier versions.
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
-    Isometry3::from_parts(Translation3::from(*eye), rotation)
+    Rigid {
+        rotation: *rotation.to_rotation_matrix().matrix(),
+        translation: *eye,
+    }
 }
 
 fn cabinet(
@@ -538,7 +545,7 @@ mod tests {
         for seed in 0..30 {
             let scene = Scene::generate(seed);
             for pose in scene.camera_path(400) {
-                let eye = pose.translation.vector;
+                let eye = pose.translation;
                 let margin = (0..3)
                     .map(|k| (eye[k] - scene.room.min[k]).min(scene.room.max[k] - eye[k]))
                     .fold(f64::INFINITY, f64::min);

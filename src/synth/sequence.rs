@@ -7,11 +7,11 @@ use std::path::{Path, PathBuf};
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use image::{ImageBuffer, Pixel, PixelWithColorType};
-use nalgebra::Isometry3;
 use rayon::prelude::*;
 
-use super::render::{Intrinsics, SensorNoise};
+use super::render::SensorNoise;
 use super::scene::Scene;
+use crate::geometry::{Intrinsics, Rigid};
 use crate::progress::Progress;
 use crate::rng::hash2;
 
@@ -46,7 +46,7 @@ impl SynthConfig {
             sequences: 1,
             width: 640,
             height: 480,
-            intrinsics: Intrinsics::for_size(640, 480),
+            intrinsics: Intrinsics::for_size(640, 480).expect("640 px has a focal length"),
             noise: Some(SensorNoise::default()),
             scene_name: format!("synth-{seed}"),
             force: false,
@@ -89,7 +89,7 @@ impl fmt::Display for SynthError {
             SynthError::OutputExists(p) => {
                 write!(
                     f,
-                    "{}: already exists (use --force to replace it)",
+                    "{}: already exists (set `force` to replace it)",
                     p.display()
                 )
             }
@@ -140,10 +140,11 @@ fn write_text(path: &Path, text: &str) -> Result<(), SynthError> {
     fs::write(path, text).map_err(io_err(path))
 }
 
-fn write_png<P>(path: &Path, image: &ImageBuffer<P, Vec<P::Subpixel>>) -> Result<(), SynthError>
+fn write_png<P, C>(path: &Path, image: &ImageBuffer<P, C>) -> Result<(), SynthError>
 where
     P: Pixel + PixelWithColorType,
     [P::Subpixel]: image::EncodableLayout,
+    C: std::ops::Deref<Target = [P::Subpixel]>,
 {
     let file = fs::File::create(path).map_err(io_err(path))?;
     let mut writer = BufWriter::new(file);
@@ -179,19 +180,6 @@ fn validate(config: &SynthConfig) -> Result<(), SynthError> {
         return bad(format!(
             "image size {}×{} must be within 1..=8192",
             config.width, config.height
-        ));
-    }
-    let k = &config.intrinsics;
-    if !(k.fx > 0.0
-        && k.fy > 0.0
-        && k.fx.is_finite()
-        && k.fy.is_finite()
-        && k.cx.is_finite()
-        && k.cy.is_finite())
-    {
-        return bad(format!(
-            "intrinsics {:?} need positive finite focal lengths",
-            k.to_array()
         ));
     }
     let name = &config.scene_name;
@@ -260,10 +248,14 @@ fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError>
     let k = &config.intrinsics;
     write_text(
         &scene_dir.join("camera-intrinsics.txt"),
-        &format_matrix(&[[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]]),
+        &format_matrix(&[
+            [k.fx(), 0.0, k.cx()],
+            [0.0, k.fy(), k.cy()],
+            [0.0, 0.0, 1.0],
+        ]),
     )?;
     let scene = Scene::generate(config.seed);
-    let jobs: Vec<(usize, usize, Isometry3<f64>)> = (0..config.sequences)
+    let jobs: Vec<(usize, usize, Rigid)> = (0..config.sequences)
         .flat_map(|s| {
             let path = scene.sequence_path(s, config.frames);
             path.into_iter()
@@ -284,12 +276,14 @@ fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError>
             .join(sequence_name(s))
             .join(format!("frame-{i:06}"));
         write_png(&stem.with_extension("color.png"), &rgb)?;
+        let depth = depth
+            .as_image()
+            .expect("the renderer sizes depth to the image");
         write_png(&stem.with_extension("depth.png"), &depth)?;
-        let m = pose.to_homogeneous();
-        let rows: Vec<[f64; 4]> = (0..4)
-            .map(|r| [m[(r, 0)], m[(r, 1)], m[(r, 2)], m[(r, 3)]])
-            .collect();
-        write_text(&stem.with_extension("pose.txt"), &format_matrix(&rows))?;
+        write_text(
+            &stem.with_extension("pose.txt"),
+            &format_matrix(&pose.to_rows()),
+        )?;
         if let Some(p) = &progress {
             p.tick(1);
         }

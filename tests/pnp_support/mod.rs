@@ -2,7 +2,8 @@
 //! with f = 585 px, points at 1–6 m, Gaussian pixel noise and uniform outliers over the image.
 #![allow(dead_code)]
 
-use matr::pnp::{Intrinsics, Pose};
+use matr::geometry::Rigid;
+use matr::pnp::Intrinsics;
 use matr::rng::SplitMix64;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3, Vector4};
 
@@ -17,7 +18,7 @@ pub struct Synthetic {
     pub points: Vec<Vector3<f64>>,
     /// (row, col) per CONTRACTS.md.
     pub pixels: Vec<[f64; 2]>,
-    pub truth: Pose,
+    pub truth: Rigid,
     pub inlier: Vec<bool>,
     pub k: Intrinsics,
 }
@@ -30,13 +31,16 @@ pub fn random_rotation(rng: &mut SplitMix64) -> Matrix3<f64> {
         .into_inner()
 }
 
-pub fn random_pose(rng: &mut SplitMix64) -> Pose {
+pub fn random_pose(rng: &mut SplitMix64) -> Rigid {
     let t = Vector3::new(
         rng.next_f64() * 2.0 - 1.0,
         rng.next_f64() * 2.0 - 1.0,
         rng.next_f64() * 2.0 - 1.0,
     );
-    Pose::new(random_rotation(rng), t)
+    Rigid {
+        rotation: random_rotation(rng),
+        translation: t,
+    }
 }
 
 /// `n` correspondences, a fraction `inlier_ratio` of them exact projections plus N(0, noise²)
@@ -54,7 +58,7 @@ pub fn scene(seed: u64, n: usize, inlier_ratio: f64, noise_px: f64, planar: bool
     let mut inlier = Vec::with_capacity(n);
     for i in 0..n {
         let (row, col) = (rng.next_f64() * HEIGHT, rng.next_f64() * WIDTH);
-        let ray = Vector3::new((col - k.cx) / k.fx, (row - k.cy) / k.fy, 1.0);
+        let ray = Vector3::new((col - k.cx()) / k.fx(), (row - k.cy()) / k.fy(), 1.0);
         let depth = if planar {
             plane_offset / plane_normal.dot(&ray)
         } else {
@@ -89,7 +93,7 @@ pub fn scene(seed: u64, n: usize, inlier_ratio: f64, noise_px: f64, planar: bool
 /// Rotation error in degrees and translation error in the translation's units. The angle comes
 /// from the chord ‖R₁ − R₂‖_F = 2√2·sin(θ/2), accurate down to rounding (acos of the trace
 /// is not: it loses half the digits near θ = 0).
-pub fn pose_errors(estimate: &Pose, truth: &Pose) -> (f64, f64) {
+pub fn pose_errors(estimate: &Rigid, truth: &Rigid) -> (f64, f64) {
     let chord = (estimate.rotation - truth.rotation).norm() / (2.0 * 2f64.sqrt());
     (
         (2.0 * chord.min(1.0).asin()).to_degrees(),
