@@ -142,3 +142,108 @@ fn bad_files_fail_with_one_line_naming_the_file() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--intrinsics"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+fn matr(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_matr"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// A failed run's one-line message, after checking that nothing reached stdout.
+fn one_line_error(out: &Output, what: &str) -> String {
+    assert!(!out.status.success(), "{what}: succeeded");
+    assert!(out.stdout.is_empty(), "{what}: wrote to stdout");
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert_eq!(err.trim_end().lines().count(), 1, "{what}: {err}");
+    assert!(err.starts_with("matr: "), "{what}: {err}");
+    err
+}
+
+#[test]
+fn bad_flags_are_named_even_when_they_start_with_a_minus() {
+    let dir = temp_dir("flags");
+    let corr = dir.join("corr.npy");
+    write_npy(&corr, 50, 5, &rows_of(&scene(5, 50, 1.0, 0.0, false)));
+    let corr_arg = corr.to_str().unwrap();
+    let k = "585,585,320,240";
+    for (flag, value, expect) in [
+        ("--threshold", "0", "must be a finite number > 0"),
+        ("--threshold", "-1", "must be a finite number > 0"),
+        ("--threshold", "inf", "must be a finite number > 0"),
+        ("--iterations", "0", "at least one sample"),
+    ] {
+        let what = format!("{flag} {value}");
+        let out = matr(&[
+            "pnp",
+            "--correspondences",
+            corr_arg,
+            "--intrinsics",
+            k,
+            flag,
+            value,
+        ]);
+        let err = one_line_error(&out, &what);
+        // The flag is the culprit, not the (valid) correspondence file.
+        assert!(
+            err.contains(&what) && err.contains(expect) && !err.contains("corr.npy"),
+            "{what}: {err}"
+        );
+    }
+    // A negative focal length reaches the intrinsics check instead of being taken for a flag.
+    let out = matr(&[
+        "pnp",
+        "--correspondences",
+        corr_arg,
+        "--intrinsics",
+        "-585,585,320,240",
+    ]);
+    let err = one_line_error(&out, "negative fx");
+    assert!(
+        err.contains("--intrinsics") && err.contains("focal lengths must be finite and positive"),
+        "{err}"
+    );
+    // Integer flags: clap's own parse error, naming the flag and the value.
+    for args in [["--iterations", "-3"], ["--threads", "0"]] {
+        let out = matr(&[
+            "pnp",
+            "--correspondences",
+            corr_arg,
+            "--intrinsics",
+            k,
+            args[0],
+            args[1],
+        ]);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.contains(&format!("'{}' for '{}", args[1], args[0])),
+            "{args:?}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn threads_is_accepted_before_and_after_the_command() {
+    let dir = temp_dir("threads");
+    let corr = dir.join("corr.npy");
+    write_npy(&corr, 200, 5, &rows_of(&scene(9, 200, 0.5, 1.0, false)));
+    let corr_arg = corr.to_str().unwrap();
+    let pnp = [
+        "pnp",
+        "--correspondences",
+        corr_arg,
+        "--intrinsics",
+        "585,585,320,240",
+    ];
+    let default = matr(&pnp);
+    let before = matr(&[&["--threads", "1"][..], &pnp].concat());
+    let after = matr(&[&pnp[..], &["--threads", "2"]].concat());
+    for out in [&default, &before, &after] {
+        parse(out);
+    }
+    assert_eq!(before.stdout, default.stdout);
+    assert_eq!(after.stdout, default.stdout);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

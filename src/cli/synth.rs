@@ -70,7 +70,7 @@ pub fn run(args: &SynthArgs) -> Result<(), CliError> {
     config.width = args.width;
     config.height = args.height;
     config.intrinsics = Intrinsics::for_size(args.width, args.height)
-        .map_err(|e| format!("--width {} --height {}: {e}", args.width, args.height))?;
+        .map_err(|e| format!("--width {}: {e}", args.width))?;
     config.noise = (!args.no_noise).then(SensorNoise::default);
     if let Some(name) = &args.scene {
         config.scene_name = name.clone();
