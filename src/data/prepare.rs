@@ -414,7 +414,7 @@ const SCREEN_STEP: usize = 16;
 /// A pair is screened out when its estimated overlap is this far below the threshold.
 const SCREEN_MARGIN: f64 = 0.1;
 /// Below this many valid pixels the screening pass is skipped (its estimate would be noisy).
-const SCREEN_MIN_POINTS: usize = 20_000;
+pub const SCREEN_MIN_POINTS: usize = 20_000;
 
 /// The overlap if it may reach `min_overlap`, else `None`. Speed-up of [`overlap`]: most pairs of
 /// a sequence barely overlap, so they are first scored on every 16th valid pixel (a regular
@@ -426,16 +426,29 @@ pub fn screened_overlap(
     fragment: &FragmentIndex,
     min_overlap: f64,
 ) -> Result<Option<f64>, SearchError> {
-    let n = image.points.len();
-    if n >= SCREEN_MIN_POINTS {
-        let sample = image.points.iter().zip(&image.cols).step_by(SCREEN_STEP);
-        let hits = count_overlapping(sample, image.width, image_to_fragment, fragment)?;
-        if (hits as f64 / n.div_ceil(SCREEN_STEP) as f64) < min_overlap - SCREEN_MARGIN {
-            return Ok(None);
-        }
+    if screened_out(image, image_to_fragment, fragment, min_overlap)? {
+        return Ok(None);
     }
     let value = overlap(image, image_to_fragment, fragment)?;
     Ok((value >= min_overlap && value > 0.0).then_some(value))
+}
+
+/// Whether [`screened_overlap`]'s screening pass drops the pair without an exact score: the image
+/// has at least [`SCREEN_MIN_POINTS`] valid pixels and the estimate from every 16th of them is
+/// more than the margin below `min_overlap`. Public so that tests can check the shortcut alone.
+pub fn screened_out(
+    image: &ImagePoints,
+    image_to_fragment: &Rigid,
+    fragment: &FragmentIndex,
+    min_overlap: f64,
+) -> Result<bool, SearchError> {
+    let n = image.points.len();
+    if n < SCREEN_MIN_POINTS {
+        return Ok(false);
+    }
+    let sample = image.points.iter().zip(&image.cols).step_by(SCREEN_STEP);
+    let hits = count_overlapping(sample, image.width, image_to_fragment, fragment)?;
+    Ok((hits as f64 / n.div_ceil(SCREEN_STEP) as f64) < min_overlap - SCREEN_MARGIN)
 }
 
 /// Frame indices (into `sequence.frames`) used as images.
