@@ -1,6 +1,7 @@
 //! Geometry on real 7-Scenes data (redkitchen seq-01): intrinsics file, 16-bit depth, and the
 //! pose convention (camera-to-world) checked through the overlap of back-projected frames.
-//! Skips with a message when the data folder is absent (MATR_DATA, ../shared/data, /work/shared/data).
+//! Skips with a message when the data folder is absent (MATR_DATA, ../shared/data,
+//! /work/shared/data), or fails when MATR_REQUIRE_DATA=1 (as in CI).
 
 use std::path::Path;
 
