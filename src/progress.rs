@@ -73,11 +73,10 @@ impl Progress {
             0.0
         };
         let width = 30;
-        let filled = if self.total == 0 {
-            width
-        } else {
-            (done * width / self.total).min(width)
-        };
+        // An empty job is complete: a full bar.
+        let filled = (done * width)
+            .checked_div(self.total)
+            .map_or(width, |f| f.min(width));
         let bar: String = (0..width)
             .map(|i| if i < filled { '=' } else { ' ' })
             .collect();

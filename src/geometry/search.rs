@@ -263,7 +263,7 @@ impl PointIndex {
             .execute();
         let d2 = dist2(q, &self.points[guess.item as usize]);
         if d2 <= r2 {
-            return Some(guess.item as u32);
+            return Some(guess.item);
         }
         // kiddo ranks in f32; only when its nearest is within rounding of the radius can another
         // support be exactly inside, so only then rescan (exactly, without allocating).
