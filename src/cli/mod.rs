@@ -2,8 +2,8 @@
 //!
 //! Conventions shared by every command: errors are one line naming the culprit (a file, or the
 //! flag and its value); human summaries and progress go to stderr, and stdout carries only
-//! machine-readable results (`matr pnp`'s JSON). Numeric flags accept values starting with `-`,
-//! so that `--threshold -1` reaches the range check instead of being taken for a flag.
+//! machine-readable results (`matr pnp`'s JSON). Flag values may start with `-`, so that
+//! `--threshold -1` reaches the range check instead of being taken for a flag.
 
 pub mod info;
 mod pnp;

@@ -8,36 +8,24 @@ use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
+// Values may start with `-`, so `--threshold -1` meets the range check instead of
+// clap taking it for a flag (see the module doc of `cli`).
+#[command(allow_hyphen_values = true)]
 pub struct PnpArgs {
     /// (M, 5) .npy array, float64 or float32: row, col, x, y, z (x, y, z in the fragment frame).
     #[arg(long)]
     correspondences: PathBuf,
     /// Camera intrinsics "fx,fy,cx,cy" in pixels.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long)]
     intrinsics: String,
     /// Inlier threshold on the reprojection distance, pixels.
-    #[arg(
-        long,
-        value_name = "PX",
-        default_value_t = 8.0,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "PX", default_value_t = 8.0)]
     threshold: f64,
     /// Maximum number of RANSAC samples.
-    #[arg(
-        long,
-        value_name = "N",
-        default_value_t = 50_000,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "N", default_value_t = 50_000)]
     iterations: usize,
     /// Seed of the sampler.
-    #[arg(
-        long,
-        value_name = "S",
-        default_value_t = 0,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "S", default_value_t = 0)]
     seed: u64,
     /// `lo` (LO-RANSAC, default) or `reference` (OpenCV solvePnPRansac semantics, SPEC.md §11.2).
     #[arg(long, value_enum, default_value_t = Mode::Lo)]

@@ -24,6 +24,9 @@ pub enum DatasetArg {
 }
 
 #[derive(clap::Args, Debug)]
+// Values may start with `-`, so `--min-overlap -0.5` meets the range check instead of
+// clap taking it for a flag (see the module doc of `cli`).
+#[command(allow_hyphen_values = true)]
 pub struct PrepareArgs {
     /// Dataset layout of --root.
     #[arg(long, value_enum)]
@@ -37,11 +40,10 @@ pub struct PrepareArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Take every N-th frame as an image (default: the first frame of every 25-frame fragment).
-    #[arg(long, value_name = "N", allow_hyphen_values = true,
-          value_parser = clap::value_parser!(u32).range(1..))]
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
     pub image_stride: Option<u32>,
     /// Keep pairs with at least this overlap (default 0.5 for 7scenes and tum, 0.3 for rgbdv2).
-    #[arg(long, value_name = "F", allow_hyphen_values = true)]
+    #[arg(long, value_name = "F")]
     pub min_overlap: Option<f64>,
     /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
     #[arg(long)]

@@ -8,49 +8,27 @@ use crate::geometry::Intrinsics;
 use crate::synth::{write_sequence, SensorNoise, SynthConfig, SynthError};
 
 #[derive(clap::Args, Debug)]
+// Values may start with `-`, so `--frames -2` meets the range check instead of
+// clap taking it for a flag (see the module doc of `cli`).
+#[command(allow_hyphen_values = true)]
 pub struct SynthArgs {
     /// Output folder; frames go to OUT/<scene>/seq-01, K to OUT/<scene>/camera-intrinsics.txt.
     #[arg(long)]
     pub out: PathBuf,
     /// Frames per sequence (30 Hz-like spacing).
-    #[arg(
-        long,
-        value_name = "N",
-        default_value_t = 100,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "N", default_value_t = 100)]
     pub frames: usize,
     /// Sequences (seq-01, seq-02, ...), each along its own camera path through the same room.
-    #[arg(
-        long,
-        value_name = "N",
-        default_value_t = 1,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "N", default_value_t = 1)]
     pub sequences: usize,
     /// Seed of the scene, camera path and noise.
-    #[arg(
-        long,
-        value_name = "S",
-        default_value_t = 0,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "S", default_value_t = 0)]
     pub seed: u64,
     /// Image width; the 585 px focal length of 640 px scales with it.
-    #[arg(
-        long,
-        value_name = "PX",
-        default_value_t = 640,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "PX", default_value_t = 640)]
     pub width: u32,
     /// Image height.
-    #[arg(
-        long,
-        value_name = "PX",
-        default_value_t = 480,
-        allow_hyphen_values = true
-    )]
+    #[arg(long, value_name = "PX", default_value_t = 480)]
     pub height: u32,
     /// Scene folder name [default: synth-<seed>].
     #[arg(long)]
