@@ -474,3 +474,38 @@ fn real_sequence_overlaps_match_brute_force() {
         );
     }
 }
+
+/// The library checks the threshold too (the CLI does first, naming the flag), as an option
+/// error rather than one about a file, and before anything is written.
+#[test]
+fn prepare_rejects_an_overlap_threshold_outside_0_1() {
+    use matr::data::prepare::{prepare, DatasetKind, PrepareOptions};
+    let tmp = TempDir::new("prep-option");
+    let seq = write_seven_scenes(tmp.path(), "room", "seq-01", 25);
+    let sequences = matr::data::sequence::find_seven_scenes_sequences(&seq).unwrap();
+    let out = tmp.path().join("out");
+    for min_overlap in [-0.1, 1.5, f64::NAN] {
+        let options = PrepareOptions {
+            dataset: DatasetKind::SevenScenes,
+            image_stride: None,
+            min_overlap,
+            rescale_colour: false,
+            force: false,
+        };
+        let err = prepare(&sequences, &out, &options).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                matr::data::DataError::InvalidOption {
+                    name: "min_overlap",
+                    ..
+                }
+            ),
+            "{min_overlap}: {err:?}"
+        );
+        assert!(
+            leftovers(tmp.path()).is_empty(),
+            "{min_overlap}: output left behind"
+        );
+    }
+}
