@@ -82,7 +82,8 @@ const TILE: usize = 16;
 
 impl Scene {
     /// Renders colour and depth (mm along the optical axis, rounded; 0 = no measurement) from
-    /// `camera_to_world`, with no sensor noise. Pixel (row, col) shows the ray through image point (col, row) exactly.
+    /// `camera_to_world`, with no sensor noise. Pixel (row, col) shows the ray through image
+    /// point (col, row) exactly.
     pub fn render(
         &self,
         camera_to_world: &Rigid,
