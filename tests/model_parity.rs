@@ -105,8 +105,9 @@ fn check(what: &str, got: &Tensor, want: &Tensor, rel: f32, abs: f32) -> Result<
     let mut worst = (0.0f32, 0usize);
     for (i, (g, w)) in got.data().iter().zip(want.data()).enumerate() {
         let ratio = (g - w).abs() / (rel * w.abs() + abs * scale + f32::MIN_POSITIVE);
-        if !(ratio <= 1.0) && ratio > worst.0 || ratio.is_nan() {
-            worst = (if ratio.is_nan() { f32::INFINITY } else { ratio }, i);
+        let ratio = if ratio.is_nan() { f32::INFINITY } else { ratio };
+        if ratio > worst.0 {
+            worst = (ratio, i);
         }
     }
     if worst.0 > 1.0 {

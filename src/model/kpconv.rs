@@ -13,7 +13,9 @@ use autodiff::{Error, ParamId, Tape, Tensor, Var};
 use rayon::prelude::*;
 use std::sync::Arc;
 
-/// The unit disposition of 15 kernel points (centre first), as tabulated in vision3d.
+/// The unit disposition of 15 kernel points (centre first), as tabulated in vision3d (digits kept
+/// as published, beyond f32's precision).
+#[allow(clippy::excessive_precision)]
 pub const KERNEL_POINTS: [[f32; 3]; 15] = [
     [0.0, 0.0, 0.0],
     [-0.498206124465, 0.418267967155, 0.117367183193],
