@@ -121,10 +121,10 @@ fn edited(path: &Path, out: &Path, edit: impl FnOnce(&mut Vec<(String, Vec<u8>)>
 }
 
 fn load_err(path: &Path, preset: Option<&str>) -> String {
-    Model::load(path, preset)
-        .err()
-        .expect("loading should fail")
-        .to_string()
+    match Model::load(path, preset) {
+        Ok(_) => panic!("loading {} should fail", path.display()),
+        Err(e) => e.to_string(),
+    }
 }
 
 #[test]
