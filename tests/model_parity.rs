@@ -401,7 +401,7 @@ fn whole_model_matches_pytorch_losses_gradients_and_matches() {
         failures.join("\n")
     );
 
-    let out = forward_eval(&model, &pair).unwrap();
+    let out = forward_eval(&mut Tape::inference(), &model, &pair).unwrap();
     let coarse: Vec<(i64, i64)> = out
         .coarse
         .iter()

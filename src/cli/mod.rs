@@ -5,6 +5,7 @@
 //! machine-readable results (`matr pnp`'s JSON). Flag values may start with `-`, so that
 //! `--threshold -1` reaches the range check instead of being taken for a flag.
 
+mod features;
 pub mod info;
 mod pnp;
 mod prepare;
@@ -32,6 +33,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Run the network on one pair and write its inputs and every output to one .npz.
+    Features(features::FeaturesArgs),
     /// A model's configuration and parameter table, or a check of a weights file.
     Info(info::InfoArgs),
     /// PnP-RANSAC on an (M, 5) correspondence array: row, col, x, y, z.
@@ -50,9 +53,25 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             .map_err(|e| format!("--threads {n}: {e}"))?;
     }
     match cli.command {
+        Command::Features(args) => features::run(&args),
         Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),
         Command::Prepare(args) => prepare::run(&args),
         Command::Synth(args) => synth::run(&args),
     }
+}
+
+/// `--intrinsics fx,fy,cx,cy`, validated; the error names the flag and its value.
+pub(crate) fn parse_intrinsics(text: &str) -> Result<crate::geometry::Intrinsics, String> {
+    let expected = || format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy");
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| expected())?;
+    let [fx, fy, cx, cy] = values[..] else {
+        return Err(expected());
+    };
+    crate::geometry::Intrinsics::new(fx, fy, cx, cy)
+        .map_err(|e| format!("--intrinsics {text:?}: {e}"))
 }

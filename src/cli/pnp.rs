@@ -3,7 +3,7 @@
 //! `{"transform": 4×4 row-major or null, "inliers": n, "iterations": k}`.
 
 use super::CliError;
-use crate::pnp::{solve_pnp_ransac, Intrinsics, RansacParams};
+use crate::pnp::{solve_pnp_ransac, RansacParams};
 use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
 
@@ -39,7 +39,7 @@ enum Mode {
 }
 
 pub fn run(args: &PnpArgs) -> Result<(), CliError> {
-    let k = parse_intrinsics(&args.intrinsics)?;
+    let k = super::parse_intrinsics(&args.intrinsics)?;
     // Checked here, not left to the solver, so the message names the flag.
     if !(args.threshold.is_finite() && args.threshold > 0.0) {
         return Err(format!(
@@ -80,19 +80,6 @@ struct PnpOutput {
     transform: Option<[[f64; 4]; 4]>,
     inliers: usize,
     iterations: usize,
-}
-
-fn parse_intrinsics(text: &str) -> Result<Intrinsics, CliError> {
-    let values: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy"))?;
-    let [fx, fy, cx, cy] = values[..] else {
-        return Err(format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy").into());
-    };
-    let k = Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("--intrinsics {text:?}: {e}"))?;
-    Ok(k)
 }
 
 /// 3D points and their (row, col) pixels.

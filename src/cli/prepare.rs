@@ -6,7 +6,6 @@ use crate::data::sequence::{find_rgbd_v2_sequences, find_seven_scenes_sequences,
 use crate::data::tum::{
     find_tum_sequences, TumOptions, TumSequence, MAX_GROUND_TRUTH_GAP, TUM_DEPTH_SCALE,
 };
-use crate::geometry::Intrinsics;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -122,20 +121,6 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// `--intrinsics fx,fy,cx,cy`.
-fn parse_intrinsics(text: &str) -> Result<Intrinsics, String> {
-    let expected = || format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy");
-    let values: Vec<f64> = text
-        .split(',')
-        .map(|v| v.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|_| expected())?;
-    let [fx, fy, cx, cy] = values[..] else {
-        return Err(expected());
-    };
-    Intrinsics::new(fx, fy, cx, cy).map_err(|e| format!("--intrinsics {text:?}: {e}"))
-}
-
 /// Reads the TUM sequences of `--root` and says on stderr, per sequence, how its frames were
 /// found and which intrinsics it uses.
 fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
@@ -147,7 +132,7 @@ fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
         intrinsics: args
             .intrinsics
             .as_deref()
-            .map(parse_intrinsics)
+            .map(super::parse_intrinsics)
             .transpose()?,
         depth_scale,
     };

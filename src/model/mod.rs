@@ -12,10 +12,12 @@
 //! - [`patches`]: back-projection, projection, image and point patches, patch-pair overlaps
 //!   (no parameters);
 //! - [`matching`]: coarse and fine matching at test time (no parameters);
+//! - [`input`]: an image, depth and cloud prepared for the network (resize, pyramid);
 //! - [`network`]: the whole model on one pair, `forward_train` (losses) and `forward_eval`
 //!   (matching).
 
 pub mod image_backbone;
+pub mod input;
 pub mod kpconv;
 pub mod layers;
 pub mod loss;

@@ -221,6 +221,8 @@ pub struct Correspondence {
 
 /// What evaluation gives for one pair.
 pub struct EvalOutput {
+    /// The network's outputs, whose values stay on the caller's tape.
+    pub features: Features,
     pub coarse: Vec<CoarsePair>,
     pub fine: Vec<FineMatch>,
     pub correspondences: Vec<Correspondence>,
@@ -228,11 +230,15 @@ pub struct EvalOutput {
     pub overlaps: Option<Vec<PatchOverlap>>,
 }
 
-/// Inference with matching (§7.1, §8): image-node validity from the depth map when there is one,
-/// every node valid otherwise (a deployment choice; the reference always has the depth).
-pub fn forward_eval(model: &Model, pair: &PairInput) -> Result<EvalOutput, ModelError> {
-    let mut tape = Tape::inference();
-    let f = features(&mut tape, model, pair)?;
+/// Inference with matching (§7.1, §8) on `tape` (an inference tape frees what it can on the
+/// way): image-node validity from the depth map when there is one, every node valid otherwise (a
+/// deployment choice; the reference always has the depth).
+pub fn forward_eval(
+    tape: &mut Tape,
+    model: &Model,
+    pair: &PairInput,
+) -> Result<EvalOutput, ModelError> {
+    let f = features(tape, model, pair)?;
     let m = &model.preset.matching;
     let image_valid = f
         .patches
@@ -246,7 +252,7 @@ pub fn forward_eval(model: &Model, pair: &PairInput) -> Result<EvalOutput, Model
         m,
     )
     .map_err(ModelError::Matching)?;
-    let fi = pixel_features(&mut tape, f.image.f_img, None).map_err(engine)?;
+    let fi = pixel_features(tape, f.image.f_img, None).map_err(engine)?;
     let fp = tape
         .l2_normalize(f.points.f_pcd, 1, 1e-12)
         .map_err(engine)?;
@@ -290,6 +296,7 @@ pub fn forward_eval(model: &Model, pair: &PairInput) -> Result<EvalOutput, Model
         _ => None,
     };
     Ok(EvalOutput {
+        features: f,
         coarse,
         fine,
         correspondences,

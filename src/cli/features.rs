@@ -1,0 +1,324 @@
+//! `matr features`: runs the network on one pair and writes one `.npz` with the exact inputs it
+//! saw and every output, so anyone can hold matr against another implementation. The arrays are
+//! listed in the README ("`matr features` output").
+
+use super::CliError;
+use crate::data::loader::ground_truth_correspondences;
+use crate::data::sequence::read_pose_txt;
+use crate::geometry::{read_cloud, DepthImage};
+use crate::model::input::prepare;
+use crate::model::network::{forward_eval, forward_train};
+use crate::model::{npz, Model};
+use autodiff::{Tape, Tensor, Var};
+use npyz::WriterBuilder;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+#[command(allow_hyphen_values = true)]
+pub struct FeaturesArgs {
+    /// A weights file (.npz); its own preset unless --preset is given.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// A built-in preset or a preset file (needed for weights without `matr_config`).
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// The image (PNG or JPEG, any colour type); resized to the preset's size when it differs.
+    #[arg(long)]
+    pub image: PathBuf,
+    /// Its depth (16-bit PNG, mm, same size). Without it every image patch counts as valid for
+    /// matching (the reference always masks patches by depth) and no overlaps or losses exist.
+    #[arg(long)]
+    pub depth: Option<PathBuf>,
+    /// The point cloud (.ply, .npy or .pcd), metres.
+    #[arg(long)]
+    pub cloud: PathBuf,
+    /// Intrinsics of the image as given, "fx,fy,cx,cy" (scaled with any resize).
+    #[arg(long)]
+    pub intrinsics: String,
+    /// Ground truth cloud → camera, a 4×4 text matrix: adds overlaps and both losses.
+    #[arg(long)]
+    pub pose: Option<PathBuf>,
+    /// Neighbour limits "a,b,c,d" (for weights without calibrated ones; default: the weights',
+    /// else the preset's).
+    #[arg(long)]
+    pub limits: Option<String>,
+    /// Seed of the fine loss's sampling of ground-truth pairs.
+    #[arg(long, default_value_t = 7351)]
+    pub seed: u64,
+    /// Output `.npz` (written atomically).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn npy<T: npyz::AutoSerialize>(shape: &[usize], data: impl Iterator<Item = T>) -> Vec<u8> {
+    let mut out = Vec::new();
+    let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(&mut out)
+        .begin_nd()
+        .expect("writing to memory");
+    w.extend(data).expect("writing to memory");
+    w.finish().expect("writing to memory");
+    out
+}
+
+/// Members of the output archive, in order.
+#[derive(Default)]
+struct Archive(Vec<(String, Vec<u8>)>);
+
+impl Archive {
+    fn floats(&mut self, name: &str, shape: &[usize], data: &[f32]) {
+        self.0
+            .push((name.to_string(), npy(shape, data.iter().copied())));
+    }
+
+    fn tensor(&mut self, name: &str, t: &Tensor) {
+        self.floats(name, t.shape(), t.data());
+    }
+
+    fn ints(&mut self, name: &str, shape: &[usize], data: impl Iterator<Item = i64>) {
+        self.0.push((name.to_string(), npy(shape, data)));
+    }
+
+    fn points(&mut self, name: &str, p: &[[f32; 3]]) {
+        self.floats(name, &[p.len(), 3], &p.concat());
+    }
+}
+
+fn parse_limits(text: &str) -> Result<Vec<usize>, CliError> {
+    let bad = || format!("--limits {text:?}: expected four positive integers a,b,c,d");
+    let v: Vec<usize> = text
+        .split(',')
+        .map(|s| s.trim().parse())
+        .collect::<Result<_, _>>()
+        .map_err(|_| bad())?;
+    if v.len() != 4 || v.contains(&0) {
+        return Err(bad().into());
+    }
+    Ok(v)
+}
+
+pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
+    let k = super::parse_intrinsics(&args.intrinsics)?;
+    let limits = args.limits.as_deref().map(parse_limits).transpose()?;
+    let model = Model::load(&args.weights, args.preset.as_deref())?;
+    let limits = limits.unwrap_or_else(|| model.limits().to_vec());
+    let image = image::open(&args.image).map_err(|e| format!("{}: {e}", args.image.display()))?;
+    let depth = args
+        .depth
+        .as_ref()
+        .map(|p| DepthImage::read_png(p).map_err(|e| format!("{}: {e}", p.display())))
+        .transpose()?;
+    let cloud = read_cloud(&args.cloud).map_err(|e| e.to_string())?;
+    let pose = args
+        .pose
+        .as_ref()
+        .map(|p| read_pose_txt(p).map_err(|e| e.to_string()))
+        .transpose()?;
+    let prepared = prepare(&model.preset, &image, depth.as_ref(), &k, &cloud, &limits)
+        .map_err(|e| format!("{}: {e}", args.image.display()))?;
+    if let Some((from, to)) = prepared.resized {
+        eprintln!(
+            "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
+            from.0, from.1, to.0, to.1, prepared.intrinsics
+        );
+    }
+    let transform: Option<[f32; 16]> = pose.map(|t| {
+        let r = t.to_rows();
+        std::array::from_fn(|i| r[i / 4][i % 4] as f32)
+    });
+    let pair = prepared.pair(transform);
+    let (h, w) = (model.preset.image.height, model.preset.image.width);
+    let mut out = Archive::default();
+    out.floats("image", &[h, w], &prepared.image);
+    if let Some(d) = &prepared.depth_mm {
+        out.floats("depth", &[h, w], d);
+    }
+    out.floats("intrinsics", &[4], &prepared.intrinsics);
+    if let Some(t) = &transform {
+        out.floats("transform", &[4, 4], t);
+    }
+    out.ints("limits", &[4], limits.iter().map(|&l| l as i64));
+    let g = &prepared.graph;
+    for (l, p) in g.points.iter().enumerate() {
+        out.points(&format!("points_{l}"), p);
+    }
+    for (kind, tables) in [
+        ("neighbors", &g.neighbors),
+        ("subsampling", &g.subsampling),
+        ("upsampling", &g.upsampling),
+    ] {
+        for (l, (table, width)) in tables.iter().enumerate() {
+            let rows = table.len().checked_div(*width).unwrap_or(0);
+            out.ints(
+                &format!("{kind}_{l}"),
+                &[rows, *width],
+                table.iter().map(|&i| i as i64),
+            );
+        }
+    }
+
+    let mut tape = Tape::inference();
+    let eval = forward_eval(&mut tape, &model, &pair)?;
+    let f = &eval.features;
+    let mut named: Vec<(String, Var)> = vec![
+        ("img.e1".into(), f.image.e1),
+        ("img.e2".into(), f.image.e2),
+        ("img.e3".into(), f.image.e3),
+        ("img.e4".into(), f.image.e4),
+        ("img.l4".into(), f.image.l4),
+        ("img.l3".into(), f.image.l3),
+        ("img.l2".into(), f.image.l2),
+        ("img.f_img".into(), f.image.f_img),
+    ];
+    let blocks = [
+        "encoder1_1",
+        "encoder1_2",
+        "encoder2_1",
+        "encoder2_2",
+        "encoder2_3",
+        "encoder3_1",
+        "encoder3_2",
+        "encoder3_3",
+        "encoder4_1",
+        "encoder4_2",
+        "encoder4_3",
+    ];
+    named.extend(
+        blocks
+            .iter()
+            .zip(&f.points.blocks)
+            .map(|(n, v)| (format!("pcd.{n}"), *v)),
+    );
+    named.extend(
+        f.points
+            .stages
+            .iter()
+            .enumerate()
+            .map(|(i, v)| (format!("pcd.s{}", i + 1), *v)),
+    );
+    named.extend(
+        ["decoder3", "decoder2", "decoder1"]
+            .iter()
+            .zip(f.points.decoders)
+            .map(|(n, v)| (format!("pcd.{n}"), v)),
+    );
+    named.push(("pcd.f_pcd".into(), f.points.f_pcd));
+    for (b, (ti, tp)) in f.blocks.iter().enumerate() {
+        named.push((format!("fusion.block{b}.image"), *ti));
+        named.push((format!("fusion.block{b}.points"), *tp));
+    }
+    named.push(("image_nodes".into(), f.image_nodes));
+    named.push(("point_nodes".into(), f.point_nodes));
+    for (name, v) in &named {
+        out.tensor(
+            name,
+            tape.get(*v, "matr features").map_err(|e| e.to_string())?,
+        );
+    }
+    let pp = &f.point_patches;
+    out.ints(
+        "point_patches",
+        &[pp.num_nodes, pp.width],
+        pp.indices.iter().map(|&i| i as i64),
+    );
+    if let Some(ov) = &eval.overlaps {
+        out.ints(
+            "overlap_nodes",
+            &[ov.len(), 2],
+            ov.iter()
+                .flat_map(|o| [o.image_node as i64, o.point_node as i64]),
+        );
+        let ratios: Vec<f32> = ov
+            .iter()
+            .flat_map(|o| [o.ratio_image, o.ratio_points])
+            .collect();
+        out.floats("overlap_ratios", &[ov.len(), 2], &ratios);
+    }
+    let c = &eval.coarse;
+    out.ints(
+        "coarse_nodes",
+        &[c.len(), 2],
+        c.iter()
+            .flat_map(|p| [p.image_node as i64, p.point_node as i64]),
+    );
+    out.floats(
+        "coarse_distances",
+        &[c.len()],
+        &c.iter().map(|p| p.distance).collect::<Vec<_>>(),
+    );
+    let m = &eval.correspondences;
+    out.ints(
+        "fine_pixels",
+        &[m.len(), 2],
+        m.iter()
+            .flat_map(|c| [c.pixel[0] as i64, c.pixel[1] as i64]),
+    );
+    out.ints("fine_points", &[m.len()], m.iter().map(|c| c.point as i64));
+    out.floats(
+        "fine_scores",
+        &[m.len()],
+        &m.iter().map(|c| c.score).collect::<Vec<_>>(),
+    );
+    out.points(
+        "fine_pixel_points",
+        &m.iter().map(|c| c.pixel_point).collect::<Vec<_>>(),
+    );
+    out.points(
+        "fine_cloud_points",
+        &m.iter().map(|c| c.cloud_point).collect::<Vec<_>>(),
+    );
+    eprintln!("{} coarse pairs, {} fine correspondences", c.len(), m.len());
+    drop(tape);
+
+    if let (Some(t), Some(d)) = (pose, depth.as_ref()) {
+        // Both losses on a training tape, with ground-truth pairs at the network's input size.
+        let resized_depth;
+        let depth_at_input = match &prepared.depth_mm {
+            Some(mm) if prepared.resized.is_some() => {
+                resized_depth = DepthImage::new(w, h, mm.iter().map(|&v| v as u16).collect())?;
+                &resized_depth
+            }
+            _ => d,
+        };
+        let [fx, fy, cx, cy] = prepared.intrinsics.map(f64::from);
+        let k_input = crate::geometry::Intrinsics::new(fx, fy, cx, cy)?;
+        let cfg = &model.preset.loss;
+        let gt = ground_truth_correspondences(
+            depth_at_input,
+            &k_input,
+            &g.points[0],
+            &t,
+            cfg.matching_radius_3d as f64,
+            cfg.matching_radius_2d as f64,
+        )?;
+        let mut rng = crate::rng::SplitMix64::new(args.seed);
+        let mut order = rng.permutation(gt.point_indices.len());
+        order.truncate(cfg.fine_max_correspondences);
+        let samples: Vec<(u32, u32)> = order
+            .iter()
+            .map(|&i| (gt.flat_pixels[i], gt.point_indices[i]))
+            .collect();
+        out.ints(
+            "loss_samples",
+            &[samples.len(), 2],
+            samples.iter().flat_map(|s| [s.0 as i64, s.1 as i64]),
+        );
+        let mut tape = Tape::new();
+        match forward_train(&mut tape, &model, &pair, &samples)? {
+            Some(step) => {
+                out.floats("coarse_loss", &[1], &[step.coarse]);
+                out.floats("fine_loss", &[1], &[step.fine]);
+                eprintln!("coarse loss {:.6}, fine loss {:.6}", step.coarse, step.fine);
+            }
+            None => eprintln!(
+                "no loss: a circle loss has no row or column with both a positive and a negative"
+            ),
+        }
+    }
+    npz::write(&args.out, &out.0)?;
+    eprintln!("wrote {} arrays to {}", out.0.len(), args.out.display());
+    Ok(())
+}

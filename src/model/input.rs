@@ -1,0 +1,120 @@
+//! One's own pair in the form the network takes (docs/method/01-data.md §1.2): the grey,
+//! mean-removed image and the depth at the preset's size (resized when they differ, with the
+//! intrinsics scaled to match), and the cloud's graph pyramid with the model's neighbour limits.
+//! `matr features` and `matr register` share it.
+
+use super::network::PairInput;
+use super::point_backbone::PointGraph;
+use super::preset::Preset;
+use super::ModelError;
+use crate::data::colour::{grayscale, remove_mean};
+use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig};
+use image::imageops::{resize, FilterType};
+use image::{DynamicImage, ImageBuffer, Luma};
+
+/// A prepared pair; borrow it as a [`PairInput`] with [`Prepared::pair`].
+pub struct Prepared {
+    pub image: Vec<f32>,
+    pub depth_mm: Option<Vec<f32>>,
+    pub intrinsics: [f32; 4],
+    pub graph: PointGraph,
+    /// `Some((from, to))` (width, height) when the image was resized.
+    pub resized: Option<((u32, u32), (u32, u32))>,
+}
+
+impl Prepared {
+    pub fn pair(&self, transform: Option<[f32; 16]>) -> PairInput<'_> {
+        PairInput {
+            image: &self.image,
+            depth_mm: self.depth_mm.as_deref(),
+            intrinsics: self.intrinsics,
+            graph: &self.graph,
+            transform,
+        }
+    }
+}
+
+/// Intrinsics of an image resized from `from` to `to` pixels (width, height): focal lengths scale
+/// with the size; principal points keep their place relative to pixel centres.
+pub fn scale_intrinsics(k: &Intrinsics, from: (u32, u32), to: (u32, u32)) -> [f32; 4] {
+    let (sx, sy) = (to.0 as f64 / from.0 as f64, to.1 as f64 / from.1 as f64);
+    [
+        (k.fx() * sx) as f32,
+        (k.fy() * sy) as f32,
+        ((k.cx() + 0.5) * sx - 0.5) as f32,
+        ((k.cy() + 0.5) * sy - 0.5) as f32,
+    ]
+}
+
+/// Prepares `image` (any colour type), `depth` (same size as the image) and `cloud` (fragment
+/// frame) for `preset`, with the pyramid at `limits`.
+pub fn prepare(
+    preset: &Preset,
+    image: &DynamicImage,
+    depth: Option<&DepthImage>,
+    k: &Intrinsics,
+    cloud: &[[f32; 3]],
+    limits: &[usize],
+) -> Result<Prepared, ModelError> {
+    let (w, h) = (image.width(), image.height());
+    if let Some(d) = depth {
+        if (d.width as u32, d.height as u32) != (w, h) {
+            return Err(ModelError::Input(format!(
+                "the depth image is {}×{} but the colour image {w}×{h}",
+                d.width, d.height
+            )));
+        }
+    }
+    let target = (preset.image.width as u32, preset.image.height as u32);
+    let resized = ((w, h) != target).then_some(((w, h), target));
+    let grey = grayscale(image);
+    let mut grey = match resized {
+        None => grey,
+        Some(_) => {
+            let buf: ImageBuffer<Luma<f32>, Vec<f32>> =
+                ImageBuffer::from_raw(w, h, grey).expect("one value per pixel");
+            resize(&buf, target.0, target.1, FilterType::Triangle).into_raw()
+        }
+    };
+    remove_mean(&mut grey);
+    // Depth is resampled by nearest neighbour: averaging across an edge would invent depths.
+    let depth_mm = depth.map(|d| match resized {
+        None => d.mm.iter().map(|&v| v as f32).collect(),
+        Some(_) => {
+            let buf: ImageBuffer<Luma<u16>, Vec<u16>> =
+                ImageBuffer::from_raw(w, h, d.mm.clone()).expect("one value per pixel");
+            resize(&buf, target.0, target.1, FilterType::Nearest)
+                .into_raw()
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()
+        }
+    });
+    if cloud.is_empty() {
+        return Err(ModelError::Input("the cloud is empty".into()));
+    }
+    let config = PyramidConfig::with_limits(limits.to_vec());
+    let pyramid = build_pyramid(cloud, &config)
+        .map_err(|e| ModelError::Input(format!("point pyramid: {e}")))?;
+    Ok(Prepared {
+        image: grey,
+        depth_mm,
+        intrinsics: scale_intrinsics(k, (w, h), resized.map_or((w, h), |r| r.1)),
+        graph: PointGraph::from(&pyramid),
+        resized,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn halving_keeps_pixel_centres() {
+        let k = Intrinsics::new(585.0, 585.0, 319.5, 239.5).unwrap();
+        let s = scale_intrinsics(&k, (640, 480), (320, 240));
+        assert_eq!(s, [292.5, 292.5, 159.5, 119.5]);
+        let same = scale_intrinsics(&k, (640, 480), (640, 480));
+        assert_eq!(same, [585.0, 585.0, 319.5, 239.5]);
+    }
+}
