@@ -15,6 +15,27 @@ use super::patches::{
 use super::{ImageFeatures, Model, ModelError, PointFeatures, PointGraph};
 use crate::geometry::{partition_points, BackProjection, PointPatches};
 use autodiff::{Tape, Tensor, Var};
+use std::time::Instant;
+
+/// Wall time of each part of one forward pass, milliseconds (benchmarks and `--verbose` users).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ModuleTimes {
+    pub image_backbone: f64,
+    pub point_backbone: f64,
+    pub transformer: f64,
+    pub patch_pyramid: f64,
+    /// Image and point patches, back-projection, projection and overlaps.
+    pub patches: f64,
+    /// The losses (training) or coarse and fine matching (evaluation).
+    pub head: f64,
+}
+
+/// Milliseconds since `start`, restarting it.
+fn lap(start: &mut Instant) -> f64 {
+    let ms = start.elapsed().as_secs_f64() * 1e3;
+    *start = Instant::now();
+    ms
+}
 
 /// One pair as the network sees it.
 #[derive(Clone, Copy, Debug)]
@@ -42,6 +63,7 @@ pub struct Features {
     pub patches: ImagePatches,
     pub point_patches: PointPatches,
     pub depth: Option<BackProjection>,
+    pub times: ModuleTimes,
 }
 
 fn engine(e: autodiff::Error) -> ModelError {
@@ -59,21 +81,27 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
         )));
     }
     let weights = &model.weights;
+    let mut times = ModuleTimes::default();
+    let mut clock = Instant::now();
     let image = tape.constant(Tensor::new(&[1, 1, h, w], pair.image.to_vec()).map_err(engine)?);
     let img = model.image.forward(tape, weights, image).map_err(engine)?;
+    times.image_backbone = lap(&mut clock);
     let pcd = model
         .point
         .forward(tape, weights, pair.graph)
         .map_err(engine)?;
+    times.point_backbone = lap(&mut clock);
     let fused = model
         .transformer
         .forward(tape, weights, img.l4, pcd.stages[3], &pair.graph.points[3])
         .map_err(engine)?;
+    let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
+    times.transformer = lap(&mut clock);
     let image_nodes = model
         .pyramid
         .forward(tape, weights, fused.image)
         .map_err(engine)?;
-    let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
+    times.patch_pyramid = lap(&mut clock);
     let patches = ImagePatches::new(h, w, p.image.coarse_grid).map_err(ModelError::Patches)?;
     let point_patches = partition_points(
         &pair.graph.points[0],
@@ -85,6 +113,7 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
         Some(d) => Some(back_project(d, h, w, pair.intrinsics).map_err(ModelError::Patches)?),
         None => None,
     };
+    times.patches = lap(&mut clock);
     Ok(Features {
         image: img,
         points: pcd,
@@ -94,6 +123,7 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
         patches,
         point_patches,
         depth,
+        times,
     })
 }
 
@@ -118,6 +148,7 @@ fn pixel_features(
 pub struct TrainStep {
     /// weight·coarse + weight·fine, a scalar on the tape.
     pub loss: Var,
+    pub times: ModuleTimes,
     pub coarse: f32,
     pub fine: f32,
     pub overlaps: Vec<PatchOverlap>,
@@ -139,6 +170,8 @@ pub fn forward_train(
         .transform
         .ok_or_else(|| ModelError::Input("training needs the ground-truth transform".into()))?;
     let f = features(tape, model, pair)?;
+    let mut times = f.times;
+    let mut clock = Instant::now();
     let depth = f
         .depth
         .as_ref()
@@ -198,8 +231,10 @@ pub fn forward_train(
     let c = tape.scale(coarse, cfg.coarse_weight).map_err(engine)?;
     let fw = tape.scale(fine, cfg.fine_weight).map_err(engine)?;
     let loss = tape.add(c, fw).map_err(engine)?;
+    times.head = lap(&mut clock);
     Ok(Some(TrainStep {
         loss,
+        times,
         coarse: coarse_value,
         fine: fine_value,
         overlaps,
@@ -228,6 +263,7 @@ pub struct EvalOutput {
     pub correspondences: Vec<Correspondence>,
     /// Ground-truth overlaps, when a pose and a depth map were given.
     pub overlaps: Option<Vec<PatchOverlap>>,
+    pub times: ModuleTimes,
 }
 
 /// Inference with matching (§7.1, §8) on `tape` (an inference tape frees what it can on the
@@ -239,6 +275,8 @@ pub fn forward_eval(
     pair: &PairInput,
 ) -> Result<EvalOutput, ModelError> {
     let f = features(tape, model, pair)?;
+    let mut times = f.times;
+    let mut clock = Instant::now();
     let m = &model.preset.matching;
     let image_valid = f
         .patches
@@ -265,6 +303,7 @@ pub fn forward_eval(
         m,
     )
     .map_err(ModelError::Matching)?;
+    times.head = lap(&mut clock);
     let width = model.preset.image.width;
     let correspondences = fine
         .iter()
@@ -295,7 +334,9 @@ pub fn forward_eval(
         }
         _ => None,
     };
+    times.patches += lap(&mut clock);
     Ok(EvalOutput {
+        times,
         features: f,
         coarse,
         fine,
