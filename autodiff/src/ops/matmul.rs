@@ -503,13 +503,8 @@ pub(crate) fn linear_backward(
         );
         Tensor::from_parts(w.shape().to_vec(), d)
     });
-    let db = need[2].then(|| {
-        let mut acc = vec![0.0f64; outf];
-        for row in g.data().chunks(outf.max(1)) {
-            acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v as f64);
-        }
-        Tensor::from_parts(vec![outf], acc.into_iter().map(|v| v as f32).collect())
-    });
+    // Column sums of G, as the adjoint of broadcasting b over the rows.
+    let db = need[2].then(|| crate::ops::elementwise::sum_to(&g.view_as(&[rows, outf]), &[outf]));
     (dx, dw, db)
 }
 

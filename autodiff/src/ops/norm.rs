@@ -99,36 +99,23 @@ pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result
     })?;
     check_affine("layer_norm", x, c, w, b)?;
     let rows = x.numel() / c.max(1);
-    let mut y = crate::pool::overwritten(x.numel());
-    let (mut means, mut rstds) = (vec![0.0f32; rows], vec![0.0f32; rows]);
     let (xd, wd, bd) = (x.data(), w.data(), b.data());
-    if c > 0 {
-        let per = block_rows(c);
-        let task = |(blk, (dst, (ms, rs))): (usize, (&mut [f32], (&mut [f32], &mut [f32])))| {
-            for (r, (d, (m, s))) in (dst.chunks_mut(c))
-                .zip(ms.iter_mut().zip(rs.iter_mut()))
-                .enumerate()
-            {
-                let row = blk * per + r;
-                let src = &xd[row * c..(row + 1) * c];
-                (*m, *s) = stats(src.iter().copied(), eps);
-                for (i, (d, &v)) in d.iter_mut().zip(src).enumerate() {
-                    *d = (v - *m) * *s * wd[i] + bd[i];
-                }
+    let row_stats = |r: usize| stats(xd[r * c..(r + 1) * c].iter().copied(), eps);
+    let (means, rstds): (Vec<f32>, Vec<f32>) = if x.numel() >= PAR_ELEMENTS {
+        (0..rows).into_par_iter().map(row_stats).unzip()
+    } else {
+        (0..rows).map(row_stats).unzip()
+    };
+    let mut y = crate::pool::overwritten(x.numel());
+    per_rows(&mut y, c, |first, d| {
+        for (r, dst) in d.chunks_mut(c).enumerate() {
+            let row = first + r;
+            let (m, s) = (means[row], rstds[row]);
+            for (i, (d, &v)) in dst.iter_mut().zip(&xd[row * c..(row + 1) * c]).enumerate() {
+                *d = (v - m) * s * wd[i] + bd[i];
             }
-        };
-        if x.numel() >= PAR_ELEMENTS {
-            let parts = y
-                .par_chunks_mut(per * c)
-                .zip(means.par_chunks_mut(per).zip(rstds.par_chunks_mut(per)));
-            parts.enumerate().for_each(task);
-        } else {
-            let seq = y
-                .chunks_mut(per * c)
-                .zip(means.chunks_mut(per).zip(rstds.chunks_mut(per)));
-            seq.enumerate().for_each(task);
         }
-    }
+    });
     Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
 }
 
