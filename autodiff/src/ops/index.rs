@@ -3,7 +3,9 @@
 
 use super::PAR_ELEMENTS;
 use crate::ops::elementwise::CHUNK;
+use crate::ops::matmul::{gemm_with, view};
 use crate::{Error, Tensor};
+use faer::{MatMut, Par};
 use rayon::prelude::*;
 
 /// Rows and row length of a tensor seen as `[rows, rest...]`.
@@ -191,9 +193,13 @@ fn check_table(table: &[u32], k: usize, n: usize, op: &'static str) -> Result<us
 
 /// Weighted neighbour sums, the core of KPConv and of the decoder's interpolation: for x
 /// `[N, C]`, an M×K table (sentinel N) and weights `[M, K, P]`, the output `[M, P, C]` holds
-/// `out[m, p] = Σ_k w[m, k, p] · x[table[m, k]]`. The K gathered rows are never stored: each
-/// query accumulates straight from x (the gathered `[M, K, C]` tensor would be K/P times the
-/// output).
+/// `out[m, p] = Σ_k w[m, k, p] · x[table[m, k]]`. The gathered `[M, K, C]` tensor (K/P times
+/// the output) is never stored: each query gathers its K rows into an L1-sized scratch and
+/// multiplies them by its weights with faer. Against accumulating `w · x[j]` row by row (this
+/// crate's baseline-x86-64 loops, skipping zero weights) that took a level-0 KPConv (M = N =
+/// 20 000, K = 38, P = 15, best of 3 × 2) from 108 to 41 ms forward at C = 32 and 118 to 62 ms
+/// at C = 64; it is also no slower than the composition `gather_rows` → batched `matmul`
+/// (benches/kpconv.rs) while using a third of its memory.
 pub(crate) fn neighbor_sum(
     x: &Tensor,
     table: &[u32],
@@ -219,40 +225,60 @@ pub(crate) fn neighbor_sum(
         });
     }
     let p = weights.shape()[2];
-    let mut out = crate::pool::filled(m * p * c, 0.0);
+    let mut out = crate::pool::overwritten(m * p * c);
     let (xd, wd) = (x.data(), weights.data());
-    let query = |(q, o): (usize, &mut [f32])| {
-        for (slot, &j) in table[q * k..(q + 1) * k].iter().enumerate() {
-            let j = j as usize;
-            if j >= n {
-                continue;
-            }
-            let src = &xd[j * c..(j + 1) * c];
-            let w = &wd[(q * k + slot) * p..(q * k + slot + 1) * p];
-            for (dst, &wp) in o.chunks_exact_mut(c).zip(w) {
-                if wp != 0.0 {
-                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d += wp * s);
-                }
-            }
+    // Per query: its K rows of x into a small scratch (zero rows for sentinels), then one
+    // sequential faer product [P, K]·[K, C] with the weights read transposed in place.
+    let queries = |(t, o): (usize, &mut [f32])| {
+        let mut rows = vec![0.0f32; k * c];
+        for (i, dst) in o.chunks_exact_mut(p * c).enumerate() {
+            let q = t * QUERIES_PER_TASK + i;
+            gather_into(&mut rows, &table[q * k..(q + 1) * k], xd, n, c);
+            gemm_with(
+                MatMut::from_row_major_slice_mut(dst, p, c),
+                false,
+                view(&wd[q * k * p..(q + 1) * k * p], k, p, true),
+                view(&rows, k, c, false),
+                Par::Seq,
+            );
         }
     };
     if p * c > 0 {
-        out.par_chunks_mut(p * c).enumerate().for_each(query);
+        out.par_chunks_mut(QUERIES_PER_TASK * p * c)
+            .enumerate()
+            .for_each(queries);
     }
     Ok(Tensor::from_parts(vec![m, p, c], out))
+}
+
+/// Queries per rayon task of the neighbour sums (one scratch of K rows per task).
+const QUERIES_PER_TASK: usize = 64;
+
+/// Rows `idx` of the `[n, c]` buffer `x` into `dst` (`idx.len()` rows), zero rows for
+/// sentinels (≥ n).
+fn gather_into(dst: &mut [f32], idx: &[u32], x: &[f32], n: usize, c: usize) {
+    for (row, &j) in dst.chunks_exact_mut(c).zip(idx) {
+        let j = j as usize;
+        if j < n {
+            row.copy_from_slice(&x[j * c..(j + 1) * c]);
+        } else {
+            row.fill(0.0);
+        }
+    }
 }
 
 /// Query blocks of `neighbor_sum_backward`: at most this many private copies of dx.
 const SCATTER_BLOCKS: usize = 8;
 
 /// Adjoint of `neighbor_sum` with respect to x: `dx[j] = Σ_{(m, k): table[m, k] = j} Σ_p
-/// w[m, k, p] · g[m, p]`, walked in query order like the forward (each query's `[P, C]` slice of
-/// g and its weights are read once, contiguously; the scattered accesses go to dx, which is P times
-/// smaller than g when M = N and stays in cache). The queries are cut into a fixed number of blocks
-/// (from the shapes only), each adds into its own copy of dx, and the copies are summed in block
-/// order: bit-reproducible for any thread count. (Walking an inverted table per source row
-/// instead reads g at random: forward + backward of a KPConv at M = N = 20 000, K = 38, P = 15
-/// took 254 → 181 ms at C = 32 and 450 → 316 ms at C = 64 with this walk, best of 3 × 2.)
+/// w[m, k, p] · g[m, p]`, walked in query order like the forward: per query one faer product
+/// `[K, P]·[P, C]` gives the K rows it sends back (g and the weights read once, contiguously),
+/// which are added to their source rows of dx (P times smaller than g when M = N, so it stays
+/// in cache). The queries are cut into a fixed number of blocks (from the shapes only), each
+/// adds into its own copy of dx, and the copies are summed in block order: bit-reproducible for
+/// any thread count. (Walking an inverted table per source row instead reads g at random:
+/// forward + backward of the level-0 KPConv above took 254 → 181 ms at C = 32 and 450 → 316 ms
+/// at C = 64 with the query-order walk, before the faer products took 181 → 107 and 316 → 235.)
 pub(crate) fn neighbor_sum_backward(
     g: &Tensor,
     table: &[u32],
@@ -268,19 +294,21 @@ pub(crate) fn neighbor_sum_backward(
     let per = m.div_ceil(blocks).max(1);
     let block = |b: usize| {
         let mut dx = crate::pool::filled(n * c, 0.0);
+        let mut rows = vec![0.0f32; k * c];
         for q in b * per..((b + 1) * per).min(m) {
-            let gq = &gd[q * p * c..(q + 1) * p * c];
-            for (slot, &j) in table[q * k..(q + 1) * k].iter().enumerate() {
+            // The K rows this query sends back, [K, P]·[P, C], added to their sources.
+            gemm_with(
+                MatMut::from_row_major_slice_mut(&mut rows, k, c),
+                false,
+                view(&wd[q * k * p..(q + 1) * k * p], k, p, false),
+                view(&gd[q * p * c..(q + 1) * p * c], p, c, false),
+                Par::Seq,
+            );
+            for (src, &j) in rows.chunks_exact(c).zip(&table[q * k..(q + 1) * k]) {
                 let j = j as usize;
-                if j >= n {
-                    continue;
-                }
-                let dst = &mut dx[j * c..(j + 1) * c];
-                let w = &wd[(q * k + slot) * p..(q * k + slot + 1) * p];
-                for (src, &wp) in gq.chunks_exact(c).zip(w) {
-                    if wp != 0.0 {
-                        dst.iter_mut().zip(src).for_each(|(d, &s)| *d += wp * s);
-                    }
+                if j < n {
+                    let dst = &mut dx[j * c..(j + 1) * c];
+                    dst.iter_mut().zip(src).for_each(|(d, &s)| *d += s);
                 }
             }
         }
