@@ -402,11 +402,15 @@ impl Tape {
         }
     }
 
-    /// Frees every value except those of `keep` (a checkpoint: call it after a block with the
-    /// block's outputs and any skip connections still needed; on a training tape the gradients
-    /// do not change). Panics if a kept variable is another tape's.
+    /// Frees every value except those of `keep` and of the parameter leaves (a checkpoint:
+    /// call it after a block with the block's outputs and any skip connections still needed;
+    /// on a training tape the gradients do not change). Parameter values share the store's
+    /// buffers, so keeping them costs nothing and their `Var`s stay usable in later blocks.
+    /// Panics if a kept variable is another tape's.
     pub fn retain_only(&mut self, keep: &[Var]) {
-        let mut kept = vec![false; self.nodes.len()];
+        let mut kept: Vec<bool> = (self.nodes.iter())
+            .map(|n| matches!(n.op, Op::Param { .. }))
+            .collect();
         for &v in keep {
             self.check(v, "Tape::retain_only")
                 .unwrap_or_else(|e| panic!("{e}"));

@@ -510,7 +510,11 @@ fn inference_tape_records_nothing_and_releases() {
     assert_eq!(t.value(y).data(), &[1.0; 4]);
     let z = t.sum(y, &[], false).unwrap();
     t.retain_only(&[z]);
-    assert!(t.get(y, "test").is_err() && t.get(p, "test").is_err());
+    assert!(t.get(y, "test").is_err() && t.get(x, "test").is_err());
+    assert!(
+        t.value(p).shares_data(store.value(w)),
+        "parameters stay: they cost nothing"
+    );
     assert_eq!(t.value(z).data(), &[4.0]);
     let g = t.backward(z, &mut store).unwrap();
     assert!(g.wrt(x).is_none());
@@ -580,12 +584,13 @@ fn point_chain(t: &mut Tape, store: &ParamStore, x: Var, retain: bool) -> Result
     };
     let table: std::sync::Arc<[u32]> = vec![0, 1, 5, 5, 4, 4, 2, 3, 5, 5, 5, 5].into();
     let weights = std::sync::Arc::new(rand(&[3, 4, 2], 0.0, 1.0, 95));
+    // Parameter leaves taken up front survive the checkpoints.
+    let (gw, gb) = (t.param(store, ids[1]), t.param(store, ids[2]));
     let y = t.neighbor_sum(x, table, 4, weights)?;
     let y = t.reshape(y, &[3, 6])?;
     let w = t.param(store, ids[0]);
     let y = t.linear(y, w, None)?;
     let y = checkpoint(t, y);
-    let (gw, gb) = (t.param(store, ids[1]), t.param(store, ids[2]));
     let y = t.group_norm_points(y, 2, gw, gb, 1e-5)?;
     let y = t.leaky_relu(y, 0.1)?;
     let y = checkpoint(t, y);
