@@ -119,7 +119,14 @@ ops! {
     Add { a: Var, b: Var, a_shape: Vec<usize>, b_shape: Vec<usize> },
     Sub { a: Var, b: Var, a_shape: Vec<usize>, b_shape: Vec<usize> },
     /// `a_val` is kept only when b needs a gradient, `b_val` only when a does.
-    Mul { a: Var, b: Var, a_shape: Vec<usize>, b_shape: Vec<usize>, a_val: Option<Tensor>, b_val: Option<Tensor> },
+    Mul {
+        a: Var,
+        b: Var,
+        a_shape: Vec<usize>,
+        b_shape: Vec<usize>,
+        a_val: Option<Tensor>,
+        b_val: Option<Tensor>,
+    },
     /// `y` (the quotient) is kept only when b needs a gradient.
     Div { a: Var, b: Var, a_shape: Vec<usize>, b_val: Tensor, y: Option<Tensor> },
     Scale { x: Var, factor: f32 },
@@ -137,7 +144,15 @@ ops! {
     Softplus { x: Var, x_val: Tensor },
     LogSumExp { x: Var, axis: usize, x_val: Tensor, y: Tensor },
     Softmax { x: Var, axis: usize, y: Tensor },
-    LayerNorm { x: Var, w: Var, b: Var, x_val: Tensor, w_val: Tensor, mean: Vec<f32>, rstd: Vec<f32> },
+    LayerNorm {
+        x: Var,
+        w: Var,
+        b: Var,
+        x_val: Tensor,
+        w_val: Tensor,
+        mean: Vec<f32>,
+        rstd: Vec<f32>,
+    },
     GroupNorm {
         x: Var,
         w: Var,

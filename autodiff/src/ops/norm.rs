@@ -76,6 +76,20 @@ fn block_sums(
     acc
 }
 
+/// Per channel of a row-major `[rows, c]` buffer, Σ over rows of `f(channel, value)`, as
+/// fixed-block partial sums.
+fn channel_sums(x: &[f32], c: usize, f: impl Fn(usize, f32) -> f64 + Sync) -> Vec<f64> {
+    block_sums(x.len() / c.max(1), c, c, |first, n| {
+        let mut acc = vec![0.0f64; c];
+        for row in x[first * c..(first + n) * c].chunks(c) {
+            for (ch, (a, &v)) in acc.iter_mut().zip(row).enumerate() {
+                *a += f(ch, v);
+            }
+        }
+        acc
+    })
+}
+
 /// `f(first row, rows of dst)` over fixed blocks of rows of a row-major `[rows, c]` buffer, in
 /// parallel when large.
 fn per_rows(dst: &mut [f32], c: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
@@ -246,39 +260,35 @@ pub(crate) fn group_norm(
                 });
         }
         GroupLayout::Points => {
-            // Statistics of each group over all points: block partial sums, then the squared
-            // deviations from the mean the same way (two passes, as `stats`).
+            // Statistics of each group over all points: per-channel block partial sums (a
+            // contiguous loop over the row, no channel-to-group division per element), then
+            // the squared deviations from the group means the same way (two passes, as
+            // `stats`).
             let (xd, rows) = (x.data(), p);
             let count = (rows * cpg).max(1) as f64;
-            let sums = block_sums(rows, c, groups, |first, n| {
-                let mut acc = vec![0.0f64; groups];
-                for row in xd[first * c..(first + n) * c].chunks(c) {
-                    for (ch, &v) in row.iter().enumerate() {
-                        acc[ch / cpg] += v as f64;
-                    }
-                }
-                acc
-            });
-            let mu: Vec<f64> = sums.iter().map(|s| s / count).collect();
-            let sq = block_sums(rows, c, groups, |first, n| {
-                let mut acc = vec![0.0f64; groups];
-                for row in xd[first * c..(first + n) * c].chunks(c) {
-                    for (ch, &v) in row.iter().enumerate() {
-                        acc[ch / cpg] += (v as f64 - mu[ch / cpg]).powi(2);
-                    }
-                }
-                acc
-            });
+            let per_group = |per_channel: Vec<f64>| -> Vec<f64> {
+                per_channel.chunks(cpg).map(|g| g.iter().sum()).collect()
+            };
+            let mu: Vec<f64> = per_group(channel_sums(xd, c, |_, v| v as f64))
+                .into_iter()
+                .map(|s| s / count)
+                .collect();
+            let mu_c: Vec<f64> = (0..c).map(|ch| mu[ch / cpg]).collect();
+            let sq = per_group(channel_sums(xd, c, |ch, v| (v as f64 - mu_c[ch]).powi(2)));
             for gr in 0..groups {
                 means[gr] = mu[gr] as f32;
                 rstds[gr] = (1.0 / (sq[gr] / count + eps as f64).sqrt()) as f32;
             }
+            // y = x·scale + shift per channel.
+            let scale: Vec<f32> = (0..c).map(|ch| rstds[ch / cpg] * wd[ch]).collect();
+            let shift: Vec<f32> = (0..c)
+                .map(|ch| bd[ch] - means[ch / cpg] * scale[ch])
+                .collect();
             per_rows(&mut y, c, |first, d| {
                 for (r, dst) in d.chunks_mut(c).enumerate() {
                     let src = &xd[(first + r) * c..(first + r + 1) * c];
-                    for ch in 0..c {
-                        let g = ch / cpg;
-                        dst[ch] = (src[ch] - means[g]) * rstds[g] * wd[ch] + bd[ch];
+                    for (((d, &v), &a), &b) in dst.iter_mut().zip(src).zip(&scale).zip(&shift) {
+                        *d = v * a + b;
                     }
                 }
             });
@@ -353,15 +363,19 @@ pub(crate) fn group_norm_backward(
         }
         GroupLayout::Points => {
             let (xd, gd, rows) = (x.data(), g.data(), p);
+            // The group statistics spread to one value per channel, so the row loops below run
+            // over contiguous channels with no channel-to-group division.
+            let spread = |v: &[f32]| -> Vec<f32> { (0..c).map(|ch| v[ch / cpg]).collect() };
+            let (mean_c, rstd_c) = (spread(mean), spread(rstd));
             // [dw | db] per block of rows, added in block order.
             let sums = block_sums(rows, c, 2 * c, |first, n| {
                 let mut acc = vec![0.0f64; 2 * c];
                 for row in first..first + n {
                     let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
+                    let (dws, dbs) = acc.split_at_mut(c);
                     for ch in 0..c {
-                        let gr = ch / cpg;
-                        acc[ch] += (gs[ch] * (xs[ch] - mean[gr]) * rstd[gr]) as f64;
-                        acc[c + ch] += gs[ch] as f64;
+                        dws[ch] += (gs[ch] * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
+                        dbs[ch] += gs[ch] as f64;
                     }
                 }
                 acc
@@ -379,14 +393,14 @@ pub(crate) fn group_norm_backward(
                 mean_gh[gr] = (a / count) as f32;
                 mean_ghx[gr] = (b / count) as f32;
             }
+            let (mgh_c, mghx_c) = (spread(&mean_gh), spread(&mean_ghx));
             per_rows(&mut dx, c, |first, d| {
                 for (r, dxs) in d.chunks_mut(c).enumerate() {
                     let row = first + r;
                     let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
                     for ch in 0..c {
-                        let gr = ch / cpg;
-                        let xh = (xs[ch] - mean[gr]) * rstd[gr];
-                        dxs[ch] = rstd[gr] * (gs[ch] * wd[ch] - mean_gh[gr] - xh * mean_ghx[gr]);
+                        let xh = (xs[ch] - mean_c[ch]) * rstd_c[ch];
+                        dxs[ch] = rstd_c[ch] * (gs[ch] * wd[ch] - mgh_c[ch] - xh * mghx_c[ch]);
                     }
                 }
             });
