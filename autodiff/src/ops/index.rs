@@ -162,7 +162,7 @@ pub(crate) fn gather_max(x: &Tensor, table: &[u32], k: usize) -> Result<(Tensor,
 /// add per output element, in query order).
 pub(crate) fn gather_max_backward(g: &Tensor, argmax: &[u32], shape: &[usize]) -> Tensor {
     let (n, c) = (shape[0], shape[1]);
-    let mut out = vec![0.0; n * c];
+    let mut out = crate::pool::filled(n * c, 0.0);
     let gd = g.data();
     for (gs, who) in gd.chunks(c.max(1)).zip(argmax.chunks(c.max(1))) {
         for (ch, (&v, &w)) in gs.iter().zip(who).enumerate() {

@@ -377,7 +377,7 @@ pub(crate) fn matmul_backward(
         }
     };
     let da = need_a.then(|| {
-        let mut out = vec![0.0; a.numel()];
+        let mut out = crate::pool::filled(a.numel(), 0.0);
         per_batch(&mut out, asz, macs, |i, dst| {
             let gi = &g.data()[i * gsz..(i + 1) * gsz];
             let bi = &b.data()[i * bsz..(i + 1) * bsz];
@@ -403,7 +403,7 @@ pub(crate) fn matmul_backward(
         Tensor::from_parts(a.shape().to_vec(), out)
     });
     let db = need_b.then(|| {
-        let mut out = vec![0.0; b.numel()];
+        let mut out = crate::pool::filled(b.numel(), 0.0);
         per_batch(&mut out, bsz, macs, |i, dst| {
             let gi = &g.data()[i * gsz..(i + 1) * gsz];
             let ai = &a.data()[i * asz..(i + 1) * asz];
@@ -455,7 +455,7 @@ fn linear_dims(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<(usize, usi
 /// `x · wᵀ + b` over the last axis of x.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor, Error> {
     let (rows, inp, outf) = linear_dims(x, w, b)?;
-    let mut out = vec![0.0; rows * outf];
+    let mut out = crate::pool::filled(rows * outf, 0.0);
     if let Some(b) = b {
         for row in out.chunks_mut(outf.max(1)) {
             row.copy_from_slice(b.data());
@@ -484,7 +484,7 @@ pub(crate) fn linear_backward(
     let rows = x.numel() / inp.max(1);
     let gv = view(g.data(), rows, outf, false);
     let dx = need[0].then(|| {
-        let mut d = vec![0.0; x.numel()];
+        let mut d = crate::pool::filled(x.numel(), 0.0);
         gemm(
             MatMut::from_row_major_slice_mut(&mut d, rows, inp),
             false,
@@ -494,7 +494,7 @@ pub(crate) fn linear_backward(
         Tensor::from_parts(x.shape().to_vec(), d)
     });
     let dw = need[1].then(|| {
-        let mut d = vec![0.0; w.numel()];
+        let mut d = crate::pool::filled(w.numel(), 0.0);
         gemm(
             MatMut::from_row_major_slice_mut(&mut d, outf, inp),
             false,

@@ -41,7 +41,7 @@ fn dims(
 pub(crate) fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor, Error> {
     let (planes, h, w) = dims(x.shape(), out_h, out_w, "resize_bilinear")?;
     let (ty, tx) = (taps(h, out_h), taps(w, out_w));
-    let mut out = vec![0.0; planes * out_h * out_w];
+    let mut out = crate::pool::filled(planes * out_h * out_w, 0.0);
     out.par_chunks_mut(out_h * out_w)
         .zip(x.data().par_chunks(h * w))
         .for_each(|(dst, src)| {
@@ -64,7 +64,7 @@ pub(crate) fn resize_bilinear_backward(g: &Tensor, in_shape: &[usize]) -> Tensor
     let (planes, h, w) =
         dims(in_shape, out_h, out_w, "resize_bilinear").expect("checked in forward");
     let (ty, tx) = (taps(h, out_h), taps(w, out_w));
-    let mut dx = vec![0.0; planes * h * w];
+    let mut dx = crate::pool::filled(planes * h * w, 0.0);
     dx.par_chunks_mut(h * w)
         .zip(g.data().par_chunks(out_h * out_w))
         .for_each(|(dst, src)| {

@@ -68,7 +68,7 @@ pub(crate) fn slice(x: &Tensor, axis: usize, start: usize, end: usize) -> Result
 pub(crate) fn unslice(g: &Tensor, shape: &[usize], axis: usize, start: usize) -> Tensor {
     let (outer, n, inner) = split_axis(shape, axis);
     let len = g.shape()[axis];
-    let mut out = vec![0.0; shape.iter().product()];
+    let mut out = crate::pool::filled(shape.iter().product(), 0.0);
     for o in 0..outer {
         out[(o * n + start) * inner..(o * n + start + len) * inner]
             .copy_from_slice(&g.data()[o * len * inner..(o + 1) * len * inner]);
