@@ -12,9 +12,10 @@ use std::sync::Mutex;
 /// Buffers shorter than this (256 KB of f32) are never pooled.
 pub const MIN_POOLED_LEN: usize = 1 << 16;
 /// Most bytes the pool holds by default; past it the oldest buffers are freed. Idle pooled
-/// buffers count in the resident memory: the KPFCNN encoder's forward + backward peaks at
-/// about 1.4 GB with this cap and 0.7 GB with 256 MiB (`benches/kpconv.rs`), so a process
-/// that cares more about peak memory than about page faults lowers it with [`set_max_bytes`].
+/// buffers count in the resident memory, so a process that cares more about peak memory than
+/// about page faults lowers the cap with [`set_max_bytes`] (the KPFCNN encoder's forward +
+/// backward with `retain_only` checkpoints peaks at 578 MB with this cap, 563 MB with 256 MiB:
+/// `benches/kpconv.rs`).
 pub const MAX_POOLED_BYTES: usize = 2 << 30;
 
 struct Pool {
