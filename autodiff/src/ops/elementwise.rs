@@ -1,5 +1,7 @@
-//! Element-wise maps and NumPy-broadcast binary ops, plus the broadcast-undoing reduction their
-//! gradients need.
+//! Element-wise maps and NumPy-broadcast binary ops, plus the broadcast-undoing reduction
+//! (`sum_to`, also the kernel of sum/mean) and the broadcast (`expand`) their gradients need.
+//! The broadcasts the model uses (row vector, column, scalar) run over contiguous runs; others
+//! walk strides.
 
 use super::{strides, Offsets, PAR_ELEMENTS};
 use crate::{Error, Tensor};

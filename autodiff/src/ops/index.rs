@@ -1,5 +1,7 @@
-//! Row gathers (with the neighbour-table sentinel) and the neighbourhood max-pool of the KPConv
-//! strided shortcut, with their scatter-add adjoints.
+//! Row gathers (with the neighbour-table sentinel), the weighted neighbour sums of KPConv and
+//! the decoder, and the neighbourhood max-pool of the KPConv strided shortcut, with their
+//! scatter-add adjoints. Tables are `u32` (as the geometry builds them), row-major M×K, with
+//! the support count N as the sentinel.
 
 use super::PAR_ELEMENTS;
 use crate::ops::elementwise::CHUNK;

@@ -2,6 +2,12 @@
 //! unit tests against naive references. Kernels work on plain [`Tensor`]s; the tape methods in
 //! `tape.rs` wrap them.
 //!
+//! Parallelism convention (outside GEMM and conv): a kernel goes parallel above
+//! [`PAR_ELEMENTS`] and cuts its work into pieces whose size follows from the shapes alone
+//! (`elementwise::CHUNK` elements, or whole rows / outer blocks of about that size); any sum
+//! over several pieces adds per-piece partials in piece order. So no result depends on the
+//! thread count or on rayon's scheduling.
+//!
 //! [`Tensor`]: crate::Tensor
 
 pub mod conv;

@@ -1,5 +1,6 @@
 //! Axis bookkeeping: concatenation, slicing and permutation (copies into fresh contiguous
-//! buffers), with the splits and pads their gradients need.
+//! buffers; a reshape is a view and lives in `tape.rs`), with the splits and pads their
+//! gradients need.
 
 use super::{check_axis, split_axis, strides, Offsets, PAR_ELEMENTS};
 use crate::ops::elementwise::CHUNK;
