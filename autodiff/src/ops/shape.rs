@@ -1,5 +1,6 @@
 //! Axis bookkeeping: concatenation, slicing and permutation (copies into fresh contiguous
-//! buffers), with the splits and pads their gradients need.
+//! buffers; a reshape is a view and lives in `tape.rs`), with the splits and pads their
+//! gradients need.
 
 use super::{check_axis, split_axis, strides, Offsets, PAR_ELEMENTS};
 use crate::ops::elementwise::CHUNK;
@@ -68,7 +69,7 @@ pub(crate) fn slice(x: &Tensor, axis: usize, start: usize, end: usize) -> Result
 pub(crate) fn unslice(g: &Tensor, shape: &[usize], axis: usize, start: usize) -> Tensor {
     let (outer, n, inner) = split_axis(shape, axis);
     let len = g.shape()[axis];
-    let mut out = vec![0.0; shape.iter().product()];
+    let mut out = crate::pool::filled(shape.iter().product(), 0.0);
     for o in 0..outer {
         out[(o * n + start) * inner..(o * n + start + len) * inner]
             .copy_from_slice(&g.data()[o * len * inner..(o + 1) * len * inner]);
