@@ -18,6 +18,7 @@
 //! [`ImagePatches::node_validity`]; without a depth map there are no 3D pixels, so only the
 //! overlaps are impossible and every image node counts as valid for coarse matching.
 
+use std::collections::HashSet;
 use std::fmt;
 
 use rayon::prelude::*;
@@ -443,30 +444,65 @@ fn sphere(members: impl Iterator<Item = ([f32; 3], bool)> + Clone) -> Option<Sph
     })
 }
 
-/// A patch's members gathered for the pair search.
+/// A patch's members as the pair search sees them (structure of arrays, member order kept).
+///
+/// An invalid member whose 3D point equals an earlier invalid member's is left out: its
+/// squared distance to every member of the other side equals the earlier one's, so it is never
+/// the *first* nearest member, and an invalid member is never counted. This drops all but one
+/// of the pixels without depth (all at the origin) and all but one point-patch padding column
+/// (all at [`SENTINEL`]), which is most of the search for sparse patches, and changes no result.
 struct Members {
-    points: Vec<[f32; 3]>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
     sq: Vec<f32>,
-    pixels: Vec<[f32; 2]>,
+    /// Pixel (row, col) of each member.
+    row: Vec<f32>,
+    col: Vec<f32>,
     valid: Vec<bool>,
     valid_count: usize,
 }
 
 impl Members {
-    fn new(points: Vec<[f32; 3]>, pixels: Vec<[f32; 2]>, valid: Vec<bool>) -> Self {
-        Members {
-            sq: points.iter().map(sq_norm).collect(),
-            valid_count: valid.iter().filter(|&&v| v).count(),
-            points,
-            pixels,
-            valid,
+    fn new(members: impl Iterator<Item = ([f32; 3], [f32; 2], bool)>) -> Self {
+        let mut m = Members {
+            x: Vec::new(),
+            y: Vec::new(),
+            z: Vec::new(),
+            sq: Vec::new(),
+            row: Vec::new(),
+            col: Vec::new(),
+            valid: Vec::new(),
+            valid_count: 0,
+        };
+        let mut invalid_seen: HashSet<[u32; 3]> = HashSet::new();
+        for (p, pixel, valid) in members {
+            if !valid && !invalid_seen.insert(p.map(f32::to_bits)) {
+                continue;
+            }
+            m.x.push(p[0]);
+            m.y.push(p[1]);
+            m.z.push(p[2]);
+            m.sq.push(sq_norm(&p));
+            m.row.push(pixel[0]);
+            m.col.push(pixel[1]);
+            m.valid.push(valid);
+            m.valid_count += valid as usize;
         }
+        m
     }
-}
 
-fn pixel_distance(a: [f32; 2], b: [f32; 2]) -> f32 {
-    let (dr, dc) = (a[0] - b[0], a[1] - b[1]);
-    (dr * dr + dc * dc).sqrt()
+    fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    fn point(&self, i: usize) -> [f32; 3] {
+        [self.x[i], self.y[i], self.z[i]]
+    }
+
+    fn sphere(&self) -> Option<Sphere> {
+        sphere((0..self.len()).map(|i| (self.point(i), self.valid[i])))
+    }
 }
 
 /// §6.5 steps 3–5 for one pair: with d²ᵢⱼ = [`pair_d2`](image member i, point member j), each
@@ -475,39 +511,44 @@ fn pixel_distance(a: [f32; 2], b: [f32; 2]) -> f32 {
 /// overlapped when both ends are valid, the 3D distance is < radius_3d and the pixel distance
 /// < radius_2d. Returns (overlapped pixels, overlapped points).
 fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, usize) {
-    let kp = pcd.points.len();
+    let kp = pcd.len();
     let mut column_best = vec![f32::INFINITY; kp];
     let mut column_arg = vec![0usize; kp];
     let mut row = vec![0f32; kp];
-    let mut overlapped_pixels = 0;
     let close = |i: usize, j: usize, d2: f32| {
+        let (dr, dc) = (img.row[i] - pcd.row[j], img.col[i] - pcd.col[j]);
         img.valid[i]
             && pcd.valid[j]
             && d2.sqrt() < radii.radius_3d
-            && pixel_distance(img.pixels[i], pcd.pixels[j]) < radii.radius_2d
+            && (dr * dr + dc * dc).sqrt() < radii.radius_2d
     };
-    for i in 0..img.points.len() {
-        let (x, sx) = (&img.points[i], img.sq[i]);
+    let mut overlapped_pixels = 0;
+    for i in 0..img.len() {
+        let (x, sx) = (img.point(i), img.sq[i]);
+        // Element-wise in the order of `pair_d2`, so it vectorises and keeps every bit.
         for (j, r) in row.iter_mut().enumerate() {
-            *r = pair_d2(sx, x, pcd.sq[j], &pcd.points[j]);
+            let dot = x[0] * pcd.x[j] + x[1] * pcd.y[j] + x[2] * pcd.z[j];
+            *r = (sx - 2.0 * dot + pcd.sq[j]).max(0.0);
         }
         // Strict < keeps the first minimum, on both axes.
-        let mut best = (f32::INFINITY, 0);
         for (j, &d) in row.iter().enumerate() {
-            if d < best.0 {
-                best = (d, j);
-            }
             if d < column_best[j] {
                 column_best[j] = d;
                 column_arg[j] = i;
             }
         }
-        if close(i, best.1, best.0) {
-            overlapped_pixels += 1;
+        if img.valid[i] {
+            let mut best = (f32::INFINITY, 0);
+            for (j, &d) in row.iter().enumerate() {
+                if d < best.0 {
+                    best = (d, j);
+                }
+            }
+            overlapped_pixels += close(i, best.1, best.0) as usize;
         }
     }
     let overlapped_points = (0..kp)
-        .filter(|&j| close(column_arg[j], j, column_best[j]))
+        .filter(|&j| pcd.valid[j] && close(column_arg[j], j, column_best[j]))
         .count();
     (overlapped_pixels, overlapped_points)
 }
@@ -581,39 +622,35 @@ pub fn patch_overlaps(
         .map(|node| {
             let row = point_patches.row(node);
             let mask = &point_patches.mask[node * width..(node + 1) * width];
-            let (points, pixels) = row
-                .iter()
-                .map(|&i| match camera.points.get(i as usize) {
-                    Some(&p) => (p, camera.pixels[i as usize]),
-                    None => ([SENTINEL; 3], [SENTINEL; 2]),
-                })
-                .unzip();
-            Members::new(points, pixels, mask.to_vec())
+            Members::new(row.iter().zip(mask).map(|(&i, &valid)| {
+                let i = i as usize;
+                match camera.points.get(i) {
+                    Some(&p) => (p, camera.pixels[i], valid),
+                    None => ([SENTINEL; 3], [SENTINEL; 2], valid),
+                }
+            }))
         })
         .collect();
     let point_spheres: Vec<Option<Sphere>> = point_members
         .iter()
         .zip(&point_patches.node_valid)
-        .map(|(m, &valid)| {
-            valid
-                .then(|| sphere(m.points.iter().copied().zip(m.valid.iter().copied())))
-                .flatten()
-        })
+        .map(|(m, &valid)| valid.then(|| m.sphere()).flatten())
         .collect();
 
     let mut overlaps = Vec::new();
     for level in &image.levels {
-        let image_spheres: Vec<Option<Sphere>> = (0..level.num_patches())
+        let image_members: Vec<Members> = (0..level.num_patches())
             .into_par_iter()
             .map(|patch| {
-                sphere(
-                    level
-                        .patch(patch)
-                        .iter()
-                        .map(|&p| (depth.points[p as usize], depth.valid[p as usize])),
-                )
+                Members::new(level.patch(patch).iter().map(|&p| {
+                    let p = p as usize;
+                    let pixel = [(p / image.width) as f32, (p % image.width) as f32];
+                    (depth.points[p], pixel, depth.valid[p])
+                }))
             })
             .collect();
+        let image_spheres: Vec<Option<Sphere>> =
+            image_members.par_iter().map(Members::sphere).collect();
         let candidates: Vec<(usize, usize)> = image_spheres
             .iter()
             .enumerate()
@@ -628,20 +665,8 @@ pub fn patch_overlaps(
         let found: Vec<PatchOverlap> = candidates
             .par_iter()
             .filter_map(|&(i, j)| {
-                let pixels = level.patch(i);
-                let img = Members::new(
-                    pixels.iter().map(|&p| depth.points[p as usize]).collect(),
-                    pixels
-                        .iter()
-                        .map(|&p| {
-                            let p = p as usize;
-                            [(p / image.width) as f32, (p % image.width) as f32]
-                        })
-                        .collect(),
-                    pixels.iter().map(|&p| depth.valid[p as usize]).collect(),
-                );
-                let pcd = &point_members[j];
-                let (ov_img, ov_pcd) = pair_overlap(&img, pcd, radii);
+                let (img, pcd) = (&image_members[i], &point_members[j]);
+                let (ov_img, ov_pcd) = pair_overlap(img, pcd, radii);
                 let ratio_image = ov_img as f32 / img.valid_count as f32;
                 let ratio_points = ov_pcd as f32 / pcd.valid_count as f32;
                 (ratio_image > 0.0 && ratio_points > 0.0).then_some(PatchOverlap {
