@@ -503,6 +503,53 @@ impl Members {
     fn sphere(&self) -> Option<Sphere> {
         sphere((0..self.len()).map(|i| (self.point(i), self.valid[i])))
     }
+
+    /// Axis-aligned bounds (min, max) of the valid members.
+    fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
+        (0..self.len())
+            .filter(|&i| self.valid[i])
+            .fold(None, |b, i| {
+                let p = self.point(i);
+                let (lo, hi) = b.unwrap_or((p, p));
+                Some((
+                    std::array::from_fn(|a| lo[a].min(p[a])),
+                    std::array::from_fn(|a| hi[a].max(p[a])),
+                ))
+            })
+    }
+
+    /// Largest ‖p‖ over the valid members (0 without any).
+    fn max_norm(&self) -> f32 {
+        (0..self.len())
+            .filter(|&i| self.valid[i])
+            .map(|i| self.sq[i])
+            .fold(0f32, f32::max)
+            .sqrt()
+    }
+
+    /// Whether a valid member lies within squared distance `reach2` of the box `bounds`.
+    fn any_near(&self, bounds: &([f32; 3], [f32; 3]), reach2: f32) -> bool {
+        let (lo, hi) = bounds;
+        (0..self.len()).any(|i| {
+            let p = self.point(i);
+            let gap: [f32; 3] = std::array::from_fn(|a| (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0));
+            self.valid[i] && sq_norm(&gap) < reach2
+        })
+    }
+}
+
+/// The squared reach of the exact pre-test of a candidate pair. A pixel x can only be
+/// overlapped if d̂ = `pair_d2`(x, y) < radius_3d² (up to the sqrt's rounding, 2u) for some valid
+/// point y; d̂ errs from the true ‖x − y‖² by at most ~5u·(‖x‖ + ‖y‖)² (u = 2⁻²⁴: three roundings
+/// in each of ‖x‖², ⟨x, y⟩, ‖y‖², one in each of the two sums), so the true distance, and with
+/// it the distance to the point patch's bounding box, is below √(radius_3d²(1 + 2u) + 8u·B) with
+/// B = (2·`max_norm` + radius_3d)² ≥ (‖x‖ + ‖y‖)²; the last factor covers the rounding of the
+/// f32 box distance itself. `max_norm` bounds ‖x‖ over the valid pixels and ‖y‖ over the valid
+/// points.
+fn pre_test_reach2(radius_3d: f32, max_norm: f32) -> f32 {
+    let u = f32::EPSILON / 2.0;
+    let b = (2.0 * max_norm + radius_3d).powi(2);
+    (radius_3d * radius_3d * (1.0 + 2.0 * u) + 8.0 * u * b) * (1.0 + 8.0 * u)
 }
 
 /// §6.5 steps 3–5 for one pair: with d²ᵢⱼ = [`pair_d2`](image member i, point member j), each
@@ -513,7 +560,7 @@ impl Members {
 fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, usize) {
     let kp = pcd.len();
     let mut column_best = vec![f32::INFINITY; kp];
-    let mut column_arg = vec![0usize; kp];
+    let mut column_arg = vec![0u32; kp];
     let mut row = vec![0f32; kp];
     let close = |i: usize, j: usize, d2: f32| {
         let (dr, dc) = (img.row[i] - pcd.row[j], img.col[i] - pcd.col[j]);
@@ -523,32 +570,29 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
             && (dr * dr + dc * dc).sqrt() < radii.radius_2d
     };
     let mut overlapped_pixels = 0;
+    // Every loop below is branch-free over j so that it vectorises; the values are those of
+    // `pair_d2`, element-wise in the same order.
     for i in 0..img.len() {
         let (x, sx) = (img.point(i), img.sq[i]);
-        // Element-wise in the order of `pair_d2`, so it vectorises and keeps every bit.
         for (j, r) in row.iter_mut().enumerate() {
             let dot = x[0] * pcd.x[j] + x[1] * pcd.y[j] + x[2] * pcd.z[j];
             *r = (sx - 2.0 * dot + pcd.sq[j]).max(0.0);
         }
-        // Strict < keeps the first minimum, on both axes.
-        for (j, &d) in row.iter().enumerate() {
-            if d < column_best[j] {
-                column_best[j] = d;
-                column_arg[j] = i;
-            }
+        // Strict < keeps the first minimum of each column.
+        for ((&d, best), arg) in row.iter().zip(&mut column_best).zip(&mut column_arg) {
+            let closer = d < *best;
+            *best = if closer { d } else { *best };
+            *arg = if closer { i as u32 } else { *arg };
         }
         if img.valid[i] {
-            let mut best = (f32::INFINITY, 0);
-            for (j, &d) in row.iter().enumerate() {
-                if d < best.0 {
-                    best = (d, j);
-                }
+            let min = row.iter().copied().fold(f32::INFINITY, f32::min);
+            if let Some(j) = row.iter().position(|&d| d == min) {
+                overlapped_pixels += close(i, j, min) as usize;
             }
-            overlapped_pixels += close(i, best.1, best.0) as usize;
         }
     }
     let overlapped_points = (0..kp)
-        .filter(|&j| pcd.valid[j] && close(column_arg[j], j, column_best[j]))
+        .filter(|&j| pcd.valid[j] && close(column_arg[j] as usize, j, column_best[j]))
         .count();
     (overlapped_pixels, overlapped_points)
 }
@@ -556,9 +600,12 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
 /// The bilateral patch-pair overlaps of all three levels (§6.5), without the dense
 /// nodes × N₃ × members search: per level, the candidate pairs are the (image patch, point
 /// patch) pairs, both valid, whose centres are closer than R_img + R_pcd + radius_3d (expanded
-/// squared distance, then sqrt); only those get the nearest-member search. No other pair can
-/// have an overlapped member, since any valid pixel and valid point of it are then ≥ radius_3d
-/// apart (tests/model_matching.rs checks this against the dense search).
+/// squared distance, then sqrt). A candidate then gets the nearest-member search only if some
+/// valid pixel lies within reach of the point patch's bounding box ([`pre_test_reach2`], an
+/// O(members) test that rejects most candidates of the coarse levels). Neither filter drops a
+/// pair with overlap: a pixel is overlapped only with a valid point closer than radius_3d, which
+/// both tests keep (with a bound on float32 rounding); tests/model_matching.rs checks the result
+/// against the dense search over every pair of valid patches.
 ///
 /// `point_patches` is the partition of the level-0 cloud (§6.4) and `camera` those points moved
 /// by the transform and projected. Pairs with both ratios > 0 are returned level by level, and
@@ -637,6 +684,19 @@ pub fn patch_overlaps(
         .map(|(m, &valid)| valid.then(|| m.sphere()).flatten())
         .collect();
 
+    let point_bounds: Vec<Option<([f32; 3], [f32; 3])>> =
+        point_members.iter().map(Members::bounds).collect();
+    let point_norm = point_members
+        .iter()
+        .map(Members::max_norm)
+        .fold(0f32, f32::max);
+    let pixel_norm = (0..depth.points.len())
+        .filter(|&p| depth.valid[p])
+        .map(|p| sq_norm(&depth.points[p]))
+        .fold(0f32, f32::max)
+        .sqrt();
+    let reach2 = pre_test_reach2(radii.radius_3d, point_norm.max(pixel_norm));
+
     let mut overlaps = Vec::new();
     for level in &image.levels {
         let image_members: Vec<Members> = (0..level.num_patches())
@@ -666,6 +726,12 @@ pub fn patch_overlaps(
             .par_iter()
             .filter_map(|&(i, j)| {
                 let (img, pcd) = (&image_members[i], &point_members[j]);
+                // Most candidates of the coarse levels have no valid pixel near the point
+                // patch at all: an O(members) test instead of the O(members × K_p) search.
+                let bounds = point_bounds[j].as_ref()?;
+                if !img.any_near(bounds, reach2) {
+                    return None;
+                }
                 let (ov_img, ov_pcd) = pair_overlap(img, pcd, radii);
                 let ratio_image = ov_img as f32 / img.valid_count as f32;
                 let ratio_points = ov_pcd as f32 / pcd.valid_count as f32;
