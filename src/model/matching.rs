@@ -9,7 +9,11 @@
 //! - **top-k tie rule**: among equal values the lower index ranks first (PyTorch's CPU `topk`
 //!   leaves ties unspecified); k larger than the candidates available is clamped to their count,
 //!   where the reference would fail (docs/method/13-differences.md §15);
-//! - empty inputs (no valid node on a side, no coarse pair) give empty outputs.
+//! - empty inputs (no valid node on a side, no coarse pair) give empty outputs;
+//! - dot products are f32: the coarse ones through the engine's GEMM, the fine ones as
+//!   sequential sums; their summation order differs from PyTorch's, so decisions within a few
+//!   ulps of a tie or a threshold may differ from the reference (the fixture of
+//!   fixtures/reference/gen_matching.py is checked to have none).
 
 use std::fmt;
 

@@ -14,6 +14,17 @@
 //!   row-major within a level (docs/method/05-patch-pyramid.md);
 //! - point-patch padding (index N₀) sits at [`SENTINEL`] in 3D and in the image.
 //!
+//! Where SPEC.md leaves the arithmetic open, or where this port differs from the reference:
+//! - patch radii use direct differences, the centre test and the nearest-member search the
+//!   expanded ‖a‖² − 2⟨a, b⟩ + ‖b‖² (clamped at 0) that §15 names for the candidate test; the
+//!   pixel test uses direct differences;
+//! - point patches come from [`partition_points`](crate::geometry::partition_points), whose
+//!   nearest-node rule uses exact distances (f64) instead of the reference's float32 expanded
+//!   formula (§15): only near-ties between two nodes can differ, and one exact rule shared with
+//!   the data side is worth more than copying a rounding artefact;
+//! - overlaps are computed only for pairs that can have any (see [`patch_overlaps`]), with the
+//!   same result as the reference's search over all pairs.
+//!
 //! Image patches carry no validity of their own: member validity is the depth's, read through
 //! [`ImagePatches::node_validity`]; without a depth map there are no 3D pixels, so only the
 //! overlaps are impossible and every image node counts as valid for coarse matching.
@@ -601,7 +612,7 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
 /// nodes × N₃ × members search: per level, the candidate pairs are the (image patch, point
 /// patch) pairs, both valid, whose centres are closer than R_img + R_pcd + radius_3d (expanded
 /// squared distance, then sqrt). A candidate then gets the nearest-member search only if some
-/// valid pixel lies within reach of the point patch's bounding box ([`pre_test_reach2`], an
+/// valid pixel lies within reach of the point patch's bounding box (`pre_test_reach2`, an
 /// O(members) test that rejects most candidates of the coarse levels). Neither filter drops a
 /// pair with overlap: a pixel is overlapped only with a valid point closer than radius_3d, which
 /// both tests keep (with a bound on float32 rounding); tests/model_matching.rs checks the result
