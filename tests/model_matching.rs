@@ -269,6 +269,20 @@ fn no_depth_means_no_overlap_and_valid_nodes_only_without_a_map() {
     assert!(patch_overlaps(&s.patches, &small, &pp, &camera, RADII).is_err());
 }
 
+#[test]
+fn a_cloud_out_of_reach_has_no_candidate_pair() {
+    let s = scene(4, 0.1);
+    let depth = back_project(&s.depth_mm, 48, 64, s.k).unwrap();
+    let pp = partition_points(&s.points, &s.nodes, 128).unwrap();
+    let mut far = s.transform;
+    far[11] += 50.0; // 50 m further along the optical axis
+    let camera = project_points(&s.points, &far, s.k).unwrap();
+    assert!(patch_overlaps(&s.patches, &depth, &pp, &camera, RADII)
+        .unwrap()
+        .is_empty());
+    assert!(dense_overlaps(&s, &depth, &pp, &camera).is_empty());
+}
+
 /// `rows × cols` features, multiples of 1/64 in [−1, 1]: exact dot products.
 fn dyadic(rng: &mut SplitMix64, rows: usize, cols: usize, levels: usize) -> Tensor {
     let data = (0..rows * cols)
