@@ -119,6 +119,20 @@ fn top_k(
     top.into_iter().map(|(_, i)| i).collect()
 }
 
+/// The rows `rows` of a checked `[n, c]` tensor as a `[rows.len(), c]` tensor; row n (the
+/// point sentinel) is zero.
+fn gather(t: &Tensor, rows: impl ExactSizeIterator<Item = usize>) -> Tensor {
+    let c = t.shape()[1];
+    let len = rows.len();
+    let mut data = vec![0f32; len * c];
+    for (out, r) in data.chunks_exact_mut(c.max(1)).zip(rows) {
+        if let Some(row) = t.data().get(r * c..(r + 1) * c) {
+            out.copy_from_slice(row);
+        }
+    }
+    Tensor::new(&[len, c], data).expect("len × c values")
+}
+
 /// One coarse correspondence: an image node (with its level's offset) and a point node.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CoarsePair {
@@ -155,17 +169,8 @@ pub fn coarse_matching(
     if rows.is_empty() || cols.is_empty() {
         return Ok(Vec::new());
     }
-    let gather = |t: &Tensor, idx: &[usize]| {
-        let data: Vec<f32> = idx
-            .iter()
-            .flat_map(|&i| t.data()[i * d..(i + 1) * d].iter().copied())
-            .collect();
-        Tensor::new(&[idx.len(), d], data)
-    };
-    let (f, g) = (
-        gather(image_nodes, &rows).expect("rows × d values"),
-        gather(point_nodes, &cols).expect("cols × d values"),
-    );
+    let f = gather(image_nodes, rows.iter().copied());
+    let g = gather(point_nodes, cols.iter().copied());
     let similarity =
         autodiff::ops::matmul::matmul(&f, &g, false, true).expect("[rows, d] · [cols, d]ᵀ");
     let (m, n) = (rows.len(), cols.len());
@@ -301,14 +306,12 @@ pub fn fine_matching(
             let points = point_patches.row(node);
             let mask = &point_patches.mask[node * width..(node + 1) * width];
             let kp = points.len();
-            let score: Vec<f32> = pixels
-                .iter()
-                .flat_map(|&p| {
-                    points
-                        .iter()
-                        .map(move |&q| 0.5 * (1.0 + dot(pixel_row(p), point_row(q))))
-                })
-                .collect();
+            // One GEMM per pair: [P, c] · [K_p, c]ᵀ (the sentinel rows are zero).
+            let f = gather(pixel_features, pixels.iter().map(|&p| p as usize));
+            let g = gather(point_features, points.iter().map(|&q| q as usize));
+            let cosines =
+                autodiff::ops::matmul::matmul(&f, &g, false, true).expect("[P, c] · [K_p, c]ᵀ");
+            let score: Vec<f32> = cosines.data().iter().map(|&d| 0.5 * (1.0 + d)).collect();
             let higher = |a: f32, b: f32| a > b;
             let mut in_row = vec![false; score.len()];
             for i in 0..pixels.len() {
@@ -324,6 +327,8 @@ pub fn fine_matching(
                         let w = image.width as u32;
                         out.push((
                             p as u64 * n0 as u64 + q as u64,
+                            // Recomputed in one fixed order: a key found in several
+                            // pairs gets the same score whichever copy survives.
                             FineMatch {
                                 pixel: [p / w, p % w],
                                 point: q,
