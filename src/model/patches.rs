@@ -34,6 +34,7 @@ use std::fmt;
 
 use rayon::prelude::*;
 
+use super::preset::Preset;
 use crate::geometry::{BackProjection, PointPatches};
 
 /// Depth map values are millimetres; the model divides by this.
@@ -340,6 +341,15 @@ impl ImagePatches {
         })
     }
 
+    /// The patches of a preset's input size and coarse grid.
+    pub fn for_preset(preset: &Preset) -> Result<Self, PatchError> {
+        Self::new(
+            preset.image.height,
+            preset.image.width,
+            preset.image.coarse_grid,
+        )
+    }
+
     /// Image nodes over the three levels (1008 for a 24×32 grid).
     pub fn num_nodes(&self) -> usize {
         self.levels.iter().map(PatchLevel::num_patches).sum()
@@ -417,6 +427,16 @@ pub struct PatchOverlap {
 pub struct OverlapRadii {
     pub radius_3d: f32,
     pub radius_2d: f32,
+}
+
+impl OverlapRadii {
+    /// The ground-truth matching radii of a preset's losses.
+    pub fn for_preset(preset: &Preset) -> Self {
+        OverlapRadii {
+            radius_3d: preset.loss.matching_radius_3d,
+            radius_2d: preset.loss.matching_radius_2d,
+        }
+    }
 }
 
 /// A patch's bounding sphere over its valid members (§6.5 step 1).
@@ -765,8 +785,11 @@ mod tests {
 
     #[test]
     fn patches_sample_even_pixels_level_by_level() {
-        let p = ImagePatches::new(480, 640, [24, 32]).unwrap();
+        let preset = Preset::load("paper-7scenes").unwrap();
+        let p = ImagePatches::for_preset(&preset).unwrap();
         assert_eq!(p.num_nodes(), 1008);
+        let radii = OverlapRadii::for_preset(&preset);
+        assert_eq!((radii.radius_3d, radii.radius_2d), (0.0375, 8.0));
         let sizes: Vec<_> = p.levels.iter().map(|l| l.patch_size).collect();
         assert_eq!(sizes, [100, 400, 1600]);
         let offsets: Vec<_> = p.levels.iter().map(|l| l.node_offset).collect();
