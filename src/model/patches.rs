@@ -14,14 +14,27 @@
 //!   row-major within a level (docs/method/05-patch-pyramid.md);
 //! - point-patch padding (index N₀) sits at [`SENTINEL`] in 3D and in the image.
 //!
+//! Where SPEC.md leaves the arithmetic open, or where this port differs from the reference:
+//! - patch radii use direct differences, the centre test and the nearest-member search the
+//!   expanded ‖a‖² − 2⟨a, b⟩ + ‖b‖² (clamped at 0) that §15 names for the candidate test; the
+//!   pixel test uses direct differences;
+//! - point patches come from [`partition_points`](crate::geometry::partition_points), whose
+//!   nearest-node rule uses exact distances (f64) instead of the reference's float32 expanded
+//!   formula (§15): only near-ties between two nodes can differ, and one exact rule shared with
+//!   the data side is worth more than copying a rounding artefact;
+//! - overlaps are computed only for pairs that can have any (see [`patch_overlaps`]), with the
+//!   same result as the reference's search over all pairs.
+//!
 //! Image patches carry no validity of their own: member validity is the depth's, read through
 //! [`ImagePatches::node_validity`]; without a depth map there are no 3D pixels, so only the
 //! overlaps are impossible and every image node counts as valid for coarse matching.
 
+use std::collections::HashSet;
 use std::fmt;
 
 use rayon::prelude::*;
 
+use super::preset::Preset;
 use crate::geometry::{BackProjection, PointPatches};
 
 /// Depth map values are millimetres; the model divides by this.
@@ -328,6 +341,15 @@ impl ImagePatches {
         })
     }
 
+    /// The patches of a preset's input size and coarse grid.
+    pub fn for_preset(preset: &Preset) -> Result<Self, PatchError> {
+        Self::new(
+            preset.image.height,
+            preset.image.width,
+            preset.image.coarse_grid,
+        )
+    }
+
     /// Image nodes over the three levels (1008 for a 24×32 grid).
     pub fn num_nodes(&self) -> usize {
         self.levels.iter().map(PatchLevel::num_patches).sum()
@@ -407,6 +429,16 @@ pub struct OverlapRadii {
     pub radius_2d: f32,
 }
 
+impl OverlapRadii {
+    /// The ground-truth matching radii of a preset's losses.
+    pub fn for_preset(preset: &Preset) -> Self {
+        OverlapRadii {
+            radius_3d: preset.loss.matching_radius_3d,
+            radius_2d: preset.loss.matching_radius_2d,
+        }
+    }
+}
+
 /// A patch's bounding sphere over its valid members (§6.5 step 1).
 #[derive(Debug, Clone, Copy)]
 struct Sphere {
@@ -443,30 +475,112 @@ fn sphere(members: impl Iterator<Item = ([f32; 3], bool)> + Clone) -> Option<Sph
     })
 }
 
-/// A patch's members gathered for the pair search.
+/// A patch's members as the pair search sees them (structure of arrays, member order kept).
+///
+/// An invalid member whose 3D point equals an earlier invalid member's is left out: its
+/// squared distance to every member of the other side equals the earlier one's, so it is never
+/// the *first* nearest member, and an invalid member is never counted. This drops all but one
+/// of the pixels without depth (all at the origin) and all but one point-patch padding column
+/// (all at [`SENTINEL`]), which is most of the search for sparse patches, and changes no result.
 struct Members {
-    points: Vec<[f32; 3]>,
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
     sq: Vec<f32>,
-    pixels: Vec<[f32; 2]>,
+    /// Pixel (row, col) of each member.
+    row: Vec<f32>,
+    col: Vec<f32>,
     valid: Vec<bool>,
     valid_count: usize,
 }
 
 impl Members {
-    fn new(points: Vec<[f32; 3]>, pixels: Vec<[f32; 2]>, valid: Vec<bool>) -> Self {
-        Members {
-            sq: points.iter().map(sq_norm).collect(),
-            valid_count: valid.iter().filter(|&&v| v).count(),
-            points,
-            pixels,
-            valid,
+    fn new(members: impl Iterator<Item = ([f32; 3], [f32; 2], bool)>) -> Self {
+        let mut m = Members {
+            x: Vec::new(),
+            y: Vec::new(),
+            z: Vec::new(),
+            sq: Vec::new(),
+            row: Vec::new(),
+            col: Vec::new(),
+            valid: Vec::new(),
+            valid_count: 0,
+        };
+        let mut invalid_seen: HashSet<[u32; 3]> = HashSet::new();
+        for (p, pixel, valid) in members {
+            if !valid && !invalid_seen.insert(p.map(f32::to_bits)) {
+                continue;
+            }
+            m.x.push(p[0]);
+            m.y.push(p[1]);
+            m.z.push(p[2]);
+            m.sq.push(sq_norm(&p));
+            m.row.push(pixel[0]);
+            m.col.push(pixel[1]);
+            m.valid.push(valid);
+            m.valid_count += valid as usize;
         }
+        m
+    }
+
+    fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    fn point(&self, i: usize) -> [f32; 3] {
+        [self.x[i], self.y[i], self.z[i]]
+    }
+
+    fn sphere(&self) -> Option<Sphere> {
+        sphere((0..self.len()).map(|i| (self.point(i), self.valid[i])))
+    }
+
+    /// Axis-aligned bounds (min, max) of the valid members.
+    fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
+        (0..self.len())
+            .filter(|&i| self.valid[i])
+            .fold(None, |b, i| {
+                let p = self.point(i);
+                let (lo, hi) = b.unwrap_or((p, p));
+                Some((
+                    std::array::from_fn(|a| lo[a].min(p[a])),
+                    std::array::from_fn(|a| hi[a].max(p[a])),
+                ))
+            })
+    }
+
+    /// Largest ‖p‖ over the valid members (0 without any).
+    fn max_norm(&self) -> f32 {
+        (0..self.len())
+            .filter(|&i| self.valid[i])
+            .map(|i| self.sq[i])
+            .fold(0f32, f32::max)
+            .sqrt()
+    }
+
+    /// Whether a valid member lies within squared distance `reach2` of the box `bounds`.
+    fn any_near(&self, bounds: &([f32; 3], [f32; 3]), reach2: f32) -> bool {
+        let (lo, hi) = bounds;
+        (0..self.len()).any(|i| {
+            let p = self.point(i);
+            let gap: [f32; 3] = std::array::from_fn(|a| (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0));
+            self.valid[i] && sq_norm(&gap) < reach2
+        })
     }
 }
 
-fn pixel_distance(a: [f32; 2], b: [f32; 2]) -> f32 {
-    let (dr, dc) = (a[0] - b[0], a[1] - b[1]);
-    (dr * dr + dc * dc).sqrt()
+/// The squared reach of the exact pre-test of a candidate pair. A pixel x can only be
+/// overlapped if d̂ = `pair_d2`(x, y) < radius_3d² (up to the sqrt's rounding, 2u) for some valid
+/// point y; d̂ errs from the true ‖x − y‖² by at most ~5u·(‖x‖ + ‖y‖)² (u = 2⁻²⁴: three roundings
+/// in each of ‖x‖², ⟨x, y⟩, ‖y‖², one in each of the two sums), so the true distance, and with
+/// it the distance to the point patch's bounding box, is below √(radius_3d²(1 + 2u) + 8u·B) with
+/// B = (2·`max_norm` + radius_3d)² ≥ (‖x‖ + ‖y‖)²; the last factor covers the rounding of the
+/// f32 box distance itself. `max_norm` bounds ‖x‖ over the valid pixels and ‖y‖ over the valid
+/// points.
+fn pre_test_reach2(radius_3d: f32, max_norm: f32) -> f32 {
+    let u = f32::EPSILON / 2.0;
+    let b = (2.0 * max_norm + radius_3d).powi(2);
+    (radius_3d * radius_3d * (1.0 + 2.0 * u) + 8.0 * u * b) * (1.0 + 8.0 * u)
 }
 
 /// §6.5 steps 3–5 for one pair: with d²ᵢⱼ = [`pair_d2`](image member i, point member j), each
@@ -475,39 +589,41 @@ fn pixel_distance(a: [f32; 2], b: [f32; 2]) -> f32 {
 /// overlapped when both ends are valid, the 3D distance is < radius_3d and the pixel distance
 /// < radius_2d. Returns (overlapped pixels, overlapped points).
 fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, usize) {
-    let kp = pcd.points.len();
+    let kp = pcd.len();
     let mut column_best = vec![f32::INFINITY; kp];
-    let mut column_arg = vec![0usize; kp];
+    let mut column_arg = vec![0u32; kp];
     let mut row = vec![0f32; kp];
-    let mut overlapped_pixels = 0;
     let close = |i: usize, j: usize, d2: f32| {
+        let (dr, dc) = (img.row[i] - pcd.row[j], img.col[i] - pcd.col[j]);
         img.valid[i]
             && pcd.valid[j]
             && d2.sqrt() < radii.radius_3d
-            && pixel_distance(img.pixels[i], pcd.pixels[j]) < radii.radius_2d
+            && (dr * dr + dc * dc).sqrt() < radii.radius_2d
     };
-    for i in 0..img.points.len() {
-        let (x, sx) = (&img.points[i], img.sq[i]);
+    let mut overlapped_pixels = 0;
+    // Every loop below is branch-free over j so that it vectorises; the values are those of
+    // `pair_d2`, element-wise in the same order.
+    for i in 0..img.len() {
+        let (x, sx) = (img.point(i), img.sq[i]);
         for (j, r) in row.iter_mut().enumerate() {
-            *r = pair_d2(sx, x, pcd.sq[j], &pcd.points[j]);
+            let dot = x[0] * pcd.x[j] + x[1] * pcd.y[j] + x[2] * pcd.z[j];
+            *r = (sx - 2.0 * dot + pcd.sq[j]).max(0.0);
         }
-        // Strict < keeps the first minimum, on both axes.
-        let mut best = (f32::INFINITY, 0);
-        for (j, &d) in row.iter().enumerate() {
-            if d < best.0 {
-                best = (d, j);
-            }
-            if d < column_best[j] {
-                column_best[j] = d;
-                column_arg[j] = i;
-            }
+        // Strict < keeps the first minimum of each column.
+        for ((&d, best), arg) in row.iter().zip(&mut column_best).zip(&mut column_arg) {
+            let closer = d < *best;
+            *best = if closer { d } else { *best };
+            *arg = if closer { i as u32 } else { *arg };
         }
-        if close(i, best.1, best.0) {
-            overlapped_pixels += 1;
+        if img.valid[i] {
+            let min = row.iter().copied().fold(f32::INFINITY, f32::min);
+            if let Some(j) = row.iter().position(|&d| d == min) {
+                overlapped_pixels += close(i, j, min) as usize;
+            }
         }
     }
     let overlapped_points = (0..kp)
-        .filter(|&j| close(column_arg[j], j, column_best[j]))
+        .filter(|&j| pcd.valid[j] && close(column_arg[j] as usize, j, column_best[j]))
         .count();
     (overlapped_pixels, overlapped_points)
 }
@@ -515,9 +631,12 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
 /// The bilateral patch-pair overlaps of all three levels (§6.5), without the dense
 /// nodes × N₃ × members search: per level, the candidate pairs are the (image patch, point
 /// patch) pairs, both valid, whose centres are closer than R_img + R_pcd + radius_3d (expanded
-/// squared distance, then sqrt); only those get the nearest-member search. No other pair can
-/// have an overlapped member, since any valid pixel and valid point of it are then ≥ radius_3d
-/// apart (tests/model_matching.rs checks this against the dense search).
+/// squared distance, then sqrt). A candidate then gets the nearest-member search only if some
+/// valid pixel lies within reach of the point patch's bounding box (`pre_test_reach2`, an
+/// O(members) test that rejects most candidates of the coarse levels). Neither filter drops a
+/// pair with overlap: a pixel is overlapped only with a valid point closer than radius_3d, which
+/// both tests keep (with a bound on float32 rounding); tests/model_matching.rs checks the result
+/// against the dense search over every pair of valid patches.
 ///
 /// `point_patches` is the partition of the level-0 cloud (§6.4) and `camera` those points moved
 /// by the transform and projected. Pairs with both ratios > 0 are returned level by level, and
@@ -581,39 +700,48 @@ pub fn patch_overlaps(
         .map(|node| {
             let row = point_patches.row(node);
             let mask = &point_patches.mask[node * width..(node + 1) * width];
-            let (points, pixels) = row
-                .iter()
-                .map(|&i| match camera.points.get(i as usize) {
-                    Some(&p) => (p, camera.pixels[i as usize]),
-                    None => ([SENTINEL; 3], [SENTINEL; 2]),
-                })
-                .unzip();
-            Members::new(points, pixels, mask.to_vec())
+            Members::new(row.iter().zip(mask).map(|(&i, &valid)| {
+                let i = i as usize;
+                match camera.points.get(i) {
+                    Some(&p) => (p, camera.pixels[i], valid),
+                    None => ([SENTINEL; 3], [SENTINEL; 2], valid),
+                }
+            }))
         })
         .collect();
     let point_spheres: Vec<Option<Sphere>> = point_members
         .iter()
         .zip(&point_patches.node_valid)
-        .map(|(m, &valid)| {
-            valid
-                .then(|| sphere(m.points.iter().copied().zip(m.valid.iter().copied())))
-                .flatten()
-        })
+        .map(|(m, &valid)| valid.then(|| m.sphere()).flatten())
         .collect();
+
+    let point_bounds: Vec<Option<([f32; 3], [f32; 3])>> =
+        point_members.iter().map(Members::bounds).collect();
+    let point_norm = point_members
+        .iter()
+        .map(Members::max_norm)
+        .fold(0f32, f32::max);
+    let pixel_norm = (0..depth.points.len())
+        .filter(|&p| depth.valid[p])
+        .map(|p| sq_norm(&depth.points[p]))
+        .fold(0f32, f32::max)
+        .sqrt();
+    let reach2 = pre_test_reach2(radii.radius_3d, point_norm.max(pixel_norm));
 
     let mut overlaps = Vec::new();
     for level in &image.levels {
-        let image_spheres: Vec<Option<Sphere>> = (0..level.num_patches())
+        let image_members: Vec<Members> = (0..level.num_patches())
             .into_par_iter()
             .map(|patch| {
-                sphere(
-                    level
-                        .patch(patch)
-                        .iter()
-                        .map(|&p| (depth.points[p as usize], depth.valid[p as usize])),
-                )
+                Members::new(level.patch(patch).iter().map(|&p| {
+                    let p = p as usize;
+                    let pixel = [(p / image.width) as f32, (p % image.width) as f32];
+                    (depth.points[p], pixel, depth.valid[p])
+                }))
             })
             .collect();
+        let image_spheres: Vec<Option<Sphere>> =
+            image_members.par_iter().map(Members::sphere).collect();
         let candidates: Vec<(usize, usize)> = image_spheres
             .iter()
             .enumerate()
@@ -628,20 +756,14 @@ pub fn patch_overlaps(
         let found: Vec<PatchOverlap> = candidates
             .par_iter()
             .filter_map(|&(i, j)| {
-                let pixels = level.patch(i);
-                let img = Members::new(
-                    pixels.iter().map(|&p| depth.points[p as usize]).collect(),
-                    pixels
-                        .iter()
-                        .map(|&p| {
-                            let p = p as usize;
-                            [(p / image.width) as f32, (p % image.width) as f32]
-                        })
-                        .collect(),
-                    pixels.iter().map(|&p| depth.valid[p as usize]).collect(),
-                );
-                let pcd = &point_members[j];
-                let (ov_img, ov_pcd) = pair_overlap(&img, pcd, radii);
+                let (img, pcd) = (&image_members[i], &point_members[j]);
+                // Most candidates of the coarse levels have no valid pixel near the point
+                // patch at all: an O(members) test instead of the O(members × K_p) search.
+                let bounds = point_bounds[j].as_ref()?;
+                if !img.any_near(bounds, reach2) {
+                    return None;
+                }
+                let (ov_img, ov_pcd) = pair_overlap(img, pcd, radii);
                 let ratio_image = ov_img as f32 / img.valid_count as f32;
                 let ratio_points = ov_pcd as f32 / pcd.valid_count as f32;
                 (ratio_image > 0.0 && ratio_points > 0.0).then_some(PatchOverlap {
@@ -663,8 +785,11 @@ mod tests {
 
     #[test]
     fn patches_sample_even_pixels_level_by_level() {
-        let p = ImagePatches::new(480, 640, [24, 32]).unwrap();
+        let preset = Preset::load("paper-7scenes").unwrap();
+        let p = ImagePatches::for_preset(&preset).unwrap();
         assert_eq!(p.num_nodes(), 1008);
+        let radii = OverlapRadii::for_preset(&preset);
+        assert_eq!((radii.radius_3d, radii.radius_2d), (0.0375, 8.0));
         let sizes: Vec<_> = p.levels.iter().map(|l| l.patch_size).collect();
         assert_eq!(sizes, [100, 400, 1600]);
         let offsets: Vec<_> = p.levels.iter().map(|l| l.node_offset).collect();
