@@ -102,7 +102,7 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
         .forward(tape, weights, fused.image)
         .map_err(engine)?;
     times.patch_pyramid = lap(&mut clock);
-    let patches = ImagePatches::new(h, w, p.image.coarse_grid).map_err(ModelError::Patches)?;
+    let patches = ImagePatches::for_preset(p).map_err(ModelError::Patches)?;
     let point_patches = partition_points(
         &pair.graph.points[0],
         &pair.graph.points[3],
@@ -179,10 +179,7 @@ pub fn forward_train(
     let cfg = &model.preset.loss;
     let camera = project_points(&pair.graph.points[0], &transform, pair.intrinsics)
         .map_err(ModelError::Patches)?;
-    let radii = OverlapRadii {
-        radius_3d: cfg.matching_radius_3d,
-        radius_2d: cfg.matching_radius_2d,
-    };
+    let radii = OverlapRadii::for_preset(&model.preset);
     let overlaps = patch_overlaps(&f.patches, depth, &f.point_patches, &camera, radii)
         .map_err(ModelError::Patches)?;
     let Some(coarse) =
@@ -322,11 +319,7 @@ pub fn forward_eval(
         (Some(t), Some(depth)) => {
             let camera = project_points(&pair.graph.points[0], &t, pair.intrinsics)
                 .map_err(ModelError::Patches)?;
-            let cfg = &model.preset.loss;
-            let radii = OverlapRadii {
-                radius_3d: cfg.matching_radius_3d,
-                radius_2d: cfg.matching_radius_2d,
-            };
+            let radii = OverlapRadii::for_preset(&model.preset);
             Some(
                 patch_overlaps(&f.patches, depth, &f.point_patches, &camera, radii)
                     .map_err(ModelError::Patches)?,

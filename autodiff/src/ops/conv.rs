@@ -447,7 +447,7 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
                 at += s.o * depth;
                 let beta = if gi == 0 { Accum::Replace } else { Accum::Add };
                 let win = s.window(block, group, r0, r1);
-                faer::linalg::matmul::matmul(accm.as_mut(), beta, wg, win, 1.0f32, Par::Seq);
+                super::matmul::faer_seq(accm.as_mut(), beta, wg, win);
             }
             // Back to channel-major with the bias, 16 pixels × 16 channels at a time through a
             // local tile.
@@ -521,7 +521,7 @@ fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
                         at += s.o * depth;
                         let dst = MatMut::from_row_major_slice_mut(dwg, s.o, depth);
                         let win = s.window(&block, group, r0, r1).transpose();
-                        faer::linalg::matmul::matmul(dst, Accum::Add, gv, win, 1.0f32, Par::Seq);
+                        super::matmul::faer_seq(dst, Accum::Add, gv, win);
                     }
                     (dw, wide, block)
                 },

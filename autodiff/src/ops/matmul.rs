@@ -98,6 +98,31 @@ fn split_for(dst: &MatMut<'_, f32>, a: &MatRef<'_, f32>, b: &MatRef<'_, f32>) ->
     }
 }
 
+/// faer's AVX-512 kernels return with the upper halves of the vector registers dirty, and until
+/// a `vzeroupper` every later legacy-SSE instruction on that core (the engine's compiled f32 code,
+/// libm's `expf`) pays a state-transition penalty: an `exp` after a GEMM ran 20× slower (softmax
+/// on attention scores 4 → 100 ms). Every faer product here is followed by this.
+#[inline]
+pub(crate) fn clear_upper_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        unsafe fn zero_upper() {
+            std::arch::x86_64::_mm256_zeroupper()
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU has AVX (checked just above).
+            unsafe { zero_upper() }
+        }
+    }
+}
+
+/// A sequential faer product `dst (+)= a · b`, leaving the vector state clean.
+pub(crate) fn faer_seq(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, Par::Seq);
+    clear_upper_state();
+}
+
 /// `dst (+)= a · b` with an explicit parallelism: sequential faer, or one of the [`Split`]s
 /// over the rayon threads.
 pub fn gemm_with(
@@ -113,11 +138,14 @@ pub fn gemm_with(
         Accum::Replace
     };
     if par == Par::Seq {
-        faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, Par::Seq);
+        faer_seq(dst, beta, a, b);
         return;
     }
     match split_for(&dst, &a, &b) {
-        Split::FaerParallel => faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par),
+        Split::FaerParallel => {
+            faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par);
+            rayon::broadcast(|_| clear_upper_state());
+        }
         Split::Bands => bands(dst, beta, a, b),
         Split::TransposedBands => transposed_bands(dst, beta, a, b),
         Split::Tiles => tiles(dst, beta, a, b),
@@ -146,12 +174,12 @@ fn depth_parts(mut dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Mat
             scope.spawn(move |_| {
                 let part = MatMut::from_row_major_slice_mut(buf, m, n);
                 let (ap, bp) = (a.subcols(k0, kk), b.subrows(k0, kk));
-                faer::linalg::matmul::matmul(part, Accum::Replace, ap, bp, 1.0f32, Par::Seq);
+                faer_seq(part, Accum::Replace, ap, bp);
             });
         }
         let (k0, kk) = slice(0);
         let (ap, bp) = (a.subcols(k0, kk), b.subrows(k0, kk));
-        faer::linalg::matmul::matmul(dst.as_mut(), beta, ap, bp, 1.0f32, Par::Seq);
+        faer_seq(dst.as_mut(), beta, ap, bp);
     });
     for buf in partials {
         let part = MatRef::from_row_major_slice(&buf, m, n);
@@ -163,9 +191,7 @@ fn depth_parts(mut dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Mat
 /// One band of dst per thread (rows, or columns when dst is wider than tall), sequential faer.
 fn bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
     let threads = rayon::current_num_threads();
-    let seq = |d: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>| {
-        faer::linalg::matmul::matmul(d, beta, a, b, 1.0f32, Par::Seq)
-    };
+    let seq = |d: MatMut<'_, f32>, a: MatRef<'_, f32>, b: MatRef<'_, f32>| faer_seq(d, beta, a, b);
     if dst.nrows() >= dst.ncols() {
         let rows = dst.nrows().div_ceil(threads);
         dst.par_row_chunks_mut(rows).enumerate().for_each(|(i, d)| {
@@ -202,7 +228,7 @@ fn transposed_bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Ma
                 let panel = MatRef::from_row_major_slice(panel, d.nrows(), k);
                 let step = if k0 == 0 { beta } else { Accum::Add };
                 let bk = b.subrows(k0, k);
-                faer::linalg::matmul::matmul(d.as_mut(), step, panel, bk, 1.0f32, Par::Seq);
+                faer_seq(d.as_mut(), step, panel, bk);
             }
             crate::pool::recycle(buf);
         });
@@ -245,7 +271,7 @@ fn tiles(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f3
                 let k = TILE_DEPTH.min(depth - k0);
                 let step = if k0 == 0 { beta } else { Accum::Add };
                 let (at, bt) = (a.submatrix(i0, k0, m, k), b.submatrix(k0, j0, k, n));
-                faer::linalg::matmul::matmul(tile.as_mut(), step, at, bt, 1.0f32, Par::Seq);
+                faer_seq(tile.as_mut(), step, at, bt);
             }
         });
 }

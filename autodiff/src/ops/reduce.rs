@@ -210,6 +210,21 @@ pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
     let (_, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
     let mut y = crate::pool::overwritten(x.numel());
+    if inner == 1 {
+        // The last axis (attention scores): each slice is one contiguous row.
+        per_outer(&mut y, n, n, |o, dst| {
+            let src = &d[o * n..(o + 1) * n];
+            let m = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+            let mut s = 0.0f32;
+            for (o, &v) in dst.iter_mut().zip(src) {
+                *o = (v - m).exp();
+                s += *o;
+            }
+            let inv = 1.0 / s;
+            dst.iter_mut().for_each(|o| *o *= inv);
+        });
+        return Ok(Tensor::from_parts(x.shape().to_vec(), y));
+    }
     per_outer(&mut y, n * inner, n * inner, |o, dst| {
         let src = &d[o * n * inner..(o + 1) * n * inner];
         for (i0, w) in lane_groups(inner) {
@@ -243,6 +258,16 @@ pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     let (_, n, inner) = split_axis(y.shape(), axis);
     let (yd, gd) = (y.data(), g.data());
     let mut dx = crate::pool::overwritten(y.numel());
+    if inner == 1 {
+        per_outer(&mut dx, n, n, |o, dst| {
+            let (yr, gr) = (&yd[o * n..(o + 1) * n], &gd[o * n..(o + 1) * n]);
+            let dot: f32 = yr.iter().zip(gr).map(|(y, g)| y * g).sum();
+            for ((d, &y), &g) in dst.iter_mut().zip(yr).zip(gr) {
+                *d = y * (g - dot);
+            }
+        });
+        return Tensor::from_parts(y.shape().to_vec(), dx);
+    }
     per_outer(&mut dx, n * inner, n * inner, |o, dst| {
         let base = o * n * inner;
         for (i0, w) in lane_groups(inner) {
