@@ -2,8 +2,9 @@
 //! matr against our PyTorch reference (`model_torch.py`: the classes of
 //! fixtures/reference/gen_model.py and the torch matching of gen_matching.py, float32, the same
 //! threads), on the same real pair: redkitchen frame 0's image and depth (resized to the preset's
-//! size) and the fragment of frames 0–24 fused in frame 0's camera at 2.5 cm, capped at 20 000
-//! points by a seeded shuffle, with its pyramid at the preset's default limits.
+//! size) and the fragment of frames 0–24 fused in frame 0's camera at 2.5 cm, capped at the
+//! preset's training cap (`point.max_points_train`) by a seeded shuffle, with its pyramid at the
+//! preset's default limits.
 //!
 //! Rows: each backbone forward (no tape) and forward + backward of sum(outputs); the whole model's
 //! `forward_eval` (matching, no PnP) and one training step (forward, both losses, backward). Best
@@ -29,7 +30,6 @@ use std::time::Instant;
 #[path = "../tests/shared_data/mod.rs"]
 mod shared_data;
 
-const CAP: usize = 20_000;
 const CHILD: &str = "MATR_BENCH_MODEL";
 
 fn preset_name() -> String {
@@ -77,13 +77,14 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
     let sequences = find_seven_scenes_sequences(root).map_err(|e| e.to_string())?;
     let sequence = sequences.first().ok_or("no sequence")?;
     let fragment = fuse_fragment(sequence, 0, (640, 480), None).map_err(|e| e.to_string())?;
+    let preset = Preset::load(&preset_name()).map_err(|e| e.to_string())?;
+    let cap = preset.point.max_points_train;
     let mut points = fragment.points;
     let full = points.len();
-    if points.len() > CAP {
+    if points.len() > cap {
         let order = matr::rng::SplitMix64::new(7351).permutation(points.len());
-        points = order[..CAP].iter().map(|&i| points[i]).collect();
+        points = order[..cap].iter().map(|&i| points[i]).collect();
     }
-    let preset = Preset::load(&preset_name()).map_err(|e| e.to_string())?;
     let frame = &sequence.frames[0];
     let image = image::open(&frame.colour).map_err(|e| e.to_string())?;
     let depth = DepthImage::read_png(&frame.depth).map_err(|e| e.to_string())?;
@@ -170,7 +171,7 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
     npz::write(out, &members).map_err(|e| e.to_string())?;
     let sizes: Vec<usize> = g.points.iter().map(Vec::len).collect();
     Ok(format!(
-        "fragment of {full} points capped at {CAP}, levels {sizes:?}; image {w}×{h}; {} sampled \
+        "fragment of {full} points capped at {cap}, levels {sizes:?}; image {w}×{h}; {} sampled \
          ground-truth pairs; {} overlapping patch pairs",
         samples.len(),
         step.overlaps.len()
