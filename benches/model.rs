@@ -13,7 +13,8 @@
 //! also print the time of each module. The reference's geometry (patches, overlaps, ground-truth
 //! pairs) is computed once by matr and given to both sides; matr's rows include computing it.
 //!
-//! Run: `cargo bench --bench model` (needs the shared data; the PyTorch side when .venv exists).
+//! Run: `cargo bench --bench model` (needs the shared data; the PyTorch side when .venv exists);
+//! `MATR_BENCH_ONLY=image` (or `point`, `model`) measures those rows only.
 
 use matr::data::loader::ground_truth_correspondences;
 use matr::data::prepare::fuse_fragment;
@@ -352,6 +353,9 @@ fn main() {
         ("model", "eval", "forward_eval (matching, no PnP)"),
         ("model", "train", "training step (losses, backward)"),
     ] {
+        if std::env::var("MATR_BENCH_ONLY").is_ok_and(|only| only != part) {
+            continue;
+        }
         let spec = format!("{part}:{mode}");
         let ours = measure(
             Command::new(std::env::current_exe().unwrap())

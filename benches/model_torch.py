@@ -11,7 +11,6 @@ Usage: model_torch.py image|point|model:eval|train INPUTS.npz RUNS THREADS
 """
 import json
 import os
-import resource
 import sys
 import time
 
@@ -108,6 +107,15 @@ def once():
     return (time.perf_counter() - start) * 1e3
 
 
+def peak_mib():
+    """VmHWM of this process (getrusage's ru_maxrss survives exec, so it would report the
+    parent bench's peak)."""
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 once()
 best = min(once() for _ in range(runs))
-print(f"{best:.1f} {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}")
+print(f"{best:.1f} {peak_mib():.0f}")
