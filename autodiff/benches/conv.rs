@@ -10,9 +10,11 @@ mod common;
 use autodiff::rng::SplitMix64;
 use autodiff::{Conv2d, ParamStore, Tape, Tensor};
 
-/// (key, x [N, C, H, W], out channels, kernel, stride, padding): the keys are shared with
-/// torch_ref.py, which lists the same shapes.
-const CASES: [(&str, [usize; 4], usize, usize, usize, usize); 7] = [
+/// (key, x [N, C, H, W], out channels, kernel, stride, padding).
+type Case = (&'static str, [usize; 4], usize, usize, usize, usize);
+
+/// The keys are shared with torch_ref.py, which lists the same shapes.
+const CASES: [Case; 7] = [
     ("e2_3x3_128_240x320", [1, 128, 240, 320], 128, 3, 1, 1),
     ("e1_7x7s2_1_480x640", [1, 1, 480, 640], 128, 7, 2, 3),
     ("e3a_3x3s2_128_240x320", [1, 128, 240, 320], 256, 3, 2, 1),

@@ -20,6 +20,9 @@ fn measured_peak_gflops(threads: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::*;
+        // The AVX-512 intrinsics are stable from Rust 1.89: this bench-only probe needs that
+        // toolchain, the crates themselves keep rust-version 1.85.
+        #[allow(clippy::incompatible_msrv)]
         #[target_feature(enable = "avx512f")]
         fn chains(iters: usize) -> f32 {
             let mut acc = [_mm512_set1_ps(0.0); 12];
