@@ -186,8 +186,22 @@ fn mismatching_files_are_refused_with_the_first_mismatch() {
     let no_config = dir.join("no-config.npz");
     edited(&good, &no_config, |m| m.retain(|(n, _)| n != "matr_config"));
     let e = load_err(&no_config, None);
-    assert!(e.contains("--preset"), "{e}");
-    Model::load(&no_config, Some("cpu")).expect("a converted checkpoint loads with --preset");
+    assert!(
+        e.contains("no-config.npz") && e.contains("its preset must be given"),
+        "{e}"
+    );
+    // The library names no flag; the commands do.
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_matr"))
+        .args(["info", "--weights"])
+        .arg(&no_config)
+        .output()
+        .unwrap();
+    let cli_err = String::from_utf8_lossy(&cli.stderr);
+    assert!(
+        !cli.status.success() && cli_err.contains("pass --preset NAME"),
+        "{cli_err}"
+    );
+    Model::load(&no_config, Some("cpu")).expect("a converted checkpoint loads with a preset");
 
     let truncated = dir.join("truncated.npz");
     let bytes = std::fs::read(&good).unwrap();

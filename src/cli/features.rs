@@ -8,7 +8,7 @@ use crate::data::sequence::read_pose_txt;
 use crate::geometry::{read_cloud, DepthImage};
 use crate::model::input::prepare;
 use crate::model::network::{forward_eval, forward_train};
-use crate::model::{npz, Model};
+use crate::model::npz;
 use autodiff::{Tape, Tensor, Var};
 use npyz::WriterBuilder;
 use std::path::PathBuf;
@@ -103,7 +103,7 @@ fn parse_limits(text: &str) -> Result<Vec<usize>, CliError> {
 pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     let k = super::parse_intrinsics(&args.intrinsics)?;
     let limits = args.limits.as_deref().map(parse_limits).transpose()?;
-    let model = Model::load(&args.weights, args.preset.as_deref())?;
+    let model = super::load_model(&args.weights, args.preset.as_deref())?;
     let limits = limits.unwrap_or_else(|| model.limits().to_vec());
     let image = image::open(&args.image).map_err(|e| format!("{}: {e}", args.image.display()))?;
     let depth = args

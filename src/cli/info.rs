@@ -18,7 +18,7 @@ pub struct InfoArgs {
 
 pub fn run(args: &InfoArgs) -> Result<(), CliError> {
     let model = match (&args.weights, &args.preset) {
-        (Some(path), preset) => Model::load(path, preset.as_deref())?,
+        (Some(path), preset) => super::load_model(path, preset.as_deref())?,
         (None, Some(preset)) => Model::new(&Preset::load(preset)?, 0),
         (None, None) => return Err("matr info needs --preset NAME or --weights FILE".into()),
     };

@@ -75,3 +75,19 @@ pub(crate) fn parse_intrinsics(text: &str) -> Result<crate::geometry::Intrinsics
     crate::geometry::Intrinsics::new(fx, fy, cx, cy)
         .map_err(|e| format!("--intrinsics {text:?}: {e}"))
 }
+
+/// `--weights FILE [--preset NAME]` loaded; a file that needs a preset is told to take `--preset`.
+pub(crate) fn load_model(
+    weights: &std::path::Path,
+    preset: Option<&str>,
+) -> Result<crate::model::Model, CliError> {
+    crate::model::Model::load(weights, preset).map_err(|e| match e {
+        crate::model::ModelError::NoConfig { path } => format!(
+            "{}: no '{}' entry (a converted checkpoint?): pass --preset NAME",
+            path.display(),
+            crate::model::weights::CONFIG_ENTRY
+        )
+        .into(),
+        other => other.into(),
+    })
+}

@@ -52,6 +52,11 @@ pub enum ModelError {
         path: PathBuf,
         problem: String,
     },
+    /// A weights file without its `matr_config` entry (e.g. a converted checkpoint) and no
+    /// preset given to read it with.
+    NoConfig {
+        path: PathBuf,
+    },
     /// An engine error inside a forward pass (names the op and shapes).
     Engine(autodiff::Error),
     Patches(patches::PatchError),
@@ -75,6 +80,12 @@ impl fmt::Display for ModelError {
             ModelError::Preset(e) => write!(f, "{e}"),
             ModelError::Npz(e) => write!(f, "{e}"),
             ModelError::Weights { path, problem } => write!(f, "{}: {problem}", path.display()),
+            ModelError::NoConfig { path } => write!(
+                f,
+                "{}: no '{}' entry (a converted checkpoint?): its preset must be given",
+                path.display(),
+                weights::CONFIG_ENTRY
+            ),
             ModelError::Engine(e) => write!(f, "{e}"),
             ModelError::Patches(e) => write!(f, "{e}"),
             ModelError::Matching(e) => write!(f, "{e}"),

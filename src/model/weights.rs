@@ -239,10 +239,9 @@ pub fn read(path: &Path, preset: Option<&str>) -> Result<WeightsFile, ModelError
         ),
         (None, Some(config)) => (config.preset, config.neighbor_limits),
         (None, None) => {
-            return Err(ModelError::weights(
-                path,
-                format!("no '{CONFIG_ENTRY}' entry (a converted checkpoint?): pass --preset"),
-            ))
+            return Err(ModelError::NoConfig {
+                path: path.to_path_buf(),
+            })
         }
     };
     if let Some(limits) = &neighbor_limits {
