@@ -14,8 +14,8 @@ use faer::{Accum, MatMut, Par};
 
 /// The machine's f32 peak on `threads` threads, GFLOP/s: each runs 12 independent chains of
 /// 512-bit FMAs (enough to cover the FMA latency on two ports) for about 0.3 s; best of 5.
-/// `None` without AVX-512F. The figure moves with the host's load: session 2's loop read
-/// 289–307 on 2026-12-13, this one 402–418 on 2026-12-16 (and 272 once, during a busy spell).
+/// `None` without AVX-512F. The figure moves with the host's load (readings so far:
+/// docs/performance.md).
 fn measured_peak_gflops(threads: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {

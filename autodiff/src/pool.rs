@@ -1,11 +1,10 @@
 //! Recycled storage for large tensors.
 //!
 //! A fresh multi-megabyte `Vec` is mapped lazily by the OS: the first write to each 4 KB page
-//! faults and the kernel zeroes it. On this VM that costs about 1 ms per 3 MB, so an 8 MB GEMM
-//! output (16384×128) spent 15–25 % of its 19 ms product in page faults (`gemm_with` into a
-//! fresh buffer 173–190 GFLOP/s, into a reused one 224–260). A training step or an inference
-//! pass allocates the same sizes every time, so dropped large buffers are kept here and handed
-//! out again; small ones are left to the allocator, which already reuses them.
+//! faults and the kernel zeroes it, a measurable share of a large GEMM's time
+//! (docs/performance.md, "autodiff/src/pool.rs"). A training step or an inference pass allocates
+//! the same sizes every time, so dropped large buffers are kept here and handed out again; small
+//! ones are left to the allocator, which already reuses them.
 
 use std::sync::Mutex;
 

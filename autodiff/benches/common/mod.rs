@@ -20,9 +20,8 @@ pub fn runs() -> usize {
 }
 
 /// Best (least) wall time in milliseconds of `runs` calls of `measure`, after one warm-up call.
-/// The best rather than the median because this VM shares its host: other tenants slow single
-/// runs by up to 2× (seen: the same conv forward 159–323 ms within minutes), and the least
-/// disturbed run is the figure that repeats.
+/// The best rather than the median because on a shared host other tenants slow single runs by
+/// up to 2× (docs/performance.md), and the least disturbed run is the figure that repeats.
 /// `measure` does its own setup and returns the milliseconds of the part being measured, so
 /// per-run setup (building inputs) stays out of the figure.
 pub fn best_ms(runs: usize, mut measure: impl FnMut() -> f64) -> f64 {

@@ -6,7 +6,7 @@
 //! so a block of output rows is Σ_taps W_tap · (a window of the buffer): strided views, nothing
 //! materialised. With d = 1 the kw taps of a kernel row read kw·C consecutive values, so each
 //! kernel row is one GEMM of depth kw·C (3 GEMMs of depth 384 for a 3×3 on 128 channels, against
-//! 9 of depth 128 in a channel-major buffer: per block 1.84 against 1.96 ms, and faer reads the
+//! 9 of depth 128 in a channel-major buffer, faster per block (docs/performance.md); faer reads the
 //! window in place instead of packing it). The Wp − OW columns past each row are computed and
 //! thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the same forward with the
 //! kernel flipped and transposed (padding d·(k−1) − p), dW_group += dY · windowᵀ with dY widened
@@ -28,10 +28,8 @@ use rayon::prelude::*;
 /// Target number of output pixels per block. Small enough that a block's cols matrix
 /// (C·kh·kw × this, 1.5 MB for 128 channels 3×3) stays near L2 while im2col writes it and GEMM
 /// reads it, large enough for GEMM efficiency; 320 is one row of the 240×320 feature map.
-/// Timed per block on the 3×3 128→128 240×320 case (fastest of ~1000 blocks, machine shared
-/// with other jobs): forward im2col + GEMM cost 0.94 ms / 320 px, 1.99 ms / 640 px and
-/// 4.05 ms / 1280 px, backward 2.2 / 4.5 / 10.4 ms: no gain from larger blocks, and one row of
-/// 320 keeps 240 blocks to balance over the threads.
+/// Larger blocks gained nothing per pixel (docs/performance.md), and one row of 320 keeps 240
+/// blocks to balance over the threads.
 const BLOCK_PIXELS: usize = 320;
 
 /// Sizes of one convolution.
@@ -242,11 +240,10 @@ fn col2im(g: &Geom, cols: &[f32], r0: usize, r1: usize, slab: &mut [f32], row_lo
     }
 }
 
-/// Output pixels per block of the shifted forward (3 padded rows of 322 at 320 columns).
-/// Whole forward of the 3×3 128→128 240×320 case, 2 threads, best of 15, two runs each:
-/// 2 rows 91.6 / 92.1 ms, 3 rows 92.1 / 103.3, 4 rows 89.3 / 91.3, 6 rows 94.0 / 90.6: flat
-/// within the host's noise; fewer rows re-pad the kernel's halo rows more often, more push the
-/// block (824 KB at 3 rows) and its accumulator (494 KB) out of the 2 MB L2.
+/// Output pixels per block of the shifted forward (3 padded rows of 322 at 320 columns). The
+/// whole forward time was flat from 2 to 6 rows (docs/performance.md); fewer rows re-pad the
+/// kernel's halo rows more often, more push the block (824 KB at 3 rows) and its accumulator
+/// (494 KB) out of the 2 MB L2.
 const SHIFT_BLOCK_PIXELS: usize = 1000;
 
 /// Output pixels per block of the shifted dW: dW_tap += dY · windowᵀ has the block's pixels as
@@ -339,9 +336,9 @@ impl Shift {
     }
 
     /// Output-row blocks `(sample, first row, end row)` of at most about `pixels` padded pixels,
-    /// as many per sample as a multiple of the thread count when there is one sample (3×3
-    /// 512→512 at 60×80 took 166 ms in 5 blocks of 12 rows, one thread doing three; per-block
-    /// GEMM speed hardly depends on the rows: 140–148 GFLOP/s for 3 to 12 rows at 512 channels).
+    /// as many per sample as a multiple of the thread count when there is one sample (otherwise
+    /// one thread runs an extra block while the other idles; per-block GEMM speed hardly depends
+    /// on the rows, so the smaller blocks cost nothing; docs/performance.md).
     fn blocks(&self, n: usize, pixels: usize) -> Vec<(usize, usize, usize)> {
         let oh = self.oh();
         let mut per_sample = oh.div_ceil((pixels / self.wp()).max(1));
@@ -591,8 +588,8 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
 }
 
 /// A 1×1, stride-1, unpadded convolution is one product per sample, Y_n = W · X_n (+ b), each
-/// split over the threads by `gemm` (one sequential product per block of pixels ran at 200
-/// GFLOP/s on 512→512 at 60×80, PyTorch 280).
+/// split over the threads by `gemm` (faster than one sequential product per block of pixels;
+/// docs/performance.md).
 fn pointwise(x: &Tensor, w: &Tensor, b: Option<&Tensor>, g: &Geom) -> Vec<f32> {
     let (hw, wv) = (g.h * g.w, view(w.data(), g.o, g.c, false));
     let mut out = crate::pool::overwritten(g.n * g.o * hw);

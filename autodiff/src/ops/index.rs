@@ -198,9 +198,9 @@ fn check_table(table: &[u32], k: usize, n: usize, op: &'static str) -> Result<us
 /// `out[m, p] = Σ_k w[m, k, p] · x[table[m, k]]`. The gathered `[M, K, C]` tensor (K/P times
 /// the output) is never stored: each query gathers its K rows into an L1-sized scratch and
 /// multiplies them by its weights with faer. Against accumulating `w · x[j]` row by row (this
-/// crate's baseline-x86-64 loops, skipping zero weights) that took a level-0 KPConv (M = N =
-/// 20 000, K = 38, P = 15, best of 3 × 2) from 108 to 41 ms forward at C = 32 and 118 to 62 ms
-/// at C = 64; it is also no slower than the composition `gather_rows` → batched `matmul`
+/// crate's baseline-x86-64 loops, skipping zero weights) that made a level-0 KPConv's forward
+/// about twice as fast (docs/performance.md); it is also no slower than the composition
+/// `gather_rows` → batched `matmul`
 /// (benches/kpconv.rs) while using a third of its memory.
 pub(crate) fn neighbor_sum(
     x: &Tensor,
@@ -278,9 +278,8 @@ const SCATTER_BLOCKS: usize = 8;
 /// which are added to their source rows of dx (P times smaller than g when M = N, so it stays
 /// in cache). The queries are cut into a fixed number of blocks (from the shapes only), each
 /// adds into its own copy of dx, and the copies are summed in block order: bit-reproducible for
-/// any thread count. (Walking an inverted table per source row instead reads g at random:
-/// forward + backward of the level-0 KPConv above took 254 → 181 ms at C = 32 and 450 → 316 ms
-/// at C = 64 with the query-order walk, before the faer products took 181 → 107 and 316 → 235.)
+/// any thread count. (Walking an inverted table per source row instead reads g at random, and
+/// was clearly slower, as was the row-by-row loop before the faer products; docs/performance.md.)
 pub(crate) fn neighbor_sum_backward(
     g: &Tensor,
     table: &[u32],

@@ -5,11 +5,9 @@ use crate::{Error, Tensor};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-/// Products with fewer multiply-adds than this run on one thread.
-/// Measured with faer 0.24 on this machine (2 cores, AVX-512; best of 300 interleaved runs,
-/// 2026-12-16, parallel = the bands of `gemm_with`): n³ products take seq/par 29/24 µs at
-/// n = 128, 54/63 at 160, 91/85 at 192, 216/155 at 256, 733/406 at 384. Splitting pays
-/// steadily from about 192³ multiply-adds on.
+/// Products with fewer multiply-adds than this run on one thread: below it, splitting into
+/// bands costs more than the second core gains (the crossover was measured; see
+/// docs/performance.md, "autodiff/src/ops/matmul.rs").
 pub const PAR_MIN_MACS: usize = 192 * 192 * 192;
 
 /// The parallelism faer should use for an m×n×k product.
@@ -32,26 +30,25 @@ pub fn view(data: &[f32], rows: usize, cols: usize, trans: bool) -> MatRef<'_, f
 }
 
 /// How a parallel product is split over the rayon threads, by the layouts faer's kernel
-/// (private-gemm-x86 in faer 0.24) runs fast and slow on this machine. faer's own parallel
-/// split sizes its blocks from the cache sizes the OS reports, and this VM reports a 480 MB L3
-/// (the host's, shared by every tenant); one sequential faer product per thread on its own band
-/// of dst runs at faer's single-core speed on each core instead. Measured with 2 threads, best
-/// of 10, faer's own split → one band per thread (GFLOP/s; an FMA loop reads 402–418 here):
-/// A·B 1024³ 253 → 276, 2048³ 230 → 284, 16384×1152×128 216 → 258.
+/// (private-gemm-x86 in faer 0.24) runs fast and slow. faer's own parallel split sizes its
+/// blocks from the cache sizes the OS reports, which on a VM can be the host's shared L3; one
+/// sequential faer product per thread on its own band of dst runs at faer's single-core speed on
+/// each core instead, and beat faer's split on every A·B shape measured.
 ///
 /// With A stored transposed (every weight gradient Xᵀ·dY) faer does not pack A and runs at half
-/// speed even on one core (1024³ 84 vs 149). Copying each band's rows of A into a row-major
-/// buffer, `TRANSPOSE_DEPTH` columns at a time, costs m·k moves against 2·m·k·n flops: it pays
-/// for wide products (1024³ 158 → 251, 2048³ 145 → 262). For narrow ones (16384×1152×128, where
-/// A is 75 MB and n only 128) tiles of dst read A in place and do better (126 → 200, against
-/// 170 copying), so n picks the scheme.
+/// speed even on one core. Copying each band's rows of A into a row-major buffer,
+/// `TRANSPOSE_DEPTH` columns at a time, costs m·k moves against 2·m·k·n flops: it pays for wide
+/// products. For narrow ones (few columns of dst against a large A) tiles of dst read A in place
+/// and do better, so n picks the scheme (`TRANSPOSE_MIN_COLS`).
 ///
-/// A·Bᵀ stays with faer's split: bands were faster at 1024³ (169 → 243) but much slower at
-/// 2048³ (207 → 98).
+/// A·Bᵀ stays with faer's split: bands won at 1024³ but lost badly at 2048³.
 ///
 /// Deep products with a small dst (every weight gradient: dY·Xᵀ over all pixels or points) are
 /// split along the depth instead, one partial dst per thread summed at the end (m·n adds against
-/// 2·m·n·k flops): A·Bᵀ 128×76800×128 127 → 248, 256×19200×256 191 → 271, 512×4800×512 247 → 282.
+/// 2·m·n·k flops).
+///
+/// The figures behind each rule are in docs/performance.md ("autodiff/src/ops/matmul.rs");
+/// re-measure with `cargo bench -p autodiff --bench gemm` before changing one.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Split {
     FaerParallel,
@@ -236,7 +233,7 @@ fn transposed_bands(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: Ma
 
 /// `dst` = `src` in row-major order, whatever `src`'s strides, in square blocks so that a
 /// column-major `src` is read a few cache lines at a time (faer's `copy_from` walked it element
-/// by element: 7.1 ms for a 1024² transpose against 1.4 ms).
+/// by element, several times slower; docs/performance.md).
 fn copy_to_row_major(src: MatRef<'_, f32>, dst: &mut [f32]) {
     const BLOCK: usize = 32;
     let (rows, cols) = (src.nrows(), src.ncols());
