@@ -53,7 +53,7 @@ fn read_pose(path: &std::path::Path) -> Result<Rigid, String> {
 }
 
 /// The first 25-frame fragment of redkitchen seq-01, fused in frame 0's camera and voxelised
-/// at 2.5 cm (CONTRACTS.md), printing the fusion timings.
+/// at 2.5 cm (docs/conventions.md), printing the fusion timings.
 /// A cloud and a description of where it came from.
 type Labelled = (Vec<[f32; 3]>, String);
 

@@ -1,5 +1,6 @@
-"""OpenCV side of benches/pnp.rs: runs cv2.solvePnPRansac with the reference settings of SPEC.md
-§11.2 (P3P, 50 000 iterations, 8 px, confidence 0.99) on every problem the Rust bench wrote.
+"""OpenCV side of benches/pnp.rs: runs cv2.solvePnPRansac with the reference settings of
+docs/method/11-evaluation.md §11.2 (P3P, 50 000 iterations, 8 px, confidence 0.99) on every problem
+the Rust bench wrote.
 
 usage: pnp_opencv.py DIR   (DIR holds NAME.npy arrays (M, 5): row, col, x, y, z, and
                              intrinsics.txt "fx fy cx cy"); prints one JSON object per problem.

@@ -170,7 +170,8 @@ fn augmentation_draws_the_spec_distributions() {
     }
 }
 
-/// Brute-force mutual nearest neighbour (f64, ties to the smaller index) as SPEC.md §6.6 states it.
+/// Brute-force mutual nearest neighbour (f64, ties to the smaller index) as
+/// docs/method/06-patches.md §6.6 states it.
 #[test]
 fn ground_truth_correspondences_match_brute_force() {
     let ds = dataset();

@@ -51,7 +51,7 @@ fn parse(out: &Output) -> serde_json::Value {
     );
     let text = String::from_utf8(out.stdout.clone()).unwrap();
     assert_eq!(text.lines().count(), 1, "{text}");
-    // Key order as in CONTRACTS.md.
+    // Key order as in docs/commands.md.
     let (t, i, k) = (
         text.find("\"transform\""),
         text.find("\"inliers\""),
@@ -97,7 +97,7 @@ fn prints_the_pose_as_json_for_f64_and_f32_input() {
         assert!((150..=170).contains(&inliers), "{inliers}");
         assert!(json["iterations"].as_u64().unwrap() >= 1);
     }
-    // Fewer than four correspondences: a null transform, not an error (CONTRACTS.md).
+    // Fewer than four correspondences: a null transform, not an error (docs/commands.md).
     let few = dir.join("few.npy");
     write_npy(&few, 3, 5, &rows[..15]);
     let json = parse(&matr_pnp(&few, &[]));

@@ -179,8 +179,8 @@ fn synthetic_sequence_matches_independent_computation() {
             cloud.len()
         );
         // Voxelised at 2.5 cm: no two barycentres share a voxel. The grid's origin is a multiple
-        // of the voxel size (CONTRACTS.md) and a barycentre lies inside its own voxel, so the
-        // voxel of a point p is floor(p / 2.5 cm) whatever the fragment's min corner was. The
+        // of the voxel size (docs/conventions.md) and a barycentre lies inside its own voxel, so
+        // the voxel of a point p is floor(p / 2.5 cm) whatever the fragment's min corner was. The
         // library bins in f32, so a barycentre within 1e-4 voxel of a face (its voxel's points
         // all hug that face) may sit on either side: those are left out of the test.
         let (mut voxels, mut on_face) = (std::collections::HashSet::new(), 0);

@@ -1,7 +1,7 @@
-//! conv2d at the shapes of the image backbone (SPEC §2.1, 480×640 input)
-//! (`cargo bench -p autodiff --bench conv`): forward on an inference tape, and forward + backward
-//! (gradients for input, weight and bias) on a training tape. The first row, 3×3 128→128 on
-//! 240×320 (the E2 blocks), is the one with a target (≤ 1.0× PyTorch); the others show the
+//! conv2d at the shapes of the image backbone (docs/method/02-image-backbone.md §2.1, 480×640
+//! input) (`cargo bench -p autodiff --bench conv`): forward on an inference tape, and forward +
+//! backward (gradients for input, weight and bias) on a training tape. The first row, 3×3 128→128
+//! on 240×320 (the E2 blocks), is the one with a target (≤ 1.0× PyTorch); the others show the
 //! strided (im2col) path, other widths and the full-resolution D1 convs. Prints ms, GFLOP/s and,
 //! when `.venv/bin/python` exists, PyTorch's times for the same convolutions.
 

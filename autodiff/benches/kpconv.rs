@@ -1,14 +1,15 @@
-//! KPConv and the point backbone at paper size (SPEC §3) (`cargo bench -p autodiff --bench
-//! kpconv`):
+//! KPConv and the point backbone at paper size (docs/method/03-point-backbone.md §3)
+//! (`cargo bench -p autodiff --bench kpconv`):
 //!
 //! 1. one rigid KPConv two ways: fused (`neighbor_sum` straight from the support features, then
 //!    one GEMM with the weights) against the composition (`gather_rows` of the K neighbours,
 //!    a batched matmul with the influences, then the same GEMM), forward and forward + backward,
 //!    at level 0 (M = N = 20 000, K = 38, Cin = Cout = 32 and 64) and level 3 (400 points,
 //!    K = 39, Cin = Cout = 256), 15 kernel points;
-//! 2. the KPFCNN encoder of SPEC §3.5 (levels of 20 000 / 5 600 / 1 500 / 400 points, K = 40,
-//!    random tables with sentinels) forward + backward, with and without `retain_only` at the
-//!    block boundaries, and with the buffer pool capped at 256 MiB (`pool::set_max_bytes`).
+//! 2. the KPFCNN encoder of docs/method/03-point-backbone.md §3.5 (levels of 20 000 / 5 600 / 1 500
+//!    / 400 points, K = 40, random tables with sentinels) forward + backward, with and without
+//!    `retain_only` at the block boundaries, and with the buffer pool capped at 256 MiB
+//!    (`pool::set_max_bytes`).
 //!
 //! Every measurement runs in a child process of its own (this binary, re-run with
 //! `MATR_KPCONV_CHILD`), so its peak resident memory (VmHWM) is its own. Best of
@@ -70,8 +71,8 @@ fn main() {
     }
     println!();
     println!(
-        "KPFCNN encoder (SPEC §3.5, N = {LEVELS:?}, K = {CHAIN_K}), forward + backward; \
-         fwd ms = forward alone on a training tape"
+        "KPFCNN encoder (docs/method/03-point-backbone.md §3.5, N = {LEVELS:?}, \
+         K = {CHAIN_K}), forward + backward; fwd ms = forward alone on a training tape"
     );
     println!(
         "{:<20} {:<12} {:>9} {:>9} {:>9}",
@@ -206,7 +207,8 @@ impl Geometry {
     }
 }
 
-/// y = (Σ_k W_kᵀ g_k) / n_q + b (SPEC §3.3) with W stored `[Cout, P·Cin]`.
+/// y = (Σ_k W_kᵀ g_k) / n_q + b (docs/method/03-point-backbone.md §3.3) with W stored
+/// `[Cout, P·Cin]`.
 fn kpconv(
     t: &mut Tape,
     x: Var,
@@ -345,7 +347,7 @@ impl Layer {
     }
 }
 
-/// KPResidualBlock (SPEC §3.4); `geo` maps the supports to the queries.
+/// KPResidualBlock (docs/method/03-point-backbone.md §3.4); `geo` maps the supports to the queries.
 struct Residual {
     unary1: Layer,
     conv: Layer,

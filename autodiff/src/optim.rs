@@ -1,5 +1,5 @@
 //! Adam (classic L2 weight decay, as `torch.optim.Adam`) and a step learning-rate schedule
-//! (as `torch.optim.lr_scheduler.StepLR`), SPEC §10.
+//! (as `torch.optim.lr_scheduler.StepLR`), docs/method/10-training.md §10.
 
 use crate::ParamStore;
 
@@ -72,7 +72,8 @@ impl Adam {
 }
 
 /// Learning rate `base_lr · gamma^floor(epoch / step_size)` for a 0-based epoch counter
-/// (PyTorch's StepLR after `epoch` scheduler steps). SPEC §10 uses step_size 1, gamma 0.95.
+/// (PyTorch's StepLR after `epoch` scheduler steps). docs/method/10-training.md §10 uses step_size
+/// 1, gamma 0.95.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StepLr {
     pub base_lr: f32,
@@ -145,7 +146,7 @@ mod tests {
         let s = StepLr::new(1e-4, 1, 0.95);
         assert_eq!(s.lr_at(0), 1e-4);
         assert!((s.lr_at(19) - 1e-4 * 0.95f32.powi(19)).abs() < 1e-12);
-        assert!((s.lr_at(19) - 3.77e-5).abs() < 1e-7); // SPEC §10: epoch 20 ≈ 3.77e-5
+        assert!((s.lr_at(19) - 3.77e-5).abs() < 1e-7); // docs/method/10-training.md §10: epoch 20 ≈ 3.77e-5
         let s2 = StepLr::new(1.0, 3, 0.5);
         assert_eq!([s2.lr_at(2), s2.lr_at(3), s2.lr_at(6)], [1.0, 0.5, 0.25]);
         let mut adam = Adam::new(1.0, 0.0);

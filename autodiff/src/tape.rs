@@ -43,7 +43,8 @@ fn fresh_tape_id() -> u32 {
     NEXT_TAPE_ID.fetch_add(1, Ordering::Relaxed)
 }
 
-/// Convolution geometry (square stride/padding/dilation on both spatial axes, as in SPEC §2).
+/// Convolution geometry (square stride/padding/dilation on both spatial axes, as in
+/// docs/method/02-image-backbone.md §2).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Conv2d {
     pub stride: usize,
@@ -76,7 +77,8 @@ impl Conv2d {
 pub(crate) enum GroupLayout {
     /// `[N, C, spatial...]`: each of the N samples normalised separately.
     Nchw,
-    /// `[N, C]` point features: the whole set is one sample (SPEC §3.4).
+    /// `[N, C]` point features: the whole set is one sample (docs/method/03-point-backbone.md
+    /// §3.4).
     Points,
 }
 
@@ -568,7 +570,7 @@ impl Tape {
     }
 
     /// Bilinear resize of `[N, C, H, W]` to `[N, C, out_h, out_w]`, align_corners = true
-    /// (SPEC §2.1: source coordinate i·(n_in − 1)/(n_out − 1)).
+    /// (docs/method/02-image-backbone.md §2.1: source coordinate i·(n_in − 1)/(n_out − 1)).
     pub fn resize_bilinear(&mut self, x: Var, out_h: usize, out_w: usize) -> Result<Var, Error> {
         let xv = self.get(x, "resize_bilinear")?;
         let in_shape = xv.shape().to_vec();
@@ -888,8 +890,9 @@ impl Tape {
         self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, "group_norm")
     }
 
-    /// GroupNorm of point features `[N, C]` where all N points form one sample (SPEC §3.4):
-    /// statistics of a group run over every point × the group's channels.
+    /// GroupNorm of point features `[N, C]` where all N points form one sample
+    /// (docs/method/03-point-backbone.md §3.4): statistics of a group run over every point × the
+    /// group's channels.
     pub fn group_norm_points(
         &mut self,
         x: Var,
@@ -1035,7 +1038,7 @@ impl Tape {
     }
 
     /// Like `index_select`, but an index equal to the row count (the neighbour-table sentinel,
-    /// SPEC §3.1) selects a zero row.
+    /// docs/method/03-point-backbone.md §3.1) selects a zero row.
     pub fn gather_rows(&mut self, x: Var, idx: impl Into<Arc<[u32]>>) -> Result<Var, Error> {
         self.gather_impl(x, idx.into(), true, "gather_rows")
     }
@@ -1055,8 +1058,8 @@ impl Tape {
 
     /// For x `[N, C]` and an M×K neighbour `table` (row-major, `table.len() == M·K`), output
     /// `[M, C]` = channel-wise max over each row's neighbours; entries equal to N are sentinels
-    /// contributing a zero row (KPConv strided shortcut, SPEC §3.4). The gradient goes to the
-    /// first maximal neighbour; the table itself is not kept.
+    /// contributing a zero row (KPConv strided shortcut, docs/method/03-point-backbone.md §3.4).
+    /// The gradient goes to the first maximal neighbour; the table itself is not kept.
     pub fn gather_max(&mut self, x: Var, table: &[u32], k: usize) -> Result<Var, Error> {
         let xv = self.get(x, "gather_max")?;
         let (y, argmax) = index::gather_max(xv, table, k)?;

@@ -230,9 +230,9 @@ fn index_ops() {
     });
 }
 
-/// A rigid-KPConv-shaped composite (SPEC §3.3): gather neighbour features with sentinels,
-/// weight them by constant kernel influences (batched matmul), apply per-kernel-point weights,
-/// divide by the constant neighbour count, add the bias.
+/// A rigid-KPConv-shaped composite (docs/method/03-point-backbone.md §3.3): gather neighbour
+/// features with sentinels, weight them by constant kernel influences (batched matmul), apply
+/// per-kernel-point weights, divide by the constant neighbour count, add the bias.
 #[test]
 fn kpconv_like_composite() {
     let (n, m, k, kp, cin, cout) = (6, 4, 3, 2, 3, 2);
@@ -257,7 +257,8 @@ fn kpconv_like_composite() {
     });
 }
 
-/// ConvGN block of the image backbone (SPEC §2): Conv3×3 → GN → LReLU(0.2).
+/// ConvGN block of the image backbone (docs/method/02-image-backbone.md §2): Conv3×3 → GN →
+/// LReLU(0.2).
 #[test]
 fn conv_gn_leaky_relu_block() {
     let inputs = [
@@ -291,8 +292,9 @@ fn conv_gn_leaky_relu_block() {
     );
 }
 
-/// One post-norm transformer layer (SPEC §4.4) at d = 16, 4 heads of 4 channels, FFN 16→32→16.
-/// Inputs: xq, xm, then (w, b) for q, k, v, out, ffn1, ffn2, then ln1 (w, b), ln2 (w, b).
+/// One post-norm transformer layer (docs/method/04-transformer.md §4.4) at d = 16, 4 heads of 4
+/// channels, FFN 16→32→16. Inputs: xq, xm, then (w, b) for q, k, v, out, ffn1, ffn2, then ln1 (w,
+/// b), ln2 (w, b).
 fn attention_layer(t: &mut Tape, v: &[Var]) -> Result<Var, Error> {
     let (heads, d) = (4, 16);
     let dh = d / heads;
@@ -349,8 +351,8 @@ fn four_head_attention_layer() {
         .assert_ok("attention layer");
 }
 
-/// Circle loss of SPEC §9.1 on a distance matrix `d` with masks and optional positive scales.
-/// `weights_from` is the variable the stop-gradient weights are computed from.
+/// Circle loss of docs/method/09-losses.md §9.1 on a distance matrix `d` with masks and optional
+/// positive scales. `weights_from` is the variable the stop-gradient weights are computed from.
 #[allow(clippy::too_many_arguments)]
 fn circle_loss(
     t: &mut Tape,
@@ -474,7 +476,8 @@ fn params_accumulate_across_uses_and_passes() {
     let w = store.add("w", Tensor::new(&[2], vec![1.0, 2.0]).unwrap());
     for pass in 1..=2 {
         let mut t = Tape::new();
-        // Weight sharing: the same parameter enters twice (as in SPEC §4.5).
+        // Weight sharing: the same parameter enters twice (as in docs/method/04-transformer.md
+        // §4.5).
         let (a, b) = (t.param(&store, w), t.param(&store, w));
         let x = t.constant(Tensor::new(&[2], vec![3.0, 4.0]).unwrap());
         let p = t.mul(a, x).unwrap();

@@ -412,7 +412,8 @@ const ATTENTION_PARAMS: [&str; 16] = [
     "w_ffn2", "b_ffn2", "ln2_w", "ln2_b",
 ];
 
-/// SPEC §4.4 post-norm layer written with engine ops, the way the model composes it.
+/// docs/method/04-transformer.md §4.4 post-norm layer written with engine ops, the way the model
+/// composes it.
 fn attention_layer(
     tape: &mut Tape,
     v: &Vars,
@@ -451,8 +452,9 @@ fn attention_layer(
     tape.layer_norm(x2, p("ln2_w"), p("ln2_b"), eps)
 }
 
-/// SPEC §9.1 circle loss written with engine ops; the reference is the PyTorch transcription
-/// of the original code in gen_autodiff.py. The scales are data (no gradient asked for them).
+/// docs/method/09-losses.md §9.1 circle loss written with engine ops; the reference is the PyTorch
+/// transcription of the original code in gen_autodiff.py. The scales are data (no gradient asked
+/// for them).
 fn circle_loss(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
     let e = |err: autodiff::Error| err.to_string();
     let (pos_margin, neg_margin) = (case.f32_attr("pos_margin")?, case.f32_attr("neg_margin")?);

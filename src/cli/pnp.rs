@@ -1,4 +1,4 @@
-//! `matr pnp` (see CONTRACTS.md): PnP-RANSAC on an (M, 5) correspondence array
+//! `matr pnp` (see docs/commands.md): PnP-RANSAC on an (M, 5) correspondence array
 //! (row, col, x, y, z; float64 or float32), printing
 //! `{"transform": 4×4 row-major or null, "inliers": n, "iterations": k}`.
 
@@ -27,7 +27,8 @@ pub struct PnpArgs {
     /// Seed of the sampler.
     #[arg(long, value_name = "S", default_value_t = 0)]
     seed: u64,
-    /// `lo` (LO-RANSAC, default) or `reference` (OpenCV solvePnPRansac semantics, SPEC.md §11.2).
+    /// `lo` (LO-RANSAC, default) or `reference` (OpenCV solvePnPRansac semantics,
+    /// docs/method/11-evaluation.md §11.2).
     #[arg(long, value_enum, default_value_t = Mode::Lo)]
     mode: Mode,
 }

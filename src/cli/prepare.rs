@@ -1,4 +1,4 @@
-//! `matr prepare` (see CONTRACTS.md): RGB-D sequences → a prepared benchmark folder.
+//! `matr prepare` (see docs/commands.md): RGB-D sequences → a prepared benchmark folder.
 
 use super::CliError;
 use crate::data::prepare::{prepare, DatasetKind, PrepareOptions};

@@ -1,4 +1,5 @@
-//! Colour handling: the 7-Scenes 585/525 zoom (SPEC.md §1.3) and the model's grayscale input (§1.2).
+//! Colour handling: the 7-Scenes 585/525 zoom (docs/method/01-data.md §1.3) and the model's
+//! grayscale input (§1.2).
 
 use image::{DynamicImage, RgbImage};
 
@@ -94,7 +95,7 @@ pub fn grayscale(image: &DynamicImage) -> Vec<f32> {
     }
 }
 
-/// Subtracts the image's mean (SPEC.md §1.2 step 7), accumulated in f64.
+/// Subtracts the image's mean (docs/method/01-data.md §1.2 step 7), accumulated in f64.
 pub fn remove_mean(values: &mut [f32]) {
     if values.is_empty() {
         return;

@@ -1,4 +1,5 @@
-//! Prepared folder → training / evaluation samples (SPEC.md §1.2, §6.6).
+//! Prepared folder → training / evaluation samples (docs/method/01-data.md §1.2,
+//! docs/method/06-patches.md §6.6).
 //!
 //! A [`PreparedDataset`] is the list of pair records of a folder (optionally one split of it), or
 //! of several folders concatenated.
@@ -140,7 +141,8 @@ impl PreparedDataset {
         &self.roots[self.folders[index]]
     }
 
-    /// Keeps the pairs with overlap ≥ `min_overlap` (the 7-Scenes loader's filter, SPEC.md §0).
+    /// Keeps the pairs with overlap ≥ `min_overlap` (the 7-Scenes loader's filter,
+    /// docs/method/00-overview.md §0.2).
     pub fn filter_min_overlap(&mut self, min_overlap: f64) {
         self.retain(|r| r.overlap >= min_overlap);
     }
@@ -167,14 +169,15 @@ impl PreparedDataset {
 /// How samples are made.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LoaderConfig {
-    /// Random subset of at most this many cloud points (training: 30000; SPEC.md §0).
+    /// Random subset of at most this many cloud points (training: 30000;
+    /// docs/method/00-overview.md §0.3).
     pub max_points: Option<usize>,
-    /// Apply the training-time rigid augmentation and noise (SPEC.md §1.2 step 6).
+    /// Apply the training-time rigid augmentation and noise (docs/method/01-data.md §1.2 step 6).
     pub augment: bool,
     /// Shuffle the order every epoch.
     pub shuffle: bool,
     pub seed: u64,
-    /// Ground-truth correspondence radii (SPEC.md §0: 0.0375 m, 8 px).
+    /// Ground-truth correspondence radii (docs/method/00-overview.md §0.3: 0.0375 m, 8 px).
     pub matching_radius_3d: f64,
     pub matching_radius_2d: f64,
 }
@@ -208,7 +211,7 @@ impl LoaderConfig {
     }
 }
 
-/// Pixel–point ground-truth correspondences (SPEC.md §6.6), ordered by pixel.
+/// Pixel–point ground-truth correspondences (docs/method/06-patches.md §6.6), ordered by pixel.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct GtCorrespondences {
     /// (row, col) of each pixel.
@@ -240,7 +243,7 @@ pub struct Sample {
     pub overlap: f64,
 }
 
-/// The augmentation's rigid motion A (SPEC.md §1.2 step 6) about `centroid`:
+/// The augmentation's rigid motion A (docs/method/01-data.md §1.2 step 6) about `centroid`:
 /// axis from φ ~ U(0, 2π), θ ~ U(0, π) (not area-uniform, as in the reference), angle
 /// α ~ U(0, 1)·0.1π/√3, translation N(0, (0.1/√3)²) per axis; p ↦ R(p − c) + c + t.
 pub fn random_rigid_motion(rng: &mut SplitMix64, centroid: [f64; 3]) -> Rigid {
@@ -293,10 +296,10 @@ pub fn augment(points: &mut [[f32; 3]], transform: &mut Rigid, rng: &mut SplitMi
     motion
 }
 
-/// Ground-truth correspondences (SPEC.md §6.6): mutual nearest neighbours in 3D between the
-/// valid-pixel points and the points moved to the camera by `transform`, kept when closer than
-/// `radius_3d` and when the pixel is within `radius_2d` of the point's projection truncated toward
-/// zero. Both tests are strict (<).
+/// Ground-truth correspondences (docs/method/06-patches.md §6.6): mutual nearest neighbours in 3D
+/// between the valid-pixel points and the points moved to the camera by `transform`, kept when
+/// closer than `radius_3d` and when the pixel is within `radius_2d` of the point's projection
+/// truncated toward zero. Both tests are strict (<).
 pub fn ground_truth_correspondences(
     depth: &DepthImage,
     k: &Intrinsics,

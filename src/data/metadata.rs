@@ -1,5 +1,5 @@
-//! `metadata.jsonl`: one image–fragment pair per line, every field of CONTRACTS.md (plus optional
-//! timestamps).
+//! `metadata.jsonl`: one image–fragment pair per line, every field of docs/conventions.md (plus
+//! optional timestamps).
 
 use super::DataError;
 use serde::{Deserialize, Serialize};
@@ -25,7 +25,8 @@ pub struct PairRecord {
     pub cloud_to_image: [[f64; 4]; 4],
     pub overlap: f64,
     /// Capture times in seconds of the image and of the fragment's first and last frames, for
-    /// datasets listed by time (TUM RGB-D); absent otherwise. Optional extensions of CONTRACTS.md.
+    /// datasets listed by time (TUM RGB-D); absent otherwise. Optional extensions of
+    /// docs/conventions.md.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_timestamp: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]

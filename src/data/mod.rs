@@ -3,8 +3,9 @@
 //! - [`sequence`]: 7-Scenes-style RGB-D sequences (also SUN3D / 3DMatch frames) and RGB-D Scenes V2;
 //! - [`tum`]: TUM RGB-D sequences (listed by timestamp, associated, poses interpolated);
 //! - [`splits`]: the official 7-Scenes sequence split and the train / val rule;
-//! - [`colour`]: the 7-Scenes 585/525 colour zoom and the grayscale conversion of SPEC.md §1.2;
-//! - [`metadata`]: the `metadata.jsonl` records of CONTRACTS.md;
+//! - [`colour`]: the 7-Scenes 585/525 colour zoom and the grayscale conversion of
+//!   docs/method/01-data.md §1.2;
+//! - [`metadata`]: the `metadata.jsonl` records of docs/conventions.md;
 //! - [`prepare`]: fragments, overlaps, pairs and the prepared folder;
 //! - [`loader`]: prepared folder → training / evaluation samples, in the background;
 

@@ -1,4 +1,4 @@
-//! The benchmark builder behind `matr prepare` (CONTRACTS.md, "Benchmark construction").
+//! The benchmark builder behind `matr prepare` (docs/method/14-dataset-preparation.md §14.3).
 //!
 //! Per sequence: fragments of 25 consecutive frames fused into the first frame's camera and
 //! voxelised at 2.5 cm (the last incomplete run dropped); images every `image_stride` frames (by
@@ -656,7 +656,7 @@ fn sibling(out: &Path, suffix: &str) -> PathBuf {
     out.with_file_name(name)
 }
 
-/// Builds the prepared folder `out` from `sequences` (see the module doc and CONTRACTS.md).
+/// Builds the prepared folder `out` from `sequences` (see the module doc and docs/conventions.md).
 pub fn prepare(
     sequences: &[Sequence],
     out: &Path,

@@ -35,7 +35,7 @@ pub struct Sequence {
     pub dir: PathBuf,
     pub intrinsics: Intrinsics,
     /// Depth PNG units per metre: [`MILLIMETRES`] for 7-Scenes and RGB-D Scenes V2, 5000 for TUM
-    /// RGB-D. `matr prepare` converts other scales to the millimetres of CONTRACTS.md.
+    /// RGB-D. `matr prepare` converts other scales to the millimetres of docs/conventions.md.
     pub depth_scale: f64,
     pub frames: Vec<Frame>,
 }
@@ -46,9 +46,9 @@ pub const MILLIMETRES: f64 = 1000.0;
 /// Name of the intrinsics file of 7-Scenes-style sequences.
 pub const INTRINSICS_FILE: &str = "camera-intrinsics.txt";
 
-/// Intrinsics commonly used for RGB-D Scenes V2 (SPEC.md §14.1) **[UNVERIFIED]**: the dataset ships
-/// registered Kinect frames without a calibration file; a `camera-intrinsics.txt` in the root
-/// overrides these.
+/// Intrinsics commonly used for RGB-D Scenes V2 (docs/method/14-dataset-preparation.md §14.1)
+/// **[UNVERIFIED]**: the dataset ships registered Kinect frames without a calibration file; a
+/// `camera-intrinsics.txt` in the root overrides these.
 pub const RGBD_V2_INTRINSICS: [f64; 4] = [570.3, 570.3, 320.0, 240.0];
 
 /// Reads a 7-Scenes `pose.txt`: 16 numbers, a row-major 4×4 camera-to-world transform. The

@@ -1,16 +1,17 @@
 //! Which pairs train, validate and test.
 //!
 //! 7-Scenes: the official split is by sequence (the dataset's `TrainSplit.txt` / `TestSplit.txt`).
-//! The table below is SPEC.md §14.2, which gives it **[UNVERIFIED, from memory]**; it has not
-//! been checked against the files of a 7-Scenes download. A sequence absent from the table
-//! (another dataset laid out like 7-Scenes) counts as training data.
+//! The table below is docs/method/14-dataset-preparation.md §14.2, which gives it **[UNVERIFIED,
+//! from memory]**; it has not been checked against the files of a 7-Scenes download. A sequence
+//! absent from the table (another dataset laid out like 7-Scenes) counts as training data.
 //!
 //! The paper splits the official training data 80 % / 20 % into train / val without saying how.
 //! Decision: by fragment, so that no fragment appears in both: a pair goes to val iff its fragment is
 //! the 5th, 10th, 15th, … of its sequence (run index ≡ 4 mod 5). Deterministic, needs no seed,
 //! and val fragments are spread over the whole trajectory.
 //!
-//! RGB-D Scenes V2 (SPEC.md §14.1): by scene, 1–8 train, 9–10 val, 11–14 test.
+//! RGB-D Scenes V2 (docs/method/14-dataset-preparation.md §14.1): by scene, 1–8 train, 9–10 val,
+//! 11–14 test.
 //!
 //! TUM RGB-D has no registration split: its sequences train, with val by the fragment rule above
 //! (so nothing goes to test; evaluate on another dataset or prepare a held-out sequence apart).
@@ -37,7 +38,8 @@ impl Split {
 }
 
 /// Official 7-Scenes split: (scene, training sequence numbers, test sequence numbers).
-/// Source: SPEC.md §14.2 (the dataset's TrainSplit/TestSplit files) **[UNVERIFIED]**.
+/// Source: docs/method/14-dataset-preparation.md §14.2 (the dataset's TrainSplit/TestSplit files)
+/// **[UNVERIFIED]**.
 pub const SEVEN_SCENES_SPLIT: [(&str, &[u32], &[u32]); 7] = [
     ("chess", &[1, 2, 4, 6], &[3, 5]),
     ("fire", &[1, 2], &[3, 4]),

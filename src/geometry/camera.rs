@@ -1,6 +1,8 @@
-//! Pinhole camera: intrinsics, depth back-projection (SPEC §6.1) and point projection (SPEC §6.2).
+//! Pinhole camera: intrinsics, depth back-projection (docs/method/06-patches.md §6.1) and point
+//! projection (docs/method/06-patches.md §6.2).
 //!
-//! Pixels are (row, col); col = fx·X/Z + cx, row = fy·Y/Z + cy (CONTRACTS.md), no +0.5 offset.
+//! Pixels are (row, col); col = fx·X/Z + cx, row = fy·Y/Z + cy (docs/conventions.md), no +0.5
+//! offset.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -98,7 +100,7 @@ impl Intrinsics {
         )
     }
 
-    /// From `[fx, fy, cx, cy]` (the CONTRACTS.md order).
+    /// From `[fx, fy, cx, cy]` (the docs/conventions.md order).
     pub fn from_array(k: [f64; 4]) -> Result<Self, CameraError> {
         Self::new(k[0], k[1], k[2], k[3])
     }
@@ -175,7 +177,8 @@ impl Intrinsics {
     }
 }
 
-/// Projects fragment-frame points through `cloud_to_camera` to (row, col) (SPEC §6.2).
+/// Projects fragment-frame points through `cloud_to_camera` to (row, col)
+/// (docs/method/06-patches.md §6.2).
 pub fn project_points(
     k: &Intrinsics,
     cloud_to_camera: &Rigid,
@@ -191,7 +194,8 @@ pub fn project_points(
         .collect()
 }
 
-/// The depth map as a dense point grid (SPEC §6.1): one entry per pixel, row-major.
+/// The depth map as a dense point grid (docs/method/06-patches.md §6.1): one entry per pixel,
+/// row-major.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BackProjection {
     pub width: usize,
@@ -232,8 +236,8 @@ pub fn depth_is_valid(mm: u16) -> bool {
 }
 
 /// Back-projects every pixel: z = mm/1000, X = (col − cx)·z/fx, Y = (row − cy)·z/fy, using the
-/// correct integer row (SPEC §6.6 notes the reference's fractional-row quirk; we do not copy it).
-/// Computed in f64, stored as f32.
+/// correct integer row (docs/method/06-patches.md §6.6 notes the reference's fractional-row quirk;
+/// we do not copy it). Computed in f64, stored as f32.
 pub fn back_project(depth: &DepthImage, k: &Intrinsics) -> BackProjection {
     let width = depth.width;
     let points = depth

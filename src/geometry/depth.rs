@@ -1,4 +1,4 @@
-//! 16-bit depth images in millimetres (the 7-Scenes / CONTRACTS.md format).
+//! 16-bit depth images in millimetres (the 7-Scenes / docs/conventions.md format).
 
 use std::fmt;
 use std::io::Cursor;

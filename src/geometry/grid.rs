@@ -1,4 +1,5 @@
-//! Grid (voxel) subsampling: the barycentre of every occupied voxel (SPEC §3.1, CONTRACTS.md).
+//! Grid (voxel) subsampling: the barycentre of every occupied voxel
+//! (docs/method/03-point-backbone.md §3.1, docs/conventions.md).
 
 use std::fmt;
 

@@ -5,14 +5,14 @@
 //! the number of support points as sentinel. Every function returns a typed error on bad input.
 //!
 //! - [`se3`]: [`Rigid`] (R, t) from/to row-major 4×4, validated; compose (`*`), inverse, apply.
-//! - [`camera`]: [`Intrinsics`] (`camera-intrinsics.txt`), depth back-projection (SPEC §6.1)
-//!   and projection (SPEC §6.2).
+//! - [`camera`]: [`Intrinsics`] (`camera-intrinsics.txt`), depth back-projection
+//!   (docs/method/06-patches.md §6.1) and projection (docs/method/06-patches.md §6.2).
 //! - [`depth`]: 16-bit millimetre depth PNGs ([`DepthImage`]).
 //! - [`cloud_io`]: PLY / `.npy` / ascii PCD readers ([`read_cloud`]), PLY and `.npy` writers.
 //! - [`grid`]: voxel barycentres ([`grid_subsample`]) in a deterministic voxel order.
 //! - [`search`]: [`PointIndex`], exact nearest / kNN / radius search (ties by index) on kiddo.
-//! - [`pyramid`]: the KPFCNN pyramid (SPEC §3.1), neighbour-limit calibration and the
-//!   point-to-node partition (SPEC §6.4).
+//! - [`pyramid`]: the KPFCNN pyramid (docs/method/03-point-backbone.md §3.1), neighbour-limit
+//!   calibration and the point-to-node partition (docs/method/06-patches.md §6.4).
 
 pub mod camera;
 pub mod cloud_io;

@@ -1,5 +1,6 @@
-//! The KPFCNN graph pyramid (SPEC §3.1), its neighbour-limit calibration, and the point-to-node
-//! partition that turns the coarsest level into point patches (SPEC §6.4).
+//! The KPFCNN graph pyramid (docs/method/03-point-backbone.md §3.1), its neighbour-limit
+//! calibration, and the point-to-node partition that turns the coarsest level into point patches
+//! (docs/method/06-patches.md §6.4).
 
 use std::fmt;
 
@@ -83,8 +84,9 @@ impl From<SearchError> for PyramidError {
     }
 }
 
-/// Points of every level and the KPConv neighbour tables between them (SPEC §3.1 table).
-/// Every table pads with the sentinel = number of *support* points of that table.
+/// Points of every level and the KPConv neighbour tables between them
+/// (docs/method/03-point-backbone.md §3.1 table). Every table pads with the sentinel = number of
+/// *support* points of that table.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Pyramid {
     /// `points[l]`; level 0 is the input in its order, levels ≥ 1 in grid-subsample order.
@@ -151,7 +153,8 @@ pub fn build_pyramid(points: &[[f32; 3]], config: &PyramidConfig) -> Result<Pyra
     })
 }
 
-/// Per-level histograms of neighbour counts for calibrating the limits (SPEC §3.1).
+/// Per-level histograms of neighbour counts for calibrating the limits
+/// (docs/method/03-point-backbone.md §3.1).
 ///
 /// Feed clouds in data-set order with [`add`](Self::add) until [`is_enough`](Self::is_enough)
 /// (every level holds more than [`CALIBRATION_POINTS`] points), then read
@@ -250,12 +253,12 @@ pub fn calibrate_neighbor_limits<C: AsRef<[[f32; 3]]>>(
     Ok(histogram.limits())
 }
 
-/// Largest patch size the partition keeps (SPEC §6.4).
+/// Largest patch size the partition keeps (docs/method/06-patches.md §6.4).
 pub const MAX_PATCH_POINTS: usize = 128;
 /// A node is a valid patch only with more assigned points than this.
 pub const MIN_NODE_SIZE: usize = 5;
 
-/// Point patches: every point assigned to its nearest node (SPEC §6.4).
+/// Point patches: every point assigned to its nearest node (docs/method/06-patches.md §6.4).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PointPatches {
     pub num_nodes: usize,

@@ -95,7 +95,7 @@ impl Rigid {
         })
     }
 
-    /// From a row-major 4×4 (the JSON layout of CONTRACTS.md), validated.
+    /// From a row-major 4×4 (the JSON layout of docs/conventions.md), validated.
     pub fn from_rows(m: &[[f64; 4]; 4]) -> Result<Self, Se3Error> {
         Self::from_matrix(&Matrix4::from_fn(|r, c| m[r][c]))
     }

@@ -351,9 +351,9 @@ impl PointIndex {
         Ok(found)
     }
 
-    /// The KPConv neighbour table (SPEC §3.1): for every query, supports within `radius` sorted
-    /// by distance, truncated to `limit`, padded with the sentinel; width = the longest row
-    /// (≤ `limit`). Queries and supports may be different sets.
+    /// The KPConv neighbour table (docs/method/03-point-backbone.md §3.1): for every query,
+    /// supports within `radius` sorted by distance, truncated to `limit`, padded with the sentinel;
+    /// width = the longest row (≤ `limit`). Queries and supports may be different sets.
     pub fn radius_table(
         &self,
         queries: &[[f32; 3]],

@@ -14,7 +14,7 @@
 //!   row-major within a level (docs/method/05-patch-pyramid.md);
 //! - point-patch padding (index N₀) sits at [`SENTINEL`] in 3D and in the image.
 //!
-//! Where SPEC.md leaves the arithmetic open, or where this port differs from the reference:
+//! Where docs/method/ leaves the arithmetic open, or where this port differs from the reference:
 //! - patch radii use direct differences, the centre test and the nearest-member search the
 //!   expanded ‖a‖² − 2⟨a, b⟩ + ‖b‖² (clamped at 0) that §15 names for the candidate test; the
 //!   pixel test uses direct differences;

@@ -1,7 +1,7 @@
 //! Native perspective-n-point: P3P (Lambda Twist), EPnP, Levenberg–Marquardt refinement and
 //! RANSAC, all in f64 with nalgebra and without OpenCV.
 //!
-//! Conventions (CONTRACTS.md): 3D points are in the fragment frame; pixels are given as
+//! Conventions (docs/conventions.md): 3D points are in the fragment frame; pixels are given as
 //! (row, col) and converted here to x = col, y = row; intrinsics are `[fx, fy, cx, cy]`; the
 //! estimated [`Rigid`] (the project's one transform type) maps fragment points into the camera
 //! frame, x_cam = R·x + t.

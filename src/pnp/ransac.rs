@@ -1,10 +1,11 @@
 //! Robust PnP: RANSAC over P3P hypotheses, in two modes.
 //!
 //! * [`RansacMode::Reference`] replicates OpenCV's `solvePnPRansac` with `SOLVEPNP_P3P` as
-//!   SPEC.md §11.2 describes it: 4-point samples (P3P on three, the fourth picks among the
-//!   solutions), inlier iff squared reprojection error ≤ threshold², a hypothesis replaces the
-//!   best if it has more than max(best, 3) inliers, OpenCV's adaptive iteration count, a final
-//!   EPnP re-fit on the inliers; N = 4 is solved directly. Only the random sequence differs.
+//!   docs/method/11-evaluation.md §11.2 describes it: 4-point samples (P3P on three, the fourth
+//!   picks among the solutions), inlier iff squared reprojection error ≤ threshold², a hypothesis
+//!   replaces the best if it has more than max(best, 3) inliers, OpenCV's adaptive iteration count,
+//!   a final EPnP re-fit on the inliers; N = 4 is solved directly. Only the random sequence
+//!   differs.
 //! * [`RansacMode::LoRansac`] (default) is faster and more accurate, through three general
 //!   techniques:
 //!   1. *3-point samples, every P3P solution scored.* A hypothesis is good as soon as its three
@@ -37,7 +38,7 @@ use std::fmt;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum RansacMode {
-    /// OpenCV `solvePnPRansac(SOLVEPNP_P3P)` semantics (SPEC.md §11.2).
+    /// OpenCV `solvePnPRansac(SOLVEPNP_P3P)` semantics (docs/method/11-evaluation.md §11.2).
     Reference,
     /// 3-point samples, SPRT pre-test, local optimisation, final LM.
     LoRansac,
@@ -71,7 +72,8 @@ impl Default for RansacParams {
 }
 
 impl RansacParams {
-    /// The settings of SPEC.md §11.2: P3P, 8 px, 50 000 iterations, confidence 0.99.
+    /// The settings of docs/method/11-evaluation.md §11.2: P3P, 8 px, 50 000 iterations, confidence
+    /// 0.99.
     pub fn reference() -> Self {
         RansacParams {
             mode: RansacMode::Reference,

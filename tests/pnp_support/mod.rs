@@ -16,7 +16,7 @@ pub fn kinect() -> Intrinsics {
 
 pub struct Synthetic {
     pub points: Vec<Vector3<f64>>,
-    /// (row, col) per CONTRACTS.md.
+    /// (row, col) per docs/conventions.md.
     pub pixels: Vec<[f64; 2]>,
     pub truth: Rigid,
     pub inlier: Vec<bool>,

@@ -1,4 +1,5 @@
-//! Bilinear resize with align_corners = true (SPEC §2.1) and its adjoint.
+//! Bilinear resize with align_corners = true (docs/method/02-image-backbone.md §2.1) and its
+//! adjoint.
 //!
 //! Source coordinate of output index i: i·(n_in − 1)/(n_out − 1) (0 when n_out = 1), computed
 //! in f32 as PyTorch's CPU kernel does: scale first, then scale·i.
