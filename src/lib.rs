@@ -16,6 +16,7 @@ pub mod model;
 pub mod pnp;
 pub mod progress;
 pub mod synth;
+pub mod train;
 
 /// The one seeded PRNG, shared with the engine.
 pub use autodiff::rng;

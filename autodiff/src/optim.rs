@@ -37,6 +37,22 @@ impl Adam {
         self.step_count
     }
 
+    /// The moment buffers, one pair per parameter in store order (empty before the first step),
+    /// for checkpoints.
+    pub fn moments(&self) -> impl Iterator<Item = (&[f32], &[f32])> {
+        self.first_moment
+            .iter()
+            .zip(&self.second_moment)
+            .map(|(m, v)| (m.as_slice(), v.as_slice()))
+    }
+
+    /// Restores a checkpointed state: the step count and each parameter's (first, second)
+    /// moments, in store order; the caller checks the lengths against the store.
+    pub fn restore(&mut self, steps: u64, moments: Vec<(Vec<f32>, Vec<f32>)>) {
+        self.step_count = steps;
+        (self.first_moment, self.second_moment) = moments.into_iter().unzip();
+    }
+
     /// One update of every parameter from its accumulated gradient. Parameters added to the
     /// store after the first step get fresh moments.
     ///

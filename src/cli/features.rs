@@ -3,7 +3,6 @@
 //! listed in the README ("`matr features` output").
 
 use super::CliError;
-use crate::data::loader::ground_truth_correspondences;
 use crate::data::sequence::read_pose_txt;
 use crate::geometry::{read_cloud, DepthImage};
 use crate::model::input::prepare;
@@ -273,34 +272,10 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     eprintln!("{} coarse pairs, {} fine correspondences", c.len(), m.len());
     drop(tape);
 
-    if let (Some(t), Some(d)) = (pose, depth.as_ref()) {
+    if let (Some(t), true) = (pose, prepared.depth_mm.is_some()) {
         // Both losses on a training tape, with ground-truth pairs at the network's input size.
-        let resized_depth;
-        let depth_at_input = match &prepared.depth_mm {
-            Some(mm) if prepared.resized.is_some() => {
-                resized_depth = DepthImage::new(w, h, mm.iter().map(|&v| v as u16).collect())?;
-                &resized_depth
-            }
-            _ => d,
-        };
-        let [fx, fy, cx, cy] = prepared.intrinsics.map(f64::from);
-        let k_input = crate::geometry::Intrinsics::new(fx, fy, cx, cy)?;
-        let cfg = &model.preset.loss;
-        let gt = ground_truth_correspondences(
-            depth_at_input,
-            &k_input,
-            &g.points[0],
-            &t,
-            cfg.matching_radius_3d as f64,
-            cfg.matching_radius_2d as f64,
-        )?;
         let mut rng = crate::rng::SplitMix64::new(args.seed);
-        let mut order = rng.permutation(gt.point_indices.len());
-        order.truncate(cfg.fine_max_correspondences);
-        let samples: Vec<(u32, u32)> = order
-            .iter()
-            .map(|&i| (gt.flat_pixels[i], gt.point_indices[i]))
-            .collect();
+        let samples = prepared.fine_samples(&model.preset, &t, &mut rng)?;
         out.ints(
             "loss_samples",
             &[samples.len(), 2],

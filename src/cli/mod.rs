@@ -10,6 +10,7 @@ pub mod info;
 mod pnp;
 mod prepare;
 mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -43,6 +44,8 @@ pub enum Command {
     Prepare(prepare::PrepareArgs),
     /// Render a procedural indoor RGB-D sequence in the 7-Scenes layout.
     Synth(synth::SynthArgs),
+    /// Train a preset on prepared folders (resumable).
+    Train(train::TrainArgs),
 }
 
 pub fn run(cli: Cli) -> Result<(), CliError> {
@@ -58,6 +61,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
         Command::Pnp(args) => pnp::run(&args),
         Command::Prepare(args) => prepare::run(&args),
         Command::Synth(args) => synth::run(&args),
+        Command::Train(args) => train::run(&args),
     }
 }
 

@@ -8,7 +8,9 @@ use super::point_backbone::PointGraph;
 use super::preset::Preset;
 use super::ModelError;
 use crate::data::colour::{grayscale, remove_mean};
-use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig};
+use crate::data::loader::ground_truth_correspondences;
+use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig, Rigid};
+use crate::rng::SplitMix64;
 use image::imageops::{resize, FilterType};
 use image::{DynamicImage, ImageBuffer, Luma};
 
@@ -56,7 +58,28 @@ pub fn prepare(
     cloud: &[[f32; 3]],
     limits: &[usize],
 ) -> Result<Prepared, ModelError> {
-    let (w, h) = (image.width(), image.height());
+    let size = (image.width(), image.height());
+    prepare_grey(preset, grayscale(image), size, depth, k, cloud, limits)
+}
+
+/// [`prepare`] from a grey image already converted (`width × height` values; a mean-removed
+/// one is fine: the mean is removed again after any resize).
+pub fn prepare_grey(
+    preset: &Preset,
+    grey: Vec<f32>,
+    (w, h): (u32, u32),
+    depth: Option<&DepthImage>,
+    k: &Intrinsics,
+    cloud: &[[f32; 3]],
+    limits: &[usize],
+) -> Result<Prepared, ModelError> {
+    if grey.len() != (w * h) as usize {
+        return Err(ModelError::Input(format!(
+            "a {w}×{h} image needs {} values, got {}",
+            w * h,
+            grey.len()
+        )));
+    }
     if let Some(d) = depth {
         if (d.width as u32, d.height as u32) != (w, h) {
             return Err(ModelError::Input(format!(
@@ -67,7 +90,6 @@ pub fn prepare(
     }
     let target = (preset.image.width as u32, preset.image.height as u32);
     let resized = ((w, h) != target).then_some(((w, h), target));
-    let grey = grayscale(image);
     let mut grey = match resized {
         None => grey,
         Some(_) => {
@@ -103,6 +125,52 @@ pub fn prepare(
         graph: PointGraph::from(&pyramid),
         resized,
     })
+}
+
+impl Prepared {
+    /// The depth at the network's input size as a depth image (for ground truth at that size).
+    pub fn depth_image(&self, preset: &Preset) -> Option<DepthImage> {
+        let mm = self.depth_mm.as_ref()?;
+        let (w, h) = (preset.image.width, preset.image.height);
+        DepthImage::new(w, h, mm.iter().map(|&v| v as u16).collect()).ok()
+    }
+
+    /// The fine loss's ground-truth pairs (docs/method/01-data.md §6.6 rule, at the network's
+    /// input size): mutual nearest pixel–point pairs of the level-0 points moved by
+    /// `cloud_to_camera`, at most `fine_max_correspondences` of them drawn by `rng`; as (flat
+    /// pixel, point). Empty without depth.
+    pub fn fine_samples(
+        &self,
+        preset: &Preset,
+        cloud_to_camera: &Rigid,
+        rng: &mut SplitMix64,
+    ) -> Result<Vec<(u32, u32)>, ModelError> {
+        let Some(depth) = self.depth_image(preset) else {
+            return Ok(Vec::new());
+        };
+        let cfg = &preset.loss;
+        let gt = ground_truth_correspondences(
+            &depth,
+            &self.input_intrinsics()?,
+            &self.graph.points[0],
+            cloud_to_camera,
+            cfg.matching_radius_3d as f64,
+            cfg.matching_radius_2d as f64,
+        )
+        .map_err(|e| ModelError::Input(format!("ground truth: {e}")))?;
+        let mut order = rng.permutation(gt.point_indices.len());
+        order.truncate(cfg.fine_max_correspondences);
+        Ok(order
+            .iter()
+            .map(|&i| (gt.flat_pixels[i], gt.point_indices[i]))
+            .collect())
+    }
+
+    /// The intrinsics at the network's input size.
+    pub fn input_intrinsics(&self) -> Result<Intrinsics, ModelError> {
+        let [fx, fy, cx, cy] = self.intrinsics.map(f64::from);
+        Intrinsics::new(fx, fy, cx, cy).map_err(|e| ModelError::Input(e.to_string()))
+    }
 }
 
 #[cfg(test)]

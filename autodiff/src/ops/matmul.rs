@@ -97,8 +97,8 @@ fn split_for(dst: &MatMut<'_, f32>, a: &MatRef<'_, f32>, b: &MatRef<'_, f32>) ->
 
 /// faer's AVX-512 kernels return with the upper halves of the vector registers dirty, and until
 /// a `vzeroupper` every later legacy-SSE instruction on that core (the engine's compiled f32 code,
-/// libm's `expf`) pays a state-transition penalty: an `exp` after a GEMM ran 20× slower (softmax
-/// on attention scores 4 → 100 ms). Every faer product here is followed by this.
+/// libm's `expf`) pays a state-transition penalty (measured in docs/performance.md, "The
+/// network"). Every faer product here is followed by this.
 #[inline]
 pub(crate) fn clear_upper_state() {
     #[cfg(target_arch = "x86_64")]

@@ -1,0 +1,73 @@
+//! `matr train`: trains a preset on prepared folders (docs/commands.md), resumable.
+
+use super::CliError;
+use crate::model::Preset;
+use crate::train::{train, TrainOptions};
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+#[command(allow_hyphen_values = true)]
+pub struct TrainArgs {
+    /// A folder made by `matr prepare` (repeat for several: 7-Scenes, TUM, generated scenes).
+    #[arg(long, required = true)]
+    pub data: Vec<PathBuf>,
+    /// A built-in preset or a preset file.
+    #[arg(long)]
+    pub preset: String,
+    /// Output folder: log.jsonl, checkpoint/, weights.npz.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Epochs in all (default: the preset's).
+    #[arg(long)]
+    pub epochs: Option<usize>,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Seed of initialisation, order, augmentation and sampling (default: the preset's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Write a checkpoint at least every this many minutes (and after every epoch).
+    #[arg(long, default_value_t = 20.0)]
+    pub checkpoint_minutes: f64,
+    /// At most this many training pairs per epoch.
+    #[arg(long)]
+    pub max_pairs: Option<usize>,
+    /// Validation pairs evaluated after each epoch.
+    #[arg(long, default_value_t = 50)]
+    pub val_pairs: usize,
+    /// Stop with a checkpoint after this many pairs (resume later with --resume).
+    #[arg(long)]
+    pub stop_after: Option<usize>,
+}
+
+pub fn run(args: &TrainArgs) -> Result<(), CliError> {
+    if !(args.checkpoint_minutes.is_finite() && args.checkpoint_minutes >= 0.0) {
+        return Err(format!(
+            "--checkpoint-minutes {}: expected a non-negative number",
+            args.checkpoint_minutes
+        )
+        .into());
+    }
+    let preset = Preset::load(&args.preset)?;
+    let opts = TrainOptions {
+        data: args.data.clone(),
+        epochs: args.epochs.unwrap_or(preset.train.epochs),
+        seed: args.seed.unwrap_or(preset.train.seed),
+        preset,
+        out: args.out.clone(),
+        resume: args.resume,
+        checkpoint_minutes: args.checkpoint_minutes,
+        max_pairs: args.max_pairs,
+        val_pairs: args.val_pairs,
+        stop_after: args.stop_after,
+    };
+    let summary = train(&opts)?;
+    eprintln!(
+        "{} epochs done: {} steps, {} skipped; weights in {}",
+        summary.epochs,
+        summary.steps,
+        summary.skipped,
+        args.out.join("weights.npz").display()
+    );
+    Ok(())
+}

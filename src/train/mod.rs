@@ -1,0 +1,490 @@
+//! Training (docs/method/10-training.md): Adam with L2 weight decay, StepLR after every epoch,
+//! one pair per step, the loader with augmentation on a background thread, neighbour-limit
+//! calibration at the start (stored with the weights), validation losses after every epoch,
+//! `log.jsonl`, and checkpoints that resume exactly.
+//!
+//! Layout of the output folder:
+//! - `log.jsonl`: one line per step (`{"kind":"step", "epoch", "step", "loss", "coarse", "fine",
+//!   "lr", "ms"}` or `"skipped"` with its reason) and one per epoch (`{"kind":"epoch", ...}` with
+//!   the validation losses);
+//! - `checkpoint/`: `weights-<step>.npz` (preset and calibrated limits inside),
+//!   `optimizer-<step>.npz` (Adam moments by parameter name and its step count) and `state.json`
+//!   (epoch, position in the epoch's order, counters), written in that order, each atomically;
+//!   `state.json` names the files, so a run stopped at any moment resumes from the last complete
+//!   checkpoint;
+//! - `weights.npz`: the weights after the last finished epoch (no optimiser state).
+//!
+//! Determinism: the epoch order, the augmentation and the fine loss's sampling are seeded per
+//! (seed, epoch, record), so a resumed run reproduces the uninterrupted one bit for bit on the
+//! same thread count.
+
+use crate::data::loader::PreparedDataset;
+use crate::data::loader::{epoch_order, load_sample, LoaderConfig, Sample};
+use crate::data::splits::Split;
+use crate::data::DataError;
+use crate::geometry::{calibrate_neighbor_limits, DepthImage, PyramidConfig};
+use crate::model::input::{prepare_grey, Prepared};
+use crate::model::network::forward_train;
+use crate::model::{npz, Model, ModelError, Preset};
+use crate::progress::Progress;
+use crate::rng::SplitMix64;
+use autodiff::{Adam, StepLr, Tape};
+use std::fmt;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What a training run is asked to do.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub data: Vec<PathBuf>,
+    pub preset: Preset,
+    pub out: PathBuf,
+    pub epochs: usize,
+    pub seed: u64,
+    pub resume: bool,
+    /// A checkpoint at least this often (and after every epoch).
+    pub checkpoint_minutes: f64,
+    /// At most this many training pairs per epoch (the first of each epoch's order; for tests
+    /// and quick runs).
+    pub max_pairs: Option<usize>,
+    /// Validation pairs evaluated after each epoch (the first of the split, in file order).
+    pub val_pairs: usize,
+    /// Stop (with a checkpoint) after this many pairs of this invocation, as an interrupted run
+    /// would; `--resume` continues. For runs that must end before a deadline, and for tests.
+    pub stop_after: Option<usize>,
+}
+
+#[derive(Debug)]
+pub enum TrainError {
+    Data(DataError),
+    Model(ModelError),
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A checkpoint or log that cannot be resumed from (the message says why).
+    Checkpoint {
+        path: PathBuf,
+        problem: String,
+    },
+    /// The output folder holds a run and `--resume` was not given.
+    OutputExists {
+        path: PathBuf,
+    },
+}
+
+impl fmt::Display for TrainError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            TrainError::Data(e) => write!(f, "{e}"),
+            TrainError::Model(e) => write!(f, "{e}"),
+            TrainError::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            TrainError::Checkpoint { path, problem } => write!(f, "{}: {problem}", path.display()),
+            TrainError::OutputExists { path } => write!(
+                f,
+                "{}: holds a training run; resume it or choose another folder",
+                path.display()
+            ),
+        }
+    }
+}
+
+impl std::error::Error for TrainError {}
+
+impl From<DataError> for TrainError {
+    fn from(e: DataError) -> Self {
+        TrainError::Data(e)
+    }
+}
+
+impl From<ModelError> for TrainError {
+    fn from(e: ModelError) -> Self {
+        TrainError::Model(e)
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Where a run stands: the position after the last finished step.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+struct State {
+    /// 0-based epoch in progress.
+    epoch: usize,
+    /// Pairs of this epoch's order already consumed (trained or skipped).
+    position: usize,
+    /// Optimiser steps taken.
+    steps: u64,
+    /// Steps skipped for a missing or non-finite loss or gradient.
+    skipped: u64,
+    weights: String,
+    optimizer: String,
+    /// Length of `log.jsonl` at the checkpoint: a resumed run cuts the lines written after it,
+    /// so the log equals an uninterrupted run's.
+    log_bytes: u64,
+}
+
+/// Outcome of a run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainSummary {
+    pub steps: u64,
+    pub skipped: u64,
+    pub epochs: usize,
+}
+
+/// The network input of one sample at the preset's size and the fine loss's pairs.
+fn network_input(
+    preset: &Preset,
+    sample: &Sample,
+    limits: &[usize],
+    rng: &mut SplitMix64,
+) -> Result<(Prepared, Vec<(u32, u32)>), TrainError> {
+    let depth = DepthImage::new(
+        sample.width,
+        sample.height,
+        sample.depth.iter().map(|&v| v as u16).collect(),
+    )
+    .map_err(|e| TrainError::Model(ModelError::Input(e.to_string())))?;
+    let size = (sample.width as u32, sample.height as u32);
+    let prepared = prepare_grey(
+        preset,
+        sample.image.clone(),
+        size,
+        Some(&depth),
+        &sample.intrinsics,
+        &sample.points,
+        limits,
+    )?;
+    let samples = prepared.fine_samples(preset, &sample.transform, rng)?;
+    Ok((prepared, samples))
+}
+
+fn transform_of(sample: &Sample) -> [f32; 16] {
+    let r = sample.transform.to_rows();
+    std::array::from_fn(|i| r[i / 4][i % 4] as f32)
+}
+
+/// Appends one JSON line to the log.
+fn log_line(path: &Path, value: serde_json::Value) -> Result<(), TrainError> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(io(path))?;
+    writeln!(f, "{value}").map_err(io(path))
+}
+
+fn write_optimizer(path: &Path, model: &Model, adam: &Adam) -> Result<(), TrainError> {
+    let mut members = Vec::new();
+    let names: Vec<String> = model.weights.params.names().map(str::to_string).collect();
+    for (name, (m, v)) in names.iter().zip(adam.moments()) {
+        members.push((format!("m.{name}"), npy_f32(m)));
+        members.push((format!("v.{name}"), npy_f32(v)));
+    }
+    members.push(("steps".into(), npy_f32(&[adam.steps() as f32])));
+    npz::write(path, &members).map_err(|e| TrainError::Model(ModelError::Npz(e)))
+}
+
+fn npy_f32(data: &[f32]) -> Vec<u8> {
+    use npyz::WriterBuilder;
+    let mut out = Vec::new();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&[data.len() as u64])
+        .writer(&mut out)
+        .begin_nd()
+        .expect("writing to memory");
+    w.extend(data.iter().copied()).expect("writing to memory");
+    w.finish().expect("writing to memory");
+    out
+}
+
+fn read_optimizer(
+    path: &Path,
+    model: &Model,
+    adam: &mut Adam,
+    steps: u64,
+) -> Result<(), TrainError> {
+    let bad = |problem: String| TrainError::Checkpoint {
+        path: path.to_path_buf(),
+        problem,
+    };
+    let members: std::collections::HashMap<String, Vec<u8>> = npz::read(path)
+        .map_err(|e| TrainError::Model(ModelError::Npz(e)))?
+        .into_iter()
+        .collect();
+    let read = |key: &str| -> Result<Vec<f32>, TrainError> {
+        let bytes = members
+            .get(key)
+            .ok_or_else(|| bad(format!("no entry '{key}'")))?;
+        npyz::NpyFile::new(&bytes[..])
+            .and_then(|f| f.into_vec())
+            .map_err(|e| bad(format!("'{key}': {e}")))
+    };
+    if steps == 0 {
+        return Ok(());
+    }
+    let mut moments = Vec::new();
+    for id in model.weights.params.ids() {
+        let name = model.weights.params.name(id);
+        let n = model.weights.params.value(id).numel();
+        let (m, v) = (read(&format!("m.{name}"))?, read(&format!("v.{name}"))?);
+        if m.len() != n || v.len() != n {
+            return Err(bad(format!(
+                "moments of '{name}' have {} / {} values, expected {n}",
+                m.len(),
+                v.len()
+            )));
+        }
+        moments.push((m, v));
+    }
+    adam.restore(steps, moments);
+    Ok(())
+}
+
+/// Writes a checkpoint of the state *after* `state.position` pairs of `state.epoch`.
+fn checkpoint(
+    dir: &Path,
+    log: &Path,
+    model: &Model,
+    adam: &Adam,
+    state: &mut State,
+) -> Result<(), TrainError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    state.log_bytes = std::fs::metadata(log).map(|m| m.len()).unwrap_or(0);
+    let old = (state.weights.clone(), state.optimizer.clone());
+    state.weights = format!("weights-{}.npz", state.steps);
+    state.optimizer = format!("optimizer-{}.npz", state.steps);
+    model.save(&dir.join(&state.weights))?;
+    write_optimizer(&dir.join(&state.optimizer), model, adam)?;
+    let json = serde_json::to_string_pretty(state).expect("state serialises");
+    let path = dir.join("state.json");
+    let tmp = dir.join("state.json.partial");
+    std::fs::write(&tmp, json).map_err(io(&tmp))?;
+    std::fs::rename(&tmp, &path).map_err(io(&path))?;
+    for file in [old.0, old.1] {
+        if !file.is_empty() && file != state.weights && file != state.optimizer {
+            let _ = std::fs::remove_file(dir.join(file));
+        }
+    }
+    Ok(())
+}
+
+/// Mean losses over the first `n` validation pairs (no augmentation); pairs without a loss are
+/// left out and counted.
+fn validate(
+    model: &Model,
+    val: &PreparedDataset,
+    n: usize,
+    seed: u64,
+) -> Result<serde_json::Value, TrainError> {
+    let config = LoaderConfig::evaluation(model.preset.point.max_points_test);
+    let (mut coarse, mut fine, mut counted, mut without) = (0.0f64, 0.0f64, 0usize, 0usize);
+    for index in 0..n.min(val.len()) {
+        let sample = load_sample(val, index, &config, 0)?;
+        let mut rng = SplitMix64::for_item(seed ^ 0x76_61_6c, 0, index as u64);
+        let (prepared, samples) = network_input(&model.preset, &sample, model.limits(), &mut rng)?;
+        let mut tape = Tape::inference();
+        match forward_train(
+            &mut tape,
+            model,
+            &prepared.pair(Some(transform_of(&sample))),
+            &samples,
+        )? {
+            Some(step) if step.coarse.is_finite() && step.fine.is_finite() => {
+                coarse += step.coarse as f64;
+                fine += step.fine as f64;
+                counted += 1;
+            }
+            _ => without += 1,
+        }
+    }
+    let mean = |s: f64| {
+        if counted > 0 {
+            serde_json::json!(s / counted as f64)
+        } else {
+            serde_json::Value::Null
+        }
+    };
+    Ok(
+        serde_json::json!({"val_pairs": counted, "val_without_loss": without,
+                          "val_coarse": mean(coarse), "val_fine": mean(fine)}),
+    )
+}
+
+/// Runs (or resumes) a training run; returns when `epochs` epochs are done.
+pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
+    let preset = &opts.preset;
+    let train_set = std::sync::Arc::new(PreparedDataset::open_split_all(&opts.data, Split::Train)?);
+    let val_set = PreparedDataset::open_split_all(&opts.data, Split::Val)?;
+    if train_set.is_empty() {
+        return Err(TrainError::Data(DataError::Empty {
+            path: opts.data[0].clone(),
+            what: "training pairs".into(),
+        }));
+    }
+    let ckpt_dir = opts.out.join("checkpoint");
+    let state_path = ckpt_dir.join("state.json");
+    let log = opts.out.join("log.jsonl");
+    let mut config = LoaderConfig::training(opts.seed);
+    config.max_points = Some(preset.point.max_points_train);
+    let mut adam = Adam::new(preset.train.learning_rate, preset.train.weight_decay);
+    let schedule = StepLr::new(preset.train.learning_rate, 1, preset.train.lr_decay);
+    let (mut model, mut state) = if opts.resume && state_path.is_file() {
+        let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
+        let state: State = serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+            path: state_path.clone(),
+            problem: e.to_string(),
+        })?;
+        let model = Model::load(&ckpt_dir.join(&state.weights), None)?;
+        if model.preset != *preset {
+            return Err(TrainError::Checkpoint {
+                path: ckpt_dir.join(&state.weights),
+                problem: format!(
+                    "was trained with preset '{}', not '{}'",
+                    model.preset.name, preset.name
+                ),
+            });
+        }
+        read_optimizer(
+            &ckpt_dir.join(&state.optimizer),
+            &model,
+            &mut adam,
+            state.steps,
+        )?;
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&log)
+            .map_err(io(&log))?;
+        file.set_len(state.log_bytes).map_err(io(&log))?;
+        eprintln!(
+            "resuming epoch {} after {} pairs ({} steps) from {}",
+            state.epoch + 1,
+            state.position,
+            state.steps,
+            state_path.display()
+        );
+        (model, state)
+    } else {
+        if opts.out.join("log.jsonl").exists() || state_path.exists() {
+            return Err(TrainError::OutputExists {
+                path: opts.out.clone(),
+            });
+        }
+        std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
+        let mut model = Model::new(preset, opts.seed);
+        // Neighbour limits from augmented training samples, as the reference calibrates.
+        let geometry = PyramidConfig::with_limits(vec![1; preset.point.num_stages]);
+        let order = epoch_order(train_set.len(), &config, 0);
+        let clouds = order
+            .iter()
+            .take(200)
+            .map(|&i| load_sample(&train_set, i, &config, 0).map(|s| s.points));
+        let clouds: Vec<Vec<[f32; 3]>> = clouds.collect::<Result<_, _>>()?;
+        let limits = calibrate_neighbor_limits(&clouds, &geometry)
+            .map_err(|e| TrainError::Model(ModelError::Input(format!("calibration: {e}"))))?;
+        eprintln!("calibrated neighbour limits: {limits:?}");
+        model.neighbor_limits = Some(limits);
+        (model, State::default())
+    };
+    let mut last_checkpoint = Instant::now();
+    let mut this_run = 0usize;
+    while state.epoch < opts.epochs {
+        let epoch = state.epoch;
+        schedule.apply(&mut adam, epoch);
+        let mut order = epoch_order(train_set.len(), &config, epoch as u64);
+        if let Some(n) = opts.max_pairs {
+            order.truncate(n);
+        }
+        let progress = Progress::new(format!("epoch {}/{}", epoch + 1, opts.epochs), order.len());
+        progress.tick(state.position);
+        for &index in &order[state.position..] {
+            if opts.stop_after.is_some_and(|n| this_run >= n) {
+                checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;
+                return Ok(TrainSummary {
+                    steps: state.steps,
+                    skipped: state.skipped,
+                    epochs: state.epoch,
+                });
+            }
+            this_run += 1;
+            let start = Instant::now();
+            let sample = load_sample(&train_set, index, &config, epoch as u64)?;
+            let mut rng =
+                SplitMix64::for_item(opts.seed ^ 0x66_69_6e_65, epoch as u64, index as u64);
+            let (prepared, samples) = network_input(preset, &sample, model.limits(), &mut rng)?;
+            let mut tape = Tape::new();
+            let pair = prepared.pair(Some(transform_of(&sample)));
+            let outcome = forward_train(&mut tape, &model, &pair, &samples)?;
+            let mut line = serde_json::json!({"kind": "step", "epoch": epoch + 1, "id": sample.id});
+            match outcome {
+                Some(step) if step.coarse.is_finite() && step.fine.is_finite() => {
+                    let loss = tape.value(step.loss).data()[0];
+                    model.weights.params.zero_grad();
+                    tape.backward(step.loss, &mut model.weights.params)
+                        .map_err(ModelError::Engine)?;
+                    let finite = model.weights.params.ids().all(|id| {
+                        model
+                            .weights
+                            .params
+                            .grad(id)
+                            .data()
+                            .iter()
+                            .all(|g| g.is_finite())
+                    });
+                    if finite {
+                        adam.step(&mut model.weights.params);
+                        state.steps += 1;
+                        line["step"] = serde_json::json!(state.steps);
+                        line["loss"] = serde_json::json!(loss);
+                        line["coarse"] = serde_json::json!(step.coarse);
+                        line["fine"] = serde_json::json!(step.fine);
+                        line["lr"] = serde_json::json!(adam.lr);
+                    } else {
+                        state.skipped += 1;
+                        line["skipped"] = serde_json::json!("non-finite gradient");
+                    }
+                }
+                Some(_) => {
+                    state.skipped += 1;
+                    line["skipped"] = serde_json::json!("non-finite loss");
+                }
+                None => {
+                    state.skipped += 1;
+                    line["skipped"] = serde_json::json!("no valid row or column in a circle loss");
+                }
+            }
+            line["ms"] = serde_json::json!((start.elapsed().as_secs_f64() * 1e3).round());
+            log_line(&log, line)?;
+            state.position += 1;
+            progress.tick(1);
+            if last_checkpoint.elapsed().as_secs_f64() > opts.checkpoint_minutes * 60.0 {
+                checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;
+                last_checkpoint = Instant::now();
+            }
+        }
+        progress.finish();
+        let mut line = validate(&model, &val_set, opts.val_pairs, opts.seed)?;
+        line["kind"] = serde_json::json!("epoch");
+        line["epoch"] = serde_json::json!(epoch + 1);
+        line["steps"] = serde_json::json!(state.steps);
+        line["skipped"] = serde_json::json!(state.skipped);
+        line["lr"] = serde_json::json!(adam.lr);
+        log_line(&log, line)?;
+        state.epoch += 1;
+        state.position = 0;
+        checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;
+        last_checkpoint = Instant::now();
+        model.save(&opts.out.join("weights.npz"))?;
+    }
+    Ok(TrainSummary {
+        steps: state.steps,
+        skipped: state.skipped,
+        epochs: state.epoch,
+    })
+}

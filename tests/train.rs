@@ -1,0 +1,130 @@
+//! `matr train` on a small synthetic prepared folder with a tiny preset: a run stopped mid-epoch
+//! and resumed (with a stray log line after its checkpoint) gives the same log and the same
+//! weights, bit for bit, as an uninterrupted run with the same seed.
+
+mod data_support;
+
+use data_support::{write_seven_scenes, TempDir};
+use std::path::Path;
+use std::process::Command;
+
+fn matr(args: &[&str]) {
+    let out = Command::new(env!("CARGO_BIN_EXE_matr"))
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "matr {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The log without its timing field.
+fn log_without_times(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("ms");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn resumed_training_equals_an_uninterrupted_run() {
+    let tmp = TempDir::new("train");
+    write_seven_scenes(tmp.path(), "room", "seq-01", 50);
+    let data = tmp.path().join("prepared");
+    let (root, data_s) = (tmp.path().join("room"), data.to_str().unwrap().to_string());
+    matr(&[
+        "prepare",
+        "--dataset",
+        "7scenes",
+        "--root",
+        root.to_str().unwrap(),
+        "--out",
+        &data_s,
+        "--image-stride",
+        "10",
+        "--min-overlap",
+        "0.3",
+        "--no-rescale",
+    ]);
+    // The tiny preset with small clouds, so a step takes a fraction of a second.
+    let tiny = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json"),
+    )
+    .unwrap();
+    let preset = tmp.path().join("tiny-train.json");
+    std::fs::write(
+        &preset,
+        tiny.replace("\"max_points_train\": 30000", "\"max_points_train\": 1500"),
+    )
+    .unwrap();
+    let preset = preset.to_str().unwrap();
+    let common = [
+        "--data",
+        &data_s,
+        "--preset",
+        preset,
+        "--epochs",
+        "2",
+        "--max-pairs",
+        "3",
+        "--val-pairs",
+        "2",
+        "--seed",
+        "5",
+    ];
+
+    let a = tmp.path().join("a");
+    let mut args = vec!["train", "--out", a.to_str().unwrap()];
+    args.extend(common);
+    matr(&args);
+
+    let b = tmp.path().join("b");
+    let mut first = vec!["train", "--out", b.to_str().unwrap(), "--stop-after", "4"];
+    first.extend(common);
+    matr(&first);
+    // Lines written after the checkpoint by a run that was then killed are cut on resume.
+    let log = b.join("log.jsonl");
+    let mut text = std::fs::read_to_string(&log).unwrap();
+    text.push_str("{\"kind\":\"step\",\"stray\":true}\n");
+    std::fs::write(&log, text).unwrap();
+    let mut second = vec!["train", "--out", b.to_str().unwrap(), "--resume"];
+    second.extend(common);
+    matr(&second);
+
+    let (la, lb) = (
+        log_without_times(&a.join("log.jsonl")),
+        log_without_times(&log),
+    );
+    assert_eq!(
+        la.len(),
+        3 + 1 + 3 + 1,
+        "3 steps and an epoch line per epoch"
+    );
+    assert_eq!(la, lb);
+    let steps = la
+        .iter()
+        .filter(|v| v["kind"] == "step" && v.get("loss").is_some())
+        .count();
+    assert!(steps >= 4, "most pairs train: {la:?}");
+    let wa = std::fs::read(a.join("weights.npz")).unwrap();
+    let wb = std::fs::read(b.join("weights.npz")).unwrap();
+    assert!(
+        wa == wb,
+        "resumed weights differ from the uninterrupted run's"
+    );
+
+    // A finished run's folder is not overwritten without --resume.
+    let out = Command::new(env!("CARGO_BIN_EXE_matr"))
+        .args(&args)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("holds a training run"));
+}
