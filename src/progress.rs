@@ -21,6 +21,8 @@ pub struct Progress {
     start: Instant,
     throttle: Throttle,
     terminal: bool,
+    /// Shown after the ETA (e.g. the current loss).
+    message: std::sync::Mutex<String>,
 }
 
 impl Progress {
@@ -37,6 +39,14 @@ impl Progress {
                 LOG_INTERVAL_MS
             }),
             terminal,
+            message: std::sync::Mutex::new(String::new()),
+        }
+    }
+
+    /// Text shown after the count, rate and ETA from the next drawing on.
+    pub fn set_message(&self, message: impl Into<String>) {
+        if let Ok(mut m) = self.message.lock() {
+            *m = message.into();
         }
     }
 
@@ -80,10 +90,12 @@ impl Progress {
         let bar: String = (0..width)
             .map(|i| if i < filled { '=' } else { ' ' })
             .collect();
+        let message = self.message.lock().map(|m| m.clone()).unwrap_or_default();
         let line = format!(
-            "{} [{bar}] {done}/{} {rate:.1}/s ETA {eta:.0}s",
+            "{} [{bar}] {done}/{} {rate:.1}/s ETA {eta:.0}s {message}",
             self.label, self.total
         );
+        let line = line.trim_end();
         let mut err = std::io::stderr().lock();
         if self.terminal {
             let _ = write!(err, "\r{line}\x1b[K");

@@ -401,8 +401,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
         if let Some(n) = opts.max_pairs {
             order.truncate(n);
         }
-        let progress = Progress::new(format!("epoch {}/{}", epoch + 1, opts.epochs), order.len());
-        progress.tick(state.position);
+        let progress = Progress::new(
+            format!(
+                "epoch {}/{} (from pair {})",
+                epoch + 1,
+                opts.epochs,
+                state.position
+            ),
+            order.len() - state.position.min(order.len()),
+        );
         for &index in &order[state.position..] {
             if opts.stop_after.is_some_and(|n| this_run >= n) {
                 checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;
@@ -445,6 +452,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                         line["coarse"] = serde_json::json!(step.coarse);
                         line["fine"] = serde_json::json!(step.fine);
                         line["lr"] = serde_json::json!(adam.lr);
+                        progress.set_message(format!(
+                            "loss {loss:.4} (coarse {:.4}, fine {:.4})",
+                            step.coarse, step.fine
+                        ));
                     } else {
                         state.skipped += 1;
                         line["skipped"] = serde_json::json!("non-finite gradient");
