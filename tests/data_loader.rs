@@ -398,3 +398,42 @@ fn several_prepared_folders_load_together() {
         "{err}"
     );
 }
+
+/// Holding out the last half of the frames (cut at frame 25 of 50): validation pairs lie wholly
+/// at or after the cut, training pairs wholly before it, straddling pairs in neither.
+#[test]
+fn hold_out_last_frames_splits_by_frame() {
+    let ds = dataset();
+    let (train, val) = ds.hold_out_last_frames(0.5);
+    let side = |r: &matr::data::metadata::PairRecord| {
+        if r.image_frame >= 25 && r.fragment_first_frame >= 25 {
+            Some(true)
+        } else if r.image_frame < 25 && r.fragment_last_frame < 25 {
+            Some(false)
+        } else {
+            None
+        }
+    };
+    let want_train: Vec<&str> = ds
+        .records
+        .iter()
+        .filter(|r| side(r) == Some(false))
+        .map(|r| r.id.as_str())
+        .collect();
+    let want_val: Vec<&str> = ds
+        .records
+        .iter()
+        .filter(|r| side(r) == Some(true))
+        .map(|r| r.id.as_str())
+        .collect();
+    let ids = |d: &PreparedDataset| d.records.iter().map(|r| r.id.clone()).collect::<Vec<_>>();
+    assert_eq!(ids(&train), want_train);
+    assert_eq!(ids(&val), want_val);
+    assert!(!want_train.is_empty() && !want_val.is_empty());
+    assert!(
+        train.len() + val.len() < ds.len(),
+        "some pairs straddle the cut"
+    );
+    // Records keep their folders: every sample still loads.
+    load_sample(&val, 0, &plain(), 0).unwrap();
+}

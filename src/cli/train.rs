@@ -35,6 +35,10 @@ pub struct TrainArgs {
     /// Validation pairs evaluated after each epoch.
     #[arg(long, default_value_t = 50)]
     pub val_pairs: usize,
+    /// Validate on the last this fraction of every sequence's frames (pairs straddling the cut are
+    /// dropped) instead of the prepared splits; e.g. 0.154 holds out redkitchen frames 550–649.
+    #[arg(long)]
+    pub val_last: Option<f64>,
     /// Stop with a checkpoint after this many pairs (resume later with --resume).
     #[arg(long)]
     pub stop_after: Option<usize>,
@@ -48,6 +52,11 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         )
         .into());
     }
+    if let Some(f) = args.val_last {
+        if !(f > 0.0 && f < 1.0) {
+            return Err(format!("--val-last {f}: expected a fraction between 0 and 1").into());
+        }
+    }
     let preset = Preset::load(&args.preset)?;
     let opts = TrainOptions {
         data: args.data.clone(),
@@ -59,6 +68,7 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         checkpoint_minutes: args.checkpoint_minutes,
         max_pairs: args.max_pairs,
         val_pairs: args.val_pairs,
+        val_last: args.val_last,
         stop_after: args.stop_after,
     };
     let summary = train(&opts)?;

@@ -147,7 +147,49 @@ impl PreparedDataset {
         self.retain(|r| r.overlap >= min_overlap);
     }
 
-    fn retain(&mut self, keep: impl Fn(&PairRecord) -> bool) {
+    /// Holds out the last `fraction` of every sequence's frames (the unseen viewpoints a
+    /// validation should use): frame numbers ≥ ceil((1 − fraction)·n), n = the sequence's last
+    /// fragment frame + 1. Returns (train, val): a pair is validation when its image and its whole
+    /// fragment lie in the held-out frames, training when both lie before them; pairs that
+    /// straddle the cut are in neither. Test pairs of the prepared splits are not taken here:
+    /// call it on the train and val pairs.
+    pub fn hold_out_last_frames(&self, fraction: f64) -> (PreparedDataset, PreparedDataset) {
+        let key = |i: usize| {
+            (
+                self.folders[i],
+                &self.records[i].scene,
+                &self.records[i].sequence,
+            )
+        };
+        let mut last: HashMap<(usize, &String, &String), u32> = HashMap::new();
+        for (i, r) in self.records.iter().enumerate() {
+            let e = last.entry(key(i)).or_insert(0);
+            *e = (*e).max(r.fragment_last_frame).max(r.image_frame);
+        }
+        let cut = |i: usize| ((1.0 - fraction) * (last[&key(i)] as f64 + 1.0)).ceil() as u32;
+        let side = |i: usize| {
+            let r = &self.records[i];
+            let c = cut(i);
+            if r.image_frame >= c && r.fragment_first_frame >= c {
+                Some(true)
+            } else if r.image_frame < c && r.fragment_last_frame < c {
+                Some(false)
+            } else {
+                None
+            }
+        };
+        let sides: Vec<Option<bool>> = (0..self.records.len()).map(side).collect();
+        let subset = |want: bool| {
+            let mut d = self.clone();
+            let mut sides = sides.iter();
+            d.retain(|_| sides.next() == Some(&Some(want)));
+            d
+        };
+        (subset(false), subset(true))
+    }
+
+    /// Keeps the pairs `keep` accepts, in order.
+    pub(crate) fn retain(&mut self, mut keep: impl FnMut(&PairRecord) -> bool) {
         let records = std::mem::take(&mut self.records);
         let folders = std::mem::take(&mut self.folders);
         (self.records, self.folders) = records

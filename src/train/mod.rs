@@ -50,6 +50,9 @@ pub struct TrainOptions {
     pub max_pairs: Option<usize>,
     /// Validation pairs evaluated after each epoch (the first of the split, in file order).
     pub val_pairs: usize,
+    /// Validate on the last this fraction of every sequence's frames instead of the prepared
+    /// splits ([`PreparedDataset::hold_out_last_frames`]).
+    pub val_last: Option<f64>,
     /// Stop (with a checkpoint) after this many pairs of this invocation, as an interrupted run
     /// would; `--resume` continues. For runs that must end before a deadline, and for tests.
     pub stop_after: Option<usize>,
@@ -320,8 +323,26 @@ fn validate(
 /// Runs (or resumes) a training run; returns when `epochs` epochs are done.
 pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
     let preset = &opts.preset;
-    let train_set = std::sync::Arc::new(PreparedDataset::open_split_all(&opts.data, Split::Train)?);
-    let val_set = PreparedDataset::open_split_all(&opts.data, Split::Val)?;
+    let (train_set, val_set) = match opts.val_last {
+        None => (
+            PreparedDataset::open_split_all(&opts.data, Split::Train)?,
+            PreparedDataset::open_split_all(&opts.data, Split::Val)?,
+        ),
+        Some(fraction) => {
+            let mut all = PreparedDataset::open_all(&opts.data)?;
+            let test = PreparedDataset::open_split_all(&opts.data, Split::Test)?;
+            let test: std::collections::HashSet<String> =
+                test.records.into_iter().map(|r| r.id).collect();
+            all.retain(|r| !test.contains(&r.id));
+            all.hold_out_last_frames(fraction)
+        }
+    };
+    eprintln!(
+        "{} training pairs, {} validation pairs",
+        train_set.len(),
+        val_set.len()
+    );
+    let train_set = std::sync::Arc::new(train_set);
     if train_set.is_empty() {
         return Err(TrainError::Data(DataError::Empty {
             path: opts.data[0].clone(),
