@@ -8,8 +8,7 @@ use crate::geometry::{read_cloud, DepthImage};
 use crate::model::input::prepare;
 use crate::model::network::{forward_eval, forward_train};
 use crate::model::npz;
-use autodiff::{Tape, Tensor, Var};
-use npyz::WriterBuilder;
+use autodiff::{Tape, Tensor};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -49,20 +48,6 @@ pub struct FeaturesArgs {
     pub out: PathBuf,
 }
 
-fn npy<T: npyz::AutoSerialize>(shape: &[usize], data: impl Iterator<Item = T>) -> Vec<u8> {
-    let mut out = Vec::new();
-    let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&shape)
-        .writer(&mut out)
-        .begin_nd()
-        .expect("writing to memory");
-    w.extend(data).expect("writing to memory");
-    w.finish().expect("writing to memory");
-    out
-}
-
 /// Members of the output archive, in order.
 #[derive(Default)]
 struct Archive(Vec<(String, Vec<u8>)>);
@@ -70,7 +55,7 @@ struct Archive(Vec<(String, Vec<u8>)>);
 impl Archive {
     fn floats(&mut self, name: &str, shape: &[usize], data: &[f32]) {
         self.0
-            .push((name.to_string(), npy(shape, data.iter().copied())));
+            .push((name.to_string(), npz::npy(shape, data.iter().copied())));
     }
 
     fn tensor(&mut self, name: &str, t: &Tensor) {
@@ -78,7 +63,7 @@ impl Archive {
     }
 
     fn ints(&mut self, name: &str, shape: &[usize], data: impl Iterator<Item = i64>) {
-        self.0.push((name.to_string(), npy(shape, data)));
+        self.0.push((name.to_string(), npz::npy(shape, data)));
     }
 
     fn points(&mut self, name: &str, p: &[[f32; 3]]) {
@@ -162,55 +147,7 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     let mut tape = Tape::inference();
     let eval = forward_eval(&mut tape, &model, &pair)?;
     let f = &eval.features;
-    let mut named: Vec<(String, Var)> = vec![
-        ("img.e1".into(), f.image.e1),
-        ("img.e2".into(), f.image.e2),
-        ("img.e3".into(), f.image.e3),
-        ("img.e4".into(), f.image.e4),
-        ("img.l4".into(), f.image.l4),
-        ("img.l3".into(), f.image.l3),
-        ("img.l2".into(), f.image.l2),
-        ("img.f_img".into(), f.image.f_img),
-    ];
-    let blocks = [
-        "encoder1_1",
-        "encoder1_2",
-        "encoder2_1",
-        "encoder2_2",
-        "encoder2_3",
-        "encoder3_1",
-        "encoder3_2",
-        "encoder3_3",
-        "encoder4_1",
-        "encoder4_2",
-        "encoder4_3",
-    ];
-    named.extend(
-        blocks
-            .iter()
-            .zip(&f.points.blocks)
-            .map(|(n, v)| (format!("pcd.{n}"), *v)),
-    );
-    named.extend(
-        f.points
-            .stages
-            .iter()
-            .enumerate()
-            .map(|(i, v)| (format!("pcd.s{}", i + 1), *v)),
-    );
-    named.extend(
-        ["decoder3", "decoder2", "decoder1"]
-            .iter()
-            .zip(f.points.decoders)
-            .map(|(n, v)| (format!("pcd.{n}"), v)),
-    );
-    named.push(("pcd.f_pcd".into(), f.points.f_pcd));
-    for (b, (ti, tp)) in f.blocks.iter().enumerate() {
-        named.push((format!("fusion.block{b}.image"), *ti));
-        named.push((format!("fusion.block{b}.points"), *tp));
-    }
-    named.push(("image_nodes".into(), f.image_nodes));
-    named.push(("point_nodes".into(), f.point_nodes));
+    let named = f.named();
     for (name, v) in &named {
         out.tensor(
             name,

@@ -66,6 +66,70 @@ pub struct Features {
     pub times: ModuleTimes,
 }
 
+/// The point blocks in order (encoder1_1, then the residual blocks).
+const POINT_BLOCKS: [&str; 11] = [
+    "encoder1_1",
+    "encoder1_2",
+    "encoder2_1",
+    "encoder2_2",
+    "encoder2_3",
+    "encoder3_1",
+    "encoder3_2",
+    "encoder3_3",
+    "encoder4_1",
+    "encoder4_2",
+    "encoder4_3",
+];
+
+impl Features {
+    /// Every named output, as `matr features` and the parity fixtures name them: `img.e1` …
+    /// `img.f_img`, `pcd.encoder1_1` … `pcd.encoder4_3`, `pcd.s1` … `pcd.s4`, `pcd.decoder3` …
+    /// `pcd.decoder1`, `pcd.f_pcd`, `fusion.block{b}.image` / `.points`, `image_nodes`,
+    /// `point_nodes`.
+    pub fn named(&self) -> Vec<(String, Var)> {
+        let i = &self.image;
+        let mut out: Vec<(String, Var)> = [
+            ("e1", i.e1),
+            ("e2", i.e2),
+            ("e3", i.e3),
+            ("e4", i.e4),
+            ("l4", i.l4),
+            ("l3", i.l3),
+            ("l2", i.l2),
+            ("f_img", i.f_img),
+        ]
+        .map(|(n, v)| (format!("img.{n}"), v))
+        .into();
+        let p = &self.points;
+        out.extend(
+            POINT_BLOCKS
+                .iter()
+                .zip(&p.blocks)
+                .map(|(n, v)| (format!("pcd.{n}"), *v)),
+        );
+        out.extend(
+            p.stages
+                .iter()
+                .enumerate()
+                .map(|(s, v)| (format!("pcd.s{}", s + 1), *v)),
+        );
+        out.extend(
+            ["decoder3", "decoder2", "decoder1"]
+                .iter()
+                .zip(p.decoders)
+                .map(|(n, v)| (format!("pcd.{n}"), v)),
+        );
+        out.push(("pcd.f_pcd".into(), p.f_pcd));
+        for (b, (ti, tp)) in self.blocks.iter().enumerate() {
+            out.push((format!("fusion.block{b}.image"), *ti));
+            out.push((format!("fusion.block{b}.points"), *tp));
+        }
+        out.push(("image_nodes".into(), self.image_nodes));
+        out.push(("point_nodes".into(), self.point_nodes));
+        out
+    }
+}
+
 fn engine(e: autodiff::Error) -> ModelError {
     ModelError::Engine(e)
 }

@@ -168,6 +168,22 @@ fn parse(b: &[u8]) -> Result<Vec<(String, Vec<u8>)>, String> {
     Ok(members)
 }
 
+/// The `.npy` bytes of `data` with `shape` (little-endian, C order), for archive members.
+pub fn npy<T: npyz::AutoSerialize>(shape: &[usize], data: impl IntoIterator<Item = T>) -> Vec<u8> {
+    use npyz::WriterBuilder;
+    let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+    let mut out = Vec::new();
+    let mut w = npyz::WriteOptions::new()
+        .default_dtype()
+        .shape(&shape)
+        .writer(&mut out)
+        .begin_nd()
+        .expect("writing to memory");
+    w.extend(data).expect("writing to memory");
+    w.finish().expect("writing to memory");
+    out
+}
+
 /// A ZIP archive of `members` (name without `.npy`, `.npy` bytes), uncompressed. Plain (not
 /// ZIP64) headers: fine below 4 GiB, which any weights file here is.
 pub fn encode(members: &[(String, Vec<u8>)]) -> Vec<u8> {

@@ -12,9 +12,7 @@ use super::preset::{Preset, PresetError};
 use super::ModelError;
 use crate::rng::SplitMix64;
 use autodiff::{ParamId, ParamStore, Tensor};
-use npyz::WriterBuilder;
 use std::collections::BTreeMap;
-use std::io::Cursor;
 use std::path::Path;
 
 /// Name of the self-description entry of a weights file.
@@ -141,33 +139,6 @@ struct Config {
     neighbor_limits: Option<Vec<usize>>,
 }
 
-fn npy_bytes(shape: &[usize], data: impl ExactSizeIterator<Item = f32>) -> Vec<u8> {
-    let mut out = Cursor::new(Vec::new());
-    let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&shape)
-        .writer(&mut out)
-        .begin_nd()
-        .expect("writing to memory");
-    w.extend(data).expect("writing to memory");
-    w.finish().expect("writing to memory");
-    out.into_inner()
-}
-
-fn npy_u8(bytes: &[u8]) -> Vec<u8> {
-    let mut out = Cursor::new(Vec::new());
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&[bytes.len() as u64])
-        .writer(&mut out)
-        .begin_nd()
-        .expect("writing to memory");
-    w.extend(bytes.iter().copied()).expect("writing to memory");
-    w.finish().expect("writing to memory");
-    out.into_inner()
-}
-
 /// Writes `weights` with their preset and neighbour limits to `path` (atomically).
 pub fn save(
     path: &Path,
@@ -180,7 +151,7 @@ pub fn save(
         .map(|(name, t, _)| {
             (
                 name.to_string(),
-                npy_bytes(t.shape(), t.data().iter().copied()),
+                npz::npy(t.shape(), t.data().iter().copied()),
             )
         })
         .collect();
@@ -189,7 +160,10 @@ pub fn save(
         neighbor_limits: neighbor_limits.map(<[usize]>::to_vec),
     };
     let json = serde_json::to_string(&config).expect("the config always serialises");
-    members.push((CONFIG_ENTRY.to_string(), npy_u8(json.as_bytes())));
+    members.push((
+        CONFIG_ENTRY.to_string(),
+        npz::npy(&[json.len()], json.bytes()),
+    ));
     npz::write(path, &members).map_err(ModelError::Npz)
 }
 

@@ -186,25 +186,11 @@ fn write_optimizer(path: &Path, model: &Model, adam: &Adam) -> Result<(), TrainE
     let mut members = Vec::new();
     let names: Vec<String> = model.weights.params.names().map(str::to_string).collect();
     for (name, (m, v)) in names.iter().zip(adam.moments()) {
-        members.push((format!("m.{name}"), npy_f32(m)));
-        members.push((format!("v.{name}"), npy_f32(v)));
+        members.push((format!("m.{name}"), npz::npy(&[m.len()], m.iter().copied())));
+        members.push((format!("v.{name}"), npz::npy(&[v.len()], v.iter().copied())));
     }
-    members.push(("steps".into(), npy_f32(&[adam.steps() as f32])));
+    members.push(("steps".into(), npz::npy(&[1], [adam.steps() as f32])));
     npz::write(path, &members).map_err(|e| TrainError::Model(ModelError::Npz(e)))
-}
-
-fn npy_f32(data: &[f32]) -> Vec<u8> {
-    use npyz::WriterBuilder;
-    let mut out = Vec::new();
-    let mut w = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&[data.len() as u64])
-        .writer(&mut out)
-        .begin_nd()
-        .expect("writing to memory");
-    w.extend(data.iter().copied()).expect("writing to memory");
-    w.finish().expect("writing to memory");
-    out
 }
 
 fn read_optimizer(
