@@ -7,6 +7,9 @@
 //! f32 whatever the summation order: both sides see the same bits, and the remaining exact ties
 //! exercise the tie rule (lower index first) instead of being avoided.
 
+#[path = "shared_data/mod.rs"]
+mod shared_data;
+
 use std::collections::BTreeMap;
 
 use autodiff::Tensor;
@@ -639,7 +642,13 @@ fn parity_with_the_reference_on_a_real_pair() {
     let ints = |n: &Npz, k: &str| n.ints[k].1.clone();
     let k: [f32; 4] = inputs.floats["intrinsics"].1.clone().try_into().unwrap();
     let transform: [f32; 16] = inputs.floats["transform"].1.clone().try_into().unwrap();
-    let depth_mm: Vec<f32> = ints(&inputs, "depth").iter().map(|&d| d as f32).collect();
+    // The depth of redkitchen frame 0, read from the shared sample (never copied into the
+    // repository).
+    let Some(seq) = shared_data::redkitchen_seq01() else {
+        return;
+    };
+    let depth = matr::geometry::DepthImage::read_png(&seq.join("frame-000000.depth.png")).unwrap();
+    let depth_mm: Vec<f32> = depth.mm.iter().map(|&d| d as f32).collect();
     let points = points3(&inputs.floats["points"].1);
     let nodes = points3(&inputs.floats["nodes"].1);
 
