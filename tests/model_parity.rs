@@ -91,6 +91,17 @@ fn graph(inputs: &Arrays) -> PointGraph {
     }
 }
 
+/// The tiny model (weights loaded as a converted checkpoint, with the preset file), its inputs
+/// and their graph.
+fn tiny() -> (Model, Arrays, PointGraph) {
+    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
+    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap()))
+        .unwrap_or_else(|e| panic!("{e}"));
+    let inputs = arrays("inputs.npz");
+    let graph = graph(&inputs);
+    (model, inputs, graph)
+}
+
 /// `|got − want| ≤ rel·|want| + abs·max|want|`: relative for ordinary entries, relative to the
 /// tensor's scale for entries that are small by cancellation.
 fn check(what: &str, got: &Tensor, want: &Tensor, rel: f32, abs: f32) -> Result<(), String> {
@@ -124,13 +135,9 @@ fn check(what: &str, got: &Tensor, want: &Tensor, rel: f32, abs: f32) -> Result<
 
 #[test]
 fn tiny_model_matches_pytorch_forward_and_gradients() {
-    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
-    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap()))
-        .unwrap_or_else(|e| panic!("{e}"));
-    let inputs = arrays("inputs.npz");
+    let (model, inputs, graph) = tiny();
     let want = arrays("outputs.npz").floats;
     let want_grads = arrays("grads.npz").floats;
-    let graph = graph(&inputs);
     let w = &model.weights;
 
     let mut tape = Tape::new();
@@ -290,10 +297,7 @@ fn tiny_model_matches_pytorch_forward_and_gradients() {
 /// training tape (and no freed value may be read again).
 #[test]
 fn inference_tape_gives_the_same_outputs() {
-    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
-    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap())).unwrap();
-    let inputs = arrays("inputs.npz");
-    let graph = graph(&inputs);
+    let (model, inputs, graph) = tiny();
     let run = |mut tape: Tape| -> Vec<Tensor> {
         let image = tape.constant(inputs.floats["image"].clone());
         let img = model
@@ -318,13 +322,10 @@ fn inference_tape_gives_the_same_outputs() {
 #[test]
 fn whole_model_matches_pytorch_losses_gradients_and_matches() {
     use matr::model::network::{forward_eval, forward_train, PairInput};
-    let preset = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
-    let model = Model::load(&dir().join("weights.npz"), Some(preset.to_str().unwrap())).unwrap();
-    let inputs = arrays("inputs.npz");
+    let (model, inputs, graph) = tiny();
     let train = arrays("train.npz");
     let eval = arrays("eval.npz");
     let want_grads = arrays("grads_train.npz").floats;
-    let graph = graph(&inputs);
     let k: [f32; 4] = inputs.floats["intrinsics"].data().try_into().unwrap();
     let t: [f32; 16] = inputs.floats["transform"].data().try_into().unwrap();
     let (_, samples) = &inputs.ints["samples"];
