@@ -1,6 +1,7 @@
 //! `matr train` on a small synthetic prepared folder with a tiny preset: a run stopped mid-epoch
 //! and resumed (with a stray log line after its checkpoint) gives the same log and the same
-//! weights, bit for bit, as an uninterrupted run with the same seed.
+//! weights, bit for bit, as an uninterrupted run with the same seed; so does a run started with
+//! `--init` from the first run's untrained weights.
 
 mod data_support;
 
@@ -118,6 +119,29 @@ fn resumed_training_equals_an_uninterrupted_run() {
     assert!(
         wa == wb,
         "resumed weights differ from the uninterrupted run's"
+    );
+
+    // --init from a run's untrained checkpoint (stopped before its first pair) continues exactly
+    // as that run would have: same weights, same calibrated limits, a fresh optimiser.
+    let c = tmp.path().join("c");
+    let mut untrained = vec!["train", "--out", c.to_str().unwrap(), "--stop-after", "0"];
+    untrained.extend(common);
+    matr(&untrained);
+    let init = c.join("checkpoint/weights-0.npz");
+    let d = tmp.path().join("d");
+    let mut from_init = vec![
+        "train",
+        "--out",
+        d.to_str().unwrap(),
+        "--init",
+        init.to_str().unwrap(),
+    ];
+    from_init.extend(common);
+    matr(&from_init);
+    assert_eq!(la, log_without_times(&d.join("log.jsonl")));
+    assert!(
+        std::fs::read(d.join("weights.npz")).unwrap() == wa,
+        "a run initialised from the untrained weights differs from the run that made them"
     );
 
     // A finished run's folder is not overwritten without --resume.

@@ -42,6 +42,10 @@ pub struct TrainArgs {
     /// Stop with a checkpoint after this many pairs (resume later with --resume).
     #[arg(long)]
     pub stop_after: Option<usize>,
+    /// Start a new run from these weights (same preset; their neighbour limits kept) instead of
+    /// a random initialisation; the optimiser starts fresh.
+    #[arg(long, conflicts_with = "resume")]
+    pub init: Option<PathBuf>,
 }
 
 pub fn run(args: &TrainArgs) -> Result<(), CliError> {
@@ -70,6 +74,7 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         val_pairs: args.val_pairs,
         val_last: args.val_last,
         stop_after: args.stop_after,
+        init: args.init.clone(),
     };
     let summary = train(&opts)?;
     eprintln!(

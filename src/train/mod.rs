@@ -56,6 +56,11 @@ pub struct TrainOptions {
     /// Stop (with a checkpoint) after this many pairs of this invocation, as an interrupted run
     /// would; `--resume` continues. For runs that must end before a deadline, and for tests.
     pub stop_after: Option<usize>,
+    /// Start a new run from these weights (their preset must equal `preset`; their calibrated
+    /// neighbour limits are kept, no calibration) instead of a seeded random initialisation.
+    /// The optimiser starts fresh: for fine-tuning, and for continuing a run whose checkpoint is
+    /// lost but whose shipped weights are not.
+    pub init: Option<PathBuf>,
 }
 
 #[derive(Debug)]
@@ -341,8 +346,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
     let mut config = LoaderConfig::training(opts.seed);
     config.max_points = Some(preset.point.max_points_train);
     let mut adam = Adam::new(preset.train.learning_rate, preset.train.weight_decay);
-    let schedule = StepLr::new(preset.train.learning_rate, 1, preset.train.lr_decay);
-    let (mut model, mut state) = if opts.resume && state_path.is_file() {
+    let (model, state) = if opts.resume && state_path.is_file() {
         let text = std::fs::read_to_string(&state_path).map_err(io(&state_path))?;
         let state: State = serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
             path: state_path.clone(),
@@ -384,6 +388,24 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             });
         }
         std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
+        if let Some(path) = &opts.init {
+            let model = Model::load(path, None)?;
+            if model.preset != *preset {
+                return Err(TrainError::Checkpoint {
+                    path: path.clone(),
+                    problem: format!(
+                        "holds preset '{}' (or a changed copy of it), not '{}'",
+                        model.preset.name, preset.name
+                    ),
+                });
+            }
+            eprintln!(
+                "initialised from {} (neighbour limits {:?})",
+                path.display(),
+                model.limits()
+            );
+            return train_from(opts, &train_set, &val_set, model, State::default(), adam);
+        }
         let mut model = Model::new(preset, opts.seed);
         // Neighbour limits from augmented training samples, as the reference calibrates.
         let geometry = PyramidConfig::with_limits(vec![1; preset.point.num_stages]);
@@ -399,6 +421,24 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
         model.neighbor_limits = Some(limits);
         (model, State::default())
     };
+    train_from(opts, &train_set, &val_set, model, state, adam)
+}
+
+/// The epoch loop, from `state` on.
+fn train_from(
+    opts: &TrainOptions,
+    train_set: &std::sync::Arc<PreparedDataset>,
+    val_set: &PreparedDataset,
+    mut model: Model,
+    mut state: State,
+    mut adam: Adam,
+) -> Result<TrainSummary, TrainError> {
+    let preset = &opts.preset;
+    let ckpt_dir = opts.out.join("checkpoint");
+    let log = opts.out.join("log.jsonl");
+    let mut config = LoaderConfig::training(opts.seed);
+    config.max_points = Some(preset.point.max_points_train);
+    let schedule = StepLr::new(preset.train.learning_rate, 1, preset.train.lr_decay);
     let mut last_checkpoint = Instant::now();
     let mut this_run = 0usize;
     while state.epoch < opts.epochs {
