@@ -6,11 +6,13 @@
 //! - [`geometry`]: point clouds, cameras, SE(3), grid subsampling, spatial search, the KPConv graph pyramid;
 //! - [`pnp`]: native P3P / EPnP / refinement and RANSAC;
 //! - [`data`]: dataset readers, the benchmark builder (`matr prepare`) and the sample loader;
+//! - [`eval`]: the paper's metrics and the evaluation of one pair (`matr eval`, validation);
 //! - [`synth`]: the procedural indoor scene generator (`matr synth`);
 //! - [`cli`]: the `matr` command line.
 
 pub mod cli;
 pub mod data;
+pub mod eval;
 pub mod geometry;
 pub mod model;
 pub mod pnp;

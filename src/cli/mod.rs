@@ -5,6 +5,7 @@
 //! machine-readable results (`matr pnp`'s JSON). Flag values may start with `-`, so that
 //! `--threshold -1` reaches the range check instead of being taken for a flag.
 
+mod eval;
 mod features;
 pub mod info;
 mod pnp;
@@ -34,6 +35,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Evaluate weights on prepared folders: results.jsonl, corr/, summary.json and the table.
+    Eval(eval::EvalArgs),
     /// Run the network on one pair and write its inputs and every output to one .npz.
     Features(features::FeaturesArgs),
     /// A model's configuration and parameter table, or a check of a weights file.
@@ -56,6 +59,7 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             .map_err(|e| format!("--threads {n}: {e}"))?;
     }
     match cli.command {
+        Command::Eval(args) => eval::run(&args),
         Command::Features(args) => features::run(&args),
         Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),

@@ -8,7 +8,7 @@ use super::point_backbone::PointGraph;
 use super::preset::Preset;
 use super::ModelError;
 use crate::data::colour::{grayscale, remove_mean};
-use crate::data::loader::ground_truth_correspondences;
+use crate::data::loader::{ground_truth_correspondences, Sample};
 use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig, Rigid};
 use crate::rng::SplitMix64;
 use image::imageops::{resize, FilterType};
@@ -46,6 +46,19 @@ pub fn scale_intrinsics(k: &Intrinsics, from: (u32, u32), to: (u32, u32)) -> [f3
         ((k.cx() + 0.5) * sx - 0.5) as f32,
         ((k.cy() + 0.5) * sy - 0.5) as f32,
     ]
+}
+
+/// (row, col) of a pixel of the network's input in the frame of the image as given, for a
+/// `resized` ((from, to), width × height) as [`Prepared::resized`] holds it: the inverse of
+/// [`scale_intrinsics`]'s mapping, (v + 0.5)·from/to − 0.5; the identity without a resize.
+pub fn original_pixel(resized: Option<((u32, u32), (u32, u32))>, [row, col]: [u32; 2]) -> [f64; 2] {
+    match resized {
+        None => [row as f64, col as f64],
+        Some((from, to)) => {
+            let back = |v: u32, from: u32, to: u32| (v as f64 + 0.5) * from as f64 / to as f64 - 0.5;
+            [back(row, from.1, to.1), back(col, from.0, to.0)]
+        }
+    }
 }
 
 /// Prepares `image` (any colour type), `depth` (same size as the image) and `cloud` (fragment
@@ -128,6 +141,30 @@ pub fn prepare_grey(
 }
 
 impl Prepared {
+    /// A loaded sample (grey mean-removed image, depth, intrinsics, capped and possibly
+    /// augmented points) prepared for `preset` with the pyramid at `limits`.
+    pub fn from_sample(
+        preset: &Preset,
+        sample: &Sample,
+        limits: &[usize],
+    ) -> Result<Prepared, ModelError> {
+        let depth = DepthImage::new(
+            sample.width,
+            sample.height,
+            sample.depth.iter().map(|&v| v as u16).collect(),
+        )
+        .map_err(|e| ModelError::Input(e.to_string()))?;
+        prepare_grey(
+            preset,
+            sample.image.clone(),
+            (sample.width as u32, sample.height as u32),
+            Some(&depth),
+            &sample.intrinsics,
+            &sample.points,
+            limits,
+        )
+    }
+
     /// The depth at the network's input size as a depth image (for ground truth at that size).
     pub fn depth_image(&self, preset: &Preset) -> Option<DepthImage> {
         let mm = self.depth_mm.as_ref()?;
@@ -184,5 +221,25 @@ mod tests {
         assert_eq!(s, [292.5, 292.5, 159.5, 119.5]);
         let same = scale_intrinsics(&k, (640, 480), (640, 480));
         assert_eq!(same, [585.0, 585.0, 319.5, 239.5]);
+    }
+
+    #[test]
+    fn original_pixel_inverts_the_intrinsics_scaling() {
+        // A point projecting to pixel v at the input size projects to (v + 0.5)·2 − 0.5 at the
+        // original size (exactly, up to f64 rounding: the halved intrinsics are exact in f32).
+        let k = Intrinsics::new(585.0, 585.0, 319.5, 239.5).unwrap();
+        let small = Intrinsics::from_array(
+            scale_intrinsics(&k, (640, 480), (320, 240)).map(f64::from),
+        )
+        .unwrap();
+        let p = [0.3, -0.2, 2.0];
+        let (at_input, at_original) = (small.project(&p), k.project(&p));
+        let resized = Some(((640, 480), (320, 240)));
+        let [row, col] = original_pixel(resized, [7, 11]);
+        assert_eq!([row, col], [14.5, 22.5]);
+        let back = |v: f64| (v + 0.5) * 2.0 - 0.5;
+        assert!((back(at_input[0]) - at_original[0]).abs() < 1e-9);
+        assert!((back(at_input[1]) - at_original[1]).abs() < 1e-9);
+        assert_eq!(original_pixel(None, [7, 11]), [7.0, 11.0]);
     }
 }

@@ -1,12 +1,13 @@
 //! Training (docs/method/10-training.md): Adam with L2 weight decay, StepLR after every epoch,
 //! one pair per step, the loader with augmentation on a background thread, neighbour-limit
-//! calibration at the start (stored with the weights), validation losses after every epoch,
+//! calibration at the start (stored with the weights), validation after every epoch (losses and
+//! the paper's metrics, [`crate::eval`]),
 //! `log.jsonl`, and checkpoints that resume exactly.
 //!
 //! Layout of the output folder:
 //! - `log.jsonl`: one line per step (`{"kind":"step", "epoch", "step", "loss", "coarse", "fine",
 //!   "lr", "ms"}` or `"skipped"` with its reason) and one per epoch (`{"kind":"epoch", ...}` with
-//!   the validation losses);
+//!   the validation losses and `val_pir`, `val_ir`, `val_fmr`, `val_rr`, `val_rre`, `val_rte`);
 //! - `checkpoint/`: `weights-<step>.npz` (preset and calibrated limits inside),
 //!   `optimizer-<step>.npz` (Adam moments by parameter name and its step count) and `state.json`
 //!   (epoch, position in the epoch's order, counters), written in that order, each atomically;
@@ -22,10 +23,13 @@ use crate::data::loader::PreparedDataset;
 use crate::data::loader::{epoch_order, load_sample, LoaderConfig, Sample};
 use crate::data::splits::Split;
 use crate::data::DataError;
-use crate::geometry::{calibrate_neighbor_limits, DepthImage, PyramidConfig};
-use crate::model::input::{prepare_grey, Prepared};
+use crate::eval::metrics::{Figures, Summary};
+use crate::eval::{evaluate_prepared, EvalError};
+use crate::geometry::{calibrate_neighbor_limits, PyramidConfig};
+use crate::model::input::Prepared;
 use crate::model::network::forward_train;
 use crate::model::{npz, Model, ModelError, Preset};
+use crate::pnp::RansacParams;
 use crate::progress::Progress;
 use crate::rng::SplitMix64;
 use autodiff::{Adam, StepLr, Tape};
@@ -67,6 +71,11 @@ pub struct TrainOptions {
 pub enum TrainError {
     Data(DataError),
     Model(ModelError),
+    /// Validation's PnP failed on a pair (named by its id).
+    Eval {
+        id: String,
+        source: EvalError,
+    },
     Io {
         path: PathBuf,
         source: std::io::Error,
@@ -87,6 +96,7 @@ impl fmt::Display for TrainError {
         match self {
             TrainError::Data(e) => write!(f, "{e}"),
             TrainError::Model(e) => write!(f, "{e}"),
+            TrainError::Eval { id, source } => write!(f, "validation pair {id}: {source}"),
             TrainError::Io { path, source } => write!(f, "{}: {source}", path.display()),
             TrainError::Checkpoint { path, problem } => write!(f, "{}: {problem}", path.display()),
             TrainError::OutputExists { path } => write!(
@@ -152,22 +162,7 @@ fn network_input(
     limits: &[usize],
     rng: &mut SplitMix64,
 ) -> Result<(Prepared, Vec<(u32, u32)>), TrainError> {
-    let depth = DepthImage::new(
-        sample.width,
-        sample.height,
-        sample.depth.iter().map(|&v| v as u16).collect(),
-    )
-    .map_err(|e| TrainError::Model(ModelError::Input(e.to_string())))?;
-    let size = (sample.width as u32, sample.height as u32);
-    let prepared = prepare_grey(
-        preset,
-        sample.image.clone(),
-        size,
-        Some(&depth),
-        &sample.intrinsics,
-        &sample.points,
-        limits,
-    )?;
+    let prepared = Prepared::from_sample(preset, sample, limits)?;
     let samples = prepared.fine_samples(preset, &sample.transform, rng)?;
     Ok((prepared, samples))
 }
@@ -269,8 +264,16 @@ fn checkpoint(
     Ok(())
 }
 
-/// Mean losses over the first `n` validation pairs (no augmentation); pairs without a loss are
-/// left out and counted.
+/// The PnP-RANSAC of validation: LO-RANSAC (cheaper than the reference mode on the low inlier
+/// ratios of an early model), seed 0, so that `matr eval --val-last F --max-pairs N --pnp lo`
+/// reproduces a run's validation figures.
+fn validation_pnp() -> RansacParams {
+    RansacParams::default()
+}
+
+/// Over the first `n` validation pairs (no augmentation): the mean losses, pairs without a loss
+/// left out and counted, and the paper's metrics ([`crate::eval`]) averaged per scene, then over
+/// scenes, as `matr eval` does (`null` when undefined).
 fn validate(
     model: &Model,
     val: &PreparedDataset,
@@ -279,6 +282,7 @@ fn validate(
 ) -> Result<serde_json::Value, TrainError> {
     let config = LoaderConfig::evaluation(model.preset.point.max_points_test);
     let (mut coarse, mut fine, mut counted, mut without) = (0.0f64, 0.0f64, 0usize, 0usize);
+    let mut metrics = Vec::new();
     for index in 0..n.min(val.len()) {
         let sample = load_sample(val, index, &config, 0)?;
         let mut rng = SplitMix64::for_item(seed ^ 0x76_61_6c, 0, index as u64);
@@ -297,6 +301,22 @@ fn validate(
             }
             _ => without += 1,
         }
+        drop(tape);
+        let evaluation = evaluate_prepared(
+            model,
+            &prepared,
+            &sample.intrinsics,
+            &sample.transform,
+            &validation_pnp(),
+        )
+        .map_err(|e| match e {
+            EvalError::Model(e) => TrainError::Model(e),
+            other => TrainError::Eval {
+                id: sample.id.clone(),
+                source: other,
+            },
+        })?;
+        metrics.push((val.records[index].scene.as_str(), evaluation.metrics));
     }
     let mean = |s: f64| {
         if counted > 0 {
@@ -305,10 +325,15 @@ fn validate(
             serde_json::Value::Null
         }
     };
-    Ok(
-        serde_json::json!({"val_pairs": counted, "val_without_loss": without,
-                          "val_coarse": mean(coarse), "val_fine": mean(fine)}),
-    )
+    let figures = Summary::new(metrics).mean;
+    let figure = |f: fn(&Figures) -> Option<f64>| serde_json::json!(figures.as_ref().and_then(f));
+    Ok(serde_json::json!({
+        "val_pairs": counted, "val_without_loss": without,
+        "val_coarse": mean(coarse), "val_fine": mean(fine),
+        "val_pir": figure(|f| Some(f.pir)), "val_ir": figure(|f| Some(f.ir)),
+        "val_fmr": figure(|f| Some(f.fmr)), "val_rr": figure(|f| Some(f.rr)),
+        "val_rre": figure(|f| f.rre_mean), "val_rte": figure(|f| f.rte_mean),
+    }))
 }
 
 /// Runs (or resumes) a training run; returns when `epochs` epochs are done.

@@ -1,0 +1,129 @@
+//! Evaluation of one pair (docs/method/11-evaluation.md §11.1): the network's coarse and fine
+//! matching ([`forward_eval`]), PnP-RANSAC on the correspondences, and the paper's metrics
+//! ([`metrics`]). `matr eval` runs it over a prepared folder; training validation over its
+//! validation pairs.
+//!
+//! Conventions:
+//! - the network sees the pair at its preset's size; the correspondences' pixels are mapped back
+//!   to the frame of the image as given ([`original_pixel`]), and PnP runs there, with the
+//!   record's intrinsics and the threshold in that frame's pixels (8 px at 640×480, the
+//!   reference's input, whatever the preset's size);
+//! - PIR and IR use the network's own view: its patch overlaps and the pixels' points
+//!   back-projected from the depth at its input size; the RMSE is taken over the level-0 input
+//!   cloud (the loaded cloud after the preset's test cap);
+//! - every PnP call gets the same seed (as OpenCV reseeds on every call), so a pair's result does
+//!   not depend on which other pairs are evaluated.
+
+pub mod metrics;
+
+use crate::data::loader::Sample;
+use crate::geometry::{Intrinsics, Rigid};
+use crate::model::input::{original_pixel, Prepared};
+use crate::model::network::forward_eval;
+use crate::model::{Model, ModelError};
+use crate::pnp::{solve_pnp_ransac, PnpError, PnpOutcome, RansacParams};
+use autodiff::Tape;
+use metrics::{inlier_ratio, patch_inlier_ratio, PairMetrics};
+use nalgebra::Vector3;
+use std::fmt;
+
+/// What evaluating one pair gives.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairEvaluation {
+    /// The fine correspondences: (row, col) in the frame of the image as given, and the
+    /// fragment-frame point.
+    pub pixels: Vec<[f64; 2]>,
+    pub points: Vec<[f64; 3]>,
+    /// Predicted patch pairs (coarse matching).
+    pub coarse_pairs: usize,
+    pub pnp: PnpOutcome,
+    pub metrics: PairMetrics,
+}
+
+impl PairEvaluation {
+    /// The (M, 5) rows `row, col, x, y, z` of the correspondences.
+    pub fn rows(&self) -> impl Iterator<Item = [f64; 5]> + '_ {
+        self.pixels
+            .iter()
+            .zip(&self.points)
+            .map(|(px, p)| [px[0], px[1], p[0], p[1], p[2]])
+    }
+}
+
+#[derive(Debug)]
+pub enum EvalError {
+    Model(ModelError),
+    Pnp(PnpError),
+}
+
+impl fmt::Display for EvalError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            EvalError::Model(e) => write!(f, "{e}"),
+            EvalError::Pnp(e) => write!(f, "PnP: {e}"),
+        }
+    }
+}
+
+impl std::error::Error for EvalError {}
+
+impl From<ModelError> for EvalError {
+    fn from(e: ModelError) -> Self {
+        EvalError::Model(e)
+    }
+}
+
+/// Evaluates a sample loaded without augmentation (`LoaderConfig::evaluation`): its points are
+/// in the fragment frame and `sample.transform` is the ground truth.
+pub fn evaluate_sample(
+    model: &Model,
+    sample: &Sample,
+    pnp: &RansacParams,
+) -> Result<PairEvaluation, EvalError> {
+    let prepared = Prepared::from_sample(&model.preset, sample, model.limits())?;
+    evaluate_prepared(model, &prepared, &sample.intrinsics, &sample.transform, pnp)
+}
+
+/// Evaluates a pair already prepared for the network (with its depth); `intrinsics` are those of
+/// the image as given and `truth` the ground-truth cloud → camera.
+pub fn evaluate_prepared(
+    model: &Model,
+    prepared: &Prepared,
+    intrinsics: &Intrinsics,
+    truth: &Rigid,
+    pnp: &RansacParams,
+) -> Result<PairEvaluation, EvalError> {
+    let rows = truth.to_rows();
+    let transform: [f32; 16] = std::array::from_fn(|i| rows[i / 4][i % 4] as f32);
+    let mut tape = Tape::inference();
+    let out = forward_eval(&mut tape, model, &prepared.pair(Some(transform)))?;
+    drop(tape);
+    let correspondences = &out.correspondences;
+    let pixels: Vec<[f64; 2]> = correspondences
+        .iter()
+        .map(|c| original_pixel(prepared.resized, c.pixel))
+        .collect();
+    let points: Vec<[f64; 3]> = correspondences
+        .iter()
+        .map(|c| c.cloud_point.map(f64::from))
+        .collect();
+    let vectors: Vec<Vector3<f64>> = points.iter().map(|&p| Vector3::from(p)).collect();
+    let outcome =
+        solve_pnp_ransac(&vectors, &pixels, intrinsics, pnp).map_err(EvalError::Pnp)?;
+    let pir = patch_inlier_ratio(&out.coarse, out.overlaps.as_deref().unwrap_or_default());
+    let ir = inlier_ratio(correspondences, truth);
+    let metrics = PairMetrics::new(
+        pir,
+        ir,
+        &prepared.graph.points[0],
+        truth,
+        outcome.transform(),
+    );
+    Ok(PairEvaluation {
+        pixels,
+        points,
+        coarse_pairs: out.coarse.len(),
+        pnp: outcome,
+        metrics,
+    })
+}
