@@ -47,7 +47,7 @@ fn read_corr(path: &Path) -> Vec<[f64; 5]> {
     let bytes = std::fs::read(path).unwrap();
     let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
     assert_eq!(npy.shape()[1], 5, "{}", path.display());
-    assert_eq!(npy.dtype().descr(), "<f8", "{}", path.display());
+    assert_eq!(npy.dtype().descr(), "'<f8'", "{}", path.display());
     let flat: Vec<f64> = npy.into_vec().unwrap();
     flat.chunks_exact(5)
         .map(|r| [r[0], r[1], r[2], r[3], r[4]])
@@ -86,8 +86,19 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
         ],
     );
     let data_s = data.to_str().unwrap();
-    let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json");
-    let tiny = tiny.to_str().unwrap();
+    // The tiny preset with small clouds (also at test time), so a pair takes a fraction of a second.
+    let tiny = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json"),
+    )
+    .unwrap();
+    let preset = tmp.path().join("tiny-eval.json");
+    std::fs::write(
+        &preset,
+        tiny.replace("\"max_points_train\": 30000", "\"max_points_train\": 1500")
+            .replace("\"max_points_test\": null", "\"max_points_test\": 1500"),
+    )
+    .unwrap();
+    let tiny = preset.to_str().unwrap();
 
     // One training step, then validation on the second half of seq-02's frames.
     let run = tmp.path().join("run");
