@@ -82,7 +82,12 @@ fn main() {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cpu.npz"));
     let (model, weights_note) = if weights.is_file() {
         let model = Model::load(&weights, None).expect("weights load");
-        assert_eq!(model.preset.name, "cpu", "{}: not cpu weights", weights.display());
+        assert_eq!(
+            model.preset.name,
+            "cpu",
+            "{}: not cpu weights",
+            weights.display()
+        );
         (model, weights.display().to_string())
     } else {
         let preset = Preset::load("cpu").unwrap();

@@ -130,8 +130,19 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
     // `matr eval --val-last` on those pairs gives the logged validation figures exactly.
     let val = tmp.path().join("val");
     ok(&[
-        "eval", "--data", data_s, "--weights", weights, "--out",
-        val.to_str().unwrap(), "--val-last", "0.5", "--max-pairs", "2", "--pnp", "lo",
+        "eval",
+        "--data",
+        data_s,
+        "--weights",
+        weights,
+        "--out",
+        val.to_str().unwrap(),
+        "--val-last",
+        "0.5",
+        "--max-pairs",
+        "2",
+        "--pnp",
+        "lo",
     ]);
     let summary: Value =
         serde_json::from_str(&std::fs::read_to_string(val.join("summary.json")).unwrap()).unwrap();
@@ -181,7 +192,10 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
         .collect();
     assert!(!results.is_empty());
     assert_eq!(
-        results.iter().map(|r| r["id"].as_str().unwrap()).collect::<Vec<_>>(),
+        results
+            .iter()
+            .map(|r| r["id"].as_str().unwrap())
+            .collect::<Vec<_>>(),
         test_ids
     );
     let mut with_pose = 0;
@@ -191,9 +205,15 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
             assert_eq!(&r[key], value, "field {key} of {}", r["id"]);
         }
         let corr = r["correspondences"].as_str().unwrap();
-        assert!(corr.starts_with("corr/") && !corr[5..].contains('/'), "{corr}");
+        assert!(
+            corr.starts_with("corr/") && !corr[5..].contains('/'),
+            "{corr}"
+        );
         let rows = read_corr(&a.join(corr));
-        assert_eq!(rows.len() as u64, r["num_correspondences"].as_u64().unwrap());
+        assert_eq!(
+            rows.len() as u64,
+            r["num_correspondences"].as_u64().unwrap()
+        );
         // x, y, z are points of the pair's fragment, pixels inside the image as given.
         let cloud = data_support::read_cloud(&data.join(record["cloud"].as_str().unwrap()));
         for row in &rows {
@@ -280,23 +300,54 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
     let out_s = out.to_str().unwrap();
     let missing = tmp.path().join("none.npz");
     let err = fails(&[
-        "eval", "--data", data_s, "--weights", missing.to_str().unwrap(), "--out", out_s,
+        "eval",
+        "--data",
+        data_s,
+        "--weights",
+        missing.to_str().unwrap(),
+        "--out",
+        out_s,
     ]);
-    assert!(err.contains("none.npz") && err.trim().lines().count() == 1, "{err}");
+    assert!(
+        err.contains("none.npz") && err.trim().lines().count() == 1,
+        "{err}"
+    );
     nothing_left(&out);
     let err = fails(&[
-        "eval", "--data", data_s, "--weights", weights, "--preset", "cpu", "--out", out_s,
+        "eval",
+        "--data",
+        data_s,
+        "--weights",
+        weights,
+        "--preset",
+        "cpu",
+        "--out",
+        out_s,
     ]);
-    assert!(err.contains("weights.npz") && err.trim().lines().count() == 1, "{err}");
+    assert!(
+        err.contains("weights.npz") && err.trim().lines().count() == 1,
+        "{err}"
+    );
     nothing_left(&out);
     let first = &results[0];
     let image = data.join(first["image"].as_str().unwrap());
     let moved = tmp.path().join("moved.png");
     std::fs::rename(&image, &moved).unwrap();
-    let err = fails(&["eval", "--data", data_s, "--weights", weights, "--out", out_s]);
+    let err = fails(&[
+        "eval",
+        "--data",
+        data_s,
+        "--weights",
+        weights,
+        "--out",
+        out_s,
+    ]);
     std::fs::rename(&moved, &image).unwrap();
     let name = image.file_name().unwrap().to_str().unwrap();
-    assert!(err.contains(name) && err.trim().lines().count() == 1, "{err}");
+    assert!(
+        err.contains(name) && err.trim().lines().count() == 1,
+        "{err}"
+    );
     nothing_left(&out);
     // An existing output folder is kept unless --force.
     let err = fails(&[&["eval", "--out", a.to_str().unwrap()], &common[..]].concat());

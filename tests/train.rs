@@ -54,7 +54,7 @@ fn resumed_training_equals_an_uninterrupted_run() {
         "0.3",
         "--no-rescale",
     ]);
-    // The tiny preset with small clouds, so a step takes a fraction of a second.
+    // The tiny preset with small clouds (validation's too), so a step takes a fraction of a second.
     let tiny = std::fs::read_to_string(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json"),
     )
@@ -62,7 +62,8 @@ fn resumed_training_equals_an_uninterrupted_run() {
     let preset = tmp.path().join("tiny-train.json");
     std::fs::write(
         &preset,
-        tiny.replace("\"max_points_train\": 30000", "\"max_points_train\": 1500"),
+        tiny.replace("\"max_points_train\": 30000", "\"max_points_train\": 1500")
+            .replace("\"max_points_test\": null", "\"max_points_test\": 1500"),
     )
     .unwrap();
     let preset = preset.to_str().unwrap();

@@ -12,8 +12,8 @@ use super::CliError;
 use crate::data::loader::{load_sample, LoaderConfig, PreparedDataset};
 use crate::data::metadata::PairRecord;
 use crate::data::splits::Split;
-use crate::eval::metrics::{Figures, Summary, FMR_INLIER_RATIO, INLIER_DISTANCE, RR_RMSE};
 use crate::eval::evaluate_sample;
+use crate::eval::metrics::{Figures, Summary, FMR_INLIER_RATIO, INLIER_DISTANCE, RR_RMSE};
 use crate::model::npz;
 use crate::pnp::{RansacMode, RansacParams};
 use crate::progress::Progress;
@@ -251,10 +251,14 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     let (mut registered, mut ir_sum) = (0usize, 0.0f64);
     for (i, record) in dataset.records.iter().enumerate() {
         let sample = load_sample(&dataset, i, &config, 0)?;
-        let e = evaluate_sample(&model, &sample, &pnp).map_err(|e| format!("{}: {e}", record.id))?;
+        let e =
+            evaluate_sample(&model, &sample, &pnp).map_err(|e| format!("{}: {e}", record.id))?;
         let file = format!("corr/{}", corr_file_name(&record.id));
         let rows: Vec<f64> = e.rows().flatten().collect();
-        write(&staging.dir.join(&file), &npz::npy(&[e.pixels.len(), 5], rows))?;
+        write(
+            &staging.dir.join(&file),
+            &npz::npy(&[e.pixels.len(), 5], rows),
+        )?;
         let m = &e.metrics;
         let line = ResultLine {
             record,
@@ -335,8 +339,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     if args.out.exists() {
         std::fs::remove_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     }
-    std::fs::rename(&staging.dir, &args.out)
-        .map_err(|e| format!("{}: {e}", args.out.display()))?;
+    std::fs::rename(&staging.dir, &args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     staging.done = true;
 
     print!("{}", table(&summary));

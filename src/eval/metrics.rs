@@ -43,7 +43,7 @@ pub fn patch_inlier_ratio(predicted: &[CoarsePair], overlaps: &[PatchOverlap]) -
 /// Whether a correspondence is an inlier under the ground truth `cloud_to_camera`: the pixel has
 /// depth and its back-projected point lies within [`INLIER_DISTANCE`] of the moved cloud point.
 pub fn is_inlier(c: &Correspondence, cloud_to_camera: &Rigid) -> bool {
-    if !(c.pixel_point[2] > 0.0) {
+    if !c.pixel_point[2].is_finite() || c.pixel_point[2] <= 0.0 {
         return false;
     }
     let q = cloud_to_camera.apply(&c.cloud_point.map(f64::from));
@@ -185,7 +185,8 @@ impl Figures {
             return None;
         }
         let n = pairs.len() as f64;
-        let rate = |f: &dyn Fn(&PairMetrics) -> bool| pairs.iter().filter(|p| f(p)).count() as f64 / n;
+        let rate =
+            |f: &dyn Fn(&PairMetrics) -> bool| pairs.iter().filter(|p| f(p)).count() as f64 / n;
         let average = |f: &dyn Fn(&PairMetrics) -> f64| pairs.iter().map(f).sum::<f64>() / n;
         let registered: Vec<&PairMetrics> = pairs.iter().filter(|p| p.registered).collect();
         let rre: Vec<f64> = registered.iter().filter_map(|p| p.rre).collect();
@@ -341,8 +342,7 @@ mod tests {
         assert!((translation_error(&truth, &estimate) - 0.05).abs() < 1e-15);
         // A 90° turn about z: points (1,0,0) and (0,0,0) move by √2 and 0 → RMSE = 1.
         let turn = Rigid {
-            rotation: *Rotation3::from_axis_angle(&Vector3::z_axis(), 90f64.to_radians())
-                .matrix(),
+            rotation: *Rotation3::from_axis_angle(&Vector3::z_axis(), 90f64.to_radians()).matrix(),
             translation: Vector3::zeros(),
         };
         let cloud = [[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]];
@@ -399,7 +399,10 @@ mod tests {
         let a = &s.scenes[0].1;
         assert_eq!((a.pairs, a.registered), (4, 3));
         assert!((a.pir - 0.2375).abs() < 1e-15);
-        assert_eq!((a.pmr_0, a.pmr_01, a.pmr_03, a.pmr_05), (1.0, 0.75, 0.5, 0.25));
+        assert_eq!(
+            (a.pmr_0, a.pmr_01, a.pmr_03, a.pmr_05),
+            (1.0, 0.75, 0.5, 0.25)
+        );
         assert!((a.ir - 0.1875).abs() < 1e-15);
         assert_eq!((a.fmr, a.rr), (0.75, 0.75));
         // Only the registered pairs' errors: RTE 0.02, 0.04, 0.09.

@@ -108,8 +108,7 @@ pub fn evaluate_prepared(
         .map(|c| c.cloud_point.map(f64::from))
         .collect();
     let vectors: Vec<Vector3<f64>> = points.iter().map(|&p| Vector3::from(p)).collect();
-    let outcome =
-        solve_pnp_ransac(&vectors, &pixels, intrinsics, pnp).map_err(EvalError::Pnp)?;
+    let outcome = solve_pnp_ransac(&vectors, &pixels, intrinsics, pnp).map_err(EvalError::Pnp)?;
     let pir = patch_inlier_ratio(&out.coarse, out.overlaps.as_deref().unwrap_or_default());
     let ir = inlier_ratio(correspondences, truth);
     let metrics = PairMetrics::new(

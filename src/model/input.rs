@@ -55,7 +55,8 @@ pub fn original_pixel(resized: Option<((u32, u32), (u32, u32))>, [row, col]: [u3
     match resized {
         None => [row as f64, col as f64],
         Some((from, to)) => {
-            let back = |v: u32, from: u32, to: u32| (v as f64 + 0.5) * from as f64 / to as f64 - 0.5;
+            let back =
+                |v: u32, from: u32, to: u32| (v as f64 + 0.5) * from as f64 / to as f64 - 0.5;
             [back(row, from.1, to.1), back(col, from.0, to.0)]
         }
     }
@@ -228,10 +229,9 @@ mod tests {
         // A point projecting to pixel v at the input size projects to (v + 0.5)·2 − 0.5 at the
         // original size (exactly, up to f64 rounding: the halved intrinsics are exact in f32).
         let k = Intrinsics::new(585.0, 585.0, 319.5, 239.5).unwrap();
-        let small = Intrinsics::from_array(
-            scale_intrinsics(&k, (640, 480), (320, 240)).map(f64::from),
-        )
-        .unwrap();
+        let small =
+            Intrinsics::from_array(scale_intrinsics(&k, (640, 480), (320, 240)).map(f64::from))
+                .unwrap();
         let p = [0.3, -0.2, 2.0];
         let (at_input, at_original) = (small.project(&p), k.project(&p));
         let resized = Some(((640, 480), (320, 240)));

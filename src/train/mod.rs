@@ -493,7 +493,7 @@ fn train_from(
             }
             this_run += 1;
             let start = Instant::now();
-            let sample = load_sample(&train_set, index, &config, epoch as u64)?;
+            let sample = load_sample(train_set, index, &config, epoch as u64)?;
             let mut rng =
                 SplitMix64::for_item(opts.seed ^ 0x66_69_6e_65, epoch as u64, index as u64);
             let (prepared, samples) = network_input(preset, &sample, model.limits(), &mut rng)?;
@@ -552,7 +552,7 @@ fn train_from(
             }
         }
         progress.finish();
-        let mut line = validate(&model, &val_set, opts.val_pairs, opts.seed)?;
+        let mut line = validate(&model, val_set, opts.val_pairs, opts.seed)?;
         line["kind"] = serde_json::json!("epoch");
         line["epoch"] = serde_json::json!(epoch + 1);
         line["steps"] = serde_json::json!(state.steps);
