@@ -1,7 +1,5 @@
-use clap::Parser;
-
 fn main() {
-    let cli = matr::cli::Cli::parse();
+    let cli = matr::cli::parse_args();
     if let Err(e) = matr::cli::run(cli) {
         eprintln!("matr: {e}");
         std::process::exit(1);

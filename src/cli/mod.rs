@@ -48,6 +48,37 @@ pub enum Command {
     Train(train::TrainArgs),
 }
 
+/// The command line parsed. A rejected argument prints one line `matr: <message>` (clap's
+/// message without its usage and tips) and exits with clap's status 2; `--help`, `--version`
+/// and a bare `matr` print as clap does.
+pub fn parse_args() -> Cli {
+    use clap::error::ErrorKind;
+    Cli::try_parse().unwrap_or_else(|e| {
+        if matches!(
+            e.kind(),
+            ErrorKind::DisplayHelp
+                | ErrorKind::DisplayVersion
+                | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+        ) {
+            e.exit()
+        }
+        eprintln!("matr: {}", first_paragraph(&e.to_string()));
+        std::process::exit(e.exit_code())
+    })
+}
+
+/// The first paragraph of a clap message on one line, without its `error: ` prefix (a missing
+/// argument's names are on the lines after the first).
+fn first_paragraph(rendered: &str) -> String {
+    let lines: Vec<&str> = rendered
+        .lines()
+        .map(str::trim)
+        .take_while(|l| !l.is_empty())
+        .collect();
+    let text = lines.join(" ");
+    text.strip_prefix("error: ").unwrap_or(&text).to_string()
+}
+
 pub fn run(cli: Cli) -> Result<(), CliError> {
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new()
