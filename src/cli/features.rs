@@ -93,9 +93,26 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     let depth = args
         .depth
         .as_ref()
-        .map(|p| DepthImage::read_png(p).map_err(|e| format!("{}: {e}", p.display())))
+        .map(|p| DepthImage::read_png(p).map_err(|e| e.to_string()))
         .transpose()?;
+    if let (Some(d), Some(path)) = (&depth, &args.depth) {
+        if (d.width as u32, d.height as u32) != (image.width(), image.height()) {
+            return Err(format!(
+                "{}: the depth is {}×{} but the image {} is {}×{}",
+                path.display(),
+                d.width,
+                d.height,
+                args.image.display(),
+                image.width(),
+                image.height()
+            )
+            .into());
+        }
+    }
     let cloud = read_cloud(&args.cloud).map_err(|e| e.to_string())?;
+    if cloud.is_empty() {
+        return Err(format!("{}: the cloud has no points", args.cloud.display()).into());
+    }
     let pose = args
         .pose
         .as_ref()

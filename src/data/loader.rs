@@ -141,6 +141,22 @@ impl PreparedDataset {
         &self.roots[self.folders[index]]
     }
 
+    /// Checks that every record's image, depth and cloud is a file, so that a run that needs
+    /// them all fails before it starts instead of at the first pair whose file is lost.
+    pub fn check_files(&self) -> Result<(), DataError> {
+        for (index, record) in self.records.iter().enumerate() {
+            for file in [&record.image, &record.depth, &record.cloud] {
+                let path = self.root_of(index).join(file);
+                match std::fs::metadata(&path) {
+                    Ok(m) if m.is_file() => {}
+                    Ok(_) => return Err(DataError::format(&path, "not a file")),
+                    Err(e) => return Err(DataError::io(&path, e)),
+                }
+            }
+        }
+        Ok(())
+    }
+
     /// Keeps the pairs with overlap ≥ `min_overlap` (the 7-Scenes loader's filter,
     /// docs/method/00-overview.md §0.2).
     pub fn filter_min_overlap(&mut self, min_overlap: f64) {
