@@ -1,7 +1,7 @@
 //! `matr train` on a small synthetic prepared folder with a tiny preset: a run stopped mid-epoch
 //! and resumed (with a stray log line after its checkpoint) gives the same log and the same
 //! weights, bit for bit, as an uninterrupted run with the same seed; so does a run started with
-//! `--init` from the first run's untrained weights.
+//! `--init` from the first run's untrained weights; the resumed run draws the same `curves.png`.
 
 mod data_support;
 
@@ -120,6 +120,11 @@ fn resumed_training_equals_an_uninterrupted_run() {
         wa == wb,
         "resumed weights differ from the uninterrupted run's"
     );
+    // The curves do not draw times, so the resumed run's picture is the same too.
+    let curves = |dir: &Path| image::open(dir.join("curves.png")).unwrap().to_rgb8();
+    let ca = curves(&a);
+    assert_eq!(ca.dimensions(), (960, 720));
+    assert!(ca == curves(&b), "the resumed run's curves.png differs");
 
     // --init from a run's untrained checkpoint (stopped before its first pair) continues exactly
     // as that run would have: same weights, same calibrated limits, a fresh optimiser.

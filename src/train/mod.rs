@@ -12,11 +12,14 @@
 //!   (epoch, position in the epoch's order, counters), written in that order, each atomically;
 //!   `state.json` names the files, so a run stopped at any moment resumes from the last complete
 //!   checkpoint;
-//! - `weights.npz`: the weights after the last finished epoch (no optimiser state).
+//! - `weights.npz`: the weights after the last finished epoch (no optimiser state);
+//! - `curves.png`: the log drawn ([`curves`]), after every epoch and on resume.
 //!
 //! Determinism: the epoch order, the augmentation and the fine loss's sampling are seeded per
 //! (seed, epoch, record), so a resumed run reproduces the uninterrupted one bit for bit on the
 //! same thread count.
+
+pub mod curves;
 
 use crate::data::loader::PreparedDataset;
 use crate::data::loader::{epoch_order, load_sample, LoaderConfig, Sample};
@@ -328,6 +331,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             all.hold_out_last_frames(fraction)
         }
     };
+    train_set.check_files()?;
+    val_set.check_files()?;
     eprintln!(
         "{} training pairs, {} validation pairs",
         train_set.len(),
@@ -373,6 +378,10 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             .open(&log)
             .map_err(io(&log))?;
         file.set_len(state.log_bytes).map_err(io(&log))?;
+        let pairs = opts
+            .max_pairs
+            .map_or(train_set.len(), |n| n.min(train_set.len()));
+        curves::write(&log, &opts.out.join("curves.png"), Some(pairs))?;
         eprintln!(
             "resuming epoch {} after {} pairs ({} steps) from {}",
             state.epoch + 1,
@@ -387,7 +396,6 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                 path: opts.out.clone(),
             });
         }
-        std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
         if let Some(path) = &opts.init {
             let model = Model::load(path, None)?;
             if model.preset != *preset {
@@ -399,6 +407,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                     ),
                 });
             }
+            std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
             eprintln!(
                 "initialised from {} (neighbour limits {:?})",
                 path.display(),
@@ -419,6 +428,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             .map_err(|e| TrainError::Model(ModelError::Input(format!("calibration: {e}"))))?;
         eprintln!("calibrated neighbour limits: {limits:?}");
         model.neighbor_limits = Some(limits);
+        std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
         (model, State::default())
     };
     train_from(opts, &train_set, &val_set, model, state, adam)
@@ -468,7 +478,7 @@ fn train_from(
             }
             this_run += 1;
             let start = Instant::now();
-            let sample = load_sample(&train_set, index, &config, epoch as u64)?;
+            let sample = load_sample(train_set, index, &config, epoch as u64)?;
             let mut rng =
                 SplitMix64::for_item(opts.seed ^ 0x66_69_6e_65, epoch as u64, index as u64);
             let (prepared, samples) = network_input(preset, &sample, model.limits(), &mut rng)?;
@@ -527,13 +537,14 @@ fn train_from(
             }
         }
         progress.finish();
-        let mut line = validate(&model, &val_set, opts.val_pairs, opts.seed)?;
+        let mut line = validate(&model, val_set, opts.val_pairs, opts.seed)?;
         line["kind"] = serde_json::json!("epoch");
         line["epoch"] = serde_json::json!(epoch + 1);
         line["steps"] = serde_json::json!(state.steps);
         line["skipped"] = serde_json::json!(state.skipped);
         line["lr"] = serde_json::json!(adam.lr);
         log_line(&log, line)?;
+        curves::write(&log, &opts.out.join("curves.png"), Some(order.len()))?;
         state.epoch += 1;
         state.position = 0;
         checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;
