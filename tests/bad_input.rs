@@ -440,7 +440,8 @@ fn train_refuses_broken_checkpoints_inits_and_folders() {
     }
     assert!(snapshot(&out) == before);
 
-    // --init: a missing file, weights of another preset; the new run folder is not created.
+    // --init: a missing file, weights of another preset, weights without their preset (a
+    // converted checkpoint), a truncated file; the new run folder is not created.
     let fresh = tmp.path().join("fresh");
     let absent = tmp.path().join("absent.npz");
     fails_after_progress(
@@ -451,6 +452,11 @@ fn train_refuses_broken_checkpoints_inits_and_folders() {
     fails_after_progress(
         &as_strs(&train(&fresh, &data, &["--init", s(&cpu)])),
         &["cpu.npz", "preset 'cpu'"],
+    );
+    let converted = fixture("fixtures/model/tiny/weights.npz");
+    fails_after_progress(
+        &as_strs(&train(&fresh, &data, &["--init", s(&converted)])),
+        &["weights.npz", "matr_config", "--init"],
     );
     let cut = tmp.path().join("cut.npz");
     truncated_copy(&weights, &cut);

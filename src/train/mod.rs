@@ -397,7 +397,15 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             });
         }
         if let Some(path) = &opts.init {
-            let model = Model::load(path, None)?;
+            let model = Model::load(path, None).map_err(|e| match e {
+                ModelError::NoConfig { path } => TrainError::Checkpoint {
+                    path,
+                    problem: "no 'matr_config' entry (a converted checkpoint?): --init takes \
+                              weights written by matr"
+                        .into(),
+                },
+                other => other.into(),
+            })?;
             if model.preset != *preset {
                 return Err(TrainError::Checkpoint {
                     path: path.clone(),
