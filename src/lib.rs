@@ -7,6 +7,7 @@
 //! - [`pnp`]: native P3P / EPnP / refinement and RANSAC;
 //! - [`data`]: dataset readers, the benchmark builder (`matr prepare`) and the sample loader;
 //! - [`synth`]: the procedural indoor scene generator (`matr synth`);
+//! - [`viz`]: the picture of a registration (`matr register --viz`, `matr demo`);
 //! - [`cli`]: the `matr` command line.
 
 pub mod cli;
@@ -17,6 +18,7 @@ pub mod pnp;
 pub mod progress;
 pub mod synth;
 pub mod train;
+pub mod viz;
 
 /// The one seeded PRNG, shared with the engine.
 pub use autodiff::rng;

@@ -5,10 +5,12 @@
 //! machine-readable results (`matr pnp`'s JSON). Flag values may start with `-`, so that
 //! `--threshold -1` reaches the range check instead of being taken for a flag.
 
+mod demo;
 mod features;
 pub mod info;
 mod pnp;
 mod prepare;
+pub mod register;
 mod synth;
 mod train;
 
@@ -34,12 +36,16 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// The whole pipeline on a generated scene with the shipped weights (no files needed).
+    Demo(demo::DemoArgs),
     /// Run the network on one pair and write its inputs and every output to one .npz.
     Features(features::FeaturesArgs),
     /// A model's configuration and parameter table, or a check of a weights file.
     Info(info::InfoArgs),
     /// PnP-RANSAC on an (M, 5) correspondence array: row, col, x, y, z.
     Pnp(pnp::PnpArgs),
+    /// Register one image against one cloud: the network's correspondences, then PnP-RANSAC.
+    Register(register::RegisterArgs),
     /// Build a benchmark folder (metadata.jsonl, images, depths, fragments) from RGB-D sequences.
     Prepare(prepare::PrepareArgs),
     /// Render a procedural indoor RGB-D sequence in the 7-Scenes layout.
@@ -56,10 +62,12 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
             .map_err(|e| format!("--threads {n}: {e}"))?;
     }
     match cli.command {
+        Command::Demo(args) => demo::run(&args),
         Command::Features(args) => features::run(&args),
         Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),
         Command::Prepare(args) => prepare::run(&args),
+        Command::Register(args) => register::run(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Train(args) => train::run(&args),
     }

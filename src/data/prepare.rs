@@ -21,7 +21,9 @@ use super::splits::{rgbd_v2_split, seven_scenes_split, tum_split, Split};
 use super::DataError;
 use crate::geometry::camera::{back_project, depth_is_valid};
 use crate::geometry::search::dist2;
-use crate::geometry::{grid_subsample, DepthImage, Intrinsics, PointIndex, Rigid, SearchError};
+use crate::geometry::{
+    grid_subsample, DepthImage, GridError, Intrinsics, PointIndex, Rigid, SearchError,
+};
 use crate::progress::Progress;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -136,6 +138,27 @@ fn moved_valid_points(depth: &DepthImage, k: &Intrinsics, to_fragment: &Rigid) -
     points
 }
 
+/// Fuses depth views (depth in mm, camera-to-world pose) into one cloud in the first view's
+/// camera frame: every valid pixel back-projected and moved there, then voxelised at
+/// [`FRAGMENT_VOXEL`]. [`fuse_fragment`] uses it on a run read from disk, `matr demo` on frames
+/// rendered in memory. An empty `views` gives an empty cloud.
+pub fn fuse_views(
+    views: &[(DepthImage, Rigid)],
+    k: &Intrinsics,
+) -> Result<Vec<[f32; 3]>, GridError> {
+    let Some((_, first_to_world)) = views.first() else {
+        return Ok(Vec::new());
+    };
+    let world_to_first = first_to_world.inverse();
+    let per_view: Vec<Vec<[f32; 3]>> = views
+        .par_iter()
+        .map(|(depth, camera_to_world)| {
+            moved_valid_points(depth, k, &world_to_first.compose(camera_to_world))
+        })
+        .collect();
+    grid_subsample(&per_view.concat(), FRAGMENT_VOXEL)
+}
+
 /// Fuses frames `run` of `sequence` into a fragment (see the module doc).
 pub fn fuse_fragment(
     sequence: &Sequence,
@@ -145,21 +168,17 @@ pub fn fuse_fragment(
 ) -> Result<Fragment, DataError> {
     let run = &sequence.frames[index * FRAMES_PER_FRAGMENT..(index + 1) * FRAMES_PER_FRAGMENT];
     let frame_to_world = run[0].camera_to_world;
-    let world_to_frame = frame_to_world.inverse();
-    let per_frame = run
+    let views = run
         .par_iter()
         .map(|frame| {
             let depth = read_depth(frame, Some(size), sequence.depth_scale)?;
-            let to_fragment = world_to_frame.compose(&frame.camera_to_world);
-            let points = moved_valid_points(&depth, &sequence.intrinsics, &to_fragment);
             if let Some(p) = progress {
                 p.tick(1);
             }
-            Ok(points)
+            Ok((depth, frame.camera_to_world))
         })
         .collect::<Result<Vec<_>, DataError>>()?;
-    let fused: Vec<[f32; 3]> = per_frame.concat();
-    let points = grid_subsample(&fused, FRAGMENT_VOXEL)
+    let points = fuse_views(&views, &sequence.intrinsics)
         .map_err(|e| DataError::format(&run[0].depth, format!("fragment fusion: {e}")))?;
     Ok(Fragment {
         index,

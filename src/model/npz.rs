@@ -72,7 +72,13 @@ pub fn read(path: &Path) -> Result<Vec<(String, Vec<u8>)>, NpzError> {
         path: path.to_path_buf(),
         source,
     })?;
-    parse(&bytes).map_err(|problem| NpzError::Format {
+    read_bytes(&bytes, path)
+}
+
+/// [`read`] of an archive already in memory (e.g. embedded with `include_bytes!`); `path` names
+/// it in errors.
+pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<Vec<(String, Vec<u8>)>, NpzError> {
+    parse(bytes).map_err(|problem| NpzError::Format {
         path: path.to_path_buf(),
         problem,
     })

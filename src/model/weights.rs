@@ -179,7 +179,27 @@ pub struct WeightsFile {
 /// none (a converted official checkpoint); when both exist, `preset` wins and the file's
 /// arrays must fit it.
 pub fn read(path: &Path, preset: Option<&str>) -> Result<WeightsFile, ModelError> {
-    let members = npz::read(path).map_err(ModelError::Npz)?;
+    from_members(path, npz::read(path).map_err(ModelError::Npz)?, preset)
+}
+
+/// [`read`] of an archive in memory; `path` names it in errors.
+pub fn read_bytes(
+    bytes: &[u8],
+    path: &Path,
+    preset: Option<&str>,
+) -> Result<WeightsFile, ModelError> {
+    from_members(
+        path,
+        npz::read_bytes(bytes, path).map_err(ModelError::Npz)?,
+        preset,
+    )
+}
+
+fn from_members(
+    path: &Path,
+    members: Vec<(String, Vec<u8>)>,
+    preset: Option<&str>,
+) -> Result<WeightsFile, ModelError> {
     let mut map = BTreeMap::new();
     for (name, bytes) in members {
         if map.insert(name.clone(), bytes).is_some() {

@@ -42,4 +42,6 @@ pub mod texture;
 
 pub use render::SensorNoise;
 pub use scene::Scene;
-pub use sequence::{format_matrix, write_sequence, SynthConfig, SynthError, SynthOutput};
+pub use sequence::{
+    format_matrix, frame_noise_seed, write_sequence, SynthConfig, SynthError, SynthOutput,
+};

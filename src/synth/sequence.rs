@@ -235,6 +235,12 @@ pub fn write_sequence(config: &SynthConfig, out_dir: &Path) -> Result<SynthOutpu
     })
 }
 
+/// The noise realisation of frame `frame` of sequence `sequence` of the scene of `seed`, so that
+/// a frame rendered in memory (`matr demo`) equals the one `matr synth` writes.
+pub fn frame_noise_seed(seed: u64, sequence: usize, frame: usize) -> u64 {
+    hash2(seed ^ 0x5E75_0A15, ((sequence as u64) << 32) | frame as u64)
+}
+
 /// `seq-01` for sequence 0, as in 7-Scenes.
 fn sequence_name(sequence: usize) -> String {
     format!("seq-{:02}", sequence + 1)
@@ -267,8 +273,8 @@ fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError>
     jobs.par_iter().try_for_each(|&(s, i, ref pose)| {
         let (rgb, depth) = match &config.noise {
             Some(noise) => {
-                let noise_seed = hash2(config.seed ^ 0x5E75_0A15, ((s as u64) << 32) | i as u64);
-                scene.render_noisy(pose, k, config.width, config.height, noise, noise_seed)
+                let seed = frame_noise_seed(config.seed, s, i);
+                scene.render_noisy(pose, k, config.width, config.height, noise, seed)
             }
             None => scene.render(pose, k, config.width, config.height),
         };

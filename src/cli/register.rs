@@ -1,0 +1,284 @@
+//! `matr register` (docs/commands.md): one image against one cloud. The network's correspondences
+//! (`forward_eval`, no pose) go to PnP-RANSAC at the network's input size; stdout gets one JSON
+//! object (the keys of `matr pnp` first):
+//!
+//! `{"transform": 4×4 row-major cloud → camera or null, "inliers": n, "iterations": k,
+//!   "correspondences": m, "mode": "lo"|"reference", "seed": s, "threshold": 8.0}`
+//!
+//! `--out` writes the same JSON, `--viz` the picture of [`crate::viz`], both atomically and only
+//! once every input has been read and the registration has run.
+
+use super::CliError;
+use crate::geometry::{read_cloud, DepthImage, Intrinsics};
+use crate::model::input::{prepare, Prepared};
+use crate::model::network::{forward_eval, Correspondence, ModuleTimes};
+use crate::model::Model;
+use crate::pnp::{solve_pnp_ransac, PnpOutcome, RansacMode, RansacParams};
+use crate::viz;
+use autodiff::Tape;
+use image::DynamicImage;
+use nalgebra::Vector3;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(clap::Args, Debug)]
+#[command(allow_hyphen_values = true)]
+pub struct RegisterArgs {
+    /// The image (PNG or JPEG, any colour type); resized to the preset's size when it differs
+    /// (intrinsics scaled; said on stderr).
+    #[arg(long)]
+    pub image: PathBuf,
+    /// The point cloud (.ply, .npy or .pcd), metres.
+    #[arg(long)]
+    pub cloud: PathBuf,
+    /// Intrinsics of the image as given, "fx,fy,cx,cy".
+    #[arg(long)]
+    pub intrinsics: String,
+    /// A weights file (.npz); its own preset unless --preset is given.
+    #[arg(long)]
+    pub weights: PathBuf,
+    /// A built-in preset or a preset file (needed for weights without `matr_config`).
+    #[arg(long)]
+    pub preset: Option<String>,
+    /// The image's depth (16-bit PNG, mm, same size), to mask image patches without depth as
+    /// the reference does. Without it every image patch counts as valid for matching.
+    #[arg(long)]
+    pub depth: Option<PathBuf>,
+    /// Also write the JSON here (atomically).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write the picture of the registration here (PNG, twice the image's width; atomically).
+    #[arg(long)]
+    pub viz: Option<PathBuf>,
+    /// `lo` (LO-RANSAC) or `reference` (OpenCV solvePnPRansac semantics).
+    #[arg(long, value_enum, default_value_t = PnpMode::Lo)]
+    pub pnp: PnpMode,
+    /// Seed of the RANSAC sampler (and of the cloud cap of presets that have one).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PnpMode {
+    Lo,
+    Reference,
+}
+
+impl PnpMode {
+    /// The RANSAC settings of this mode (8 px, 50 000 samples) with `seed`.
+    pub fn params(self, seed: u64) -> RansacParams {
+        let base = match self {
+            PnpMode::Lo => RansacParams::default(),
+            PnpMode::Reference => RansacParams::reference(),
+        };
+        RansacParams { seed, ..base }
+    }
+}
+
+/// One registered pair.
+pub struct Registration {
+    /// The inputs as the network saw them (intrinsics at its size).
+    pub prepared: Prepared,
+    /// The cloud after the preset's test cap, fragment frame.
+    pub cloud: Vec<[f32; 3]>,
+    pub correspondences: Vec<Correspondence>,
+    pub outcome: PnpOutcome,
+    /// The network's time per module, and PnP-RANSAC's, milliseconds.
+    pub times: ModuleTimes,
+    pub pnp_ms: f64,
+}
+
+impl Registration {
+    /// The correspondences' pixels (row, col) at the network's input size.
+    pub fn pixels(&self) -> Vec<[f64; 2]> {
+        self.correspondences
+            .iter()
+            .map(|c| c.pixel.map(f64::from))
+            .collect()
+    }
+
+    /// The correspondences' fragment-frame points.
+    pub fn points(&self) -> Vec<[f32; 3]> {
+        self.correspondences.iter().map(|c| c.cloud_point).collect()
+    }
+}
+
+/// Network and PnP-RANSAC on one pair: `image` (any size: resized to the preset's), `depth`
+/// (same size) if any, `k` of the image as given, `cloud` non-empty and finite (capped at the
+/// preset's `max_points_test` by a permutation seeded with `params.seed`).
+pub fn register_pair(
+    model: &Model,
+    image: &DynamicImage,
+    depth: Option<&DepthImage>,
+    k: &Intrinsics,
+    cloud: &[[f32; 3]],
+    params: &RansacParams,
+) -> Result<Registration, CliError> {
+    let mut cloud = cloud.to_vec();
+    if let Some(cap) = model.preset.point.max_points_test {
+        if cloud.len() > cap {
+            let order = crate::rng::SplitMix64::new(params.seed).permutation(cloud.len());
+            cloud = order[..cap].iter().map(|&i| cloud[i]).collect();
+        }
+    }
+    let prepared = prepare(&model.preset, image, depth, k, &cloud, model.limits())?;
+    let mut tape = Tape::inference();
+    let eval = forward_eval(&mut tape, model, &prepared.pair(None))?;
+    drop(tape);
+    let clock = Instant::now();
+    let points: Vec<Vector3<f64>> = eval
+        .correspondences
+        .iter()
+        .map(|c| Vector3::from(c.cloud_point.map(f64::from)))
+        .collect();
+    let pixels: Vec<[f64; 2]> = eval
+        .correspondences
+        .iter()
+        .map(|c| c.pixel.map(f64::from))
+        .collect();
+    let outcome = solve_pnp_ransac(&points, &pixels, &prepared.input_intrinsics()?, params)?;
+    Ok(Registration {
+        pnp_ms: clock.elapsed().as_secs_f64() * 1e3,
+        times: eval.times,
+        correspondences: eval.correspondences,
+        outcome,
+        cloud,
+        prepared,
+    })
+}
+
+/// The picture of `r` (see [`crate::viz`]) on `image` as given, with intrinsics `k`.
+pub fn picture(r: &Registration, image: &DynamicImage, k: &Intrinsics) -> image::RgbImage {
+    let rgb = image.to_rgb8();
+    let (w, h) = rgb.dimensions();
+    let (wi, hi) = r.prepared.resized.map_or((w, h), |(_, to)| to);
+    let (wi, hi) = (wi as f64, hi as f64);
+    let (sx, sy) = (w as f64 / wi, h as f64 / hi);
+    let pixels = r.pixels();
+    let points = r.points();
+    let k_in = r
+        .prepared
+        .input_intrinsics()
+        .expect("the prepared intrinsics were checked when they were made");
+    let inliers = viz::reprojection_inliers(
+        &pixels,
+        &points,
+        &k_in,
+        r.outcome.transform(),
+        RansacParams::default().threshold_px,
+    );
+    // Input pixel centres mapped to the image as given (the rule of `scale_intrinsics`).
+    let matches: Vec<viz::Match> = pixels
+        .iter()
+        .zip(&points)
+        .map(|(p, &point)| viz::Match {
+            pixel: [(p[0] + 0.5) * sy - 0.5, (p[1] + 0.5) * sx - 0.5],
+            point,
+        })
+        .collect();
+    viz::render(&viz::Figure {
+        image: &rgb,
+        intrinsics: k,
+        matches: &matches,
+        inliers: &inliers,
+        cloud: &r.cloud,
+        pose: r.outcome.transform(),
+    })
+}
+
+/// The result line, keys in the documented order.
+#[derive(serde::Serialize)]
+struct RegisterOutput {
+    transform: Option<[[f64; 4]; 4]>,
+    inliers: usize,
+    iterations: usize,
+    correspondences: usize,
+    mode: &'static str,
+    seed: u64,
+    threshold: f64,
+}
+
+fn read_inputs(
+    args: &RegisterArgs,
+) -> Result<(DynamicImage, Option<DepthImage>, Vec<[f32; 3]>), CliError> {
+    let image = image::open(&args.image).map_err(|e| format!("{}: {e}", args.image.display()))?;
+    let depth = match &args.depth {
+        None => None,
+        Some(p) => {
+            let d = DepthImage::read_png(p).map_err(|e| format!("{}: {e}", p.display()))?;
+            if (d.width as u32, d.height as u32) != (image.width(), image.height()) {
+                return Err(format!(
+                    "{}: the depth is {}×{} but the image {}×{}",
+                    p.display(),
+                    d.width,
+                    d.height,
+                    image.width(),
+                    image.height()
+                )
+                .into());
+            }
+            Some(d)
+        }
+    };
+    let cloud = read_cloud(&args.cloud).map_err(|e| e.to_string())?;
+    if cloud.is_empty() {
+        return Err(format!("{}: the cloud has no points", args.cloud.display()).into());
+    }
+    Ok((image, depth, cloud))
+}
+
+fn write_json(path: &Path, json: &str) -> Result<(), CliError> {
+    crate::geometry::write_atomic(path, format!("{json}\n").as_bytes())
+        .map_err(|e| format!("{}: {e}", path.display()).into())
+}
+
+pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
+    let k = super::parse_intrinsics(&args.intrinsics)?;
+    let (image, depth, cloud) = read_inputs(args)?;
+    let model = super::load_model(&args.weights, args.preset.as_deref())?;
+    let params = args.pnp.params(args.seed);
+    let r = register_pair(&model, &image, depth.as_ref(), &k, &cloud, &params)
+        .map_err(|e| format!("{}: {e}", args.image.display()))?;
+    if let Some((from, to)) = r.prepared.resized {
+        eprintln!(
+            "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
+            from.0, from.1, to.0, to.1, r.prepared.intrinsics
+        );
+    }
+    eprintln!(
+        "{} correspondences, {} inliers; network {:.0} ms, PnP {:.0} ms",
+        r.correspondences.len(),
+        r.outcome.inlier_count(),
+        total_ms(&r.times),
+        r.pnp_ms
+    );
+    if let PnpOutcome::NoPose { reason, .. } = &r.outcome {
+        eprintln!("no pose: {reason}");
+    }
+    let json = serde_json::to_string(&RegisterOutput {
+        transform: r.outcome.transform().map(|t| t.to_rows()),
+        inliers: r.outcome.inlier_count(),
+        iterations: r.outcome.iterations(),
+        correspondences: r.correspondences.len(),
+        mode: match params.mode {
+            RansacMode::LoRansac => "lo",
+            RansacMode::Reference => "reference",
+        },
+        seed: params.seed,
+        threshold: params.threshold_px,
+    })?;
+    if let Some(path) = &args.viz {
+        viz::write_png(path, &picture(&r, &image, &k))
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    }
+    if let Some(path) = &args.out {
+        write_json(path, &json)?;
+    }
+    println!("{json}");
+    Ok(())
+}
+
+/// The whole forward pass, milliseconds.
+pub fn total_ms(t: &ModuleTimes) -> f64 {
+    t.image_backbone + t.point_backbone + t.transformer + t.patch_pyramid + t.patches + t.head
+}
