@@ -2,7 +2,7 @@
 //! generated pair (a 128×96 frame of a synth scene, so the image is resized to the preset's
 //! 64×48, and a fragment fused from four other frames): the JSON's schema, `--out` equal to
 //! stdout, the `--viz` PNG's size; and bad input: one line naming the file, non-zero exit,
-//! nothing written. `matr demo` is checked by an ignored test (it renders 30 640×480 frames).
+//! nothing written. `matr demo` is checked by an ignored test (it renders 26 640×480 frames).
 
 use matr::data::prepare::fuse_views;
 use matr::geometry::{DepthImage, Intrinsics};
@@ -239,7 +239,7 @@ fn bad_input_is_one_line_naming_the_file_and_nothing_written() {
     );
 }
 
-/// `matr demo` end to end (about 10 s alone on 2 cores, most of it rendering: ignored by default;
+/// `matr demo` end to end (about 15 s on the shared 2 cores, half of it rendering: ignored by default;
 /// `cargo test --release --test register -- --ignored`).
 #[test]
 #[ignore]

@@ -198,9 +198,10 @@ struct RegisterOutput {
     threshold: f64,
 }
 
-fn read_inputs(
-    args: &RegisterArgs,
-) -> Result<(DynamicImage, Option<DepthImage>, Vec<[f32; 3]>), CliError> {
+/// The image, its depth if given, and the cloud.
+type Inputs = (DynamicImage, Option<DepthImage>, Vec<[f32; 3]>);
+
+fn read_inputs(args: &RegisterArgs) -> Result<Inputs, CliError> {
     let image = image::open(&args.image).map_err(|e| format!("{}: {e}", args.image.display()))?;
     let depth = match &args.depth {
         None => None,

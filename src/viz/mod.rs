@@ -157,7 +157,7 @@ fn draw_cloud(out: &mut RgbImage, fig: &Figure, pose: &Rigid) {
     let span = (far - near).max(1e-6);
     let mut zbuf = vec![f64::INFINITY; (w * h) as usize];
     for &([row, col], z) in &visible {
-        let half = (k.fx() * SPLAT_HALF_SIZE_M / z).min(MAX_SPLAT_PX).max(0.5);
+        let half = (k.fx() * SPLAT_HALF_SIZE_M / z).clamp(0.5, MAX_SPLAT_PX);
         // Turbo's darkest 10 % at either end would read as "no point" over the dimmed image.
         let colour = draw::turbo(0.1 + 0.8 * ((z - near) / span).clamp(0.0, 1.0));
         let (r0, r1) = ((row - half).round() as i64, (row + half).round() as i64);
