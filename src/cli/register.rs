@@ -202,7 +202,8 @@ struct RegisterOutput {
 type Inputs = (DynamicImage, Option<DepthImage>, Vec<[f32; 3]>);
 
 fn read_inputs(args: &RegisterArgs) -> Result<Inputs, CliError> {
-    let image = image::open(&args.image).map_err(|e| format!("{}: {e}", args.image.display()))?;
+    let image = image::open(&args.image)
+        .map_err(|e| format!("{}: cannot read the image: {e}", args.image.display()))?;
     let depth = match &args.depth {
         None => None,
         Some(p) => {
