@@ -8,6 +8,7 @@
 //! - [`data`]: dataset readers, the benchmark builder (`matr prepare`) and the sample loader;
 //! - [`eval`]: the paper's metrics and the evaluation of one pair (`matr eval`, validation);
 //! - [`synth`]: the procedural indoor scene generator (`matr synth`);
+//! - [`viz`]: the picture of a registration (`matr register --viz`, `matr demo`);
 //! - [`cli`]: the `matr` command line.
 
 pub mod cli;
@@ -19,6 +20,7 @@ pub mod pnp;
 pub mod progress;
 pub mod synth;
 pub mod train;
+pub mod viz;
 
 /// The one seeded PRNG, shared with the engine.
 pub use autodiff::rng;

@@ -5,11 +5,13 @@
 //! machine-readable results (`matr pnp`'s JSON). Flag values may start with `-`, so that
 //! `--threshold -1` reaches the range check instead of being taken for a flag.
 
+mod demo;
 mod eval;
 mod features;
 pub mod info;
 mod pnp;
 mod prepare;
+pub mod register;
 mod synth;
 mod train;
 
@@ -37,12 +39,16 @@ pub struct Cli {
 pub enum Command {
     /// Evaluate weights on prepared folders: results.jsonl, corr/, summary.json and the table.
     Eval(eval::EvalArgs),
+    /// The whole pipeline on a generated scene with the shipped weights (no files needed).
+    Demo(demo::DemoArgs),
     /// Run the network on one pair and write its inputs and every output to one .npz.
     Features(features::FeaturesArgs),
     /// A model's configuration and parameter table, or a check of a weights file.
     Info(info::InfoArgs),
     /// PnP-RANSAC on an (M, 5) correspondence array: row, col, x, y, z.
     Pnp(pnp::PnpArgs),
+    /// Register one image against one cloud: the network's correspondences, then PnP-RANSAC.
+    Register(register::RegisterArgs),
     /// Build a benchmark folder (metadata.jsonl, images, depths, fragments) from RGB-D sequences.
     Prepare(prepare::PrepareArgs),
     /// Render a procedural indoor RGB-D sequence in the 7-Scenes layout.
@@ -91,10 +97,12 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     }
     match cli.command {
         Command::Eval(args) => eval::run(&args),
+        Command::Demo(args) => demo::run(&args),
         Command::Features(args) => features::run(&args),
         Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),
         Command::Prepare(args) => prepare::run(&args),
+        Command::Register(args) => register::run(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Train(args) => train::run(&args),
     }
