@@ -13,6 +13,7 @@
 //! dependency is needed. Image rows grow downwards; the plot rectangles are public for tests.
 
 use super::TrainError;
+use crate::viz::draw::walk_line;
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
@@ -458,29 +459,16 @@ fn legend(img: &mut RgbImage, r: Rect, items: &[(&str, Rgb<u8>)]) {
     }
 }
 
-/// A 3-pixel-wide line from a to b (Bresenham), kept inside `clip`.
+/// A 3-pixel-wide line from a to b (col, row), kept inside `clip`.
 fn segment(img: &mut RgbImage, a: (i32, i32), b: (i32, i32), colour: Rgb<u8>, clip: Rect) {
-    let (dx, dy) = ((b.0 - a.0).abs(), -(b.1 - a.1).abs());
-    let (sx, sy) = ((b.0 - a.0).signum(), (b.1 - a.1).signum());
-    let (mut x, mut y, mut err) = (a.0, a.1, dx + dy);
-    loop {
+    let ends = ((a.1 as i64, a.0 as i64), (b.1 as i64, b.0 as i64));
+    walk_line(ends.0, ends.1, |row, col| {
+        let (col, row) = (col as i32, row as i32);
         for d in -1..=1 {
-            put_in(img, x + d, y, colour, clip);
-            put_in(img, x, y + d, colour, clip);
+            put_in(img, col + d, row, colour, clip);
+            put_in(img, col, row + d, colour, clip);
         }
-        if (x, y) == b {
-            break;
-        }
-        let e2 = 2 * err;
-        if e2 >= dy {
-            err += dy;
-            x += sx;
-        }
-        if e2 <= dx {
-            err += dx;
-            y += sy;
-        }
-    }
+    });
 }
 
 fn put(img: &mut RgbImage, col: i32, row: i32, colour: Rgb<u8>) {

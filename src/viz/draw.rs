@@ -20,7 +20,7 @@ pub fn blend(img: &mut RgbImage, row: i64, col: i64, colour: Rgb<u8>, alpha: f32
 /// Bresenham's line between the pixels nearest `from` and `to` (both ends included): exactly one
 /// pixel per step along the major axis, so a blended line never darkens a pixel twice.
 pub fn line(img: &mut RgbImage, from: [f64; 2], to: [f64; 2], colour: Rgb<u8>, alpha: f32) {
-    let (mut r, mut c) = (from[0].round() as i64, from[1].round() as i64);
+    let (r, c) = (from[0].round() as i64, from[1].round() as i64);
     let (r1, c1) = (to[0].round() as i64, to[1].round() as i64);
     // A far-off end (a point projected behind the camera lands ~1e9 px away) is not walked:
     // such a line is clipped to nothing useful anyway.
@@ -28,11 +28,18 @@ pub fn line(img: &mut RgbImage, from: [f64; 2], to: [f64; 2], colour: Rgb<u8>, a
     if [r, c, r1, c1].iter().any(|v| v.abs() > limit) {
         return;
     }
+    walk_line((r, c), (r1, c1), |r, c| blend(img, r, c, colour, alpha));
+}
+
+/// Visits Bresenham's pixels (row, col) from `from` to `to`, both ends included, one per step
+/// along the major axis.
+pub fn walk_line(from: (i64, i64), to: (i64, i64), mut visit: impl FnMut(i64, i64)) {
+    let ((mut r, mut c), (r1, c1)) = (from, to);
     let (dc, dr) = ((c1 - c).abs(), -(r1 - r).abs());
     let (sc, sr) = ((c1 - c).signum(), (r1 - r).signum());
     let mut err = dc + dr;
     loop {
-        blend(img, r, c, colour, alpha);
+        visit(r, c);
         if r == r1 && c == c1 {
             return;
         }
