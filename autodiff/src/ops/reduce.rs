@@ -204,6 +204,88 @@ pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usi
     Tensor::from_parts(x.shape().to_vec(), dx)
 }
 
+/// Accumulators of the lane reductions: independent chains the compiler keeps in vector
+/// registers; the order of the additions is fixed by the length alone.
+const ACC: usize = 16;
+
+/// max of `v` (−∞ if empty; NaNs ignored, as `f32::max` does).
+fn lane_max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; ACC];
+    let chunks = v.chunks_exact(ACC);
+    let tail = chunks.remainder();
+    for c in chunks {
+        acc.iter_mut().zip(c).for_each(|(a, &x)| *a = a.max(x));
+    }
+    tail.iter()
+        .chain(&acc)
+        .fold(f32::NEG_INFINITY, |m, &x| m.max(x))
+}
+
+/// Σ f(v[i]) in `ACC` interleaved partial sums, then the tail, then the partials in order.
+fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0.0f32; ACC];
+    let chunks = v.chunks_exact(ACC);
+    let tail = chunks.remainder();
+    for c in chunks {
+        acc.iter_mut().zip(c).for_each(|(a, &x)| *a += f(x));
+    }
+    tail.iter()
+        .map(|&x| f(x))
+        .chain(acc)
+        .fold(0.0, |s, x| s + x)
+}
+
+/// Σ a[i]·b[i] in the order of [`lane_sum`].
+fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; ACC];
+    let (ca, cb) = (a.chunks_exact(ACC), b.chunks_exact(ACC));
+    let tail = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y);
+    for (x, y) in ca.zip(cb) {
+        for i in 0..ACC {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    tail.chain(acc).fold(0.0, |s, x| s + x)
+}
+
+/// eˣ for x ≤ 0 (softmax's shifted scores) in straight-line arithmetic the compiler vectorises:
+/// Cody–Waite reduction x = n·ln 2 + r, |r| ≤ ln 2 / 2, Cephes' degree-7 polynomial for eʳ (within
+/// 2 ulp of the correctly rounded value, tested), 2ⁿ built in the exponent bits. Below −87 (e⁻⁸⁷ ≈
+/// 1.6e−38, the edge of f32's normal range) it returns 0; NaN stays NaN. Not for x > 0.
+#[inline(always)]
+#[allow(clippy::excessive_precision)] // Cephes' coefficients as published
+pub(crate) fn exp_nonpositive(x: f32) -> f32 {
+    // Adding 1.5·2²³ rounds to an integer held in the low mantissa bits.
+    const SHIFTER: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_359_375;
+    const LN2_LO: f32 = -2.121_944_40e-4;
+    let xc = if x < -87.0 { -87.0 } else { x };
+    let t = xc * std::f32::consts::LOG2_E + SHIFTER;
+    let n = t - SHIFTER;
+    let r = (xc - n * LN2_HI) - n * LN2_LO;
+    let p = (((((1.987_569_150_0e-4 * r + 1.398_199_950_7e-3) * r + 8.333_451_907_3e-3) * r
+        + 4.166_579_589_4e-2)
+        * r
+        + 1.666_666_545_9e-1)
+        * r
+        + 5.000_000_120_1e-1)
+        * (r * r)
+        + r
+        + 1.0;
+    // n ∈ [−126, 0]: its two's complement sits in t's low bits; (n + 127) is 2ⁿ's exponent.
+    let n_bits = t.to_bits().wrapping_sub(SHIFTER.to_bits());
+    let y = p * f32::from_bits(n_bits.wrapping_add(127) << 23);
+    if x < -87.0 {
+        0.0
+    } else {
+        y
+    }
+}
+
 /// Softmax along `axis`.
 pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
     check_axis("softmax", axis, x.ndim())?;
@@ -211,16 +293,16 @@ pub(crate) fn softmax(x: &Tensor, axis: usize) -> Result<Tensor, Error> {
     let d = x.data();
     let mut y = crate::pool::overwritten(x.numel());
     if inner == 1 {
-        // The last axis (attention scores): each slice is one contiguous row.
+        // The last axis (attention scores): each slice is one contiguous row; exponentials, max
+        // and sum in vector lanes (a scalar libm exp and one serial sum made softmax a tenth of
+        // the cpu preset's forward).
         per_outer(&mut y, n, n, |o, dst| {
             let src = &d[o * n..(o + 1) * n];
-            let m = src.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-            let mut s = 0.0f32;
-            for (o, &v) in dst.iter_mut().zip(src) {
-                *o = (v - m).exp();
-                s += *o;
-            }
-            let inv = 1.0 / s;
+            let m = lane_max(src);
+            dst.iter_mut()
+                .zip(src)
+                .for_each(|(o, &v)| *o = exp_nonpositive(v - m));
+            let inv = 1.0 / lane_sum(dst, |v| v);
             dst.iter_mut().for_each(|o| *o *= inv);
         });
         return Ok(Tensor::from_parts(x.shape().to_vec(), y));
@@ -261,7 +343,7 @@ pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     if inner == 1 {
         per_outer(&mut dx, n, n, |o, dst| {
             let (yr, gr) = (&yd[o * n..(o + 1) * n], &gd[o * n..(o + 1) * n]);
-            let dot: f32 = yr.iter().zip(gr).map(|(y, g)| y * g).sum();
+            let dot = lane_dot(yr, gr);
             for ((d, &y), &g) in dst.iter_mut().zip(yr).zip(gr) {
                 *d = y * (g - dot);
             }
@@ -289,11 +371,31 @@ pub(crate) fn softmax_backward(y: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     Tensor::from_parts(y.shape().to_vec(), dx)
 }
 
+/// ‖v‖ accumulated in f64 over 8 interleaved partial sums (fixed order).
+fn row_norm(v: &[f32]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail = chunks.remainder();
+    for c in chunks {
+        acc.iter_mut()
+            .zip(c)
+            .for_each(|(a, &x)| *a += (x as f64) * (x as f64));
+    }
+    let tail = tail.iter().map(|&x| (x as f64) * (x as f64));
+    tail.chain(acc).fold(0.0, |s, x| s + x).sqrt()
+}
+
 /// Per-slice Euclidean norms along `axis`, laid out as (outer, inner).
 fn norms(x: &Tensor, axis: usize) -> Vec<f32> {
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
     let mut out = vec![0.0; outer * inner];
+    if inner == 1 {
+        per_outer(&mut out, 1, n, |o, dst| {
+            dst[0] = row_norm(&d[o * n..(o + 1) * n]) as f32;
+        });
+        return out;
+    }
     per_outer(&mut out, inner, n * inner, |o, dst| {
         let base = o * n * inner;
         for (i0, w) in lane_groups(inner) {
@@ -316,9 +418,18 @@ fn norms(x: &Tensor, axis: usize) -> Vec<f32> {
 pub(crate) fn l2_normalize(x: &Tensor, axis: usize, eps: f32) -> Result<Tensor, Error> {
     check_axis("l2_normalize", axis, x.ndim())?;
     let (_, n, inner) = split_axis(x.shape(), axis);
-    let nrm = norms(x, axis);
     let d = x.data();
     let mut y = crate::pool::overwritten(x.numel());
+    if inner == 1 {
+        // Rows (feature vectors): the norm in f64 lanes, one reciprocal per row.
+        per_outer(&mut y, n, n, |o, dst| {
+            let src = &d[o * n..(o + 1) * n];
+            let inv = 1.0 / (row_norm(src) as f32).max(eps);
+            dst.iter_mut().zip(src).for_each(|(o, &v)| *o = v * inv);
+        });
+        return Ok(Tensor::from_parts(x.shape().to_vec(), y));
+    }
+    let nrm = norms(x, axis);
     per_outer(&mut y, n * inner, n * inner, |o, dst| {
         let src = &d[o * n * inner..(o + 1) * n * inner];
         for k in 0..n {
@@ -373,6 +484,45 @@ pub(crate) fn l2_normalize_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exp_nonpositive_within_two_ulp() {
+        // Every 997th f32 in [−87, 0] (about 1.1 M values) and +0 against the correctly rounded e^x
+        // (f64 exp, one rounding): at most 2 ulp, the bound the polynomial is documented with.
+        // Negative f32s are the bit patterns from −0 (1 << 31) up to −87.
+        let (zero, lo) = ((-0.0f32).to_bits(), (-87.0f32).to_bits());
+        let mut worst = 0u32;
+        for bits in (zero..=lo).step_by(997).chain([lo, 0]) {
+            let x = f32::from_bits(bits);
+            let (got, want) = (exp_nonpositive(x), (x as f64).exp() as f32);
+            worst = worst.max(got.to_bits().abs_diff(want.to_bits()));
+        }
+        assert!(worst <= 2, "{worst} ulp");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert_eq!(exp_nonpositive(-87.5), 0.0);
+        assert_eq!(exp_nonpositive(f32::NEG_INFINITY), 0.0);
+        assert!(exp_nonpositive(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn lane_reductions_match_plain_loops() {
+        // Lengths around the lane count exercise the tail; sums of small integers are exact in
+        // any order, so the results must be equal.
+        for len in [0, 1, 15, 16, 17, 40, 768] {
+            let v: Vec<f32> = (0..len).map(|i| ((i * 7) % 13) as f32 - 6.0).collect();
+            let w: Vec<f32> = (0..len).map(|i| ((i * 5) % 11) as f32).collect();
+            let max = v.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            assert_eq!(lane_max(&v), max);
+            assert_eq!(
+                lane_sum(&v, |x| 2.0 * x),
+                v.iter().map(|x| 2.0 * x).sum::<f32>()
+            );
+            let dot: f32 = v.iter().zip(&w).map(|(a, b)| a * b).sum();
+            assert_eq!(lane_dot(&v, &w), dot);
+            let norm = v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+            assert_eq!(row_norm(&v), norm);
+        }
+    }
 
     fn t(shape: &[usize], v: &[f32]) -> Tensor {
         Tensor::new(shape, v.to_vec()).unwrap()
