@@ -62,24 +62,31 @@ pub struct Neighborhood<'a> {
     pub k: usize,
 }
 
-/// Coordinates standing in for the sentinel support: far from everything, so every influence
-/// is zero.
-const SENTINEL_POINT: f32 = 1e6;
-
 /// Influences `[M, K, P]` of the kernel points `kernel` (P × 3, row-major) with extent `sigma`.
+/// Most (neighbour, kernel point) pairs lie beyond σ: those are written as 0 from the squared
+/// distance, without the square root and division (the level-0 influences were most of the
+/// first KPConv's time), and sentinel slots are zero-filled whole.
 pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
     let (m, k, p) = (nb.queries.len(), nb.k, kernel.len() / 3);
-    let mut h = vec![0.0f32; m * k * p];
+    let sigma2 = sigma * sigma;
+    // Every element is written below.
+    let mut h = autodiff::pool::overwritten(m * k * p);
     h.par_chunks_mut(k * p).enumerate().for_each(|(q, row)| {
         let qp = nb.queries[q];
         for (slot, hs) in row.chunks_exact_mut(p).enumerate() {
-            let j = nb.table[q * k + slot] as usize;
-            let s = nb.supports.get(j).copied().unwrap_or([SENTINEL_POINT; 3]);
+            let Some(s) = nb.supports.get(nb.table[q * k + slot] as usize) else {
+                hs.fill(0.0);
+                continue;
+            };
             let d = [s[0] - qp[0], s[1] - qp[1], s[2] - qp[2]];
             for (kp, out) in kernel.chunks_exact(3).zip(hs.iter_mut()) {
                 let e = [d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]];
-                let dist = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-                *out = (1.0 - dist / sigma).max(0.0);
+                let d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+                *out = if d2 < sigma2 {
+                    (1.0 - d2.sqrt() / sigma).max(0.0)
+                } else {
+                    0.0
+                };
             }
         }
     });
