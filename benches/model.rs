@@ -387,6 +387,17 @@ fn main() {
         if let (Ok((_, _, modules)), "model") = (&ours, part) {
             println!("  matr per module (ms, forward only): {modules}");
         }
+        if (part, mode) == ("model", "train") {
+            let per_minute = |r: &Result<(f64, f64, String), String>| {
+                r.as_ref()
+                    .map_or("-".to_string(), |(ms, _, _)| format!("{:.1}", 60e3 / ms))
+            };
+            println!(
+                "  training steps per minute (one pair per step): matr {}, torch {}",
+                per_minute(&ours),
+                per_minute(&theirs)
+            );
+        }
         for (who, r) in [("matr", &ours), ("torch", &theirs)] {
             if let Err(e) = r {
                 eprintln!("  {who}: {e}");
