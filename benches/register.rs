@@ -11,7 +11,8 @@
 //!
 //! Run: `cargo bench --bench register` (needs the shared data; says so and stops without it).
 
-use matr::cli::register::{register_pair, total_ms, PnpMode, Registration};
+use matr::cli::register::{register_pair, Registration};
+use matr::cli::PnpMode;
 use matr::data::colour::seven_scenes_zoom;
 use matr::data::prepare::fuse_fragment;
 use matr::data::sequence::find_seven_scenes_sequences;
@@ -88,7 +89,7 @@ fn measure(label: &str, model: &Model, pair: &Pair, runs: usize) {
         }
     }
     let (ms, r) = best.expect("at least one run");
-    let network = total_ms(&r.times);
+    let network = r.times.total();
     let errors = r.outcome.transform().map_or("no pose".to_string(), |t| {
         format!(
             "RRE {:.1}°, RTE {:.3} m",

@@ -10,8 +10,9 @@
 //! registered iff < 0.1 m, RRE, RTE, IR (3D, 5 cm). stdout gets one JSON object, stderr the same
 //! in words, and the picture of [`crate::viz`] goes to `--out`.
 
-use super::register::{picture, register_pair, total_ms, PnpMode};
+use super::register::{picture, register_pair};
 use super::CliError;
+use super::PnpMode;
 use crate::data::prepare::{fuse_views, overlap, FragmentIndex, ImagePoints, FRAMES_PER_FRAGMENT};
 use crate::eval::metrics;
 use crate::geometry::{Intrinsics, Rigid};
@@ -127,7 +128,7 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
         WEIGHTS_NAME,
         model.preset.name,
         m,
-        total_ms(&r.times),
+        r.times.total(),
         args.seed,
         r.outcome.inlier_count(),
         r.pnp_ms

@@ -8,14 +8,13 @@
 //! `/`), and a leading `.`, written `%XX` ([`corr_file_name`]). The files hold no timings, so two
 //! runs with the same inputs, seed and thread count are byte-identical; timings go to stderr.
 
-use super::CliError;
+use super::{CliError, PnpMode};
 use crate::data::loader::{load_sample, LoaderConfig, PreparedDataset};
 use crate::data::metadata::PairRecord;
 use crate::data::splits::Split;
 use crate::eval::evaluate_sample;
 use crate::eval::metrics::{Figures, Summary, FMR_INLIER_RATIO, INLIER_DISTANCE, RR_RMSE};
 use crate::model::npz;
-use crate::pnp::{RansacMode, RansacParams};
 use crate::progress::Progress;
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -47,8 +46,8 @@ pub struct EvalArgs {
     #[arg(long, value_name = "N")]
     pub max_pairs: Option<usize>,
     /// PnP-RANSAC: `reference` (OpenCV solvePnPRansac semantics, as the paper's numbers) or `lo`.
-    #[arg(long, value_enum, default_value_t = PnpArg::Reference)]
-    pub pnp: PnpArg,
+    #[arg(long, value_enum, default_value_t = PnpMode::Reference)]
+    pub pnp: PnpMode,
     /// Seed of every PnP-RANSAC call.
     #[arg(long, value_name = "S", default_value_t = 0)]
     pub seed: u64,
@@ -63,22 +62,6 @@ pub enum SplitArg {
     Val,
     Train,
     All,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PnpArg {
-    Reference,
-    Lo,
-}
-
-impl PnpArg {
-    fn params(self, seed: u64) -> RansacParams {
-        let base = match self {
-            PnpArg::Reference => RansacParams::reference(),
-            PnpArg::Lo => RansacParams::default(),
-        };
-        RansacParams { seed, ..base }
-    }
 }
 
 /// The correspondence file name of pair `id`: every byte outside `[A-Za-z0-9_.-]`, and a leading
@@ -311,10 +294,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
         val_last: args.val_last,
         max_pairs: args.max_pairs,
         pnp: PnpSettings {
-            mode: match pnp.mode {
-                RansacMode::Reference => "reference",
-                RansacMode::LoRansac => "lo",
-            },
+            mode: pnp.mode.name(),
             threshold_px: pnp.threshold_px,
             max_iterations: pnp.max_iterations,
             confidence: pnp.confidence,

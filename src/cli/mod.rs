@@ -138,3 +138,23 @@ pub(crate) fn load_model(
         other => other.into(),
     })
 }
+
+/// `--pnp` / `--mode`: which PnP-RANSAC runs (docs/method/11-evaluation.md §11.2–§11.3).
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PnpMode {
+    /// LO-RANSAC (8 px, 50 000 samples, confidence 0.9999).
+    Lo,
+    /// OpenCV `solvePnPRansac(SOLVEPNP_P3P)` semantics (8 px, 50 000 samples, confidence 0.99).
+    Reference,
+}
+
+impl PnpMode {
+    /// The RANSAC settings of this mode with `seed`.
+    pub fn params(self, seed: u64) -> crate::pnp::RansacParams {
+        let base = match self {
+            PnpMode::Lo => crate::pnp::RansacParams::default(),
+            PnpMode::Reference => crate::pnp::RansacParams::reference(),
+        };
+        crate::pnp::RansacParams { seed, ..base }
+    }
+}

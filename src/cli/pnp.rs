@@ -2,7 +2,7 @@
 //! (row, col, x, y, z; float64 or float32), printing
 //! `{"transform": 4×4 row-major or null, "inliers": n, "iterations": k}`.
 
-use super::CliError;
+use super::{CliError, PnpMode};
 use crate::pnp::{solve_pnp_ransac, RansacParams};
 use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
@@ -29,14 +29,8 @@ pub struct PnpArgs {
     seed: u64,
     /// `lo` (LO-RANSAC, default) or `reference` (OpenCV solvePnPRansac semantics,
     /// docs/method/11-evaluation.md §11.2).
-    #[arg(long, value_enum, default_value_t = Mode::Lo)]
-    mode: Mode,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug)]
-enum Mode {
-    Lo,
-    Reference,
+    #[arg(long, value_enum, default_value_t = PnpMode::Lo)]
+    mode: PnpMode,
 }
 
 pub fn run(args: &PnpArgs) -> Result<(), CliError> {
@@ -53,15 +47,10 @@ pub fn run(args: &PnpArgs) -> Result<(), CliError> {
         return Err("--iterations 0: at least one sample is needed".into());
     }
     let (points, pixels) = read_correspondences(&args.correspondences)?;
-    let base = match args.mode {
-        Mode::Lo => RansacParams::default(),
-        Mode::Reference => RansacParams::reference(),
-    };
     let params = RansacParams {
         threshold_px: args.threshold,
         max_iterations: args.iterations,
-        seed: args.seed,
-        ..base
+        ..args.mode.params(args.seed)
     };
     // The input was checked above (flags) and by the reader (file), so an error left here is
     // the solver's own and names neither.

@@ -8,12 +8,12 @@
 //! `--out` writes the same JSON, `--viz` the picture of [`crate::viz`], both atomically and only
 //! once every input has been read and the registration has run.
 
-use super::CliError;
+use super::{CliError, PnpMode};
 use crate::geometry::{read_cloud, DepthImage, Intrinsics};
 use crate::model::input::{prepare, Prepared};
 use crate::model::network::{forward_eval, Correspondence, ModuleTimes};
 use crate::model::Model;
-use crate::pnp::{solve_pnp_ransac, PnpOutcome, RansacMode, RansacParams};
+use crate::pnp::{solve_pnp_ransac, PnpOutcome, RansacParams};
 use crate::viz;
 use autodiff::Tape;
 use image::DynamicImage;
@@ -56,23 +56,6 @@ pub struct RegisterArgs {
     /// Seed of the RANSAC sampler (and of the cloud cap of presets that have one).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-}
-
-#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum PnpMode {
-    Lo,
-    Reference,
-}
-
-impl PnpMode {
-    /// The RANSAC settings of this mode (8 px, 50 000 samples) with `seed`.
-    pub fn params(self, seed: u64) -> RansacParams {
-        let base = match self {
-            PnpMode::Lo => RansacParams::default(),
-            PnpMode::Reference => RansacParams::reference(),
-        };
-        RansacParams { seed, ..base }
-    }
 }
 
 /// One registered pair.
@@ -251,7 +234,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
         "{} correspondences, {} inliers; network {:.0} ms, PnP {:.0} ms",
         r.correspondences.len(),
         r.outcome.inlier_count(),
-        total_ms(&r.times),
+        r.times.total(),
         r.pnp_ms
     );
     if let PnpOutcome::NoPose { reason, .. } = &r.outcome {
@@ -262,10 +245,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
         inliers: r.outcome.inlier_count(),
         iterations: r.outcome.iterations(),
         correspondences: r.correspondences.len(),
-        mode: match params.mode {
-            RansacMode::LoRansac => "lo",
-            RansacMode::Reference => "reference",
-        },
+        mode: params.mode.name(),
         seed: params.seed,
         threshold: params.threshold_px,
     })?;
@@ -278,9 +258,4 @@ pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
     }
     println!("{json}");
     Ok(())
-}
-
-/// The whole forward pass, milliseconds.
-pub fn total_ms(t: &ModuleTimes) -> f64 {
-    t.image_backbone + t.point_backbone + t.transformer + t.patch_pyramid + t.patches + t.head
 }

@@ -30,6 +30,18 @@ pub struct ModuleTimes {
     pub head: f64,
 }
 
+impl ModuleTimes {
+    /// The whole forward pass, milliseconds.
+    pub fn total(&self) -> f64 {
+        self.image_backbone
+            + self.point_backbone
+            + self.transformer
+            + self.patch_pyramid
+            + self.patches
+            + self.head
+    }
+}
+
 /// Milliseconds since `start`, restarting it.
 fn lap(start: &mut Instant) -> f64 {
     let ms = start.elapsed().as_secs_f64() * 1e3;

@@ -44,6 +44,16 @@ pub enum RansacMode {
     LoRansac,
 }
 
+impl RansacMode {
+    /// The mode's name on the command line and in output files: `reference` or `lo`.
+    pub fn name(self) -> &'static str {
+        match self {
+            RansacMode::Reference => "reference",
+            RansacMode::LoRansac => "lo",
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RansacParams {
     pub mode: RansacMode,
