@@ -8,7 +8,7 @@
 
 mod data_support;
 
-use data_support::{write_seven_scenes, TempDir};
+use data_support::{files_under, write_seven_scenes, TempDir};
 use matr::model::npz;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -308,24 +308,6 @@ fn features_refuses_bad_inputs_and_writes_nothing() {
     assert!(status == 0 && out.is_file(), "{stderr}");
 }
 
-/// Every file under `dir` with its bytes.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut files = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                files.push((path.clone(), std::fs::read(&path).unwrap()));
-            }
-        }
-    }
-    files.sort();
-    files
-}
-
 #[test]
 fn train_refuses_broken_checkpoints_inits_and_folders() {
     let tmp = TempDir::new("bad-train");
@@ -396,7 +378,7 @@ fn train_refuses_broken_checkpoints_inits_and_folders() {
 
     // A broken checkpoint: resuming fails naming the file and changes nothing in the run.
     let resume = train(&out, &data, &["--resume"]);
-    let before = snapshot(&out);
+    let before = files_under(&out);
     let name = |p: &Path| p.file_name().unwrap().to_str().unwrap().to_string();
     let state_path = out.join("checkpoint/state.json");
     let first_param = npz::read(&weights)
@@ -428,17 +410,17 @@ fn train_refuses_broken_checkpoints_inits_and_folders() {
                 vec![name(file), first_param.clone()]
             }
         };
-        let after_break = snapshot(&out);
+        let after_break = files_under(&out);
         let expect: Vec<&str> = expect.iter().map(String::as_str).collect();
         fails_after_progress(&as_strs(&resume), &expect);
         assert!(
-            snapshot(&out) == after_break,
+            files_under(&out) == after_break,
             "{breakage} {}: the run changed",
             name(file)
         );
         std::fs::write(file, saved).unwrap();
     }
-    assert!(snapshot(&out) == before);
+    assert!(files_under(&out) == before);
 
     // --init: a missing file, weights of another preset, weights without their preset (a
     // converted checkpoint), a truncated file; the new run folder is not created.

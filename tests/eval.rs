@@ -6,9 +6,9 @@
 
 mod data_support;
 
-use data_support::{matr, prepare, write_seven_scenes, TempDir};
+use data_support::{files_under, matr, prepare, write_seven_scenes, TempDir};
 use serde_json::Value;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 fn ok(args: &[&str]) -> String {
     let (success, stdout, stderr) = matr(args);
@@ -21,25 +21,6 @@ fn fails(args: &[&str]) -> String {
     let (success, _, stderr) = matr(args);
     assert!(!success, "matr {args:?} succeeded");
     stderr
-}
-
-/// Every file under `dir`, relative path → bytes, sorted.
-fn files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                let bytes = std::fs::read(&path).unwrap();
-                out.push((path.strip_prefix(dir).unwrap().to_path_buf(), bytes));
-            }
-        }
-    }
-    out.sort();
-    out
 }
 
 /// The (M, 5) float64 rows of a correspondence file.
@@ -165,7 +146,7 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
     let common = ["--data", data_s, "--weights", weights, "--seed", "3"];
     let table = ok(&[&["eval", "--out", a.to_str().unwrap()], &common[..]].concat());
     ok(&[&["eval", "--out", b.to_str().unwrap()], &common[..]].concat());
-    let (fa, fb) = (files(&a), files(&b));
+    let (fa, fb) = (files_under(&a), files_under(&b));
     assert_eq!(
         fa.iter().map(|f| &f.0).collect::<Vec<_>>(),
         fb.iter().map(|f| &f.0).collect::<Vec<_>>()

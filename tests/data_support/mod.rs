@@ -378,3 +378,22 @@ pub fn prepare(root: &Path, out: &Path, extra: &[&str]) {
     let (ok, err) = try_prepare(root, out, extra);
     assert!(ok, "matr prepare failed: {err}");
 }
+
+/// Every file under `dir` (recursively) as (path relative to `dir`, bytes), sorted by path.
+pub fn files_under(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let bytes = std::fs::read(&path).unwrap();
+                out.push((path.strip_prefix(dir).unwrap().to_path_buf(), bytes));
+            }
+        }
+    }
+    out.sort();
+    out
+}
