@@ -126,10 +126,7 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
             from.0, from.1, to.0, to.1, prepared.intrinsics
         );
     }
-    let transform: Option<[f32; 16]> = pose.map(|t| {
-        let r = t.to_rows();
-        std::array::from_fn(|i| r[i / 4][i % 4] as f32)
-    });
+    let transform = pose.map(|t| t.to_f32_row_major());
     let pair = prepared.pair(transform);
     let (h, w) = (model.preset.image.height, model.preset.image.width);
     let mut out = Archive::default();

@@ -93,10 +93,12 @@ pub fn evaluate_prepared(
     truth: &Rigid,
     pnp: &RansacParams,
 ) -> Result<PairEvaluation, EvalError> {
-    let rows = truth.to_rows();
-    let transform: [f32; 16] = std::array::from_fn(|i| rows[i / 4][i % 4] as f32);
     let mut tape = Tape::inference();
-    let out = forward_eval(&mut tape, model, &prepared.pair(Some(transform)))?;
+    let out = forward_eval(
+        &mut tape,
+        model,
+        &prepared.pair(Some(truth.to_f32_row_major())),
+    )?;
     drop(tape);
     let correspondences = &out.correspondences;
     let pixels: Vec<[f64; 2]> = correspondences

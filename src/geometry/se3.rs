@@ -148,6 +148,12 @@ impl Rigid {
         std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
     }
 
+    /// Row-major 4×4 as 16 `f32`: the network's `transform` input.
+    pub fn to_f32_row_major(&self) -> [f32; 16] {
+        let r = self.to_rows();
+        std::array::from_fn(|i| r[i / 4][i % 4] as f32)
+    }
+
     pub fn to_matrix(&self) -> Matrix4<f64> {
         let mut m = Matrix4::identity();
         m.fixed_view_mut::<3, 3>(0, 0).copy_from(&self.rotation);

@@ -170,11 +170,6 @@ fn network_input(
     Ok((prepared, samples))
 }
 
-fn transform_of(sample: &Sample) -> [f32; 16] {
-    let r = sample.transform.to_rows();
-    std::array::from_fn(|i| r[i / 4][i % 4] as f32)
-}
-
 /// Appends one JSON line to the log.
 fn log_line(path: &Path, value: serde_json::Value) -> Result<(), TrainError> {
     let mut f = std::fs::OpenOptions::new()
@@ -294,7 +289,7 @@ fn validate(
         match forward_train(
             &mut tape,
             model,
-            &prepared.pair(Some(transform_of(&sample))),
+            &prepared.pair(Some(sample.transform.to_f32_row_major())),
             &samples,
         )? {
             Some(step) if step.coarse.is_finite() && step.fine.is_finite() => {
@@ -516,7 +511,7 @@ fn train_from(
                 SplitMix64::for_item(opts.seed ^ 0x66_69_6e_65, epoch as u64, index as u64);
             let (prepared, samples) = network_input(preset, &sample, model.limits(), &mut rng)?;
             let mut tape = Tape::new();
-            let pair = prepared.pair(Some(transform_of(&sample)));
+            let pair = prepared.pair(Some(sample.transform.to_f32_row_major()));
             let outcome = forward_train(&mut tape, &model, &pair, &samples)?;
             let mut line = serde_json::json!({"kind": "step", "epoch": epoch + 1, "id": sample.id});
             match outcome {
