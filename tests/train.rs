@@ -1,7 +1,8 @@
 //! `matr train` on a small synthetic prepared folder with a tiny preset: a run stopped mid-epoch
 //! and resumed (with a stray log line after its checkpoint) gives the same log and the same
 //! weights, bit for bit, as an uninterrupted run with the same seed; so does a run started with
-//! `--init` from the first run's untrained weights; the resumed run draws the same `curves.png`.
+//! `--init` from the first run's untrained weights; the resumed run draws the same `curves.png`;
+//! `--init` under a preset of another input size trains on, under one of other widths it is refused.
 
 mod data_support;
 
@@ -149,6 +150,67 @@ fn resumed_training_equals_an_uninterrupted_run() {
         std::fs::read(d.join("weights.npz")).unwrap() == wa,
         "a run initialised from the untrained weights differs from the run that made them"
     );
+
+    // --init under a preset whose arrays fit (another input size and point cap) trains on,
+    // says what differs and calibrates the limits anew; one whose arrays do not fit is refused
+    // with the first mismatching array named.
+    let resized = tmp.path().join("tiny-resized.json");
+    std::fs::write(
+        &resized,
+        std::fs::read_to_string(preset)
+            .unwrap()
+            .replace("\"height\": 48", "\"height\": 96")
+            .replace("\"width\": 64", "\"width\": 128")
+            .replace("\"max_points_train\": 1500", "\"max_points_train\": 1000"),
+    )
+    .unwrap();
+    let narrower = tmp.path().join("tiny-narrower.json");
+    std::fs::write(
+        &narrower,
+        std::fs::read_to_string(preset)
+            .unwrap()
+            .replace("\"hidden_dim\": 32", "\"hidden_dim\": 16")
+            .replace("\"output_dim\": 32", "\"output_dim\": 16"),
+    )
+    .unwrap();
+    let init_under = |preset: &Path, out: &str| {
+        let mut args = vec![
+            "train".to_string(),
+            "--out".into(),
+            tmp.path().join(out).to_str().unwrap().into(),
+            "--init".into(),
+            init.to_str().unwrap().into(),
+        ];
+        args.extend(common.iter().map(|s| s.to_string()));
+        for (flag, value) in [
+            ("--preset", preset.to_str().unwrap()),
+            ("--epochs", "1"),
+            ("--max-pairs", "1"),
+        ] {
+            let at = args.iter().position(|a| a == flag).unwrap();
+            args[at + 1] = value.into();
+        }
+        Command::new(env!("CARGO_BIN_EXE_matr"))
+            .args(&args)
+            .output()
+            .unwrap()
+    };
+    let out = init_under(&resized, "e");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("differs in image.height, image.width, point.max_points_train")
+            && stderr.contains("calibrated neighbour limits"),
+        "{stderr}"
+    );
+    let out = init_under(&narrower, "f");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("transformer") && stderr.contains("[16"),
+        "{stderr}"
+    );
+    assert!(!tmp.path().join("f/log.jsonl").exists());
 
     // A finished run's folder is not overwritten without --resume.
     let out = Command::new(env!("CARGO_BIN_EXE_matr"))

@@ -42,8 +42,9 @@ pub struct TrainArgs {
     /// Stop with a checkpoint after this many pairs (resume later with --resume).
     #[arg(long)]
     pub stop_after: Option<usize>,
-    /// Start a new run from these weights (same preset; their neighbour limits kept) instead of
-    /// a random initialisation; the optimiser starts fresh.
+    /// Start a new run from these weights instead of a random initialisation; the optimiser
+    /// starts fresh. Their preset may differ in settings that shape no array (input size, point
+    /// caps); their neighbour limits are kept unless a point setting differs.
     #[arg(long, conflicts_with = "resume")]
     pub init: Option<PathBuf>,
 }

@@ -142,16 +142,17 @@ impl Model {
     /// Loads a weights file; `preset` (a name or path) is needed only for files without a
     /// `matr_config` entry, and overrides the file's preset otherwise.
     pub fn load(path: &Path, preset: Option<&str>) -> Result<Model, ModelError> {
-        Self::from_file(path, weights::read(path, preset)?)
+        Self::from_weights_file(path, weights::read(path, preset)?)
     }
 
     /// [`Model::load`] of a weights archive in memory (the weights `matr demo` embeds); `path`
     /// names it in errors.
     pub fn load_bytes(bytes: &[u8], path: &Path) -> Result<Model, ModelError> {
-        Self::from_file(path, weights::read_bytes(bytes, path, None)?)
+        Self::from_weights_file(path, weights::read_bytes(bytes, path, None)?)
     }
 
-    fn from_file(path: &Path, file: weights::WeightsFile) -> Result<Model, ModelError> {
+    /// The model `file` describes, with its arrays (read from `path`, named in errors).
+    pub fn from_weights_file(path: &Path, file: weights::WeightsFile) -> Result<Model, ModelError> {
         let mut model = Model::new(&file.preset, 0);
         model.neighbor_limits = file.neighbor_limits.clone();
         file.load_into(path, &mut model.weights)?;

@@ -335,6 +335,35 @@ impl Preset {
             .collect()
     }
 
+    /// The settings (dotted paths such as `image.height`) whose values differ from `other`'s,
+    /// sorted; the name is not a setting.
+    pub fn differences(&self, other: &Preset) -> Vec<String> {
+        fn walk(a: &serde_json::Value, b: &serde_json::Value, path: &str, out: &mut Vec<String>) {
+            match (a, b) {
+                (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+                    for (key, value) in a {
+                        let child = if path.is_empty() {
+                            key.clone()
+                        } else {
+                            format!("{path}.{key}")
+                        };
+                        walk(value, &b[key], &child, out);
+                    }
+                }
+                _ if a != b => out.push(path.to_string()),
+                _ => {}
+            }
+        }
+        let value = |preset: &Preset| {
+            let mut v = serde_json::to_value(preset).expect("a preset always serialises");
+            v["name"] = serde_json::Value::Null;
+            v
+        };
+        let mut out = Vec::new();
+        walk(&value(self), &value(other), "", &mut out);
+        out
+    }
+
     /// Canonical JSON (no comments), for the `matr_config` entry of weights files.
     pub fn to_json(&self) -> String {
         serde_json::to_string(self).expect("a preset always serialises")
@@ -361,6 +390,30 @@ mod tests {
             a.to_json(),
             Preset::parse(&a.to_json(), "round trip").unwrap().to_json()
         );
+    }
+
+    #[test]
+    fn differences_name_the_settings_that_differ() {
+        let a = Preset::load("paper-7scenes").unwrap();
+        let b = Preset::load("paper-rgbdv2").unwrap();
+        assert!(a.differences(&a).is_empty());
+        let mut expected: Vec<String> = ["point.max_points_test"].map(String::from).to_vec();
+        let (ma, mb) = (
+            serde_json::to_value(&a.matching).unwrap(),
+            serde_json::to_value(&b.matching).unwrap(),
+        );
+        for (key, value) in ma.as_object().unwrap() {
+            if mb[key] != *value {
+                expected.push(format!("matching.{key}"));
+            }
+        }
+        expected.sort();
+        assert!(expected.len() > 1);
+        assert_eq!(a.differences(&b), expected);
+        let mut c = a.clone();
+        c.name = "renamed".into();
+        c.image.height = 240;
+        assert_eq!(c.differences(&a), ["image.height"]);
     }
 
     #[test]

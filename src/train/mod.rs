@@ -31,7 +31,7 @@ use crate::eval::{evaluate_prepared, EvalError};
 use crate::geometry::{calibrate_neighbor_limits, PyramidConfig};
 use crate::model::input::Prepared;
 use crate::model::network::forward_train;
-use crate::model::{npz, Model, ModelError, Preset};
+use crate::model::{npz, weights, Model, ModelError, Preset};
 use crate::pnp::RansacParams;
 use crate::progress::Progress;
 use crate::rng::SplitMix64;
@@ -63,8 +63,11 @@ pub struct TrainOptions {
     /// Stop (with a checkpoint) after this many pairs of this invocation, as an interrupted run
     /// would; `--resume` continues. For runs that must end before a deadline, and for tests.
     pub stop_after: Option<usize>,
-    /// Start a new run from these weights (their preset must equal `preset`; their calibrated
-    /// neighbour limits are kept, no calibration) instead of a seeded random initialisation.
+    /// Start a new run from these weights instead of a seeded random initialisation. Their
+    /// arrays must fit `preset`, which may differ from the preset they were made with in
+    /// settings that shape no array (input size, point caps, ...; the differences are printed).
+    /// Their calibrated neighbour limits are kept unless the point settings differ, in which
+    /// case they are calibrated anew.
     /// The optimiser starts fresh: for fine-tuning, and for continuing a run whose checkpoint is
     /// lost but whose shipped weights are not.
     pub init: Option<PathBuf>,
@@ -417,7 +420,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             });
         }
         if let Some(path) = &opts.init {
-            let model = Model::load(path, None).map_err(|e| match e {
+            let mut file = weights::read(path, None).map_err(|e| match e {
                 ModelError::NoConfig { path } => TrainError::Checkpoint {
                     path,
                     problem: "no 'matr_config' entry (a converted checkpoint?): --init takes \
@@ -426,14 +429,27 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                 },
                 other => other.into(),
             })?;
-            if model.preset != *preset {
-                return Err(TrainError::Checkpoint {
-                    path: path.clone(),
-                    problem: format!(
-                        "holds preset '{}' (or a changed copy of it), not '{}'",
-                        model.preset.name, preset.name
-                    ),
-                });
+            // Weights of another preset whose arrays fit this one's (an input size or a point
+            // cap changed, say) go on training under this preset; load_into checks the shapes.
+            let changed = file.preset.differences(preset);
+            if !changed.is_empty() {
+                eprintln!(
+                    "{}: made with preset '{}'; going on under '{}', which differs in {}",
+                    path.display(),
+                    file.preset.name,
+                    preset.name,
+                    changed.join(", ")
+                );
+            }
+            let recalibrate = file.preset.point != preset.point;
+            file.preset = preset.clone();
+            let mut model = Model::from_weights_file(path, file)?;
+            if recalibrate {
+                // The neighbour counts follow the point settings (density, radii), so the
+                // limits are calibrated anew, as a fresh run would.
+                let limits = calibrate(&train_set, &config, preset)?;
+                eprintln!("calibrated neighbour limits: {limits:?}");
+                model.neighbor_limits = Some(limits);
             }
             std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
             eprintln!(
@@ -444,22 +460,31 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             return train_from(opts, &train_set, &val_set, model, State::default(), adam);
         }
         let mut model = Model::new(preset, opts.seed);
-        // Neighbour limits from augmented training samples, as the reference calibrates.
-        let geometry = PyramidConfig::with_limits(vec![1; preset.point.num_stages]);
-        let order = epoch_order(train_set.len(), &config, 0);
-        let clouds = order
-            .iter()
-            .take(200)
-            .map(|&i| load_sample(&train_set, i, &config, 0).map(|s| s.points));
-        let clouds: Vec<Vec<[f32; 3]>> = clouds.collect::<Result<_, _>>()?;
-        let limits = calibrate_neighbor_limits(&clouds, &geometry)
-            .map_err(|e| TrainError::Model(ModelError::Input(format!("calibration: {e}"))))?;
+        let limits = calibrate(&train_set, &config, preset)?;
         eprintln!("calibrated neighbour limits: {limits:?}");
         model.neighbor_limits = Some(limits);
         std::fs::create_dir_all(&opts.out).map_err(io(&opts.out))?;
         (model, State::default())
     };
     train_from(opts, &train_set, &val_set, model, state, adam)
+}
+
+/// Neighbour limits from the first 200 augmented training samples of epoch 0's order, as the
+/// reference calibrates.
+fn calibrate(
+    train_set: &PreparedDataset,
+    config: &LoaderConfig,
+    preset: &Preset,
+) -> Result<Vec<usize>, TrainError> {
+    let geometry = PyramidConfig::with_limits(vec![1; preset.point.num_stages]);
+    let order = epoch_order(train_set.len(), config, 0);
+    let clouds = order
+        .iter()
+        .take(200)
+        .map(|&i| load_sample(train_set, i, config, 0).map(|s| s.points));
+    let clouds: Vec<Vec<[f32; 3]>> = clouds.collect::<Result<_, _>>()?;
+    calibrate_neighbor_limits(&clouds, &geometry)
+        .map_err(|e| TrainError::Model(ModelError::Input(format!("calibration: {e}"))))
 }
 
 /// The epoch loop, from `state` on.
