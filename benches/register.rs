@@ -11,11 +11,11 @@
 //!
 //! Run: `cargo bench --bench register` (needs the shared data; says so and stops without it).
 
-use matr::cli::register::{register_pair, Registration};
 use matr::cli::PnpMode;
 use matr::data::colour::seven_scenes_zoom;
 use matr::data::prepare::fuse_fragment;
 use matr::data::sequence::find_seven_scenes_sequences;
+use matr::eval::register::{register_pair, Registration};
 use matr::geometry::{DepthImage, Intrinsics, Rigid};
 use matr::model::{Model, Preset};
 use std::path::Path;

@@ -261,3 +261,35 @@ fn demo_writes_its_picture_and_reports() {
     assert_eq!((png.width(), png.height()), (1280, 480));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `register_pair` runs PnP where `matr eval` does: its pixels and pose are those of
+/// `evaluate_prepared` on the same prepared pair (the image as given is twice the preset's size,
+/// so a PnP at the network's size would give other pixels and another threshold).
+#[test]
+fn register_pair_agrees_with_evaluation() {
+    use matr::eval::{evaluate_prepared, register::register_pair};
+    use matr::model::Model;
+    use matr::pnp::RansacParams;
+    let p = pair("agree");
+    let image = image::open(&p.image).unwrap();
+    let depth = DepthImage::read_png(&p.depth).unwrap();
+    let cloud = matr::geometry::read_cloud(&p.cloud).unwrap();
+    let k = Intrinsics::for_size(W, H).unwrap();
+    let model = Model::load(
+        &fixtures().join("tiny/weights.npz"),
+        Some(fixtures().join("tiny.json").to_str().unwrap()),
+    )
+    .unwrap();
+    let path = Scene::generate(5).camera_path(7);
+    let truth = path[6].inverse().compose(&path[0]);
+    let params = RansacParams {
+        seed: 3,
+        ..RansacParams::default()
+    };
+    let r = register_pair(&model, &image, Some(&depth), &k, &cloud, &params).unwrap();
+    let e = evaluate_prepared(&model, &r.prepared, &k, &truth, &params).unwrap();
+    assert!(!r.pixels.is_empty());
+    assert_eq!(r.pixels, e.pixels);
+    assert_eq!(r.outcome, e.pnp);
+    assert!(r.prepared.resized.is_some());
+}

@@ -10,11 +10,11 @@
 //! registered iff < 0.1 m, RRE, RTE, IR (3D, 5 cm). stdout gets one JSON object, stderr the same
 //! in words, and the picture of [`crate::viz`] goes to `--out`.
 
-use super::register::{picture, register_pair};
 use super::CliError;
 use super::PnpMode;
 use crate::data::prepare::{fuse_views, overlap, FragmentIndex, ImagePoints, FRAMES_PER_FRAGMENT};
 use crate::eval::metrics;
+use crate::eval::register::register_pair;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::model::Model;
 use crate::synth::{frame_noise_seed, Scene, SensorNoise};
@@ -112,7 +112,7 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
     let rre = estimate.map(|e| metrics::rotation_error_deg(&truth, e));
     let rte = estimate.map(|e| metrics::translation_error(&truth, e));
     let registered = rmse.is_some_and(|v| v < metrics::RR_RMSE);
-    viz::write_png(&args.out, &picture(&r, &image, &k))
+    viz::write_png(&args.out, &r.picture(&image, &k, params.threshold_px))
         .map_err(|e| format!("{}: {e}", args.out.display()))?;
     let seconds = start.elapsed().as_secs_f64();
 

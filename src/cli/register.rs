@@ -1,6 +1,6 @@
-//! `matr register` (docs/commands.md): one image against one cloud. The network's correspondences
-//! (`forward_eval`, no pose) go to PnP-RANSAC at the network's input size; stdout gets one JSON
-//! object (the keys of `matr pnp` first):
+//! `matr register` (docs/commands.md): one image against one cloud ([`register_pair`]: PnP-RANSAC
+//! in the frame of the image as given, the threshold in its pixels); stdout gets one JSON object
+//! (the keys of `matr pnp` first):
 //!
 //! `{"transform": 4×4 row-major cloud → camera or null, "inliers": n, "iterations": k,
 //!   "correspondences": m, "mode": "lo"|"reference", "seed": s, "threshold": 8.0}`
@@ -9,17 +9,12 @@
 //! once every input has been read and the registration has run.
 
 use super::{CliError, PnpMode};
-use crate::geometry::{read_cloud, DepthImage, Intrinsics};
-use crate::model::input::{prepare, Prepared};
-use crate::model::network::{forward_eval, Correspondence, ModuleTimes};
-use crate::model::Model;
-use crate::pnp::{solve_pnp_ransac, PnpOutcome, RansacParams};
+use crate::eval::register::register_pair;
+use crate::geometry::{read_cloud, DepthImage};
+use crate::pnp::PnpOutcome;
 use crate::viz;
-use autodiff::Tape;
 use image::DynamicImage;
-use nalgebra::Vector3;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
 #[command(allow_hyphen_values = true)]
@@ -56,117 +51,6 @@ pub struct RegisterArgs {
     /// Seed of the RANSAC sampler (and of the cloud cap of presets that have one).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-}
-
-/// One registered pair.
-pub struct Registration {
-    /// The inputs as the network saw them (intrinsics at its size).
-    pub prepared: Prepared,
-    /// The cloud after the preset's test cap, fragment frame.
-    pub cloud: Vec<[f32; 3]>,
-    pub correspondences: Vec<Correspondence>,
-    pub outcome: PnpOutcome,
-    /// The network's time per module, and PnP-RANSAC's, milliseconds.
-    pub times: ModuleTimes,
-    pub pnp_ms: f64,
-}
-
-impl Registration {
-    /// The correspondences' pixels (row, col) at the network's input size.
-    pub fn pixels(&self) -> Vec<[f64; 2]> {
-        self.correspondences
-            .iter()
-            .map(|c| c.pixel.map(f64::from))
-            .collect()
-    }
-
-    /// The correspondences' fragment-frame points.
-    pub fn points(&self) -> Vec<[f32; 3]> {
-        self.correspondences.iter().map(|c| c.cloud_point).collect()
-    }
-}
-
-/// Network and PnP-RANSAC on one pair: `image` (any size: resized to the preset's), `depth`
-/// (same size) if any, `k` of the image as given, `cloud` non-empty and finite (capped at the
-/// preset's `max_points_test` by a permutation seeded with `params.seed`).
-pub fn register_pair(
-    model: &Model,
-    image: &DynamicImage,
-    depth: Option<&DepthImage>,
-    k: &Intrinsics,
-    cloud: &[[f32; 3]],
-    params: &RansacParams,
-) -> Result<Registration, CliError> {
-    let mut cloud = cloud.to_vec();
-    if let Some(cap) = model.preset.point.max_points_test {
-        if cloud.len() > cap {
-            let order = crate::rng::SplitMix64::new(params.seed).permutation(cloud.len());
-            cloud = order[..cap].iter().map(|&i| cloud[i]).collect();
-        }
-    }
-    let prepared = prepare(&model.preset, image, depth, k, &cloud, model.limits())?;
-    let mut tape = Tape::inference();
-    let eval = forward_eval(&mut tape, model, &prepared.pair(None))?;
-    drop(tape);
-    let clock = Instant::now();
-    let points: Vec<Vector3<f64>> = eval
-        .correspondences
-        .iter()
-        .map(|c| Vector3::from(c.cloud_point.map(f64::from)))
-        .collect();
-    let pixels: Vec<[f64; 2]> = eval
-        .correspondences
-        .iter()
-        .map(|c| c.pixel.map(f64::from))
-        .collect();
-    let outcome = solve_pnp_ransac(&points, &pixels, &prepared.input_intrinsics()?, params)?;
-    Ok(Registration {
-        pnp_ms: clock.elapsed().as_secs_f64() * 1e3,
-        times: eval.times,
-        correspondences: eval.correspondences,
-        outcome,
-        cloud,
-        prepared,
-    })
-}
-
-/// The picture of `r` (see [`crate::viz`]) on `image` as given, with intrinsics `k`.
-pub fn picture(r: &Registration, image: &DynamicImage, k: &Intrinsics) -> image::RgbImage {
-    let rgb = image.to_rgb8();
-    let (w, h) = rgb.dimensions();
-    let (wi, hi) = r.prepared.resized.map_or((w, h), |(_, to)| to);
-    let (wi, hi) = (wi as f64, hi as f64);
-    let (sx, sy) = (w as f64 / wi, h as f64 / hi);
-    let pixels = r.pixels();
-    let points = r.points();
-    let k_in = r
-        .prepared
-        .input_intrinsics()
-        .expect("the prepared intrinsics were checked when they were made");
-    let inliers = viz::reprojection_inliers(
-        &pixels,
-        &points,
-        &k_in,
-        r.outcome.transform(),
-        RansacParams::default().threshold_px,
-    );
-    // Input pixel centres mapped to the image as given (the rule of `scale_intrinsics`).
-    let matches: Vec<viz::Match> = pixels
-        .iter()
-        .zip(&points)
-        .map(|(p, &point)| viz::Match {
-            pixel: [(p[0] + 0.5) * sy - 0.5, (p[1] + 0.5) * sx - 0.5],
-            point,
-        })
-        .collect();
-    viz::render(&viz::Figure {
-        image: &rgb,
-        intrinsics: k,
-        matches: &matches,
-        inliers: &inliers,
-        cloud: &r.cloud,
-        pose: r.outcome.transform(),
-    })
 }
 
 /// The result line, keys in the documented order.
@@ -250,7 +134,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
         threshold: params.threshold_px,
     })?;
     if let Some(path) = &args.viz {
-        viz::write_png(path, &picture(&r, &image, &k))
+        viz::write_png(path, &r.picture(&image, &k, params.threshold_px))
             .map_err(|e| format!("{}: {e}", path.display()))?;
     }
     if let Some(path) = &args.out {

@@ -1,7 +1,7 @@
 //! Evaluation of one pair (docs/method/11-evaluation.md §11.1): the network's coarse and fine
 //! matching ([`forward_eval`]), PnP-RANSAC on the correspondences, and the paper's metrics
 //! ([`metrics`]). `matr eval` runs it over a prepared folder; training validation over its
-//! validation pairs.
+//! validation pairs; [`register`] is the same without ground truth (`matr register`, `matr demo`).
 //!
 //! Conventions:
 //! - the network sees the pair at its preset's size; the correspondences' pixels are mapped back
@@ -15,6 +15,7 @@
 //!   not depend on which other pairs are evaluated.
 
 pub mod metrics;
+pub mod register;
 
 use crate::data::loader::Sample;
 use crate::geometry::{Intrinsics, Rigid};

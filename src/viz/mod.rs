@@ -3,7 +3,7 @@
 //!
 //! - **Left**: the image (in colour when it is colour) with every correspondence as a dot at its
 //!   pixel, green when its 3D point reprojects under the estimated pose within the RANSAC
-//!   threshold of it (8 px at the network's input size, where PnP ran), red otherwise (every dot
+//!   threshold of it (8 px in the image as given, where PnP ran), red otherwise (every dot
 //!   red without a pose); an inlier also gets a line to where its point reprojects (its residual;
 //!   an outlier's would cross the picture).
 //! - **Right**: the cloud projected into the image with the estimated pose over the image dimmed

@@ -1,0 +1,113 @@
+//! Registration of one pair without ground truth (`matr register`, `matr demo`): the network's
+//! correspondences (`forward_eval`, no pose) go to PnP-RANSAC in the frame of the image as given,
+//! as in [`super::evaluate_prepared`]: the pixels are mapped back from the network's input size
+//! ([`original_pixel`]) and the threshold is in the given image's pixels (8 px at 640×480, the
+//! reference's input, whatever the preset's size).
+
+use super::EvalError;
+use crate::geometry::{DepthImage, Intrinsics};
+use crate::model::input::{original_pixel, prepare, Prepared};
+use crate::model::network::{forward_eval, Correspondence, ModuleTimes};
+use crate::model::Model;
+use crate::pnp::{solve_pnp_ransac, PnpOutcome, RansacParams};
+use crate::viz;
+use autodiff::Tape;
+use image::DynamicImage;
+use nalgebra::Vector3;
+use std::time::Instant;
+
+/// One registered pair.
+pub struct Registration {
+    /// The inputs as the network saw them (intrinsics at its size).
+    pub prepared: Prepared,
+    /// The cloud after the preset's test cap, fragment frame.
+    pub cloud: Vec<[f32; 3]>,
+    /// As the network gave them (pixels at its input size).
+    pub correspondences: Vec<Correspondence>,
+    /// The correspondences' pixels (row, col) in the frame of the image as given.
+    pub pixels: Vec<[f64; 2]>,
+    pub outcome: PnpOutcome,
+    /// The network's time per module, and PnP-RANSAC's, milliseconds.
+    pub times: ModuleTimes,
+    pub pnp_ms: f64,
+}
+
+impl Registration {
+    /// The correspondences' fragment-frame points.
+    pub fn points(&self) -> Vec<[f32; 3]> {
+        self.correspondences.iter().map(|c| c.cloud_point).collect()
+    }
+
+    /// The picture of this registration ([`crate::viz`]) on `image` as given, whose intrinsics
+    /// are `k`; inliers by reprojection under `threshold_px`, the RANSAC threshold.
+    pub fn picture(
+        &self,
+        image: &DynamicImage,
+        k: &Intrinsics,
+        threshold_px: f64,
+    ) -> image::RgbImage {
+        let rgb = image.to_rgb8();
+        let points = self.points();
+        let pose = self.outcome.transform();
+        let inliers = viz::reprojection_inliers(&self.pixels, &points, k, pose, threshold_px);
+        let matches: Vec<viz::Match> = self
+            .pixels
+            .iter()
+            .zip(&points)
+            .map(|(&pixel, &point)| viz::Match { pixel, point })
+            .collect();
+        viz::render(&viz::Figure {
+            image: &rgb,
+            intrinsics: k,
+            matches: &matches,
+            inliers: &inliers,
+            cloud: &self.cloud,
+            pose,
+        })
+    }
+}
+
+/// Network and PnP-RANSAC on one pair: `image` (any size: resized to the preset's), `depth`
+/// (same size) if any, `k` of the image as given, `cloud` non-empty and finite (capped at the
+/// preset's `max_points_test` by a permutation seeded with `params.seed`).
+pub fn register_pair(
+    model: &Model,
+    image: &DynamicImage,
+    depth: Option<&DepthImage>,
+    k: &Intrinsics,
+    cloud: &[[f32; 3]],
+    params: &RansacParams,
+) -> Result<Registration, EvalError> {
+    let mut cloud = cloud.to_vec();
+    if let Some(cap) = model.preset.point.max_points_test {
+        if cloud.len() > cap {
+            let order = crate::rng::SplitMix64::new(params.seed).permutation(cloud.len());
+            cloud = order[..cap].iter().map(|&i| cloud[i]).collect();
+        }
+    }
+    let prepared = prepare(&model.preset, image, depth, k, &cloud, model.limits())?;
+    let mut tape = Tape::inference();
+    let eval = forward_eval(&mut tape, model, &prepared.pair(None))?;
+    drop(tape);
+    let clock = Instant::now();
+    let points: Vec<Vector3<f64>> = eval
+        .correspondences
+        .iter()
+        .map(|c| Vector3::from(c.cloud_point.map(f64::from)))
+        .collect();
+    let pixels: Vec<[f64; 2]> = eval
+        .correspondences
+        .iter()
+        .map(|c| original_pixel(prepared.resized, c.pixel))
+        .collect();
+    let outcome = solve_pnp_ransac(&points, &pixels, k, params).map_err(EvalError::Pnp)?;
+    Ok(Registration {
+        pnp_ms: clock.elapsed().as_secs_f64() * 1e3,
+        times: eval.times,
+        correspondences: eval.correspondences,
+        pixels,
+        outcome,
+        cloud,
+        prepared,
+    })
+}
