@@ -8,6 +8,7 @@ use matr::data::loader::{
     epoch_order, load_sample, random_rigid_motion, BackgroundLoader, LoaderConfig, PreparedDataset,
 };
 use matr::data::splits::Split;
+use matr::data::DataError;
 use matr::rng::SplitMix64;
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
@@ -263,17 +264,50 @@ fn background_loader_yields_the_sequential_samples() {
             .iter()
             .map(|&i| load_sample(&ds, i, &config, epoch).unwrap())
             .collect();
-        let background: Vec<_> = BackgroundLoader::new(ds.clone(), config.clone(), epoch, 2)
-            .map(Result::unwrap)
-            .collect();
+        let background: Vec<_> = BackgroundLoader::new(
+            ds.clone(),
+            config.clone(),
+            epoch,
+            order.clone(),
+            2,
+            |_, s| Ok::<_, DataError>(s),
+        )
+        .map(Result::unwrap)
+        .collect();
         assert_eq!(background, sequential, "epoch {epoch}");
+        // The work runs on each sample with its index, in order, from any starting position.
+        let ids: Vec<_> = BackgroundLoader::new(
+            ds.clone(),
+            config.clone(),
+            epoch,
+            order[3..].to_vec(),
+            1,
+            |i, s| Ok::<_, DataError>((i, s.id)),
+        )
+        .map(Result::unwrap)
+        .collect();
+        let want: Vec<_> = order[3..]
+            .iter()
+            .map(|&i| {
+                (
+                    i,
+                    sequential[order.iter().position(|&j| j == i).unwrap()]
+                        .id
+                        .clone(),
+                )
+            })
+            .collect();
+        assert_eq!(ids, want, "epoch {epoch}");
     }
     assert_ne!(
         epoch_order(ds.len(), &config, 0),
         epoch_order(ds.len(), &config, 1)
     );
     // Dropping a loader mid-epoch stops its thread (this would hang otherwise).
-    let mut early = BackgroundLoader::new(ds.clone(), config, 0, 1);
+    let order = epoch_order(ds.len(), &config, 0);
+    let mut early = BackgroundLoader::new(ds.clone(), config, 0, order, 1, |_, s| {
+        Ok::<_, DataError>(s)
+    });
     assert!(early.next().unwrap().is_ok());
     drop(early);
 }

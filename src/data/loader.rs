@@ -6,7 +6,7 @@
 //! [`load_sample`] turns record `i` into a [`Sample`]: grayscale image with its mean removed,
 //! depth, intrinsics, cloud (capped at `max_points` by a seeded random permutation), ground truth,
 //! the training-time augmentation, and the pixel–point ground-truth correspondences.
-//! [`BackgroundLoader`] does the same one sample ahead on a thread.
+//! [`BackgroundLoader`] does the same (and the work that follows it) ahead on a thread.
 //!
 //! Determinism: every random choice of sample `i` in epoch `e` comes from a generator seeded by
 //! (seed, e, i) alone, and the epoch's order from (seed, e); so the samples do not depend on timing,
@@ -474,28 +474,33 @@ pub fn epoch_order(len: usize, config: &LoaderConfig, epoch: u64) -> Vec<usize> 
     }
 }
 
-/// Loads the samples of one epoch on a background thread, `capacity` ahead of the consumer
-/// (bounded channel). Yields exactly what sequential [`load_sample`] calls in [`epoch_order`] give.
-/// Dropping it stops the thread.
-pub struct BackgroundLoader {
-    receiver: Option<Receiver<Result<Sample, DataError>>>,
+/// Loads the samples `indices` of epoch `epoch` on a background thread and runs `work` on each
+/// there (training builds the network's input from it), `capacity` results ahead of the consumer
+/// (bounded channel). Yields exactly what sequential [`load_sample`] and `work` calls give, in the
+/// order of `indices`; the first error ends it. Dropping it stops the thread.
+pub struct BackgroundLoader<T, E> {
+    receiver: Option<Receiver<Result<T, E>>>,
     worker: Option<JoinHandle<()>>,
 }
 
-impl BackgroundLoader {
+impl<T: Send + 'static, E: From<DataError> + Send + 'static> BackgroundLoader<T, E> {
     pub fn new(
         dataset: Arc<PreparedDataset>,
         config: LoaderConfig,
         epoch: u64,
+        indices: Vec<usize>,
         capacity: usize,
+        work: impl Fn(usize, Sample) -> Result<T, E> + Send + 'static,
     ) -> Self {
         let (sender, receiver) = sync_channel(capacity.max(1));
         let worker = std::thread::spawn(move || {
-            for index in epoch_order(dataset.len(), &config, epoch) {
-                let sample = load_sample(&dataset, index, &config, epoch);
-                let failed = sample.is_err();
+            for index in indices {
+                let item = load_sample(&dataset, index, &config, epoch)
+                    .map_err(E::from)
+                    .and_then(|sample| work(index, sample));
+                let failed = item.is_err();
                 // The consumer hung up, or the epoch cannot continue: stop.
-                if sender.send(sample).is_err() || failed {
+                if sender.send(item).is_err() || failed {
                     return;
                 }
             }
@@ -507,15 +512,15 @@ impl BackgroundLoader {
     }
 }
 
-impl Iterator for BackgroundLoader {
-    type Item = Result<Sample, DataError>;
+impl<T, E> Iterator for BackgroundLoader<T, E> {
+    type Item = Result<T, E>;
 
     fn next(&mut self) -> Option<Self::Item> {
         self.receiver.as_ref()?.recv().ok()
     }
 }
 
-impl Drop for BackgroundLoader {
+impl<T, E> Drop for BackgroundLoader<T, E> {
     fn drop(&mut self) {
         // Closing the channel first makes a blocked `send` fail, so the join cannot hang.
         drop(self.receiver.take());

@@ -23,7 +23,7 @@
 pub mod curves;
 
 use crate::data::loader::PreparedDataset;
-use crate::data::loader::{epoch_order, load_sample, LoaderConfig, Sample};
+use crate::data::loader::{epoch_order, load_sample, BackgroundLoader, LoaderConfig, Sample};
 use crate::data::splits::Split;
 use crate::data::DataError;
 use crate::eval::metrics::{Figures, Summary};
@@ -520,7 +520,23 @@ fn train_from(
             ),
             order.len() - state.position.min(order.len()),
         );
-        for &index in &order[state.position..] {
+        // The samples and the network's inputs (pyramid, fine ground-truth pairs) are built one
+        // step ahead on a thread while the network trains on the current one.
+        let (input_preset, limits, seed) = (preset.clone(), model.limits().to_vec(), opts.seed);
+        let inputs = BackgroundLoader::new(
+            train_set.clone(),
+            config.clone(),
+            epoch as u64,
+            order[state.position..].to_vec(),
+            1,
+            move |index, sample| {
+                let mut rng =
+                    SplitMix64::for_item(seed ^ 0x66_69_6e_65, epoch as u64, index as u64);
+                let (prepared, samples) = network_input(&input_preset, &sample, &limits, &mut rng)?;
+                Ok::<_, TrainError>((sample, prepared, samples))
+            },
+        );
+        for input in inputs {
             if opts.stop_after.is_some_and(|n| this_run >= n) {
                 checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;
                 return Ok(TrainSummary {
@@ -531,10 +547,7 @@ fn train_from(
             }
             this_run += 1;
             let start = Instant::now();
-            let sample = load_sample(train_set, index, &config, epoch as u64)?;
-            let mut rng =
-                SplitMix64::for_item(opts.seed ^ 0x66_69_6e_65, epoch as u64, index as u64);
-            let (prepared, samples) = network_input(preset, &sample, model.limits(), &mut rng)?;
+            let (sample, prepared, samples) = input?;
             let mut tape = Tape::new();
             let pair = prepared.pair(Some(sample.transform.to_f32_row_major()));
             let outcome = forward_train(&mut tape, &model, &pair, &samples)?;
