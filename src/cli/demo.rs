@@ -24,7 +24,7 @@ use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-/// The shipped cpu-preset weights (weights/README.md: barely trained).
+/// The shipped cpu-preset weights (weights/README.md: partly trained).
 const WEIGHTS: &[u8] = include_bytes!("../../weights/cpu.npz");
 const WEIGHTS_NAME: &str = "weights/cpu.npz (embedded)";
 /// The image: five frames past the fragment's last.
@@ -150,8 +150,8 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
         eprintln!("registered: RMSE below 0.1 m");
     } else {
         eprintln!(
-            "NOT registered (RMSE {} ≥ 0.1 m or no pose): the shipped weights are barely trained \
-             (weights/README.md), so this failure is expected; the pipeline ran end to end",
+            "NOT registered (RMSE {} ≥ 0.1 m or no pose): the shipped weights are only partly \
+             trained (weights/README.md), so this failure is expected; the pipeline ran end to end",
             or_none(rmse, "m")
         );
     }
