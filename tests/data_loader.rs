@@ -303,6 +303,14 @@ fn background_loader_yields_the_sequential_samples() {
         epoch_order(ds.len(), &config, 0),
         epoch_order(ds.len(), &config, 1)
     );
+    // A panic on the loader's thread reaches the consumer instead of ending the epoch early.
+    let order = epoch_order(ds.len(), &config, 0);
+    let panicking = BackgroundLoader::new(ds.clone(), config.clone(), 0, order, 1, |i, s| {
+        assert!(i != 2, "work failed");
+        Ok::<_, DataError>(s)
+    });
+    let caught = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| panicking.count()));
+    assert!(caught.is_err(), "the worker's panic was swallowed");
     // Dropping a loader mid-epoch stops its thread (this would hang otherwise).
     let order = epoch_order(ds.len(), &config, 0);
     let mut early = BackgroundLoader::new(ds.clone(), config, 0, order, 1, |_, s| {

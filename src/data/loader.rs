@@ -477,7 +477,8 @@ pub fn epoch_order(len: usize, config: &LoaderConfig, epoch: u64) -> Vec<usize> 
 /// Loads the samples `indices` of epoch `epoch` on a background thread and runs `work` on each
 /// there (training builds the network's input from it), `capacity` results ahead of the consumer
 /// (bounded channel). Yields exactly what sequential [`load_sample`] and `work` calls give, in the
-/// order of `indices`; the first error ends it. Dropping it stops the thread.
+/// order of `indices`; the first error ends it, and a panic of `work` is raised in the consumer.
+/// Dropping it stops the thread.
 pub struct BackgroundLoader<T, E> {
     receiver: Option<Receiver<Result<T, E>>>,
     worker: Option<JoinHandle<()>>,
@@ -516,7 +517,18 @@ impl<T, E> Iterator for BackgroundLoader<T, E> {
     type Item = Result<T, E>;
 
     fn next(&mut self) -> Option<Self::Item> {
-        self.receiver.as_ref()?.recv().ok()
+        match self.receiver.as_ref()?.recv() {
+            Ok(item) => Some(item),
+            Err(_) => {
+                // The worker is done. A panic there is raised here, so that it cannot pass for
+                // the end of the epoch.
+                self.receiver = None;
+                if let Some(Err(panic)) = self.worker.take().map(JoinHandle::join) {
+                    std::panic::resume_unwind(panic);
+                }
+                None
+            }
+        }
     }
 }
 

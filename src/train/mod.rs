@@ -442,8 +442,17 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                 );
             }
             let recalibrate = file.preset.point != preset.point;
-            file.preset = preset.clone();
-            let mut model = Model::from_weights_file(path, file)?;
+            let made_with = std::mem::replace(&mut file.preset, preset.clone()).name;
+            let mut model = Model::from_weights_file(path, file).map_err(|e| match e {
+                ModelError::Weights { path, problem } => ModelError::Weights {
+                    path,
+                    problem: format!(
+                        "made with preset '{made_with}', whose arrays do not fit '{}': {problem}",
+                        preset.name
+                    ),
+                },
+                other => other,
+            })?;
             if recalibrate {
                 // The neighbour counts follow the point settings (density, radii), so the
                 // limits are calibrated anew, as a fresh run would.
