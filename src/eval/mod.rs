@@ -20,7 +20,7 @@ pub mod register;
 use crate::data::loader::Sample;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::model::input::{original_pixel, Prepared};
-use crate::model::network::forward_eval;
+use crate::model::network::{forward_eval, Correspondence};
 use crate::model::{Model, ModelError};
 use crate::pnp::{solve_pnp_ransac, PnpError, PnpOutcome, RansacParams};
 use autodiff::Tape;
@@ -74,6 +74,26 @@ impl From<ModelError> for EvalError {
     }
 }
 
+/// The correspondences' pixels mapped back to the frame of the image as given
+/// ([`original_pixel`]), and PnP-RANSAC there with that image's `intrinsics`.
+fn pnp_in_given_frame(
+    correspondences: &[Correspondence],
+    prepared: &Prepared,
+    intrinsics: &Intrinsics,
+    pnp: &RansacParams,
+) -> Result<(Vec<[f64; 2]>, PnpOutcome), EvalError> {
+    let pixels: Vec<[f64; 2]> = correspondences
+        .iter()
+        .map(|c| original_pixel(prepared.resized, c.pixel))
+        .collect();
+    let points: Vec<Vector3<f64>> = correspondences
+        .iter()
+        .map(|c| Vector3::from(c.cloud_point.map(f64::from)))
+        .collect();
+    let outcome = solve_pnp_ransac(&points, &pixels, intrinsics, pnp).map_err(EvalError::Pnp)?;
+    Ok((pixels, outcome))
+}
+
 /// Evaluates a sample loaded without augmentation (`LoaderConfig::evaluation`): its points are
 /// in the fragment frame and `sample.transform` is the ground truth.
 pub fn evaluate_sample(
@@ -102,16 +122,11 @@ pub fn evaluate_prepared(
     )?;
     drop(tape);
     let correspondences = &out.correspondences;
-    let pixels: Vec<[f64; 2]> = correspondences
-        .iter()
-        .map(|c| original_pixel(prepared.resized, c.pixel))
-        .collect();
+    let (pixels, outcome) = pnp_in_given_frame(correspondences, prepared, intrinsics, pnp)?;
     let points: Vec<[f64; 3]> = correspondences
         .iter()
         .map(|c| c.cloud_point.map(f64::from))
         .collect();
-    let vectors: Vec<Vector3<f64>> = points.iter().map(|&p| Vector3::from(p)).collect();
-    let outcome = solve_pnp_ransac(&vectors, &pixels, intrinsics, pnp).map_err(EvalError::Pnp)?;
     let pir = patch_inlier_ratio(&out.coarse, out.overlaps.as_deref().unwrap_or_default());
     let ir = inlier_ratio(correspondences, truth);
     let metrics = PairMetrics::new(

@@ -1,19 +1,18 @@
 //! Registration of one pair without ground truth (`matr register`, `matr demo`): the network's
 //! correspondences (`forward_eval`, no pose) go to PnP-RANSAC in the frame of the image as given,
 //! as in [`super::evaluate_prepared`]: the pixels are mapped back from the network's input size
-//! ([`original_pixel`]) and the threshold is in the given image's pixels (8 px at 640×480, the
+//! ([`crate::model::input::original_pixel`]) and the threshold is in the given image's pixels (8 px at 640×480, the
 //! reference's input, whatever the preset's size).
 
 use super::EvalError;
 use crate::geometry::{DepthImage, Intrinsics};
-use crate::model::input::{original_pixel, prepare, Prepared};
+use crate::model::input::{prepare, Prepared};
 use crate::model::network::{forward_eval, Correspondence, ModuleTimes};
 use crate::model::Model;
-use crate::pnp::{solve_pnp_ransac, PnpOutcome, RansacParams};
+use crate::pnp::{PnpOutcome, RansacParams};
 use crate::viz;
 use autodiff::Tape;
 use image::DynamicImage;
-use nalgebra::Vector3;
 use std::time::Instant;
 
 /// One registered pair.
@@ -90,17 +89,7 @@ pub fn register_pair(
     let eval = forward_eval(&mut tape, model, &prepared.pair(None))?;
     drop(tape);
     let clock = Instant::now();
-    let points: Vec<Vector3<f64>> = eval
-        .correspondences
-        .iter()
-        .map(|c| Vector3::from(c.cloud_point.map(f64::from)))
-        .collect();
-    let pixels: Vec<[f64; 2]> = eval
-        .correspondences
-        .iter()
-        .map(|c| original_pixel(prepared.resized, c.pixel))
-        .collect();
-    let outcome = solve_pnp_ransac(&points, &pixels, k, params).map_err(EvalError::Pnp)?;
+    let (pixels, outcome) = super::pnp_in_given_frame(&eval.correspondences, &prepared, k, params)?;
     Ok(Registration {
         pnp_ms: clock.elapsed().as_secs_f64() * 1e3,
         times: eval.times,
