@@ -315,20 +315,16 @@ impl Shift {
             };
             let row = &mut buf[(r * wp + self.pw) * c..][..self.w * c];
             // 16 pixels × 16 channels at a time, transposed through a local tile.
-            for x0 in (0..self.w).step_by(16) {
-                let x1 = (x0 + 16).min(self.w);
-                let pixels = &mut row[x0 * c..x1 * c];
-                for c0 in (0..c).step_by(16) {
-                    let c1 = (c0 + 16).min(c);
-                    let mut t = [[0.0f32; 16]; 16];
-                    for (tc, ch) in t.iter_mut().zip(c0..c1) {
-                        let src = &xs[(ch * self.h + y) * self.w..][x0..x1];
-                        tc[..x1 - x0].copy_from_slice(src);
+            for x0 in (0..self.w).step_by(TILE) {
+                let x1 = (x0 + TILE).min(self.w);
+                for c0 in (0..c).step_by(TILE) {
+                    let c1 = (c0 + TILE).min(c);
+                    let mut t = Tile::default();
+                    for (tc, ch) in t.0.iter_mut().zip(c0..c1) {
+                        tc.load(&xs[(ch * self.h + y) * self.w..][x0..x1]);
                     }
-                    for (k, px) in pixels.chunks_exact_mut(c).enumerate() {
-                        for (d, tc) in px[c0..c1].iter_mut().zip(&t) {
-                            *d = tc[k];
-                        }
+                    for (k, px) in row[x0 * c..x1 * c].chunks_exact_mut(c).enumerate() {
+                        t.column(k, &mut px[c0..c1]);
                     }
                 }
             }
@@ -457,20 +453,20 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
                 .map(|r| r.as_slice_mut())
                 .collect();
             for oy in 0..r1 - r0 {
-                for x0 in (0..ow).step_by(16) {
-                    let x1 = (x0 + 16).min(ow);
+                for x0 in (0..ow).step_by(TILE) {
+                    let x1 = (x0 + TILE).min(ow);
                     let tile = &acc[(oy * wp + x0) * s.o..(oy * wp + x1) * s.o];
-                    for o0 in (0..s.o).step_by(16) {
-                        let o1 = (o0 + 16).min(s.o);
-                        let mut t = [[0.0f32; 16]; 16];
-                        for (tp, px) in t.iter_mut().zip(tile.chunks_exact(s.o)) {
-                            tp[..o1 - o0].copy_from_slice(&px[o0..o1]);
+                    for o0 in (0..s.o).step_by(TILE) {
+                        let o1 = (o0 + TILE).min(s.o);
+                        let mut t = Tile::default();
+                        for (tp, px) in t.0.iter_mut().zip(tile.chunks_exact(s.o)) {
+                            tp.load(&px[o0..o1]);
                         }
                         for (k, row) in rows[o0..o1].iter_mut().enumerate() {
-                            let b = bias.map_or(0.0, |b| b[o0 + k]);
                             let out = &mut row[oy * ow + x0..oy * ow + x1];
-                            for (d, tp) in out.iter_mut().zip(&t) {
-                                *d = tp[k] + b;
+                            t.column(k, out);
+                            if let Some(b) = bias {
+                                out.iter_mut().for_each(|v| *v += b[o0 + k]);
                             }
                         }
                     }
@@ -479,6 +475,42 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
         },
     );
     out
+}
+
+/// Side of the tiles through which the shifted scheme transposes between channel-major tensors
+/// and its pixel-major blocks.
+const TILE: usize = 16;
+
+/// One row of a [`Tile`].
+#[derive(Clone, Copy, Default)]
+struct TileRow([f32; TILE]);
+
+impl TileRow {
+    /// Copies `src` (at most `TILE` values) to the row's start. A full row is a fixed-size copy
+    /// (vector moves) rather than a `memmove` call: those calls took about 4 % of the paper
+    /// image backbone's forward (docs/performance.md).
+    #[inline(always)]
+    fn load(&mut self, src: &[f32]) {
+        match <&[f32; TILE]>::try_from(src) {
+            Ok(full) => self.0 = *full,
+            Err(_) => self.0[..src.len()].copy_from_slice(src),
+        }
+    }
+}
+
+/// A `TILE × TILE` block, small enough for L1, through which values are transposed.
+#[derive(Default)]
+struct Tile([TileRow; TILE]);
+
+impl Tile {
+    /// Writes column `k` (element k of rows 0..dst.len()) into `dst`.
+    #[inline(always)]
+    fn column(&self, k: usize, dst: &mut [f32]) {
+        match <&mut [f32; TILE]>::try_from(&mut *dst) {
+            Ok(full) => full.iter_mut().zip(&self.0).for_each(|(d, r)| *d = r.0[k]),
+            Err(_) => dst.iter_mut().zip(&self.0).for_each(|(d, r)| *d = r.0[k]),
+        }
+    }
 }
 
 /// dW of a stride-1 convolution by shifted GEMMs, laid out as `group_layout(.., flip = false)`:
