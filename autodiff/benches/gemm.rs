@@ -1,7 +1,7 @@
 //! f32 GEMM throughput through the engine's `matmul` (`cargo bench -p autodiff --bench gemm`):
 //! square sizes and the im2col shape of a 3×3 conv at 1/8 resolution, each with the operand
 //! transpositions the backward pass uses. Prints ms, GFLOP/s, % of the machine's f32 peak
-//! (measured first by an FMA loop on every thread), the same product through faer's own parallel matmul (what the engine's tiling adds or
+//! (measured first by an FMA loop on every thread, AVX-512 or AVX2), the same product through faer's own parallel matmul (what the engine's tiling adds or
 //! costs) and, when `.venv/bin/python` exists, PyTorch's figures for the same products.
 
 mod common;
@@ -12,11 +12,12 @@ use autodiff::{Tape, Tensor};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, Par};
 
-/// The machine's f32 peak on `threads` threads, GFLOP/s: each runs 12 independent chains of
-/// 512-bit FMAs (enough to cover the FMA latency on two ports) for about 0.3 s; best of 5.
-/// `None` without AVX-512F. The figure moves with the host's load (readings so far:
+/// The machine's f32 peak on `threads` threads, GFLOP/s, and the vector width it was read with:
+/// each thread runs 12 independent chains of FMAs (enough to cover the FMA latency on two ports)
+/// for a fraction of a second, 512-bit with AVX-512F, else 256-bit with AVX2 + FMA; best of 5.
+/// `None` without either. The figure moves with the host's load (readings so far:
 /// docs/performance.md).
-fn measured_peak_gflops(threads: usize) -> Option<f64> {
+fn measured_peak_gflops(threads: usize) -> Option<(f64, &'static str)> {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::*;
@@ -24,7 +25,7 @@ fn measured_peak_gflops(threads: usize) -> Option<f64> {
         // toolchain, the crates themselves keep rust-version 1.85.
         #[allow(clippy::incompatible_msrv)]
         #[target_feature(enable = "avx512f")]
-        fn chains(iters: usize) -> f32 {
+        fn chains512(iters: usize) -> f32 {
             let mut acc = [_mm512_set1_ps(0.0); 12];
             let (a, b) = (_mm512_set1_ps(1.000_000_1), _mm512_set1_ps(0.999_999_9));
             for _ in 0..iters {
@@ -34,16 +35,41 @@ fn measured_peak_gflops(threads: usize) -> Option<f64> {
             }
             acc.iter().map(|&x| _mm512_reduce_add_ps(x)).sum()
         }
-        if !std::arch::is_x86_feature_detected!("avx512f") {
-            return None;
+        #[target_feature(enable = "avx2,fma")]
+        fn chains256(iters: usize) -> f32 {
+            let mut acc = [_mm256_set1_ps(0.0); 12];
+            let (a, b) = (_mm256_set1_ps(1.000_000_1), _mm256_set1_ps(0.999_999_9));
+            for _ in 0..iters {
+                for x in acc.iter_mut() {
+                    *x = _mm256_fmadd_ps(*x, a, b);
+                }
+            }
+            let mut lanes = [0.0f32; 8];
+            acc.iter()
+                .map(|&x| {
+                    // SAFETY: `lanes` holds the 8 floats an unaligned 256-bit store writes.
+                    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), x) };
+                    lanes.iter().sum::<f32>()
+                })
+                .sum()
         }
+        let (chains, lanes, width): (unsafe fn(usize) -> f32, usize, &str) =
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                (chains512, 16, "AVX-512")
+            } else if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                (chains256, 8, "AVX2")
+            } else {
+                return None;
+            };
         const ITERS: usize = 30_000_000;
         let best = (0..5)
             .map(|_| {
                 let start = std::time::Instant::now();
                 let handles: Vec<_> = (0..threads)
-                    // SAFETY: AVX-512F was detected at run time just above.
-                    .map(|_| std::thread::spawn(|| unsafe { chains(ITERS) }))
+                    // SAFETY: the features `chains` enables were detected at run time above.
+                    .map(|_| std::thread::spawn(move || unsafe { chains(ITERS) }))
                     .collect();
                 let sum: f32 = handles
                     .into_iter()
@@ -53,7 +79,10 @@ fn measured_peak_gflops(threads: usize) -> Option<f64> {
                 start.elapsed().as_secs_f64()
             })
             .fold(f64::INFINITY, f64::min);
-        Some((threads * ITERS * 12 * 16 * 2) as f64 / best / 1e9)
+        Some((
+            (threads * ITERS * 12 * lanes * 2) as f64 / best / 1e9,
+            width,
+        ))
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -84,14 +113,16 @@ fn random(rng: &mut SplitMix64, shape: &[usize]) -> Tensor {
 fn main() {
     let (runs, rounds) = (common::runs(), common::rounds());
     let threads = rayon::current_num_threads();
-    let mut peak: Option<f64> = None;
+    let mut peak: Option<(f64, &str)> = None;
     let mut torch = Err("no round ran".to_string());
     // Best matr and faer-alone times per (shape, variant), over the rounds.
     let mut best = vec![(f64::INFINITY, f64::INFINITY); SHAPES.len() * VARIANTS.len()];
     let mut rng = SplitMix64::new(7351);
     for _ in 0..rounds {
         // Like every figure, the peak is the best over the rounds (one loaded round read 272).
-        peak = measured_peak_gflops(threads).map(|p| peak.map_or(p, |q| q.max(p)));
+        if let Some((p, width)) = measured_peak_gflops(threads) {
+            peak = Some((peak.map_or(p, |(q, _)| p.max(q)), width));
+        }
         common::torch_round(&mut torch, "gemm", runs);
         let cases = SHAPES
             .iter()
@@ -125,10 +156,11 @@ fn main() {
     }
     println!(
         "f32 GEMM through Tape::matmul, best of {rounds} rounds × {runs} runs after a warm-up, \
-         {threads} rayon threads; peak by an AVX-512 FMA loop: {}",
-        peak.map_or("not measured (no AVX-512F)".into(), |p| format!(
-            "{p:.0} GFLOP/s"
-        ))
+         {threads} rayon threads; peak by an FMA loop: {}",
+        peak.map_or(
+            "not measured (neither AVX-512F nor AVX2 + FMA)".into(),
+            |(p, width)| { format!("{p:.0} GFLOP/s ({width})") }
+        )
     );
     println!(
         "{:<18} {:>4} {:>9} {:>8} {:>7} {:>11} {:>9} {:>8} {:>13}",
@@ -152,12 +184,15 @@ fn main() {
             .ok()
             .and_then(|t| t.get(&format!("gemm_{m}x{k}x{n}_{name}")).copied());
         println!(
-            "{:<18} {:>4} {:>9.3} {:>8.1} {:>6.1}% {:>11.1} {:>9} {:>8} {:>13}",
+            "{:<18} {:>4} {:>9.3} {:>8.1} {:>7} {:>11.1} {:>9} {:>8} {:>13}",
             format!("{m}×{k}×{n}"),
             name,
             ms,
             gflops(ms),
-            peak.map_or(f64::NAN, |p| 100.0 * gflops(ms) / p),
+            peak.map_or("-".into(), |(p, _)| format!(
+                "{:.1}%",
+                100.0 * gflops(ms) / p
+            )),
             gflops(faer_ms),
             torch_ms.map_or("-".into(), |t| format!("{t:.3}")),
             torch_ms.map_or("-".into(), |t| format!("{:.1}", gflops(t))),
