@@ -2,7 +2,8 @@
 //! input) (`cargo bench -p autodiff --bench conv`): forward on an inference tape, and forward +
 //! backward (gradients for input, weight and bias) on a training tape. The first row, 3×3 128→128
 //! on 240×320 (the E2 blocks), is the one with a target (≤ 1.0× PyTorch); the others show the
-//! strided (im2col) path, other widths and the full-resolution D1 convs. Prints ms, GFLOP/s and,
+//! strided (im2col) path, other widths, the full-resolution D1 convs and the cpu preset's 3×3s
+//! (base width 32 at 240×320, the shapes training runs). Prints ms, GFLOP/s and,
 //! when `.venv/bin/python` exists, PyTorch's times for the same convolutions.
 
 mod common;
@@ -14,7 +15,7 @@ use autodiff::{Conv2d, ParamStore, Tape, Tensor};
 type Case = (&'static str, [usize; 4], usize, usize, usize, usize);
 
 /// The keys are shared with torch_ref.py, which lists the same shapes.
-const CASES: [Case; 7] = [
+const CASES: [Case; 12] = [
     ("e2_3x3_128_240x320", [1, 128, 240, 320], 128, 3, 1, 1),
     ("e1_7x7s2_1_480x640", [1, 1, 480, 640], 128, 7, 2, 3),
     ("e3a_3x3s2_128_240x320", [1, 128, 240, 320], 256, 3, 2, 1),
@@ -22,6 +23,12 @@ const CASES: [Case; 7] = [
     ("e4b_3x3_512_60x80", [1, 512, 60, 80], 512, 3, 1, 1),
     ("d4_1x1_512_60x80", [1, 512, 60, 80], 512, 1, 1, 0),
     ("d1_3x3_128_480x640", [1, 128, 480, 640], 128, 3, 1, 1),
+    // The cpu preset's 3×3 convolutions (base width 32, 240×320 input), which training runs.
+    ("cpu_e2_3x3_32_120x160", [1, 32, 120, 160], 32, 3, 1, 1),
+    ("cpu_e3b_3x3_64_60x80", [1, 64, 60, 80], 64, 3, 1, 1),
+    ("cpu_e4b_3x3_128_30x40", [1, 128, 30, 40], 128, 3, 1, 1),
+    ("cpu_d2_3x3_64_120x160", [1, 64, 120, 160], 64, 3, 1, 1),
+    ("cpu_d1_3x3_32_240x320", [1, 32, 240, 320], 32, 3, 1, 1),
 ];
 
 fn random(rng: &mut SplitMix64, shape: &[usize], bound: f32) -> Tensor {
