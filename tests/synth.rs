@@ -6,7 +6,7 @@ use std::process::Command;
 
 use image::{ColorType, GenericImageView};
 use matr::geometry::{DepthImage, Intrinsics, Rigid};
-use matr::synth::{write_sequence, Scene, SensorNoise, SynthConfig};
+use matr::synth::{write_sequence, Scene, SensorNoise, SynthConfig, REGISTERED_COLOUR_MARKER};
 use nalgebra::{Matrix3, Vector3};
 
 const W: u32 = 320;
@@ -535,4 +535,65 @@ fn frames_have_mostly_valid_depth_and_rich_texture() {
             tw * th
         );
     }
+}
+
+/// A generated scene's colour is registered to its depth: `matr prepare --dataset 7scenes` must
+/// not zoom it by 585/525 (every label would move, up to about 40 px at the borders), so without
+/// `--no-rescale` it stops with one line naming the marker file, and writes nothing.
+#[test]
+fn prepare_refuses_the_seven_scenes_zoom_on_a_generated_scene() {
+    let dir = temp_dir("prepare-zoom");
+    let scenes = dir.join("scenes");
+    let made = matr(&[
+        "synth",
+        "--out",
+        scenes.to_str().unwrap(),
+        "--frames",
+        "26",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--no-noise",
+        "--seed",
+        "5",
+    ]);
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let marker = scenes.join("synth-5").join(REGISTERED_COLOUR_MARKER);
+    let text = std::fs::read_to_string(&marker).unwrap();
+    assert!(text.contains("\"colour_registered_to_depth\": true") && text.contains("\"seed\": 5"));
+
+    let out = dir.join("bench");
+    let prepare = |extra: &[&str]| {
+        let root = scenes.join("synth-5");
+        let args = [
+            "prepare",
+            "--dataset",
+            "7scenes",
+            "--root",
+            root.to_str().unwrap(),
+        ];
+        matr(&[&args[..], &["--out", out.to_str().unwrap()], extra].concat())
+    };
+    let refused = prepare(&[]);
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert!(
+        stderr.contains(marker.to_str().unwrap()) && stderr.contains("--no-rescale"),
+        "{stderr}"
+    );
+    assert!(!out.exists(), "output written");
+    let done = prepare(&["--no-rescale"]);
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    assert!(out.join("metadata.jsonl").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -15,6 +15,8 @@
 //!
 //! ```text
 //! OUT/<scene>/camera-intrinsics.txt           3×3 K (colour and depth share it: use --no-rescale)
+//! OUT/<scene>/synth.json                      {"generator", "seed", "colour_registered_to_depth"}:
+//!                                             `matr prepare` refuses the 585/525 zoom when it is there
 //! OUT/<scene>/seq-NN/frame-XXXXXX.color.png   8-bit RGB
 //! OUT/<scene>/seq-NN/frame-XXXXXX.depth.png   16-bit, mm along the optical axis, 0 = invalid
 //! OUT/<scene>/seq-NN/frame-XXXXXX.pose.txt    4×4 camera-to-world, row-major, metres
@@ -44,4 +46,5 @@ pub use render::SensorNoise;
 pub use scene::Scene;
 pub use sequence::{
     format_matrix, frame_noise_seed, write_sequence, SynthConfig, SynthError, SynthOutput,
+    REGISTERED_COLOUR_MARKER,
 };

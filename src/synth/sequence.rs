@@ -241,6 +241,11 @@ pub fn frame_noise_seed(seed: u64, sequence: usize, frame: usize) -> u64 {
     hash2(seed ^ 0x5E75_0A15, ((sequence as u64) << 32) | frame as u64)
 }
 
+/// The file beside `camera-intrinsics.txt` that marks a generated scene: its colour is rendered
+/// with the depth's intrinsics, so `matr prepare` must not apply the 7-Scenes 585/525 colour zoom
+/// to it (and refuses to, naming this file).
+pub const REGISTERED_COLOUR_MARKER: &str = "synth.json";
+
 /// `seq-01` for sequence 0, as in 7-Scenes.
 fn sequence_name(sequence: usize) -> String {
     format!("seq-{:02}", sequence + 1)
@@ -259,6 +264,13 @@ fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError>
             [0.0, k.fy(), k.cy()],
             [0.0, 0.0, 1.0],
         ]),
+    )?;
+    write_text(
+        &scene_dir.join(REGISTERED_COLOUR_MARKER),
+        &format!(
+            "{{\"generator\": \"matr synth\", \"seed\": {}, \"colour_registered_to_depth\": true}}\n",
+            config.seed
+        ),
     )?;
     let scene = Scene::generate(config.seed);
     let jobs: Vec<(usize, usize, Rigid)> = (0..config.sequences)
