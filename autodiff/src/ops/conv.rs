@@ -506,10 +506,7 @@ impl Tile {
     /// Writes column `k` (element k of rows 0..dst.len()) into `dst`.
     #[inline(always)]
     fn column(&self, k: usize, dst: &mut [f32]) {
-        match <&mut [f32; TILE]>::try_from(&mut *dst) {
-            Ok(full) => full.iter_mut().zip(&self.0).for_each(|(d, r)| *d = r.0[k]),
-            Err(_) => dst.iter_mut().zip(&self.0).for_each(|(d, r)| *d = r.0[k]),
-        }
+        dst.iter_mut().zip(&self.0).for_each(|(d, r)| *d = r.0[k]);
     }
 }
 
