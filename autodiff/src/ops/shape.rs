@@ -33,11 +33,13 @@ pub(crate) fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor, Error> {
     let mut shape = first.shape().to_vec();
     shape[axis] = xs.iter().map(|x| x.shape()[axis]).sum();
     let (outer, _, inner) = split_axis(&shape, axis);
-    let mut out = Vec::with_capacity(shape.iter().product());
+    let mut out = crate::pool::overwritten(shape.iter().product());
+    let mut at = 0;
     for o in 0..outer {
         for x in xs {
             let block = x.shape()[axis] * inner;
-            out.extend_from_slice(&x.data()[o * block..(o + 1) * block]);
+            out[at..at + block].copy_from_slice(&x.data()[o * block..(o + 1) * block]);
+            at += block;
         }
     }
     Ok(Tensor::from_parts(shape, out))
@@ -56,9 +58,11 @@ pub(crate) fn slice(x: &Tensor, axis: usize, start: usize, end: usize) -> Result
         });
     }
     let (outer, n, inner) = split_axis(x.shape(), axis);
-    let mut out = Vec::with_capacity(outer * (end - start) * inner);
+    let block = (end - start) * inner;
+    let mut out = crate::pool::overwritten(outer * block);
     for o in 0..outer {
-        out.extend_from_slice(&x.data()[(o * n + start) * inner..(o * n + end) * inner]);
+        out[o * block..(o + 1) * block]
+            .copy_from_slice(&x.data()[(o * n + start) * inner..(o * n + end) * inner]);
     }
     let mut shape = x.shape().to_vec();
     shape[axis] = end - start;
