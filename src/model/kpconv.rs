@@ -63,12 +63,13 @@ pub struct Neighborhood<'a> {
 }
 
 /// Influences `[M, K, P]` of the kernel points `kernel` (P × 3, row-major) with extent `sigma`.
-/// Most (neighbour, kernel point) pairs lie beyond σ: those are written as 0 from the squared
-/// distance, without the square root and division (the level-0 influences were most of the
-/// first KPConv's time), and sentinel slots are zero-filled whole.
+/// The kernel is read as three coordinate columns so that the P distances of a slot are computed
+/// lane-wise, branch-free, as the reference writes the formula; sentinel slots are zero-filled.
 pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
     let (m, k, p) = (nb.queries.len(), nb.k, kernel.len() / 3);
-    let sigma2 = sigma * sigma;
+    let column =
+        |axis: usize| -> Vec<f32> { kernel.iter().skip(axis).step_by(3).copied().collect() };
+    let (kx, ky, kz) = (column(0), column(1), column(2));
     // Every element is written below.
     let mut h = autodiff::pool::overwritten(m * k * p);
     h.par_chunks_mut(k * p).enumerate().for_each(|(q, row)| {
@@ -79,14 +80,10 @@ pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
                 continue;
             };
             let d = [s[0] - qp[0], s[1] - qp[1], s[2] - qp[2]];
-            for (kp, out) in kernel.chunks_exact(3).zip(hs.iter_mut()) {
-                let e = [d[0] - kp[0], d[1] - kp[1], d[2] - kp[2]];
+            for (i, out) in hs.iter_mut().enumerate() {
+                let e = [d[0] - kx[i], d[1] - ky[i], d[2] - kz[i]];
                 let d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
-                *out = if d2 < sigma2 {
-                    (1.0 - d2.sqrt() / sigma).max(0.0)
-                } else {
-                    0.0
-                };
+                *out = (1.0 - d2.sqrt() / sigma).max(0.0);
             }
         }
     });
