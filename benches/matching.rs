@@ -121,7 +121,7 @@ fn main() {
     let mut rng = SplitMix64::new(11);
     let image_nodes = unit_rows(&mut rng, patches.num_nodes(), 256);
     let point_nodes = unit_rows(&mut rng, pp.num_nodes, 256);
-    let pixel_features = unit_rows(&mut rng, 480 * 640, 128);
+    let pixel_features = unit_rows(&mut rng, patches.sampled_pixels().len(), 128);
     let point_features = unit_rows(&mut rng, cloud.len(), 128);
     let image_valid = patches.node_validity(Some(&depth)).unwrap();
     let (coarse_ms, pairs) = time_ms(5, || {

@@ -21,8 +21,8 @@ use matr::data::prepare::fuse_fragment;
 use matr::data::sequence::find_seven_scenes_sequences;
 use matr::geometry::{DepthImage, Intrinsics};
 use matr::model::input::prepare;
-use matr::model::network::{forward_eval, forward_train, ModuleTimes, PairInput};
-use matr::model::{npz, Model, PointGraph, Preset};
+use matr::model::network::{forward_eval, forward_train, FineMap, ModuleTimes, PairInput};
+use matr::model::{npz, FinePixels, Model, PointGraph, Preset};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -258,7 +258,10 @@ fn child(spec: &str, path: &Path) {
             "image" | "point" => {
                 let outs = if part == "image" {
                     let x = tape.constant(image.clone());
-                    let f = model.image.forward(&mut tape, wt, x).unwrap();
+                    let f = model
+                        .image
+                        .forward(&mut tape, wt, x, FinePixels::All)
+                        .unwrap();
                     [f.l4, f.f_img]
                 } else {
                     let f = model.point.forward(&mut tape, wt, &inputs.graph).unwrap();
@@ -275,7 +278,9 @@ fn child(spec: &str, path: &Path) {
                 Some(step.loss)
             }
             _ => {
-                times = forward_eval(&mut tape, &model, &pair).unwrap().times;
+                times = forward_eval(&mut tape, &model, &pair, FineMap::Patches)
+                    .unwrap()
+                    .times;
                 None
             }
         };

@@ -450,7 +450,8 @@ fn fine_case(rng: &mut SplitMix64) -> FineCase {
     let pp = partition_points(&points, &nodes, [4, 16, 128][rng.below(3)]).unwrap();
     let c = 1 + rng.below(5);
     let levels = 8 + rng.below(56);
-    let pixel_features = dyadic(rng, 16 * 32, c, levels);
+    // Features of the patches' pixels only, as fine matching reads them.
+    let pixel_features = dyadic(rng, patches.sampled_pixels().len(), c, levels);
     let levels = 8 + rng.below(56);
     let point_features = dyadic(rng, n0, c, levels);
     let pairs = (0..rng.below(30))
@@ -481,7 +482,7 @@ fn naive_fine(f: &FineCase, k: usize) -> Vec<FineMatch> {
             if mask[j] {
                 dot(
                     &f.pixel_features,
-                    pixels[i] as usize,
+                    f.patches.sample_index(pixels[i]).unwrap(),
                     &f.point_features,
                     points[j] as usize,
                 )
@@ -699,13 +700,16 @@ fn parity_with_the_reference_on_a_real_pair() {
     let image_nodes = tensor(&inputs, "image_nodes");
     let point_nodes = tensor(&inputs, "point_nodes");
     let c = inputs.floats["pixel_features"].0[1];
-    let mut dense = vec![0f32; 480 * 640 * c];
+    let sampled = patches.sampled_pixels().len();
+    let mut rows = vec![0f32; sampled * c];
     for (n, &p) in ints(&inputs, "pixel_ids").iter().enumerate() {
-        let p = p as usize;
-        dense[p * c..(p + 1) * c]
+        let i = patches
+            .sample_index(p as u32)
+            .expect("the fixture's pixels are patch pixels");
+        rows[i * c..(i + 1) * c]
             .copy_from_slice(&inputs.floats["pixel_features"].1[n * c..(n + 1) * c]);
     }
-    let pixel_features = Tensor::new(&[480 * 640, c], dense).unwrap();
+    let pixel_features = Tensor::new(&[sampled, c], rows).unwrap();
     let point_features = tensor(&inputs, "point_features");
     for (name, preset) in [("7scenes", "paper-7scenes"), ("rgbdv2", "paper-rgbdv2")] {
         let config = matr::model::Preset::load(preset).unwrap().matching;

@@ -6,7 +6,7 @@
 //! is a plain `numpy.savez` of the PyTorch state_dict, loaded as a converted checkpoint.
 
 use autodiff::{Tape, Tensor, Var};
-use matr::model::{npz, Model, PointGraph};
+use matr::model::{npz, FinePixels, Model, PointGraph};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -142,7 +142,10 @@ fn tiny_model_matches_pytorch_forward_and_gradients() {
 
     let mut tape = Tape::new();
     let image = tape.constant(inputs.floats["image"].clone());
-    let img = model.image.forward(&mut tape, w, image).unwrap();
+    let img = model
+        .image
+        .forward(&mut tape, w, image, FinePixels::All)
+        .unwrap();
     let pcd = model.point.forward(&mut tape, w, &graph).unwrap();
     let fused = model
         .transformer
@@ -302,7 +305,7 @@ fn inference_tape_gives_the_same_outputs() {
         let image = tape.constant(inputs.floats["image"].clone());
         let img = model
             .image
-            .forward(&mut tape, &model.weights, image)
+            .forward(&mut tape, &model.weights, image, FinePixels::All)
             .unwrap();
         let pcd = model
             .point
@@ -321,7 +324,7 @@ fn inference_tape_gives_the_same_outputs() {
 /// gradient of their sum for every parameter (training), then coarse and fine matching.
 #[test]
 fn whole_model_matches_pytorch_losses_gradients_and_matches() {
-    use matr::model::network::{forward_eval, forward_train, PairInput};
+    use matr::model::network::{forward_eval, forward_train, FineMap, PairInput};
     let (model, inputs, graph) = tiny();
     let train = arrays("train.npz");
     let eval = arrays("eval.npz");
@@ -402,7 +405,26 @@ fn whole_model_matches_pytorch_losses_gradients_and_matches() {
         failures.join("\n")
     );
 
-    let out = forward_eval(&mut Tape::inference(), &model, &pair).unwrap();
+    // F_img at the patches' pixels only (the default) and everywhere give the same matches.
+    let out = forward_eval(&mut Tape::inference(), &model, &pair, FineMap::Patches).unwrap();
+    let full = forward_eval(&mut Tape::inference(), &model, &pair, FineMap::Full).unwrap();
+    assert_eq!(out.coarse, full.coarse, "coarse pairs, full F_img");
+    assert_eq!(out.fine.len(), full.fine.len(), "fine matches, full F_img");
+    for (a, b) in out.fine.iter().zip(&full.fine) {
+        assert_eq!(
+            (a.pixel, a.point),
+            (b.pixel, b.point),
+            "fine match, full F_img"
+        );
+        // The same sums in another order (a gathered window against the convolution's shifted
+        // GEMMs): float32 round-off of unit vectors.
+        assert!(
+            (a.score - b.score).abs() < 1e-5,
+            "score {} vs {}",
+            a.score,
+            b.score
+        );
+    }
     let coarse: Vec<(i64, i64)> = out
         .coarse
         .iter()

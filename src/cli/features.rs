@@ -6,7 +6,7 @@ use super::CliError;
 use crate::data::sequence::read_pose_txt;
 use crate::geometry::{read_cloud, DepthImage};
 use crate::model::input::prepare;
-use crate::model::network::{forward_eval, forward_train};
+use crate::model::network::{forward_eval, forward_train, FineMap};
 use crate::model::npz;
 use autodiff::{Tape, Tensor};
 use std::path::PathBuf;
@@ -159,7 +159,7 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     }
 
     let mut tape = Tape::inference();
-    let eval = forward_eval(&mut tape, &model, &pair)?;
+    let eval = forward_eval(&mut tape, &model, &pair, FineMap::Full)?;
     let f = &eval.features;
     let named = f.named();
     for (name, v) in &named {

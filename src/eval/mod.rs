@@ -20,7 +20,7 @@ pub mod register;
 use crate::data::loader::Sample;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::model::input::{original_pixel, Prepared};
-use crate::model::network::{forward_eval, Correspondence};
+use crate::model::network::{forward_eval, Correspondence, FineMap};
 use crate::model::{Model, ModelError};
 use crate::pnp::{solve_pnp_ransac, PnpError, PnpOutcome, RansacParams};
 use autodiff::Tape;
@@ -119,6 +119,7 @@ pub fn evaluate_prepared(
         &mut tape,
         model,
         &prepared.pair(Some(truth.to_f32_row_major())),
+        FineMap::Patches,
     )?;
     drop(tape);
     let correspondences = &out.correspondences;

@@ -7,7 +7,7 @@
 use super::EvalError;
 use crate::geometry::{DepthImage, Intrinsics};
 use crate::model::input::{prepare, Prepared};
-use crate::model::network::{forward_eval, Correspondence, ModuleTimes};
+use crate::model::network::{forward_eval, Correspondence, FineMap, ModuleTimes};
 use crate::model::Model;
 use crate::pnp::{PnpOutcome, RansacParams};
 use crate::viz;
@@ -86,7 +86,7 @@ pub fn register_pair(
     }
     let prepared = prepare(&model.preset, image, depth, k, &cloud, model.limits())?;
     let mut tape = Tape::inference();
-    let eval = forward_eval(&mut tape, model, &prepared.pair(None))?;
+    let eval = forward_eval(&mut tape, model, &prepared.pair(None), FineMap::Patches)?;
     drop(tape);
     let clock = Instant::now();
     let (pixels, outcome) = super::pnp_in_given_frame(&eval.correspondences, &prepared, k, params)?;

@@ -1,7 +1,8 @@
 //! The image backbone (docs/method/02-image-backbone.md): a ResNet encoder (7×7 stem, two
 //! BasicBlocks per stage, strides 2 at E1, E3, E4) and an FPN decoder with align-corners
 //! bilinear upsampling. Input: the grey, mean-removed image `[1, 1, H, W]`. Outputs: the coarse
-//! map L4 `[1, 4b, H/8, W/8]` and the fine map F_img `[1, out, H, W]` (b = base width).
+//! map L4 `[1, 4b, H/8, W/8]` and the fine map F_img `[1, out, H, W]` (b = base width), or
+//! F_img's rows at chosen pixels only ([`FinePixels`]).
 
 use super::layers::{free, BasicBlock, Conv, ConvGn};
 use super::preset::Preset;
@@ -24,6 +25,17 @@ pub struct ImageBackbone {
     out_proj: Conv,
 }
 
+/// Where the fine head (decoder1's last 3×3 convolution and `out_proj`) is evaluated. It runs
+/// at full resolution and carries about a quarter of the image backbone's MACs, while matching
+/// reads only the patches' pixels (a quarter of them) and the fine loss only its sampled pairs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FinePixels<'a> {
+    /// Every pixel: F_img `[1, out, H, W]`, as the reference computes it.
+    All,
+    /// These flat pixels only: F_img as rows `[P, out]`, row i for `pixels[i]`.
+    Only(&'a [u32]),
+}
+
 /// The named intermediates of one forward pass (for `matr features` and the parity tests).
 /// Everything else is freed as soon as it is consumed; these stay.
 #[derive(Clone, Copy, Debug)]
@@ -36,7 +48,8 @@ pub struct ImageFeatures {
     pub l4: Var,
     pub l3: Var,
     pub l2: Var,
-    /// Fine output, `[1, out, H, W]`.
+    /// Fine output: `[1, out, H, W]` for [`FinePixels::All`], rows `[P, out]` for
+    /// [`FinePixels::Only`].
     pub f_img: Var,
 }
 
@@ -77,12 +90,13 @@ impl ImageBackbone {
         }
     }
 
-    /// `image`: `[1, 1, H, W]` with H, W multiples of 8.
+    /// `image`: `[1, 1, H, W]` with H, W multiples of 8; F_img at `fine`'s pixels.
     pub fn forward(
         &self,
         tape: &mut Tape,
         w: &Weights,
         image: Var,
+        fine: FinePixels,
     ) -> Result<ImageFeatures, Error> {
         let shape = tape.get(image, "image_backbone")?.shape().to_vec();
         let (h, wd) = (shape[2], shape[3]);
@@ -140,10 +154,22 @@ impl ImageBackbone {
         free(tape, &[sum]);
         let a = self.decoder1_2.0.forward(tape, w, up)?;
         free(tape, &[up]);
-        let b = self.decoder1_2.1.forward(tape, w, a)?;
-        free(tape, &[a]);
-        let f_img = self.out_proj.forward(tape, w, b)?;
-        free(tape, &[b]);
+        let f_img = match fine {
+            FinePixels::All => {
+                let b = self.decoder1_2.1.forward(tape, w, a)?;
+                free(tape, &[a]);
+                let f = self.out_proj.forward(tape, w, b)?;
+                free(tape, &[b]);
+                f
+            }
+            FinePixels::Only(pixels) => {
+                let b = self.decoder1_2.1.forward_at(tape, w, a, pixels)?;
+                free(tape, &[a]);
+                let f = self.out_proj.forward_rows(tape, w, b)?;
+                free(tape, &[b]);
+                f
+            }
+        };
         Ok(ImageFeatures {
             e1,
             e2,

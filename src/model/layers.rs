@@ -52,6 +52,86 @@ impl Conv {
         let (cw, cb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
         tape.conv2d(x, cw, Some(cb), self.geometry)
     }
+
+    /// The output of this stride-1 convolution at `pixels` only (flat indices into the H×W of
+    /// `x` `[1, C, H, W]`), as rows `[P, out]` in the order given: each pixel's k×k window is
+    /// gathered as rows (zero rows past the border, the padding) and multiplied by the kernel
+    /// laid out as `[out, k·k·C]`. The same sums as [`Conv::forward`] in another order; what a
+    /// caller saves is the pixels it does not ask for.
+    pub fn forward_at(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        x: Var,
+        pixels: &[u32],
+    ) -> Result<Var, Error> {
+        const OP: &str = "conv_at";
+        let shape = tape.get(x, OP)?.shape().to_vec();
+        let (cw, cb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
+        let w_shape = tape.get(cw, OP)?.shape().to_vec();
+        let (&[1, c, h, width], &[out, _, k, _]) = (&shape[..], &w_shape[..]) else {
+            return Err(Error::Shape {
+                op: OP,
+                detail: format!("x {shape:?} must be [1, C, H, W], weight {w_shape:?}"),
+            });
+        };
+        if self.geometry.stride != 1 || self.geometry.dilation != 1 {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("only stride-1 convolutions, not {:?}", self.geometry),
+            });
+        }
+        let hw = h * width;
+        if let Some(bad) = pixels.iter().find(|&&p| p as usize >= hw) {
+            return Err(Error::Index {
+                op: OP,
+                detail: format!("pixel {bad} of a {h}×{width} map"),
+            });
+        }
+        let pad = self.geometry.padding as isize;
+        let inside = |v: isize, n: usize| (0..n as isize).contains(&v);
+        let windows: Vec<u32> = pixels
+            .iter()
+            .flat_map(|&p| {
+                let (row, col) = ((p as usize / width) as isize, (p as usize % width) as isize);
+                (0..k as isize).flat_map(move |i| {
+                    (0..k as isize).map(move |j| {
+                        let (r, q) = (row + i - pad, col + j - pad);
+                        if inside(r, h) && inside(q, width) {
+                            (r as usize * width + q as usize) as u32
+                        } else {
+                            hw as u32
+                        }
+                    })
+                })
+            })
+            .collect();
+        let flat = tape.reshape(x, &[c, hw])?;
+        let rows = tape.transpose(flat, 0, 1)?;
+        free(tape, &[flat]);
+        let taps = tape.gather_rows(rows, windows)?;
+        free(tape, &[rows]);
+        let taps = tape.reshape(taps, &[pixels.len(), k * k * c])?;
+        let kernel = tape.permute(cw, &[0, 2, 3, 1])?;
+        let kernel = tape.reshape(kernel, &[out, k * k * c])?;
+        let y = tape.linear(taps, kernel, Some(cb))?;
+        free(tape, &[taps]);
+        Ok(y)
+    }
+
+    /// This 1×1 convolution on features laid out as rows `[P, C]` (one pixel per row): `[P, out]`.
+    pub fn forward_rows(&self, tape: &mut Tape, w: &Weights, rows: Var) -> Result<Var, Error> {
+        let (cw, cb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
+        let w_shape = tape.get(cw, "conv_rows")?.shape().to_vec();
+        let [out, c, 1, 1] = w_shape[..] else {
+            return Err(Error::Shape {
+                op: "conv_rows",
+                detail: format!("weight {w_shape:?} is not a 1×1 kernel"),
+            });
+        };
+        let kernel = tape.reshape(cw, &[out, c])?;
+        tape.linear(rows, kernel, Some(cb))
+    }
 }
 
 /// A linear map with bias, `weight` `[out, in]`.
@@ -216,7 +296,72 @@ impl Unary {
 
 #[cfg(test)]
 mod tests {
-    use super::group_count;
+    use super::{group_count, Builder, Conv, Weights};
+    use crate::rng::SplitMix64;
+    use autodiff::{Tape, Tensor};
+
+    /// `forward_at` then `forward_rows` against the whole convolutions read at the same pixels
+    /// (corners, edges, a pixel twice): the values, and the gradients of a weighted sum over
+    /// those pixels for every parameter and for the input.
+    #[test]
+    fn convolution_at_pixels_equals_the_whole_convolution() {
+        let mut weights = Weights::default();
+        let mut rng = SplitMix64::new(3);
+        let (conv, proj) = {
+            let mut b = Builder::new(&mut weights, &mut rng);
+            (
+                Conv::new(&mut b.scope("a"), 5, 7, 3, 1),
+                Conv::new(&mut b.scope("b"), 7, 4, 1, 1),
+            )
+        };
+        let (h, w) = (6, 9);
+        let x: Vec<f32> = (0..5 * h * w)
+            .map(|i| ((i * 37 % 23) as f32 - 11.0) / 7.0)
+            .collect();
+        let pixels = [0u32, 8, 9, 27, 53, 17, 17, 44];
+        let u: Vec<f32> = (0..pixels.len() * 4)
+            .map(|i| ((i * 13 % 11) as f32 - 5.0) / 3.0)
+            .collect();
+        let run = |at: bool| {
+            let mut tape = Tape::new();
+            let xv = tape.input(Tensor::new(&[1, 5, h, w], x.clone()).unwrap());
+            let rows = if at {
+                let b = conv.forward_at(&mut tape, &weights, xv, &pixels).unwrap();
+                proj.forward_rows(&mut tape, &weights, b).unwrap()
+            } else {
+                let b = conv.forward(&mut tape, &weights, xv).unwrap();
+                let f = proj.forward(&mut tape, &weights, b).unwrap();
+                let f = tape.reshape(f, &[4, h * w]).unwrap();
+                let f = tape.transpose(f, 0, 1).unwrap();
+                tape.index_select(f, &pixels[..]).unwrap()
+            };
+            let values = tape.value(rows).data().to_vec();
+            let uv = tape.constant(Tensor::new(&[pixels.len(), 4], u.clone()).unwrap());
+            let p = tape.mul(rows, uv).unwrap();
+            let loss = tape.sum(p, &[], false).unwrap();
+            let mut store = weights.params.clone();
+            let grads = tape.backward(loss, &mut store).unwrap();
+            let mut all = vec![values, grads.wrt(xv).unwrap().data().to_vec()];
+            all.extend(store.ids().map(|id| store.grad(id).data().to_vec()));
+            all
+        };
+        let (got, want) = (run(true), run(false));
+        assert_eq!(got.len(), 2 + 4, "values, input gradient, four parameters");
+        for (k, (g, e)) in got.iter().zip(&want).enumerate() {
+            // The same sums in another order: float32 round-off of values about 1–10.
+            let scale = e.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            for (a, b) in g.iter().zip(e) {
+                assert!((a - b).abs() <= 1e-5 * scale, "array {k}: {a} vs {b}");
+            }
+        }
+        let mut tape = Tape::new();
+        let xv = tape.input(Tensor::new(&[1, 5, h, w], x.clone()).unwrap());
+        assert!(conv.forward_at(&mut tape, &weights, xv, &[54]).is_err());
+        assert!(
+            conv.forward_rows(&mut tape, &weights, xv).is_err(),
+            "not a 1×1 kernel"
+        );
+    }
 
     #[test]
     fn group_rule_of_the_reference() {

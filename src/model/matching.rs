@@ -237,6 +237,9 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 /// columns, padding included, the column top-k over the patch's pixels), kept when
 /// S > `fine_score_threshold` and the column is a real point. Correspondences of all pairs are
 /// de-duplicated by the key pixel·N₀ + point and returned ascending by it.
+///
+/// `pixel_features` holds the unit features of the patches' pixels only, row i for pixel
+/// [`ImagePatches::sampled_pixels`]`()[i]` (nothing else of F_img is read).
 pub fn fine_matching(
     pairs: &[CoarsePair],
     image: &ImagePatches,
@@ -248,8 +251,8 @@ pub fn fine_matching(
     let n0 = point_patches.point_to_node.len();
     let c = features(
         pixel_features,
-        "pixel features",
-        image.height * image.width,
+        "pixel features (the patches' pixels)",
+        (image.height / 2) * (image.width / 2),
         None,
     )?;
     features(point_features, "point features", n0, Some(c))?;
@@ -289,7 +292,12 @@ pub fn fine_matching(
         });
     }
     let zero = vec![0f32; c];
-    let pixel_row = |p: u32| &pixel_features.data()[p as usize * c..(p as usize + 1) * c];
+    let row_of = |p: u32| {
+        image
+            .sample_index(p)
+            .expect("patch members are sampled pixels")
+    };
+    let pixel_row = |p: u32| &pixel_features.data()[row_of(p) * c..(row_of(p) + 1) * c];
     let point_row = |q: u32| {
         let q = q as usize;
         point_features
@@ -307,7 +315,7 @@ pub fn fine_matching(
             let mask = &point_patches.mask[node * width..(node + 1) * width];
             let kp = points.len();
             // One GEMM per pair: [P, c] · [K_p, c]ᵀ (the sentinel rows are zero).
-            let f = gather(pixel_features, pixels.iter().map(|&p| p as usize));
+            let f = gather(pixel_features, pixels.iter().map(|&p| row_of(p)));
             let g = gather(point_features, points.iter().map(|&q| q as usize));
             let cosines =
                 autodiff::ops::matmul::matmul(&f, &g, false, true).expect("[P, c] · [K_p, c]ᵀ");

@@ -35,7 +35,7 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 use crate::rng::SplitMix64;
-pub use image_backbone::{ImageBackbone, ImageFeatures};
+pub use image_backbone::{FinePixels, ImageBackbone, ImageFeatures};
 pub use patch_pyramid::PatchPyramid;
 pub use point_backbone::{PointBackbone, PointFeatures, PointGraph};
 pub use preset::Preset;

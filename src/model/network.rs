@@ -12,7 +12,7 @@ use super::matching::{coarse_matching, fine_matching, CoarsePair, FineMatch};
 use super::patches::{
     back_project, patch_overlaps, project_points, ImagePatches, OverlapRadii, PatchOverlap,
 };
-use super::{ImageFeatures, Model, ModelError, PointFeatures, PointGraph};
+use super::{FinePixels, ImageFeatures, Model, ModelError, PointFeatures, PointGraph};
 use crate::geometry::{partition_points, BackProjection, PointPatches};
 use autodiff::{Tape, Tensor, Var};
 use std::time::Instant;
@@ -63,9 +63,22 @@ pub struct PairInput<'a> {
     pub transform: Option<[f32; 16]>,
 }
 
+/// How much of F_img [`forward_eval`] computes. Matching reads only the patches' pixels (the
+/// even rows and columns, a quarter of the image), so by default the fine head runs there only
+/// ([`FinePixels`]); the matches are the same either way.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FineMap {
+    /// Every pixel: `img.f_img` `[1, out, H, W]`, as the reference has it (`matr features`).
+    Full,
+    /// The patches' pixels only, [`ImagePatches::sampled_pixels`].
+    Patches,
+}
+
 /// Everything the network computed for one pair before matching or losses.
 pub struct Features {
+    /// `image.f_img` is the full map, or the rows of `fine_pixels` when those are given.
     pub image: ImageFeatures,
+    pub fine_pixels: Option<Vec<u32>>,
     pub points: PointFeatures,
     /// Image tokens and point tokens after each transformer block.
     pub blocks: Vec<(Var, Var)>,
@@ -95,7 +108,7 @@ const POINT_BLOCKS: [&str; 11] = [
 
 impl Features {
     /// Every named output, as `matr features` and the parity fixtures name them: `img.e1` …
-    /// `img.f_img`, `pcd.encoder1_1` … `pcd.encoder4_3`, `pcd.s1` … `pcd.s4`, `pcd.decoder3` …
+    /// `img.f_img` (the full map only after [`FineMap::Full`]; rows of `fine_pixels` otherwise), `pcd.encoder1_1` … `pcd.encoder4_3`, `pcd.s1` … `pcd.s4`, `pcd.decoder3` …
     /// `pcd.decoder1`, `pcd.f_pcd`, `fusion.block{b}.image` / `.points`, `image_nodes`,
     /// `point_nodes`.
     pub fn named(&self) -> Vec<(String, Var)> {
@@ -146,8 +159,14 @@ fn engine(e: autodiff::Error) -> ModelError {
     ModelError::Engine(e)
 }
 
-/// Runs the four networks and builds the patches of both sides.
-pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Features, ModelError> {
+/// Runs the four networks and builds the patches of both sides; F_img everywhere, or at
+/// `fine_pixels` only.
+pub fn features(
+    tape: &mut Tape,
+    model: &Model,
+    pair: &PairInput,
+    fine_pixels: Option<Vec<u32>>,
+) -> Result<Features, ModelError> {
     let p = &model.preset;
     let (h, w) = (p.image.height, p.image.width);
     if pair.image.len() != h * w {
@@ -160,7 +179,14 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
     let mut times = ModuleTimes::default();
     let mut clock = Instant::now();
     let image = tape.constant(Tensor::new(&[1, 1, h, w], pair.image.to_vec()).map_err(engine)?);
-    let img = model.image.forward(tape, weights, image).map_err(engine)?;
+    let fine = match &fine_pixels {
+        Some(p) => FinePixels::Only(p),
+        None => FinePixels::All,
+    };
+    let img = model
+        .image
+        .forward(tape, weights, image, fine)
+        .map_err(engine)?;
     times.image_backbone = lap(&mut clock);
     let pcd = model
         .point
@@ -192,6 +218,7 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
     times.patches = lap(&mut clock);
     Ok(Features {
         image: img,
+        fine_pixels,
         points: pcd,
         blocks: fused.blocks,
         image_nodes,
@@ -203,19 +230,23 @@ pub fn features(tape: &mut Tape, model: &Model, pair: &PairInput) -> Result<Feat
     })
 }
 
-/// Unit fine features of the pixels `pixels` (flat indices) from F_img `[1, c, H, W]`.
-fn pixel_features(
-    tape: &mut Tape,
-    f_img: Var,
-    pixels: Option<&[u32]>,
-) -> Result<Var, autodiff::Error> {
-    let shape = tape.get(f_img, "pixel_features")?.shape().to_vec();
-    let (c, hw) = (shape[1], shape[2] * shape[3]);
-    let flat = tape.reshape(f_img, &[c, hw])?;
-    let rows = tape.transpose(flat, 0, 1)?;
-    let rows = match pixels {
-        Some(p) => tape.index_select(rows, p)?,
-        None => rows,
+/// Unit fine features `[P, c]` of `pixels` (flat indices): F_img's rows when the forward
+/// computed exactly these, else gathered from the full map `[1, c, H, W]`.
+fn pixel_features(tape: &mut Tape, f: &Features, pixels: &[u32]) -> Result<Var, autodiff::Error> {
+    let rows = if f.fine_pixels.as_deref() == Some(pixels) {
+        f.image.f_img
+    } else {
+        let shape = tape.get(f.image.f_img, "pixel_features")?.shape().to_vec();
+        if shape.len() != 4 {
+            return Err(autodiff::Error::Shape {
+                op: "pixel_features",
+                detail: format!("F_img {shape:?} holds other pixels than the ones asked for"),
+            });
+        }
+        let (c, hw) = (shape[1], shape[2] * shape[3]);
+        let flat = tape.reshape(f.image.f_img, &[c, hw])?;
+        let rows = tape.transpose(flat, 0, 1)?;
+        tape.index_select(rows, pixels)?
     };
     tape.l2_normalize(rows, 1, 1e-12)
 }
@@ -245,7 +276,8 @@ pub fn forward_train(
     let transform = pair
         .transform
         .ok_or_else(|| ModelError::Input("training needs the ground-truth transform".into()))?;
-    let f = features(tape, model, pair)?;
+    let pixels: Vec<u32> = samples.iter().map(|s| s.0).collect();
+    let f = features(tape, model, pair, Some(pixels.clone()))?;
     let mut times = f.times;
     let mut clock = Instant::now();
     let depth = f
@@ -290,9 +322,8 @@ pub fn forward_train(
             .map(|s| camera.pixels[s.1 as usize])
             .collect(),
     };
-    let pixels: Vec<u32> = samples.iter().map(|s| s.0).collect();
     let points: Vec<u32> = samples.iter().map(|s| s.1).collect();
-    let fi = pixel_features(tape, f.image.f_img, Some(&pixels)).map_err(engine)?;
+    let fi = pixel_features(tape, &f, &pixels).map_err(engine)?;
     let fp = tape
         .index_select(f.points.f_pcd, points.as_slice())
         .map_err(engine)?;
@@ -341,13 +372,21 @@ pub struct EvalOutput {
 
 /// Inference with matching (§7.1, §8) on `tape` (an inference tape frees what it can on the
 /// way): image-node validity from the depth map when there is one, every node valid otherwise (a
-/// deployment choice; the reference always has the depth).
+/// deployment choice; the reference always has the depth). `fine` says how much of F_img to
+/// compute; the matches do not depend on it.
 pub fn forward_eval(
     tape: &mut Tape,
     model: &Model,
     pair: &PairInput,
+    fine: FineMap,
 ) -> Result<EvalOutput, ModelError> {
-    let f = features(tape, model, pair)?;
+    let sampled = ImagePatches::for_preset(&model.preset)
+        .map_err(ModelError::Patches)?
+        .sampled_pixels();
+    let f = match fine {
+        FineMap::Full => features(tape, model, pair, None)?,
+        FineMap::Patches => features(tape, model, pair, Some(sampled.clone()))?,
+    };
     let mut times = f.times;
     let mut clock = Instant::now();
     let m = &model.preset.matching;
@@ -363,7 +402,7 @@ pub fn forward_eval(
         m,
     )
     .map_err(ModelError::Matching)?;
-    let fi = pixel_features(tape, f.image.f_img, None).map_err(engine)?;
+    let fi = pixel_features(tape, &f, &sampled).map_err(engine)?;
     let fp = tape
         .l2_normalize(f.points.f_pcd, 1, 1e-12)
         .map_err(engine)?;

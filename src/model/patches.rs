@@ -369,6 +369,28 @@ impl ImagePatches {
         Some(self.levels[l].patch(local))
     }
 
+    /// Every pixel a patch holds, flat and ascending: the even rows and columns (each level's
+    /// members are these pixels, grouped differently). Fine features are computed for these.
+    pub fn sampled_pixels(&self) -> Vec<u32> {
+        (0..self.height)
+            .step_by(2)
+            .flat_map(|row| {
+                (0..self.width)
+                    .step_by(2)
+                    .map(move |col| row * self.width + col)
+            })
+            .map(|p| p as u32)
+            .collect()
+    }
+
+    /// The position of flat pixel `pixel` in [`ImagePatches::sampled_pixels`]; None for a pixel
+    /// no patch holds (an odd row or column, or beyond the image).
+    pub fn sample_index(&self, pixel: u32) -> Option<usize> {
+        let (row, col) = (pixel as usize / self.width, pixel as usize % self.width);
+        (row < self.height && row % 2 == 0 && col % 2 == 0)
+            .then(|| (row / 2) * (self.width / 2) + col / 2)
+    }
+
     /// Validity of every image node for coarse matching (docs/method/07-coarse-matching.md §7.1):
     /// with the query's depth map, a patch is valid iff a member has depth, as in the reference
     /// evaluation; without one, every node is valid (a deployment choice: the reference always
@@ -804,6 +826,24 @@ mod tests {
         for bad in [[24, 30], [36, 32], [96, 32]] {
             let e = ImagePatches::new(480, 640, bad).err();
             assert!(matches!(e, Some(PatchError::BadGrid { .. })), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn sampled_pixels_are_every_levels_members() {
+        let p = ImagePatches::new(48, 64, [8, 8]).unwrap();
+        let sampled = p.sampled_pixels();
+        assert_eq!(sampled.len(), 24 * 32);
+        for level in &p.levels {
+            let mut members = level.members.clone();
+            members.sort_unstable();
+            assert_eq!(members, sampled, "grid {:?}", level.grid);
+        }
+        for (i, &px) in sampled.iter().enumerate() {
+            assert_eq!(p.sample_index(px), Some(i));
+        }
+        for odd in [1, 64, 65, 64 * 3 + 2, 48 * 64] {
+            assert_eq!(p.sample_index(odd), None, "pixel {odd}");
         }
     }
 
