@@ -7,7 +7,9 @@
 //! preset's default limits.
 //!
 //! Rows: each backbone forward (no tape) and forward + backward of sum(outputs); the whole model's
-//! `forward_eval` (matching, no PnP) and one training step (forward, both losses, backward). Best
+//! `forward_eval` (matching, no PnP; with the pose, so it also computes the ground-truth overlaps,
+//! and again without one, as `matr register` runs it) and one training step (forward, both
+//! losses, backward). Best
 //! wall time of MATR_BENCH_RUNS (default 2) after a warm-up, and the peak resident memory of the
 //! process that ran it (each measurement runs in a fresh child process). matr's whole-model rows
 //! also print the time of each module. The reference's geometry (patches, overlaps, ground-truth
@@ -241,7 +243,8 @@ fn child(spec: &str, path: &Path) {
         depth_mm: Some(&inputs.depth),
         intrinsics: inputs.intrinsics,
         graph: &inputs.graph,
-        transform: Some(identity_transform()),
+        // Inference has no pose, so no ground-truth overlaps to compute.
+        transform: (mode != "infer").then(identity_transform),
     };
     let (h, w) = (preset.image.height, preset.image.width);
     let image = autodiff::Tensor::new(&[1, 1, h, w], inputs.image.clone()).unwrap();
@@ -356,6 +359,7 @@ fn main() {
         ("point", "eval", "point backbone forward"),
         ("point", "train", "point backbone forward+backward"),
         ("model", "eval", "forward_eval (matching, no PnP)"),
+        ("model", "infer", "  the same without a pose"),
         ("model", "train", "training step (losses, backward)"),
     ] {
         if std::env::var("MATR_BENCH_ONLY").is_ok_and(|only| only != part) {
@@ -372,7 +376,8 @@ fn main() {
                 Command::new(&python)
                     .env("MATR_BENCH_PRESET", preset_name())
                     .arg(&script)
-                    .arg(&spec)
+                    // The reference's eval computes no overlaps either (matr gives them).
+                    .arg(spec.replace(":infer", ":eval"))
                     .arg(&inputs)
                     .arg(runs().to_string())
                     .arg(threads.to_string()),

@@ -103,14 +103,16 @@ impl AttentionLayer {
             let x = tape.reshape(x, &[n, h, dh])?;
             tape.permute(x, &[1, 0, 2])
         };
+        // 1/√dh on the queries rather than on the [H, nq, nm] scores: the same product, one
+        // pass over nq·d values instead of H·nq·nm (exact when dh is a power of 4).
         let q = self.q.forward(tape, w, x_q)?;
+        let q = tape.scale(q, 1.0 / (dh as f32).sqrt())?;
         let q = split(tape, q, nq)?;
         let k = self.k.forward(tape, w, x_m)?;
         let k = split(tape, k, nm)?;
         let v = self.v.forward(tape, w, x_m)?;
         let v = split(tape, v, nm)?;
         let scores = tape.matmul(q, k, false, true)?;
-        let scores = tape.scale(scores, 1.0 / (dh as f32).sqrt())?;
         let attn = tape.softmax(scores, 2)?;
         let o = tape.matmul(attn, v, false, false)?;
         let o = tape.permute(o, &[1, 0, 2])?;
