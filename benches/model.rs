@@ -12,7 +12,8 @@
 //! losses, backward). Best
 //! wall time of MATR_BENCH_RUNS (default 2) after a warm-up, and the peak resident memory of the
 //! process that ran it (each measurement runs in a fresh child process). matr's whole-model rows
-//! also print the time of each module. The reference's geometry (patches, overlaps, ground-truth
+//! also print the time of each module (of the best run) and each module's peak resident memory
+//! (a further pass with the buffer pool off, the resident set sampled every millisecond). The reference's geometry (patches, overlaps, ground-truth
 //! pairs) is computed once by matr and given to both sides; matr's rows include computing it.
 //!
 //! Run: `cargo bench --bench model` (needs the shared data; the PyTorch side when .venv exists);
@@ -28,6 +29,8 @@ use matr::model::{npz, FinePixels, Model, PointGraph, Preset};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
 use std::time::Instant;
 
 #[path = "../tests/shared_data/mod.rs"]
@@ -248,9 +251,9 @@ fn child(spec: &str, path: &Path) {
     };
     let (h, w) = (preset.image.height, preset.image.width);
     let image = autodiff::Tensor::new(&[1, 1, h, w], inputs.image.clone()).unwrap();
-    let mut times = ModuleTimes::default();
-    let mut once = || -> f64 {
+    let once = || -> (Instant, f64, ModuleTimes) {
         let start = Instant::now();
+        let mut times = ModuleTimes::default();
         let mut tape = if mode == "train" {
             autodiff::Tape::new()
         } else {
@@ -291,12 +294,17 @@ fn child(spec: &str, path: &Path) {
             let mut store = model.weights.params.clone();
             tape.backward(loss, &mut store).unwrap();
         }
-        start.elapsed().as_secs_f64() * 1e3
+        (start, start.elapsed().as_secs_f64() * 1e3, times)
     };
     once();
-    let best = (0..runs()).map(|_| once()).fold(f64::INFINITY, f64::min);
-    let t = times;
-    println!(
+    let (mut best, mut t) = (f64::INFINITY, ModuleTimes::default());
+    for _ in 0..runs() {
+        let (_, ms, times) = once();
+        if ms < best {
+            (best, t) = (ms, times);
+        }
+    }
+    print!(
         "{best:.1} {:.0} image {:.0} point {:.0} transformer {:.0} pyramid {:.0} patches {:.0} head {:.0}",
         peak_mib(),
         t.image_backbone,
@@ -306,6 +314,113 @@ fn child(spec: &str, path: &Path) {
         t.patches,
         t.head
     );
+    if part == "model" {
+        // One more pass, untimed, with the heap counted (the buffer pool off, so that every
+        // tensor is a fresh allocation freed when dropped): every millisecond a sampler takes
+        // the largest live heap since its last sample, and each module's peak is the largest
+        // sample inside its time window (the modules run one after another, their times from
+        // the library's own laps; the backward's window follows the forward's).
+        autodiff::pool::set_max_bytes(0);
+        let (stop, samples) = (AtomicBool::new(false), Mutex::new(Vec::new()));
+        heap::start();
+        let (start, total, t) = std::thread::scope(|scope| {
+            scope.spawn(|| {
+                while !stop.load(Ordering::Relaxed) {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                    let sample = (Instant::now(), heap::take_peak_mib());
+                    samples.lock().unwrap().push(sample);
+                }
+            });
+            let run = once();
+            stop.store(true, Ordering::Relaxed);
+            run
+        });
+        let mut windows = vec![
+            ("image", t.image_backbone),
+            ("point", t.point_backbone),
+            ("transformer", t.transformer),
+            ("pyramid", t.patch_pyramid),
+            ("patches", t.patches),
+            ("head", t.head),
+        ];
+        if mode == "train" {
+            windows.push(("backward", total - t.total()));
+        }
+        let samples = samples.into_inner().unwrap();
+        print!(" | MiB of heap above the pass's start at peak");
+        let mut from = 0.0;
+        for (name, ms) in windows {
+            let peak = samples
+                .iter()
+                .filter(|(at, _)| {
+                    let offset = at.saturating_duration_since(start).as_secs_f64() * 1e3;
+                    (from..from + ms).contains(&offset)
+                })
+                .map(|&(_, mib)| mib)
+                .fold(f64::NAN, f64::max);
+            print!(" {name} {peak:.0}");
+            from += ms;
+        }
+    }
+    println!();
+}
+
+/// A counting allocator for the per-module memory pass: off (one relaxed load per allocation)
+/// until [`heap::start`], then the live bytes allocated since and their running maximum.
+mod heap {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::sync::atomic::{AtomicBool, AtomicIsize, Ordering::Relaxed};
+
+    static ON: AtomicBool = AtomicBool::new(false);
+    static LIVE: AtomicIsize = AtomicIsize::new(0);
+    static PEAK: AtomicIsize = AtomicIsize::new(0);
+
+    fn add(bytes: isize) {
+        if ON.load(Relaxed) {
+            let now = LIVE.fetch_add(bytes, Relaxed) + bytes;
+            PEAK.fetch_max(now, Relaxed);
+        }
+    }
+
+    pub struct Counting;
+
+    // SAFETY: every call goes to `System` unchanged; the counters only observe sizes.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            let p = unsafe { System.alloc(layout) };
+            if !p.is_null() {
+                add(layout.size() as isize);
+            }
+            p
+        }
+        unsafe fn dealloc(&self, p: *mut u8, layout: Layout) {
+            unsafe { System.dealloc(p, layout) };
+            add(-(layout.size() as isize));
+        }
+        unsafe fn realloc(&self, p: *mut u8, layout: Layout, size: usize) -> *mut u8 {
+            let q = unsafe { System.realloc(p, layout, size) };
+            if !q.is_null() {
+                add(size as isize - layout.size() as isize);
+            }
+            q
+        }
+    }
+
+    #[global_allocator]
+    static ALLOCATOR: Counting = Counting;
+
+    /// Counts from now on, from zero.
+    pub fn start() {
+        LIVE.store(0, Relaxed);
+        PEAK.store(0, Relaxed);
+        ON.store(true, Relaxed);
+    }
+
+    /// The largest live count since the last call (MiB), restarting the maximum from now.
+    pub fn take_peak_mib() -> f64 {
+        let peak = PEAK.swap(LIVE.load(Relaxed), Relaxed);
+        peak as f64 / (1 << 20) as f64
+    }
 }
 
 /// (ms, MiB, the rest of the line).
@@ -395,7 +510,11 @@ fn main() {
         };
         println!("{label:<34} {} {} {ratio}", cell(&ours), cell(&theirs));
         if let (Ok((_, _, modules)), "model") = (&ours, part) {
-            println!("  matr per module (ms, forward only): {modules}");
+            let (times, memory) = modules.split_once(" | ").unwrap_or((modules, ""));
+            println!("  matr per module (ms, forward only): {times}");
+            if !memory.is_empty() {
+                println!("  matr per module ({memory}, resident, sampled every ms)");
+            }
         }
         if (part, mode) == ("model", "train") {
             let per_minute = |r: &Result<(f64, f64, String), String>| {

@@ -7,7 +7,7 @@
 //! n_m = max(1, neighbours whose input features sum to > 0). Influences depend on geometry only,
 //! so they are constants of the tape.
 
-use super::layers::{GroupNorm, Unary, LEAKY_SLOPE};
+use super::layers::{free, GroupNorm, Unary, LEAKY_SLOPE};
 use super::weights::{BufferId, Builder, Weights};
 use autodiff::{Error, ParamId, Tape, Tensor, Var};
 use rayon::prelude::*;
@@ -157,15 +157,21 @@ impl KpConv {
         let inv = inverse_counts(tape.get(x, "kpconv")?, nb);
         let p = KERNEL_POINTS.len();
         let m = nb.queries.len();
-        let g = tape.neighbor_sum(x, nb.table.clone(), nb.k, h)?;
-        let g = tape.reshape(g, &[m, p * self.cin])?;
+        // Intermediates are freed as soon as they are consumed (on an inference tape the
+        // [M, P·Cin] sums are the largest values of the point backbone).
+        let g0 = tape.neighbor_sum(x, nb.table.clone(), nb.k, h)?;
+        let g = tape.reshape(g0, &[m, p * self.cin])?;
         let kw = tape.param(&w.params, self.weights);
         let kw = tape.reshape(kw, &[p * self.cin, self.cout])?;
-        let y = tape.matmul(g, kw, false, false)?;
+        let y0 = tape.matmul(g, kw, false, false)?;
+        free(tape, &[g0, g]);
         let inv = tape.constant(inv);
-        let y = tape.mul(y, inv)?;
+        let y1 = tape.mul(y0, inv)?;
+        free(tape, &[y0]);
         let bias = tape.param(&w.params, self.bias);
-        tape.add(y, bias)
+        let y = tape.add(y1, bias)?;
+        free(tape, &[y1]);
+        Ok(y)
     }
 }
 
@@ -191,9 +197,12 @@ impl KpConvBlock {
         x: Var,
         nb: &Neighborhood,
     ) -> Result<Var, Error> {
-        let y = self.conv.forward(tape, w, x, nb)?;
-        let y = self.norm.forward_points(tape, w, y)?;
-        tape.leaky_relu(y, LEAKY_SLOPE)
+        let c = self.conv.forward(tape, w, x, nb)?;
+        let n = self.norm.forward_points(tape, w, c)?;
+        free(tape, &[c]);
+        let y = tape.leaky_relu(n, LEAKY_SLOPE)?;
+        free(tape, &[n]);
+        Ok(y)
     }
 }
 
@@ -237,19 +246,28 @@ impl KpResidualBlock {
         x: Var,
         nb: &Neighborhood,
     ) -> Result<Var, Error> {
-        let r = self.unary1.forward(tape, w, x)?;
-        let r = self.conv.forward(tape, w, r, nb)?;
-        let r = self.unary2.forward(tape, w, r)?;
-        let mut s = if self.strided {
+        let r1 = self.unary1.forward(tape, w, x)?;
+        let r2 = self.conv.forward(tape, w, r1, nb)?;
+        free(tape, &[r1]);
+        let r = self.unary2.forward(tape, w, r2)?;
+        free(tape, &[r2]);
+        let pooled = if self.strided {
             tape.gather_max(x, &nb.table, nb.k)?
         } else {
             x
         };
-        if let Some(u) = &self.unary_shortcut {
-            s = u.forward(tape, w, s)?;
-        }
+        let s = match &self.unary_shortcut {
+            Some(u) => u.forward(tape, w, pooled)?,
+            None => pooled,
+        };
+        // x itself is the caller's (a block output it keeps).
+        let temporaries: Vec<Var> = [pooled, s].into_iter().filter(|&v| v != x).collect();
         let y = tape.add(r, s)?;
-        tape.leaky_relu(y, LEAKY_SLOPE)
+        free(tape, &[r]);
+        free(tape, &temporaries);
+        let out = tape.leaky_relu(y, LEAKY_SLOPE)?;
+        free(tape, &[y]);
+        Ok(out)
     }
 }
 

@@ -285,11 +285,14 @@ impl Unary {
 
     pub fn forward(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
         let y = self.mlp.forward(tape, w, x)?;
-        let y = self.norm.forward_points(tape, w, y)?;
+        let n = self.norm.forward_points(tape, w, y)?;
+        free(tape, &[y]);
         if self.act {
-            tape.leaky_relu(y, LEAKY_SLOPE)
+            let a = tape.leaky_relu(n, LEAKY_SLOPE)?;
+            free(tape, &[n]);
+            Ok(a)
         } else {
-            Ok(y)
+            Ok(n)
         }
     }
 }

@@ -5,7 +5,7 @@
 //! the stage features S1..S4 (`[N_l, 2^(l+1)·init]`) and the fine features F_pcd `[N_0, out]`.
 
 use super::kpconv::{KpConvBlock, KpResidualBlock, Neighborhood};
-use super::layers::{Linear, Unary};
+use super::layers::{free, Linear, Unary};
 use super::preset::Preset;
 use super::weights::{Builder, Weights};
 use crate::geometry::{NeighborTable, Pyramid};
@@ -163,7 +163,9 @@ impl PointBackbone {
         for (d, level) in self.decoders.iter().zip([2usize, 1, 0]) {
             let coarse = interpolate(tape, graph, level, up)?;
             let cat = tape.concat(&[coarse, stages[level]], 1)?;
+            free(tape, &[coarse]);
             up = d.forward(tape, w, cat)?;
+            free(tape, &[cat]);
             decoders.push(up);
         }
         let f_pcd = self.out_proj.forward(tape, w, up)?;
@@ -206,5 +208,7 @@ fn interpolate(
     let weights = Arc::new(Tensor::new(&[queries.len(), *k, 1], weights).expect("M·K weights"));
     let c = tape.get(coarse, "interpolate")?.shape()[1];
     let y = tape.neighbor_sum(coarse, table.clone(), *k, weights)?;
-    tape.reshape(y, &[queries.len(), c])
+    let out = tape.reshape(y, &[queries.len(), c])?;
+    free(tape, &[y]);
+    Ok(out)
 }

@@ -4,7 +4,7 @@
 //! self/cross schedule (the points attend to the *updated* image tokens); one shared output
 //! projection.
 
-use super::layers::{Linear, NORM_EPS};
+use super::layers::{free, Linear, NORM_EPS};
 use super::preset::{BlockKind, Preset};
 use super::weights::{Builder, Weights};
 use autodiff::{Error, ParamId, Tape, Tensor, Var};
@@ -98,33 +98,47 @@ impl AttentionLayer {
         };
         let nm = tape.get(x_m, "attention")?.shape()[0];
         let (h, dh) = (self.heads, d / self.heads);
-        // Channel = head·dh + c: split to [H, N, dh].
+        // Channel = head·dh + c: split to [H, N, dh]. Every intermediate is freed once its
+        // consumer exists (on an inference tape that is the memory itself: the scores and
+        // their softmax are H·nq·nm values per layer).
         let split = |tape: &mut Tape, x: Var, n: usize| -> Result<Var, Error> {
-            let x = tape.reshape(x, &[n, h, dh])?;
-            tape.permute(x, &[1, 0, 2])
+            let y = tape.reshape(x, &[n, h, dh])?;
+            let z = tape.permute(y, &[1, 0, 2])?;
+            free(tape, &[x, y]);
+            Ok(z)
         };
         // 1/√dh on the queries rather than on the [H, nq, nm] scores: the same product, one
         // pass over nq·d values instead of H·nq·nm (exact when dh is a power of 4).
-        let q = self.q.forward(tape, w, x_q)?;
-        let q = tape.scale(q, 1.0 / (dh as f32).sqrt())?;
-        let q = split(tape, q, nq)?;
+        let q0 = self.q.forward(tape, w, x_q)?;
+        let q1 = tape.scale(q0, 1.0 / (dh as f32).sqrt())?;
+        free(tape, &[q0]);
+        let q = split(tape, q1, nq)?;
         let k = self.k.forward(tape, w, x_m)?;
         let k = split(tape, k, nm)?;
         let v = self.v.forward(tape, w, x_m)?;
         let v = split(tape, v, nm)?;
         let scores = tape.matmul(q, k, false, true)?;
+        free(tape, &[q, k]);
         let attn = tape.softmax(scores, 2)?;
-        let o = tape.matmul(attn, v, false, false)?;
-        let o = tape.permute(o, &[1, 0, 2])?;
-        let o = tape.reshape(o, &[nq, d])?;
-        let o = self.linear.forward(tape, w, o)?;
-        let x1 = tape.add(o, x_q)?;
-        let x1 = self.norm1.forward(tape, w, x1)?;
-        let f = self.expand.forward(tape, w, x1)?;
-        let f = tape.relu(f)?;
-        let f = self.squeeze.forward(tape, w, f)?;
+        free(tape, &[scores]);
+        let o0 = tape.matmul(attn, v, false, false)?;
+        free(tape, &[attn, v]);
+        let o1 = tape.permute(o0, &[1, 0, 2])?;
+        let o2 = tape.reshape(o1, &[nq, d])?;
+        let o = self.linear.forward(tape, w, o2)?;
+        free(tape, &[o0, o1, o2]);
+        let s1 = tape.add(o, x_q)?;
+        let x1 = self.norm1.forward(tape, w, s1)?;
+        free(tape, &[o, s1]);
+        let f0 = self.expand.forward(tape, w, x1)?;
+        let f1 = tape.relu(f0)?;
+        let f = self.squeeze.forward(tape, w, f1)?;
+        free(tape, &[f0, f1]);
         let x2 = tape.add(x1, f)?;
-        self.norm2.forward(tape, w, x2)
+        free(tape, &[x1, f]);
+        let y = self.norm2.forward(tape, w, x2)?;
+        free(tape, &[x2]);
+        Ok(y)
     }
 }
 
