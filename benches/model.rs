@@ -347,7 +347,7 @@ fn child(spec: &str, path: &Path) {
             windows.push(("backward", total - t.total()));
         }
         let samples = samples.into_inner().unwrap();
-        print!(" | MiB of heap above the pass's start at peak");
+        print!(" |");
         let mut from = 0.0;
         for (name, ms) in windows {
             let peak = samples
@@ -513,7 +513,9 @@ fn main() {
             let (times, memory) = modules.split_once(" | ").unwrap_or((modules, ""));
             println!("  matr per module (ms, forward only): {times}");
             if !memory.is_empty() {
-                println!("  matr per module ({memory}, resident, sampled every ms)");
+                println!(
+                    "  matr per module (MiB, peak heap above the pass's start, pool off):{memory}"
+                );
             }
         }
         if (part, mode) == ("model", "train") {
