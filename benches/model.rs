@@ -514,7 +514,7 @@ fn main() {
             println!("  matr per module (ms, forward only): {times}");
             if !memory.is_empty() {
                 println!(
-                    "  matr per module (MiB, peak heap above the pass's start, pool off):{memory}"
+                    "  matr per module (MiB, peak heap above the pass's start, pool off): {memory}"
                 );
             }
         }
