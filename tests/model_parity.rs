@@ -344,6 +344,20 @@ fn whole_model_matches_pytorch_losses_gradients_and_matches() {
         transform: Some(t),
     };
 
+    // A sampled pair outside the image or the cloud is the caller's error, named as such
+    // before any network runs.
+    let n0 = graph.points[0].len() as u32;
+    for bad in [(pair.image.len() as u32, 0), (0, n0)] {
+        let err = forward_train(&mut Tape::new(), &model, &pair, &[bad])
+            .err()
+            .map(|e| e.to_string());
+        assert!(
+            err.as_deref()
+                .is_some_and(|e| e.contains("ground-truth pair")),
+            "{bad:?}: {err:?}"
+        );
+    }
+
     let mut tape = Tape::new();
     let step = forward_train(&mut tape, &model, &pair, &samples)
         .unwrap()

@@ -108,7 +108,8 @@ const POINT_BLOCKS: [&str; 11] = [
 
 impl Features {
     /// Every named output, as `matr features` and the parity fixtures name them: `img.e1` …
-    /// `img.f_img` (the full map only after [`FineMap::Full`]; rows of `fine_pixels` otherwise), `pcd.encoder1_1` … `pcd.encoder4_3`, `pcd.s1` … `pcd.s4`, `pcd.decoder3` …
+    /// `img.f_img` (the full map only after [`FineMap::Full`]; rows of `fine_pixels`
+    /// otherwise), `pcd.encoder1_1` … `pcd.encoder4_3`, `pcd.s1` … `pcd.s4`, `pcd.decoder3` …
     /// `pcd.decoder1`, `pcd.f_pcd`, `fusion.block{b}.image` / `.points`, `image_nodes`,
     /// `point_nodes`.
     pub fn named(&self) -> Vec<(String, Var)> {
@@ -276,6 +277,17 @@ pub fn forward_train(
     let transform = pair
         .transform
         .ok_or_else(|| ModelError::Input("training needs the ground-truth transform".into()))?;
+    let n0 = pair.graph.points[0].len();
+    let hw = pair.image.len();
+    if let Some(bad) = samples
+        .iter()
+        .find(|s| s.0 as usize >= hw || s.1 as usize >= n0)
+    {
+        return Err(ModelError::Input(format!(
+            "ground-truth pair (pixel {}, point {}) outside {hw} pixels / {n0} points",
+            bad.0, bad.1
+        )));
+    }
     let pixels: Vec<u32> = samples.iter().map(|s| s.0).collect();
     let f = features(tape, model, pair, Some(pixels.clone()))?;
     let mut times = f.times;
@@ -295,17 +307,6 @@ pub fn forward_train(
     else {
         return Ok(None);
     };
-    let n0 = pair.graph.points[0].len();
-    let hw = pair.image.len();
-    if let Some(bad) = samples
-        .iter()
-        .find(|s| s.0 as usize >= hw || s.1 as usize >= n0)
-    {
-        return Err(ModelError::Input(format!(
-            "ground-truth pair (pixel {}, point {}) outside {hw} pixels / {n0} points",
-            bad.0, bad.1
-        )));
-    }
     let width = model.preset.image.width;
     let pairs = FinePairs {
         pixel_points: samples.iter().map(|s| depth.points[s.0 as usize]).collect(),
