@@ -62,14 +62,26 @@ pub struct Neighborhood<'a> {
     pub k: usize,
 }
 
+/// Lanes of the influence loop: the kernel points are taken 16 at a time, padded with points at
+/// infinity (whose influence is exactly 0), so that each slot is two full 8-lane vectors with
+/// no scalar tail (15 points left a 7-iteration scalar tail).
+const LANES: usize = 16;
+
 /// Influences `[M, K, P]` of the kernel points `kernel` (P × 3, row-major) with extent `sigma`.
-/// The kernel is read as three coordinate columns so that the P distances of a slot are computed
+/// The kernel is read as coordinate columns so that the P distances of a slot are computed
 /// lane-wise, branch-free, as the reference writes the formula; sentinel slots are zero-filled.
 pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
     let (m, k, p) = (nb.queries.len(), nb.k, kernel.len() / 3);
-    let column =
-        |axis: usize| -> Vec<f32> { kernel.iter().skip(axis).step_by(3).copied().collect() };
-    let (kx, ky, kz) = (column(0), column(1), column(2));
+    let blocks: Vec<[[f32; LANES]; 3]> = kernel
+        .chunks(3 * LANES)
+        .map(|points| {
+            let mut block = [[f32::INFINITY; LANES]; 3];
+            for (i, point) in points.chunks_exact(3).enumerate() {
+                (0..3).for_each(|axis| block[axis][i] = point[axis]);
+            }
+            block
+        })
+        .collect();
     // Every element is written below.
     let mut h = autodiff::pool::overwritten(m * k * p);
     h.par_chunks_mut(k * p).enumerate().for_each(|(q, row)| {
@@ -80,10 +92,14 @@ pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
                 continue;
             };
             let d = [s[0] - qp[0], s[1] - qp[1], s[2] - qp[2]];
-            for (i, out) in hs.iter_mut().enumerate() {
-                let e = [d[0] - kx[i], d[1] - ky[i], d[2] - kz[i]];
-                let d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
-                *out = (1.0 - d2.sqrt() / sigma).max(0.0);
+            for ([kx, ky, kz], out) in blocks.iter().zip(hs.chunks_mut(LANES)) {
+                let mut lane = [0f32; LANES];
+                for i in 0..LANES {
+                    let e = [d[0] - kx[i], d[1] - ky[i], d[2] - kz[i]];
+                    let d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+                    lane[i] = (1.0 - d2.sqrt() / sigma).max(0.0);
+                }
+                out.iter_mut().zip(lane).for_each(|(o, v)| *o = v);
             }
         }
     });
@@ -293,6 +309,47 @@ mod tests {
         let want = [0.5, 1.0, 0.0, 0.0, 0.8, off_centre, 0.0, 0.0];
         for (got, want) in h.data().iter().zip(want) {
             assert!((got - want).abs() < 1e-6, "{:?}", h.data());
+        }
+    }
+
+    /// The lane blocks give the formula's exact bits for every kernel size, across the
+    /// 16-point block edge (15 as the model, 16, 17) and for a short one.
+    #[test]
+    fn influences_equal_the_formula_bit_for_bit() {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let mut coord = || rng.range(-0.1, 0.1) as f32;
+        let queries: Vec<[f32; 3]> = (0..7).map(|_| [coord(), coord(), coord()]).collect();
+        let supports: Vec<[f32; 3]> = (0..9).map(|_| [coord(), coord(), coord()]).collect();
+        let k = 4;
+        let table: Vec<u32> = (0..queries.len() * k)
+            .map(|i| (i * 5 % 10) as u32)
+            .collect();
+        let nb = Neighborhood {
+            queries: &queries,
+            supports: &supports,
+            table: table.clone().into(),
+            k,
+        };
+        for p in [1, 15, 16, 17] {
+            let kernel: Vec<f32> = (0..3 * p).map(|_| coord()).collect();
+            let sigma = 0.06;
+            let h = influences(&nb, &kernel, sigma);
+            for (at, &got) in h.data().iter().enumerate() {
+                let (slot, point) = (at / p, at % p);
+                let want = match supports.get(table[slot] as usize) {
+                    None => 0.0,
+                    Some(s) => {
+                        let q = queries[slot / k];
+                        let e: Vec<f32> = (0..3)
+                            .map(|a| s[a] - q[a] - kernel[3 * point + a])
+                            .collect();
+                        let d2 = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+                        (1.0 - d2.sqrt() / sigma).max(0.0)
+                    }
+                };
+                assert_eq!(got.to_bits(), want.to_bits(), "P {p}, entry {at}");
+            }
+            assert!(h.data().iter().any(|&v| v > 0.0), "P {p}: some influence");
         }
     }
 
