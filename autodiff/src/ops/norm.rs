@@ -35,16 +35,29 @@ fn check_affine(
     Ok(())
 }
 
-/// Mean and rstd of the values produced by `it`.
-fn stats(it: impl Iterator<Item = f32> + Clone, eps: f32) -> (f32, f32) {
-    let (mut s, mut n) = (0.0f64, 0usize);
-    for v in it.clone() {
-        s += v as f64;
-        n += 1;
-    }
-    let mean = s / n.max(1) as f64;
-    let var = it.map(|v| (v as f64 - mean).powi(2)).sum::<f64>() / n.max(1) as f64;
+/// Mean and rstd of `v`, both sums in f64.
+fn stats(v: &[f32], eps: f32) -> (f32, f32) {
+    let n = v.len().max(1) as f64;
+    let mean = lane_sum(v, |x| x as f64) / n;
+    let var = lane_sum(v, |x| (x as f64 - mean).powi(2)) / n;
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
+}
+
+/// Σ f(v[i]) in f64 over 8 interleaved partial sums, then the tail, then the partials in
+/// order: one running sum is a chain of dependent adds, which made the statistics of a large
+/// GroupNorm latency-bound.
+fn lane_sum(v: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    const LANES: usize = 8;
+    let mut acc = [0.0f64; LANES];
+    let chunks = v.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        acc.iter_mut().zip(chunk).for_each(|(a, &x)| *a += f(x));
+    }
+    tail.iter()
+        .map(|&x| f(x))
+        .chain(acc)
+        .fold(0.0, |s, x| s + x)
 }
 
 /// Rows per task of the row-parallel norm loops: a fixed count (about `CHUNK` elements), so
@@ -114,7 +127,7 @@ pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result
     check_affine("layer_norm", x, c, w, b)?;
     let rows = x.numel() / c.max(1);
     let (xd, wd, bd) = (x.data(), w.data(), b.data());
-    let row_stats = |r: usize| stats(xd[r * c..(r + 1) * c].iter().copied(), eps);
+    let row_stats = |r: usize| stats(&xd[r * c..(r + 1) * c], eps);
     let (means, rstds): (Vec<f32>, Vec<f32>) = if x.numel() >= PAR_ELEMENTS {
         (0..rows).into_par_iter().map(row_stats).unzip()
     } else {
@@ -242,7 +255,7 @@ pub(crate) fn group_norm(
                 .zip(means.par_iter_mut().zip(rstds.par_iter_mut()))
                 .enumerate()
                 .for_each(|(set, ((dst, src), (mean, rstd)))| {
-                    (*mean, *rstd) = stats(src.iter().copied(), eps);
+                    (*mean, *rstd) = stats(src, eps);
                     let c0 = (set % groups) * cpg;
                     for (ci, (d, s)) in dst
                         .chunks_mut(p.max(1))
