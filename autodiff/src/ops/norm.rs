@@ -43,6 +43,32 @@ fn stats(v: &[f32], eps: f32) -> (f32, f32) {
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
 }
 
+/// The two sums Σ f(a[i], b[i]) in f64, lane by lane as [`lane_sum`].
+fn lane_sum_pairs(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> (f64, f64)) -> (f64, f64) {
+    const LANES: usize = 8;
+    let (mut acc0, mut acc1) = ([0.0f64; LANES], [0.0f64; LANES]);
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ta, tb) = (ca.remainder(), cb.remainder());
+    for (xa, xb) in ca.zip(cb) {
+        for i in 0..LANES {
+            let (u, v) = f(xa[i], xb[i]);
+            acc0[i] += u;
+            acc1[i] += v;
+        }
+    }
+    let (mut s0, mut s1) = (0.0f64, 0.0f64);
+    for (&x, &y) in ta.iter().zip(tb) {
+        let (u, v) = f(x, y);
+        s0 += u;
+        s1 += v;
+    }
+    for (u, v) in acc0.into_iter().zip(acc1) {
+        s0 += u;
+        s1 += v;
+    }
+    (s0, s1)
+}
+
 /// Σ f(v[i]) in f64 over 8 interleaved partial sums, then the tail, then the partials in
 /// order: one running sum is a chain of dependent adds, which made the statistics of a large
 /// GroupNorm latency-bound.
@@ -341,15 +367,12 @@ pub(crate) fn group_norm_backward(
                     let (mut sum_gh, mut sum_ghx) = (0.0f64, 0.0f64);
                     let (mut pdw, mut pdb) = (vec![0.0f64; cpg], vec![0.0f64; cpg]);
                     for ci in 0..cpg {
-                        let (mut gx, mut gs_sum) = (0.0f64, 0.0f64);
-                        for (&xv, &gv) in xs[ci * p..(ci + 1) * p]
-                            .iter()
-                            .zip(&gs[ci * p..(ci + 1) * p])
-                        {
-                            let xh = (xv - mu) * rs;
-                            gx += (gv * xh) as f64;
-                            gs_sum += gv as f64;
-                        }
+                        let channel = ci * p..(ci + 1) * p;
+                        let (gx, gs_sum) =
+                            lane_sum_pairs(&xs[channel.clone()], &gs[channel], |xv, gv| {
+                                let xh = (xv - mu) * rs;
+                                ((gv * xh) as f64, gv as f64)
+                            });
                         pdw[ci] = gx;
                         pdb[ci] = gs_sum;
                         sum_gh += gs_sum * wd[c0 + ci] as f64;
