@@ -304,16 +304,10 @@ fn child(spec: &str, path: &Path) {
             (best, t) = (ms, times);
         }
     }
-    print!(
-        "{best:.1} {:.0} image {:.0} point {:.0} transformer {:.0} pyramid {:.0} patches {:.0} head {:.0}",
-        peak_mib(),
-        t.image_backbone,
-        t.point_backbone,
-        t.transformer,
-        t.patch_pyramid,
-        t.patches,
-        t.head
-    );
+    print!("{best:.1} {:.0}", peak_mib());
+    for (name, ms) in t.parts() {
+        print!(" {name} {ms:.0}");
+    }
     if part == "model" {
         // One more pass, untimed, with the heap counted (the buffer pool off, so that every
         // tensor is a fresh allocation freed when dropped): every millisecond a sampler takes
@@ -335,14 +329,7 @@ fn child(spec: &str, path: &Path) {
             stop.store(true, Ordering::Relaxed);
             run
         });
-        let mut windows = vec![
-            ("image", t.image_backbone),
-            ("point", t.point_backbone),
-            ("transformer", t.transformer),
-            ("pyramid", t.patch_pyramid),
-            ("patches", t.patches),
-            ("head", t.head),
-        ];
+        let mut windows = t.parts().to_vec();
         if mode == "train" {
             windows.push(("backward", total - t.total()));
         }

@@ -31,14 +31,21 @@ pub struct ModuleTimes {
 }
 
 impl ModuleTimes {
+    /// Each module's name and time, in the order they run.
+    pub fn parts(&self) -> [(&'static str, f64); 6] {
+        [
+            ("image", self.image_backbone),
+            ("point", self.point_backbone),
+            ("transformer", self.transformer),
+            ("pyramid", self.patch_pyramid),
+            ("patches", self.patches),
+            ("head", self.head),
+        ]
+    }
+
     /// The whole forward pass, milliseconds.
     pub fn total(&self) -> f64 {
-        self.image_backbone
-            + self.point_backbone
-            + self.transformer
-            + self.patch_pyramid
-            + self.patches
-            + self.head
+        self.parts().iter().map(|&(_, ms)| ms).sum()
     }
 }
 

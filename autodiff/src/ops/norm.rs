@@ -5,6 +5,7 @@
 //! Derivative over one set of n elements, with ĝ = g·w:
 //! dx = rstd · (ĝ − mean(ĝ) − x̂·mean(ĝ·x̂)); dw = Σ g·x̂; db = Σ g (over all sets).
 
+use super::reduce::lane_sum_with;
 use super::PAR_ELEMENTS;
 use crate::ops::elementwise::CHUNK;
 use crate::tape::GroupLayout;
@@ -35,15 +36,16 @@ fn check_affine(
     Ok(())
 }
 
-/// Mean and rstd of `v`, both sums in f64.
+/// Mean and rstd of `v`, both sums in f64 over 8 interleaved partial sums: one running sum is a
+/// chain of dependent adds, which made the statistics of a large GroupNorm latency-bound.
 fn stats(v: &[f32], eps: f32) -> (f32, f32) {
     let n = v.len().max(1) as f64;
-    let mean = lane_sum(v, |x| x as f64) / n;
-    let var = lane_sum(v, |x| (x as f64 - mean).powi(2)) / n;
+    let mean = lane_sum_with::<f64, 8>(v, |x| x as f64) / n;
+    let var = lane_sum_with::<f64, 8>(v, |x| (x as f64 - mean).powi(2)) / n;
     (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
 }
 
-/// The two sums Σ f(a[i], b[i]) in f64, lane by lane as [`lane_sum`].
+/// The two sums Σ f(a[i], b[i]) in f64, in the order of [`stats`]' sums.
 fn lane_sum_pairs(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> (f64, f64)) -> (f64, f64) {
     const LANES: usize = 8;
     let (mut acc0, mut acc1) = ([0.0f64; LANES], [0.0f64; LANES]);
@@ -67,23 +69,6 @@ fn lane_sum_pairs(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> (f64, f64)) -> (
         s1 += v;
     }
     (s0, s1)
-}
-
-/// Σ f(v[i]) in f64 over 8 interleaved partial sums, then the tail, then the partials in
-/// order: one running sum is a chain of dependent adds, which made the statistics of a large
-/// GroupNorm latency-bound.
-fn lane_sum(v: &[f32], f: impl Fn(f32) -> f64) -> f64 {
-    const LANES: usize = 8;
-    let mut acc = [0.0f64; LANES];
-    let chunks = v.chunks_exact(LANES);
-    let tail = chunks.remainder();
-    for chunk in chunks {
-        acc.iter_mut().zip(chunk).for_each(|(a, &x)| *a += f(x));
-    }
-    tail.iter()
-        .map(|&x| f(x))
-        .chain(acc)
-        .fold(0.0, |s, x| s + x)
 }
 
 /// Rows per task of the row-parallel norm loops: a fixed count (about `CHUNK` elements), so

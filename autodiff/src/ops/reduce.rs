@@ -223,16 +223,25 @@ fn lane_max(v: &[f32]) -> f32 {
 
 /// Σ f(v[i]) in `ACC` interleaved partial sums, then the tail, then the partials in order.
 fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut acc = [0.0f32; ACC];
-    let chunks = v.chunks_exact(ACC);
+    lane_sum_with::<f32, ACC>(v, f)
+}
+
+/// Σ f(v[i]) in `N` interleaved partial sums of type `T`, then the tail, then the partials in
+/// order (the norms' statistics sum in f64).
+pub(crate) fn lane_sum_with<T, const N: usize>(v: &[f32], f: impl Fn(f32) -> T) -> T
+where
+    T: Copy + Default + std::ops::Add<Output = T>,
+{
+    let mut acc = [T::default(); N];
+    let chunks = v.chunks_exact(N);
     let tail = chunks.remainder();
     for c in chunks {
-        acc.iter_mut().zip(c).for_each(|(a, &x)| *a += f(x));
+        acc.iter_mut().zip(c).for_each(|(a, &x)| *a = *a + f(x));
     }
     tail.iter()
         .map(|&x| f(x))
         .chain(acc)
-        .fold(0.0, |s, x| s + x)
+        .fold(T::default(), |s, x| s + x)
 }
 
 /// Σ a[i]·b[i] in the order of [`lane_sum`].
