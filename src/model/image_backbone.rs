@@ -26,7 +26,8 @@ pub struct ImageBackbone {
 }
 
 /// Where the fine head (decoder1's last 3×3 convolution and `out_proj`) is evaluated. It runs
-/// at full resolution and carries about a quarter of the image backbone's MACs, while matching
+/// at full resolution and carries a sixth (paper-7scenes) to over a quarter (cpu) of the image
+/// backbone's MACs, while matching
 /// reads only the patches' pixels (a quarter of them) and the fine loss only its sampled pairs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FinePixels<'a> {

@@ -109,13 +109,13 @@ impl Conv {
         let flat = tape.reshape(x, &[c, hw])?;
         let rows = tape.transpose(flat, 0, 1)?;
         free(tape, &[flat]);
-        let taps = tape.gather_rows(rows, windows)?;
+        let gathered = tape.gather_rows(rows, windows)?;
         free(tape, &[rows]);
-        let taps = tape.reshape(taps, &[pixels.len(), k * k * c])?;
+        let taps = tape.reshape(gathered, &[pixels.len(), k * k * c])?;
         let kernel = tape.permute(cw, &[0, 2, 3, 1])?;
         let kernel = tape.reshape(kernel, &[out, k * k * c])?;
         let y = tape.linear(taps, kernel, Some(cb))?;
-        free(tape, &[taps]);
+        free(tape, &[gathered, taps]);
         Ok(y)
     }
 
