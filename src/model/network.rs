@@ -72,7 +72,8 @@ pub struct PairInput<'a> {
 
 /// How much of F_img [`forward_eval`] computes. Matching reads only the patches' pixels (the
 /// even rows and columns, a quarter of the image), so by default the fine head runs there only
-/// ([`FinePixels`]); the matches are the same either way.
+/// ([`FinePixels`]). The two give the same sums in another order, so the matches agree up to
+/// float32 rounding (on the 88 validation pairs, one correspondence of one pair differed).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FineMap {
     /// Every pixel: `img.f_img` `[1, out, H, W]`, as the reference has it (`matr features`).
@@ -381,7 +382,7 @@ pub struct EvalOutput {
 /// Inference with matching (§7.1, §8) on `tape` (an inference tape frees what it can on the
 /// way): image-node validity from the depth map when there is one, every node valid otherwise (a
 /// deployment choice; the reference always has the depth). `fine` says how much of F_img to
-/// compute; the matches do not depend on it.
+/// compute (the matches agree up to float32 rounding, see [`FineMap`]).
 pub fn forward_eval(
     tape: &mut Tape,
     model: &Model,
