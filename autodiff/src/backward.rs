@@ -2,7 +2,7 @@
 //! them (`run`). Heavy adjoints (GEMM, convolution, norms, resampling) call kernels that live
 //! beside their forward in `ops/*`; the rest is written out here.
 
-use crate::ops::{conv, elementwise as ew, index, matmul, norm, reduce, resize, shape};
+use crate::ops::{attention, conv, elementwise as ew, index, matmul, norm, reduce, resize, shape};
 use crate::tape::Op;
 use crate::{Error, Grads, ParamStore, Tape, Tensor, Var};
 
@@ -286,6 +286,22 @@ fn rule(op: Op, g: Tensor, need: impl Fn(Var) -> bool) -> Result<Vec<(Var, Tenso
             give(x, Some(reduce::logsumexp_backward(&x_val, &y, &g, axis)))
         }
         Op::Softmax { x, axis, y } => give(x, Some(reduce::softmax_backward(&y, &g, axis))),
+        Op::Attention {
+            q,
+            k,
+            v,
+            heads,
+            q_val,
+            k_val,
+            v_val,
+            probs,
+        } => {
+            let (dq, dk, dv) =
+                attention::attention_backward(&q_val, &k_val, &v_val, &probs, &g, heads)?;
+            give(q, Some(dq));
+            give(k, Some(dk));
+            give(v, Some(dv));
+        }
         Op::L2Normalize {
             x,
             axis,

@@ -7,7 +7,7 @@
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::Arc;
 
-use crate::ops::{conv, elementwise as ew, index, matmul, norm, reduce, resize, shape};
+use crate::ops::{attention, conv, elementwise as ew, index, matmul, norm, reduce, resize, shape};
 use crate::{Error, ParamId, ParamStore, Tensor};
 
 /// A node of a [`Tape`]. It carries the id of the tape that created it, so using it on another
@@ -146,6 +146,17 @@ ops! {
     Softplus { x: Var, x_val: Tensor },
     LogSumExp { x: Var, axis: usize, x_val: Tensor, y: Tensor },
     Softmax { x: Var, axis: usize, y: Tensor },
+    /// Multi-head attention; `probs` are the softmax probabilities `[H, nq, nm]`.
+    Attention {
+        q: Var,
+        k: Var,
+        v: Var,
+        heads: usize,
+        q_val: Tensor,
+        k_val: Tensor,
+        v_val: Tensor,
+        probs: Tensor,
+    },
     LayerNorm {
         x: Var,
         w: Var,
@@ -201,6 +212,7 @@ impl Op {
                 v
             }
             LayerNorm { x, w, b, .. } | GroupNorm { x, w, b, .. } => vec![*x, *w, *b],
+            Attention { q, k, v, .. } => vec![*q, *k, *v],
             Concat { xs, .. } => xs.clone(),
             ResizeBilinear { x, .. }
             | Scale { x, .. }
@@ -835,6 +847,34 @@ impl Tape {
     pub fn softmax(&mut self, x: Var, axis: usize) -> Result<Var, Error> {
         let y = reduce::softmax(self.get(x, "softmax")?, axis)?;
         Ok(self.push(y.clone(), Op::Softmax { x, axis, y }))
+    }
+
+    /// Multi-head attention of queries q `[nq, d]` (already scaled) over keys k and values v
+    /// `[nm, d]`: per head h (channels h·d/heads..), softmax(q_h k_hᵀ) v_h, heads side by side
+    /// in the `[nq, d]` result (ops/attention.rs). The probabilities are kept only for a
+    /// gradient.
+    pub fn attention(&mut self, q: Var, k: Var, v: Var, heads: usize) -> Result<Var, Error> {
+        let grad = self.training && [q, k, v].into_iter().any(|x| self.needs(x));
+        let (qv, kv, vv) = (
+            self.get(q, "attention")?,
+            self.get(k, "attention")?,
+            self.get(v, "attention")?,
+        );
+        let (y, probs) = attention::attention(qv, kv, vv, heads, grad)?;
+        let op = match probs {
+            Some(probs) => Op::Attention {
+                q,
+                k,
+                v,
+                heads,
+                q_val: self.keep(q),
+                k_val: self.keep(k),
+                v_val: self.keep(v),
+                probs,
+            },
+            None => Op::Constant,
+        };
+        Ok(self.push(y, op))
     }
 
     /// `x / max(‖x‖₂, eps)` along `axis` (PyTorch `F.normalize`, whose eps default is 1e-12).

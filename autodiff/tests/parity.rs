@@ -306,6 +306,14 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
             .logsumexp(x()?, case.usize_attr("axis")?, case.bool_attr("keepdim")?)
             .map_err(e)?,
         "softmax" => tape.softmax(x()?, case.usize_attr("axis")?).map_err(e)?,
+        "attention" => tape
+            .attention(
+                var(v, "q")?,
+                var(v, "k")?,
+                var(v, "v")?,
+                case.usize_attr("heads")?,
+            )
+            .map_err(e)?,
         "layer_norm" => tape
             .layer_norm(x()?, var(v, "w")?, var(v, "b")?, case.f32_attr("eps")?)
             .map_err(e)?,
@@ -424,24 +432,11 @@ fn attention_layer(
     eps: f32,
 ) -> Result<Var, autodiff::Error> {
     let p = |role: &str| v[role];
-    let dh = d / heads;
-    let rows = |tape: &Tape, x: Var| tape.value(x).shape()[0];
-    // [N, d] -> [heads, N, dh]: channel = head·dh + c.
-    let split = |tape: &mut Tape, x: Var| -> Result<Var, autodiff::Error> {
-        let n = rows(tape, x);
-        let x = tape.reshape(x, &[n, heads, dh])?;
-        tape.permute(x, &[1, 0, 2])
-    };
     let q = tape.linear(xq, p("w_q"), Some(p("b_q")))?;
+    let q = tape.scale(q, 1.0 / ((d / heads) as f32).sqrt())?;
     let k = tape.linear(xm, p("w_k"), Some(p("b_k")))?;
     let val = tape.linear(xm, p("w_v"), Some(p("b_v")))?;
-    let (q, k, val) = (split(tape, q)?, split(tape, k)?, split(tape, val)?);
-    let scores = tape.matmul(q, k, false, true)?;
-    let scores = tape.scale(scores, 1.0 / (dh as f32).sqrt())?;
-    let attn = tape.softmax(scores, 2)?;
-    let o = tape.matmul(attn, val, false, false)?;
-    let o = tape.permute(o, &[1, 0, 2])?;
-    let o = tape.reshape(o, &[rows(tape, xq), d])?;
+    let o = tape.attention(q, k, val, heads)?;
     let o = tape.linear(o, p("w_o"), Some(p("b_o")))?;
     let x1 = tape.add(o, xq)?;
     let x1 = tape.layer_norm(x1, p("ln1_w"), p("ln1_b"), eps)?;

@@ -92,41 +92,19 @@ impl AttentionLayer {
 
     /// `x_q` `[Nq, d]` attends to `x_m` `[Nm, d]`.
     fn forward(&self, tape: &mut Tape, w: &Weights, x_q: Var, x_m: Var) -> Result<Var, Error> {
-        let (nq, d) = {
-            let s = tape.get(x_q, "attention")?.shape();
-            (s[0], s[1])
-        };
-        let nm = tape.get(x_m, "attention")?.shape()[0];
-        let (h, dh) = (self.heads, d / self.heads);
-        // Channel = head·dh + c: split to [H, N, dh]. Every intermediate is freed once its
-        // consumer exists (on an inference tape that is the memory itself: the scores and
-        // their softmax are H·nq·nm values per layer).
-        let split = |tape: &mut Tape, x: Var, n: usize| -> Result<Var, Error> {
-            let y = tape.reshape(x, &[n, h, dh])?;
-            let z = tape.permute(y, &[1, 0, 2])?;
-            free(tape, &[x, y]);
-            Ok(z)
-        };
+        let dh = tape.get(x_q, "attention")?.shape()[1] / self.heads;
         // 1/√dh on the queries rather than on the [H, nq, nm] scores: the same product, one
         // pass over nq·d values instead of H·nq·nm (exact when dh is a power of 4).
         let q0 = self.q.forward(tape, w, x_q)?;
-        let q1 = tape.scale(q0, 1.0 / (dh as f32).sqrt())?;
+        let q = tape.scale(q0, 1.0 / (dh as f32).sqrt())?;
         free(tape, &[q0]);
-        let q = split(tape, q1, nq)?;
         let k = self.k.forward(tape, w, x_m)?;
-        let k = split(tape, k, nm)?;
         let v = self.v.forward(tape, w, x_m)?;
-        let v = split(tape, v, nm)?;
-        let scores = tape.matmul(q, k, false, true)?;
-        free(tape, &[q, k]);
-        let attn = tape.softmax(scores, 2)?;
-        free(tape, &[scores]);
-        let o0 = tape.matmul(attn, v, false, false)?;
-        free(tape, &[attn, v]);
-        let o1 = tape.permute(o0, &[1, 0, 2])?;
-        let o2 = tape.reshape(o1, &[nq, d])?;
-        let o = self.linear.forward(tape, w, o2)?;
-        free(tape, &[o0, o1, o2]);
+        // Heads are column slices (channel = head·dh + c); the op keeps only the probabilities.
+        let heads = tape.attention(q, k, v, self.heads)?;
+        free(tape, &[q, k, v]);
+        let o = self.linear.forward(tape, w, heads)?;
+        free(tape, &[heads]);
         let s1 = tape.add(o, x_q)?;
         let x1 = self.norm1.forward(tape, w, s1)?;
         free(tape, &[o, s1]);

@@ -10,6 +10,7 @@
 //!
 //! [`Tensor`]: crate::Tensor
 
+pub(crate) mod attention;
 pub mod conv;
 pub(crate) mod elementwise;
 pub(crate) mod index;

@@ -209,7 +209,7 @@ pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usi
 const ACC: usize = 16;
 
 /// max of `v` (−∞ if empty; NaNs ignored, as `f32::max` does).
-fn lane_max(v: &[f32]) -> f32 {
+pub(crate) fn lane_max(v: &[f32]) -> f32 {
     let mut acc = [f32::NEG_INFINITY; ACC];
     let chunks = v.chunks_exact(ACC);
     let tail = chunks.remainder();
@@ -222,7 +222,7 @@ fn lane_max(v: &[f32]) -> f32 {
 }
 
 /// Σ f(v[i]) in `ACC` interleaved partial sums, then the tail, then the partials in order.
-fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+pub(crate) fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     lane_sum_with::<f32, ACC>(v, f)
 }
 
@@ -245,7 +245,7 @@ where
 }
 
 /// Σ a[i]·b[i] in the order of [`lane_sum`].
-fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; ACC];
     let (ca, cb) = (a.chunks_exact(ACC), b.chunks_exact(ACC));
     let tail = ca
