@@ -201,7 +201,8 @@ fn check_table(table: &[u32], k: usize, n: usize, op: &'static str) -> Result<us
 /// crate's baseline-x86-64 loops, skipping zero weights) that made a level-0 KPConv's forward
 /// about twice as fast (docs/performance.md); it is also no slower than the composition
 /// `gather_rows` → batched `matmul`
-/// (benches/kpconv.rs) while using a third of its memory.
+/// (benches/kpconv.rs) while using a third of its memory. With one weight per neighbour
+/// (P = 1, the interpolation) the rows are summed in place instead, in table order.
 pub(crate) fn neighbor_sum(
     x: &Tensor,
     table: &[u32],
@@ -229,6 +230,32 @@ pub(crate) fn neighbor_sum(
     let p = weights.shape()[2];
     let mut out = crate::pool::overwritten(m * p * c);
     let (xd, wd) = (x.data(), weights.data());
+    if p == 1 {
+        // One weight per neighbour (the decoder's interpolation): each row is a weighted sum
+        // of K rows of x, accumulated in place. The gather and a [1, K]·[K, C] product per
+        // query cost more than the sum itself (the three interpolations of a cpu-preset
+        // step: 12.3 → 6.7 ms forward).
+        let queries = |(t, o): (usize, &mut [f32])| {
+            for (i, dst) in o.chunks_exact_mut(c).enumerate() {
+                let q = t * QUERIES_PER_TASK + i;
+                dst.fill(0.0);
+                for (&j, &w) in table[q * k..(q + 1) * k]
+                    .iter()
+                    .zip(&wd[q * k..(q + 1) * k])
+                {
+                    if let Some(row) = xd.get(j as usize * c..(j as usize + 1) * c) {
+                        dst.iter_mut().zip(row).for_each(|(d, &v)| *d += w * v);
+                    }
+                }
+            }
+        };
+        if c > 0 {
+            out.par_chunks_mut(QUERIES_PER_TASK * c)
+                .enumerate()
+                .for_each(queries);
+        }
+        return Ok(Tensor::from_parts(vec![m, p, c], out));
+    }
     // Per query: its K rows of x into a small scratch (zero rows for sentinels), then one
     // sequential faer product [P, K]·[K, C] with the weights read transposed in place.
     let queries = |(t, o): (usize, &mut [f32])| {
@@ -271,6 +298,8 @@ fn gather_into(dst: &mut [f32], idx: &[u32], x: &[f32], n: usize, c: usize) {
 
 /// Query blocks of `neighbor_sum_backward`: at most this many private copies of dx.
 const SCATTER_BLOCKS: usize = 8;
+/// The same for one weight per neighbour (P = 1).
+const INTERPOLATION_BLOCKS: usize = 2;
 
 /// Adjoint of `neighbor_sum` with respect to x: `dx[j] = Σ_{(m, k): table[m, k] = j} Σ_p
 /// w[m, k, p] · g[m, p]`, walked in query order like the forward: per query one faer product
@@ -290,13 +319,34 @@ pub(crate) fn neighbor_sum_backward(
     let (m, p) = (weights.shape()[0], weights.shape()[2]);
     let c = g.numel().checked_div(m * p).unwrap_or(0);
     let (gd, wd) = (g.data(), weights.data());
-    // Enough queries per block to outweigh clearing and summing its n·c copy.
-    let blocks = (m * k / n.max(1)).clamp(1, SCATTER_BLOCKS);
+    // Enough queries per block to outweigh clearing and summing its n·c copy. With one weight
+    // per neighbour a query adds only K·C values, and its scattered adds into copies larger
+    // than L2 made more blocks slower: the largest interpolation of a cpu-preset step (10 000
+    // queries, K 42, C 128) took 4.0–4.3 ms backward with 2 blocks, 6.4–12.6 with 4 and
+    // 7.5–14.5 with 8.
+    let blocks = if p == 1 {
+        INTERPOLATION_BLOCKS.min(m.max(1))
+    } else {
+        (m * k / n.max(1)).clamp(1, SCATTER_BLOCKS)
+    };
     let per = m.div_ceil(blocks).max(1);
     let block = |b: usize| {
         let mut dx = crate::pool::filled(n * c, 0.0);
         let mut rows = vec![0.0f32; k * c];
         for q in b * per..((b + 1) * per).min(m) {
+            if p == 1 {
+                // One weight per neighbour: w · g[q] straight into each source row.
+                let gq = &gd[q * c..(q + 1) * c];
+                for (&j, &w) in table[q * k..(q + 1) * k]
+                    .iter()
+                    .zip(&wd[q * k..(q + 1) * k])
+                {
+                    if let Some(dst) = dx.get_mut(j as usize * c..(j as usize + 1) * c) {
+                        dst.iter_mut().zip(gq).for_each(|(d, &g)| *d += w * g);
+                    }
+                }
+                continue;
+            }
             // The K rows this query sends back, [K, P]·[P, C], added to their sources.
             gemm_with(
                 MatMut::from_row_major_slice_mut(&mut rows, k, c),
@@ -390,33 +440,36 @@ mod tests {
     #[test]
     fn neighbor_sum_matches_naive_and_its_adjoint() {
         let mut rng = crate::rng::SplitMix64::new(5);
-        let (n, c, m, k, p) = (7, 3, 5, 4, 2);
+        let (n, c, m, k) = (7, 3, 5, 4);
         let x = Tensor::uniform(&[n, c], -1.0, 1.0, &mut rng);
-        let w = Tensor::uniform(&[m, k, p], -1.0, 1.0, &mut rng);
-        let table: Vec<u32> = (0..m * k).map(|_| rng.below(n + 1) as u32).collect();
-        let y = neighbor_sum(&x, &table, k, &w).unwrap();
-        assert_eq!(y.shape(), &[m, p, c]);
-        let want = neighbor_sum_naive(&x, &table, k, &w);
-        for (a, b) in y.data().iter().zip(&want) {
-            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        // P = 1 is the interpolation's own path.
+        for p in [2, 1] {
+            let w = Tensor::uniform(&[m, k, p], -1.0, 1.0, &mut rng);
+            let table: Vec<u32> = (0..m * k).map(|_| rng.below(n + 1) as u32).collect();
+            let y = neighbor_sum(&x, &table, k, &w).unwrap();
+            assert_eq!(y.shape(), &[m, p, c]);
+            let want = neighbor_sum_naive(&x, &table, k, &w);
+            for (a, b) in y.data().iter().zip(&want) {
+                assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+            }
+            // <g, A x> = <Aᵀ g, x> for the adjoint.
+            let g = Tensor::uniform(&[m, p, c], -1.0, 1.0, &mut rng);
+            let dx = neighbor_sum_backward(&g, &table, k, &w, n);
+            let lhs: f64 = g
+                .data()
+                .iter()
+                .zip(y.data())
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum();
+            let rhs: f64 = dx
+                .data()
+                .iter()
+                .zip(x.data())
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum();
+            assert!((lhs - rhs).abs() < 1e-5, "{lhs} vs {rhs}");
         }
-        // <g, A x> = <Aᵀ g, x> for the adjoint.
-        let g = Tensor::uniform(&[m, p, c], -1.0, 1.0, &mut rng);
-        let dx = neighbor_sum_backward(&g, &table, k, &w, n);
-        let lhs: f64 = g
-            .data()
-            .iter()
-            .zip(y.data())
-            .map(|(&a, &b)| a as f64 * b as f64)
-            .sum();
-        let rhs: f64 = dx
-            .data()
-            .iter()
-            .zip(x.data())
-            .map(|(&a, &b)| a as f64 * b as f64)
-            .sum();
-        assert!((lhs - rhs).abs() < 1e-5, "{lhs} vs {rhs}");
         assert!(neighbor_sum(&x, &[0, 8, 0, 0], 4, &Tensor::zeros(&[1, 4, 1])).is_err());
-        assert!(neighbor_sum(&x, &table, k, &Tensor::zeros(&[m, k + 1, p])).is_err());
+        assert!(neighbor_sum(&x, &[0; 20], k, &Tensor::zeros(&[m, k + 1, 2])).is_err());
     }
 }
