@@ -209,6 +209,7 @@ pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usi
 const ACC: usize = 16;
 
 /// max of `v` (−∞ if empty; NaNs ignored, as `f32::max` does).
+#[inline(always)]
 pub(crate) fn lane_max(v: &[f32]) -> f32 {
     let mut acc = [f32::NEG_INFINITY; ACC];
     let chunks = v.chunks_exact(ACC);
@@ -222,12 +223,14 @@ pub(crate) fn lane_max(v: &[f32]) -> f32 {
 }
 
 /// Σ f(v[i]) in `ACC` interleaved partial sums, then the tail, then the partials in order.
+#[inline(always)]
 pub(crate) fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     lane_sum_with::<f32, ACC>(v, f)
 }
 
 /// Σ f(v[i]) in `N` interleaved partial sums of type `T`, then the tail, then the partials in
 /// order (the norms' statistics sum in f64).
+#[inline(always)]
 pub(crate) fn lane_sum_with<T, const N: usize>(v: &[f32], f: impl Fn(f32) -> T) -> T
 where
     T: Copy + Default + std::ops::Add<Output = T>,
@@ -245,6 +248,7 @@ where
 }
 
 /// Σ a[i]·b[i] in the order of [`lane_sum`].
+#[inline(always)]
 pub(crate) fn lane_dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; ACC];
     let (ca, cb) = (a.chunks_exact(ACC), b.chunks_exact(ACC));
