@@ -337,9 +337,11 @@ fn rule(op: Op, g: Tensor, need: impl Fn(Var) -> bool) -> Result<Vec<(Var, Tenso
             w_val,
             mean,
             rstd,
+            leaky,
         } => {
+            let leaky = leaky.as_ref().map(|(a, y)| (*a, y));
             let [dx, dw, db] =
-                norm::group_norm_backward(&x_val, &w_val, &g, groups, layout, &mean, &rstd);
+                norm::group_norm_backward(&x_val, &w_val, &g, groups, layout, &mean, &rstd, leaky);
             give(x, Some(dx));
             give(w, Some(dw));
             give(b, Some(db));

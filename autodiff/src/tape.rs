@@ -166,6 +166,8 @@ ops! {
         mean: Vec<f32>,
         rstd: Vec<f32>,
     },
+    /// `leaky`: the slope of a fused LeakyReLU and the op's (activated) output, whose sign is
+    /// the pre-activation's for a slope ≥ 0.
     GroupNorm {
         x: Var,
         w: Var,
@@ -176,6 +178,7 @@ ops! {
         w_val: Tensor,
         mean: Vec<f32>,
         rstd: Vec<f32>,
+        leaky: Option<(f32, Tensor)>,
     },
     /// `lens[i]` = extent of input i along `axis`.
     Concat { xs: Vec<Var>, axis: usize, lens: Vec<usize> },
@@ -927,7 +930,23 @@ impl Tape {
         b: Var,
         eps: f32,
     ) -> Result<Var, Error> {
-        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, "group_norm")
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, None)
+    }
+
+    /// `leaky_relu(group_norm(x, ..), slope)` as one op: the activation is applied as the
+    /// normalised values are written, and its derivative inside GroupNorm's backward (one pass
+    /// over the map fewer each way). The same bits as the two ops. `slope` must be ≥ 0 (the
+    /// backward reads the derivative's mask off the output).
+    pub fn group_norm_leaky_relu(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+        slope: f32,
+    ) -> Result<Var, Error> {
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, Some(slope))
     }
 
     /// GroupNorm of point features `[N, C]` where all N points form one sample
@@ -941,15 +960,20 @@ impl Tape {
         b: Var,
         eps: f32,
     ) -> Result<Var, Error> {
-        self.group_norm_impl(
-            x,
-            groups,
-            w,
-            b,
-            eps,
-            GroupLayout::Points,
-            "group_norm_points",
-        )
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, None)
+    }
+
+    /// [`Tape::group_norm_leaky_relu`] on point features `[N, C]`.
+    pub fn group_norm_points_leaky_relu(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+        slope: f32,
+    ) -> Result<Var, Error> {
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, Some(slope))
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -961,8 +985,20 @@ impl Tape {
         b: Var,
         eps: f32,
         layout: GroupLayout,
-        op: &'static str,
+        slope: Option<f32>,
     ) -> Result<Var, Error> {
+        let op = match (layout, slope) {
+            (GroupLayout::Nchw, None) => "group_norm",
+            (GroupLayout::Nchw, Some(_)) => "group_norm_leaky_relu",
+            (GroupLayout::Points, None) => "group_norm_points",
+            (GroupLayout::Points, Some(_)) => "group_norm_points_leaky_relu",
+        };
+        if let Some(a) = slope.filter(|a| a.is_nan() || *a < 0.0) {
+            return Err(Error::Invalid {
+                op,
+                detail: format!("LeakyReLU slope {a}: must be at least 0"),
+            });
+        }
         let (y, mean, rstd) = norm::group_norm(
             self.get(x, op)?,
             groups,
@@ -971,8 +1007,10 @@ impl Tape {
             eps,
             layout,
             op,
+            slope,
         )?;
         let (x_val, w_val) = (self.keep(x), self.keep(w));
+        let leaky = slope.map(|a| (a, y.clone()));
         Ok(self.push(
             y,
             Op::GroupNorm {
@@ -985,6 +1023,7 @@ impl Tape {
                 w_val,
                 mean,
                 rstd,
+                leaky,
             },
         ))
     }

@@ -282,6 +282,28 @@ fn conv_gn_leaky_relu_block() {
         })
         .unwrap()
         .assert_ok("conv-gn-lrelu");
+    fine_step
+        .run(&inputs, |t, v| {
+            let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+            t.group_norm_leaky_relu(y, 2, v[3], v[4], 1e-5, 0.2)
+        })
+        .unwrap()
+        .assert_ok("conv, then GN with the fused LReLU");
+    fine_step
+        .run(&inputs, |t, v| {
+            let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+            let y = t.reshape(y, &[8, 42])?;
+            let y = t.transpose(y, 0, 1)?; // [42 points, 8 channels]
+            t.group_norm_points_leaky_relu(y, 2, v[3], v[4], 1e-5, 0.2)
+        })
+        .unwrap()
+        .assert_ok("conv as points, then point GN with the fused LReLU");
+    let mut tape = Tape::new();
+    let [x, w, b] = [&inputs[0], &inputs[3], &inputs[4]].map(|t| tape.input(t.clone()));
+    let err = tape
+        .group_norm_leaky_relu(x, 2, w, b, 1e-5, -0.1)
+        .unwrap_err();
+    assert!(err.to_string().contains("slope -0.1"), "{err}");
     check(
         "conv-gn (no kink) at the default step",
         inputs.to_vec(),

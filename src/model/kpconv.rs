@@ -214,10 +214,8 @@ impl KpConvBlock {
         nb: &Neighborhood,
     ) -> Result<Var, Error> {
         let c = self.conv.forward(tape, w, x, nb)?;
-        let n = self.norm.forward_points(tape, w, c)?;
+        let y = self.norm.forward_points_leaky(tape, w, c)?;
         free(tape, &[c]);
-        let y = tape.leaky_relu(n, LEAKY_SLOPE)?;
-        free(tape, &[n]);
         Ok(y)
     }
 }

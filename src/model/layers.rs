@@ -184,6 +184,18 @@ impl GroupNorm {
         let (gw, gb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
         tape.group_norm_points(x, self.groups, gw, gb, NORM_EPS)
     }
+
+    /// [`GroupNorm::forward`] then LeakyReLU, as one op.
+    pub fn forward_leaky(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
+        let (gw, gb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
+        tape.group_norm_leaky_relu(x, self.groups, gw, gb, NORM_EPS, LEAKY_SLOPE)
+    }
+
+    /// [`GroupNorm::forward_points`] then LeakyReLU, as one op.
+    pub fn forward_points_leaky(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
+        let (gw, gb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
+        tape.group_norm_points_leaky_relu(x, self.groups, gw, gb, NORM_EPS, LEAKY_SLOPE)
+    }
 }
 
 /// `conv` → `norm` → optional LeakyReLU (vision3d's ConvBlock: `name.conv.*`, `name.norm.*`).
@@ -212,15 +224,13 @@ impl ConvGn {
 
     pub fn forward(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
         let c = self.conv.forward(tape, w, x)?;
-        let y = self.norm.forward(tape, w, c)?;
-        free(tape, &[c]);
-        if self.act {
-            let a = tape.leaky_relu(y, LEAKY_SLOPE)?;
-            free(tape, &[y]);
-            Ok(a)
+        let y = if self.act {
+            self.norm.forward_leaky(tape, w, c)?
         } else {
-            Ok(y)
-        }
+            self.norm.forward(tape, w, c)?
+        };
+        free(tape, &[c]);
+        Ok(y)
     }
 }
 
@@ -285,15 +295,13 @@ impl Unary {
 
     pub fn forward(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
         let y = self.mlp.forward(tape, w, x)?;
-        let n = self.norm.forward_points(tape, w, y)?;
-        free(tape, &[y]);
-        if self.act {
-            let a = tape.leaky_relu(n, LEAKY_SLOPE)?;
-            free(tape, &[n]);
-            Ok(a)
+        let n = if self.act {
+            self.norm.forward_points_leaky(tape, w, y)?
         } else {
-            Ok(n)
-        }
+            self.norm.forward_points(tape, w, y)?
+        };
+        free(tape, &[y]);
+        Ok(n)
     }
 }
 

@@ -242,6 +242,30 @@ fn group_dims(
 }
 
 /// GroupNorm; sets are (sample, group) for NCHW, (group) over all points for point sets.
+/// LeakyReLU exactly as `Tape::leaky_relu` computes it.
+#[inline(always)]
+fn leaky(v: f32, slope: f32) -> f32 {
+    if v > 0.0 {
+        v
+    } else {
+        v * slope
+    }
+}
+
+/// The LeakyReLU backward of `Tape::leaky_relu` applied to g, its mask read off the output y:
+/// for slope ≥ 0, y > 0 exactly where the input was > 0.
+#[inline(always)]
+fn leaky_grad(g: f32, y: f32, slope: f32) -> f32 {
+    if y > 0.0 {
+        g
+    } else {
+        g * slope
+    }
+}
+
+/// GroupNorm, followed by LeakyReLU(`slope`) when one is given (applied as each value is
+/// written).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn group_norm(
     x: &Tensor,
     groups: usize,
@@ -250,6 +274,7 @@ pub(crate) fn group_norm(
     eps: f32,
     layout: GroupLayout,
     op: &'static str,
+    slope: Option<f32>,
 ) -> Result<Normed, Error> {
     let (n, c, p) = group_dims(x, groups, layout, op)?;
     check_affine(op, x, c, w, b)?;
@@ -277,9 +302,11 @@ pub(crate) fn group_norm(
                             *rstd * wd[c0 + ci],
                             bd[c0 + ci] - *mean * *rstd * wd[c0 + ci],
                         );
-                        d.iter_mut()
-                            .zip(s)
-                            .for_each(|(d, &s)| *d = s * scale + shift);
+                        let pairs = d.iter_mut().zip(s);
+                        match slope {
+                            None => pairs.for_each(|(d, &s)| *d = s * scale + shift),
+                            Some(a) => pairs.for_each(|(d, &s)| *d = leaky(s * scale + shift, a)),
+                        }
                     }
                 });
         }
@@ -311,8 +338,10 @@ pub(crate) fn group_norm(
             per_rows(&mut y, c, |first, d| {
                 for (r, dst) in d.chunks_mut(c).enumerate() {
                     let src = &xd[(first + r) * c..(first + r + 1) * c];
-                    for (((d, &v), &a), &b) in dst.iter_mut().zip(src).zip(&scale).zip(&shift) {
-                        *d = v * a + b;
+                    let terms = dst.iter_mut().zip(src).zip(&scale).zip(&shift);
+                    match slope {
+                        None => terms.for_each(|(((d, &v), &a), &b)| *d = v * a + b),
+                        Some(s) => terms.for_each(|(((d, &v), &a), &b)| *d = leaky(v * a + b, s)),
                     }
                 }
             });
@@ -321,7 +350,8 @@ pub(crate) fn group_norm(
     Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
 }
 
-/// Gradients (dx, dw, db) of GroupNorm.
+/// Gradients (dx, dw, db) of GroupNorm; with `leaky` = (slope, the op's output), of GroupNorm
+/// followed by that LeakyReLU.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn group_norm_backward(
     x: &Tensor,
@@ -331,6 +361,7 @@ pub(crate) fn group_norm_backward(
     layout: GroupLayout,
     mean: &[f32],
     rstd: &[f32],
+    leaky: Option<(f32, &Tensor)>,
 ) -> [Tensor; 3] {
     let (_, c, p) = group_dims(x, groups, layout, "group_norm").expect("checked in forward");
     let cpg = c / groups;
@@ -347,6 +378,19 @@ pub(crate) fn group_norm_backward(
                 .zip(x.data().par_chunks(block).zip(g.data().par_chunks(block)))
                 .enumerate()
                 .map(|(set, (dxs, (xs, gs)))| {
+                    // Through the activation first, into a set-sized scratch that stays in
+                    // cache for the two passes below.
+                    let through;
+                    let gs = match leaky {
+                        None => gs,
+                        Some((a, y)) => {
+                            let ys = &y.data()[set * block..set * block + gs.len()];
+                            through = (gs.iter().zip(ys))
+                                .map(|(&g, &y)| leaky_grad(g, y, a))
+                                .collect::<Vec<f32>>();
+                            &through[..]
+                        }
+                    };
                     let (mu, rs) = (mean[set], rstd[set]);
                     let c0 = (set % groups) * cpg;
                     let (mut sum_gh, mut sum_ghx) = (0.0f64, 0.0f64);
@@ -383,7 +427,14 @@ pub(crate) fn group_norm_backward(
             }
         }
         GroupLayout::Points => {
-            let (xd, gd, rows) = (x.data(), g.data(), p);
+            // Through the activation first (both passes below read g).
+            let through = leaky.map(|(a, y)| {
+                super::elementwise::zip_map(g.shape(), g.data(), y.data(), |g, y| {
+                    leaky_grad(g, y, a)
+                })
+            });
+            let gd = through.as_ref().unwrap_or(g).data();
+            let (xd, rows) = (x.data(), p);
             // The group statistics spread to one value per channel, so the row loops below run
             // over contiguous channels with no channel-to-group division.
             let spread = |v: &[f32]| -> Vec<f32> { (0..c).map(|ch| v[ch / cpg]).collect() };
@@ -469,7 +520,8 @@ mod tests {
         let x = Tensor::new(&[n, c, p], rng.uniform_vec(n * c * p, -2.0, 3.0)).unwrap();
         let w = Tensor::new(&[c], rng.uniform_vec(c, 0.5, 1.5)).unwrap();
         let b = Tensor::new(&[c], rng.uniform_vec(c, -1.0, 1.0)).unwrap();
-        let (y, _, _) = group_norm(&x, groups, &w, &b, 1e-5, GroupLayout::Nchw, "gn").unwrap();
+        let (y, _, _) =
+            group_norm(&x, groups, &w, &b, 1e-5, GroupLayout::Nchw, "gn", None).unwrap();
         let sets: Vec<Vec<usize>> = (0..n * groups)
             .map(|s| (s * 2 * p..(s + 1) * 2 * p).collect())
             .collect();
@@ -479,7 +531,8 @@ mod tests {
         }
         // Points: [N=7, C=6], 3 groups over all points.
         let xp = Tensor::new(&[7, c], rng.uniform_vec(7 * c, -2.0, 3.0)).unwrap();
-        let (y, _, _) = group_norm(&xp, groups, &w, &b, 1e-5, GroupLayout::Points, "gnp").unwrap();
+        let (y, _, _) =
+            group_norm(&xp, groups, &w, &b, 1e-5, GroupLayout::Points, "gnp", None).unwrap();
         let sets: Vec<Vec<usize>> = (0..groups)
             .map(|g| (0..7 * c).filter(|i| (i % c) / 2 == g).collect())
             .collect();
@@ -487,7 +540,7 @@ mod tests {
         for (a, e) in y.data().iter().zip(&want) {
             assert!((a - e).abs() < 1e-5, "{a} vs {e}");
         }
-        assert!(group_norm(&xp, 4, &w, &b, 1e-5, GroupLayout::Points, "gnp").is_err());
+        assert!(group_norm(&xp, 4, &w, &b, 1e-5, GroupLayout::Points, "gnp", None).is_err());
         assert!(group_norm(
             &xp,
             3,
@@ -495,9 +548,63 @@ mod tests {
             &Tensor::zeros(&[5]),
             1e-5,
             GroupLayout::Points,
-            "gnp"
+            "gnp",
+            None
         )
         .is_err());
+    }
+
+    /// GroupNorm with the fused LeakyReLU gives the bits of GroupNorm followed by the
+    /// separate activation, forward and backward, on both layouts (maps large enough for the
+    /// parallel paths), for a slope > 0 and for 0.
+    #[test]
+    fn fused_leaky_relu_equals_the_two_ops_bit_for_bit() {
+        let mut rng = SplitMix64::new(9);
+        let cases = [
+            (vec![2, 32, 40, 50], GroupLayout::Nchw, 8),
+            (vec![3000, 48], GroupLayout::Points, 12),
+        ];
+        for (shape, layout, groups) in cases {
+            let c = shape[1];
+            let numel: usize = shape.iter().product();
+            let x = Tensor::new(&shape, rng.uniform_vec(numel, -2.0, 3.0)).unwrap();
+            let g = Tensor::new(&shape, rng.uniform_vec(numel, -1.0, 1.0)).unwrap();
+            let w = Tensor::new(&[c], rng.uniform_vec(c, 0.5, 1.5)).unwrap();
+            let b = Tensor::new(&[c], rng.uniform_vec(c, -1.0, 1.0)).unwrap();
+            let (pre, mean, rstd) =
+                group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", None).unwrap();
+            for slope in [0.1, 0.0] {
+                let (y, m2, r2) =
+                    group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", Some(slope)).unwrap();
+                let want: Vec<f32> = pre.data().iter().map(|&v| leaky(v, slope)).collect();
+                assert_eq!(y.data(), &want[..], "{layout:?} forward");
+                assert_eq!((&m2, &r2), (&mean, &rstd));
+                // The activation's backward as Tape::leaky_relu's rule, from the pre-activation.
+                let through: Vec<f32> = (g.data().iter().zip(pre.data()))
+                    .map(|(&g, &v)| if v > 0.0 { g } else { g * slope })
+                    .collect();
+                let through = Tensor::new(&shape, through).unwrap();
+                let want =
+                    group_norm_backward(&x, &w, &through, groups, layout, &mean, &rstd, None);
+                let got = group_norm_backward(
+                    &x,
+                    &w,
+                    &g,
+                    groups,
+                    layout,
+                    &mean,
+                    &rstd,
+                    Some((slope, &y)),
+                );
+                for (got, want) in got.iter().zip(&want) {
+                    assert_eq!(
+                        got.data(),
+                        want.data(),
+                        "{layout:?} backward, slope {slope}"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
