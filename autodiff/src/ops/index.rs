@@ -128,28 +128,9 @@ pub(crate) fn gather_max(x: &Tensor, table: &[u32], k: usize) -> Result<(Tensor,
     let mut out = crate::pool::overwritten(m * c);
     let mut arg = vec![0u32; m * c];
     let d = x.data();
+    let zeros = vec![0.0f32; c];
     let row = |(q, (o, a)): (usize, (&mut [f32], &mut [u32]))| {
-        o.fill(f32::NEG_INFINITY);
-        a.fill(SENTINEL_WON);
-        // Neighbour by neighbour over contiguous rows; a strict > keeps the first maximum.
-        for &j in &table[q * k..(q + 1) * k] {
-            if (j as usize) < n {
-                let src = &d[j as usize * c..(j as usize + 1) * c];
-                for ((best, who), &v) in o.iter_mut().zip(a.iter_mut()).zip(src) {
-                    if v > *best {
-                        *best = v;
-                        *who = j;
-                    }
-                }
-            } else {
-                for (best, who) in o.iter_mut().zip(a.iter_mut()) {
-                    if 0.0 > *best {
-                        *best = 0.0;
-                        *who = SENTINEL_WON;
-                    }
-                }
-            }
-        }
+        max_row(o, a, &table[q * k..(q + 1) * k], d, &zeros)
     };
     if c > 0 {
         out.par_chunks_mut(c)
@@ -158,6 +139,45 @@ pub(crate) fn gather_max(x: &Tensor, table: &[u32], k: usize) -> Result<(Tensor,
             .for_each(row);
     }
     Ok((Tensor::from_parts(vec![m, c], out), arg))
+}
+
+/// One output row of `gather_max`: the channel-wise maximum over the `neighbours`' rows of x
+/// (`zeros` for a sentinel) and the winning row of each channel. Compiled for AVX2 when the
+/// CPU has it: the selects are compute-bound, and 8 lanes instead of the baseline's 4 took a
+/// level-1 max pooling (4774 queries, K 42, 64 channels) from 11–13 to 6 ms. The same
+/// operations either way, so the same bits.
+fn max_row(o: &mut [f32], a: &mut [u32], neighbours: &[u32], x: &[f32], zeros: &[f32]) {
+    #[inline(always)]
+    fn rows(o: &mut [f32], a: &mut [u32], neighbours: &[u32], x: &[f32], zeros: &[f32]) {
+        let c = o.len();
+        o.fill(f32::NEG_INFINITY);
+        a.fill(SENTINEL_WON);
+        // Neighbour by neighbour over contiguous rows; a strict > keeps the first maximum.
+        // Selects rather than branches, so the channel loop runs in vector lanes.
+        for &j in neighbours {
+            let (src, who_id) = match x.get(j as usize * c..(j as usize + 1) * c) {
+                Some(src) => (src, j),
+                None => (zeros, SENTINEL_WON),
+            };
+            for ((best, who), &v) in o.iter_mut().zip(a.iter_mut()).zip(src) {
+                let wins = v > *best;
+                *best = if wins { v } else { *best };
+                *who = if wins { who_id } else { *who };
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn rows_avx2(o: &mut [f32], a: &mut [u32], nb: &[u32], x: &[f32], z: &[f32]) {
+            rows(o, a, nb, x, z)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { rows_avx2(o, a, neighbours, x, zeros) };
+        }
+    }
+    rows(o, a, neighbours, x, zeros)
 }
 
 /// Adjoint of `gather_max`: each output gradient goes to its winning row (sequential: one
@@ -416,6 +436,38 @@ mod tests {
         );
         assert!(gather_max(&x, &[0, 3], 2).is_err());
         assert!(gather_max(&x, &[0, 1, 1], 2).is_err());
+    }
+
+    /// gather_max (AVX2 on this CPU when it has it) against the plain branchy loop, exactly:
+    /// maxima and winners, with sentinels and repeated rows (ties keep the first).
+    #[test]
+    fn gather_max_equals_the_plain_loop() {
+        let mut rng = crate::rng::SplitMix64::new(8);
+        let (n, c, m, k) = (50, 37, 40, 9);
+        let x = Tensor::uniform(&[n, c], -1.0, 1.0, &mut rng);
+        let table: Vec<u32> = (0..m * k).map(|_| rng.below(n + 3).min(n) as u32).collect();
+        let (y, arg) = gather_max(&x, &table, k).unwrap();
+        for q in 0..m {
+            for ch in 0..c {
+                let (mut best, mut who) = (f32::NEG_INFINITY, SENTINEL_WON);
+                for &j in &table[q * k..(q + 1) * k] {
+                    let v = if (j as usize) < n {
+                        x.data()[j as usize * c + ch]
+                    } else {
+                        0.0
+                    };
+                    if v > best {
+                        best = v;
+                        who = if (j as usize) < n { j } else { SENTINEL_WON };
+                    }
+                }
+                assert_eq!(
+                    (y.data()[q * c + ch], arg[q * c + ch]),
+                    (best, who),
+                    "{q} {ch}"
+                );
+            }
+        }
     }
 
     /// Naive neighbour sum through an explicit gather, for the kernel test.
