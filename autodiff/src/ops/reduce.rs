@@ -148,11 +148,34 @@ pub(crate) fn max(x: &Tensor, axis: usize, keepdim: bool) -> Result<(Tensor, Vec
 }
 
 /// `log Σ exp` along `axis`: m + log Σ exp(x − m) with m the maximum; −inf rows stay −inf.
+/// The exponentials are [`exp_nonpositive`]'s (x − m ≤ 0), summed in f64.
 pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor, Error> {
     check_axis("logsumexp", axis, x.ndim())?;
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
     let mut out = crate::pool::overwritten(outer * inner);
+    let finish = |m: f32, s: f64| {
+        if m == f32::NEG_INFINITY {
+            m
+        } else {
+            m + s.ln() as f32
+        }
+    };
+    if inner == 1 {
+        // The last axis: each slice is one contiguous row, reduced in lanes.
+        per_outer(&mut out, 1, n, |o, dst| {
+            let row = &d[o * n..(o + 1) * n];
+            let m = lane_max(row);
+            dst[0] = finish(
+                m,
+                lane_sum_with::<f64, 8>(row, |v| exp_nonpositive(v - m) as f64),
+            );
+        });
+        return Ok(Tensor::from_parts(
+            axis_output_shape(x.shape(), axis, keepdim),
+            out,
+        ));
+    }
     per_outer(&mut out, inner, n * inner, |o, dst| {
         let base = o * n * inner;
         for (i0, w) in lane_groups(inner) {
@@ -165,15 +188,11 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
             for k in 0..n {
                 let row = &d[base + k * inner + i0..][..w];
                 for ((s, &m), &v) in s.iter_mut().zip(&m).zip(row) {
-                    *s += ((v - m) as f64).exp();
+                    *s += exp_nonpositive(v - m) as f64;
                 }
             }
             for (j, o) in dst[i0..i0 + w].iter_mut().enumerate() {
-                *o = if m[j] == f32::NEG_INFINITY {
-                    m[j]
-                } else {
-                    m[j] + s[j].ln() as f32
-                };
+                *o = finish(m[j], s[j]);
             }
         }
     });
@@ -183,7 +202,8 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     ))
 }
 
-/// d logsumexp: g · exp(x − lse), broadcast along `axis`.
+/// d logsumexp: g · exp(x − lse), broadcast along `axis` (x − lse ≤ 0: lse is at least the
+/// maximum).
 pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     let (_, n, inner) = split_axis(x.shape(), axis);
     let (d, l, gd) = (x.data(), lse.data(), g.data());
@@ -196,7 +216,7 @@ pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usi
                 dst[at] = if l[r] == f32::NEG_INFINITY {
                     0.0
                 } else {
-                    gd[r] * (d[o * n * inner + at] - l[r]).exp()
+                    gd[r] * exp_nonpositive(d[o * n * inner + at] - l[r])
                 };
             }
         }
