@@ -7,9 +7,9 @@
 //! Why one op: composed from split, batched products, softmax and merge, the [H, nq, nm] scores
 //! went through memory four times per layer, and the head split and merge were copies of their
 //! own. Here each block of a head's query rows is scored, normalised and multiplied while it sits
-//! in L2, and the heads are read in place as column slices: 0.75–0.92 of the composition's time
+//! in L2, and the heads are read in place as column slices: 0.63–0.87 of the composition's time
 //! at the transformer's sizes, forward and forward + backward (`cargo bench -p autodiff --bench
-//! attention`). The softmax is the engine's lane softmax, so only the GEMMs' blocking can change
+//! attention`, with the AVX2 softmax below). The softmax is the engine's lane softmax, so only the GEMMs' blocking can change
 //! a result's rounding.
 //!
 //! Backward, with G = do: dv_h = Σ_blocks P_blkᵀ G_blk, dP = G_blk v_hᵀ,
