@@ -290,6 +290,11 @@ mod tests {
         Tensor::uniform(shape, -1.5, 1.5, rng)
     }
 
+    /// Random q `[nq, d]`, k and v `[nm, d]`.
+    fn operands(nq: usize, nm: usize, d: usize, rng: &mut SplitMix64) -> [Tensor; 3] {
+        [[nq, d], [nm, d], [nm, d]].map(|s| random(&s, rng))
+    }
+
     fn assert_close(what: &str, got: &[f32], want: &[f64], rel: f64) {
         let scale = want.iter().fold(0f64, |m, v| m.max(v.abs()));
         for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
@@ -317,11 +322,7 @@ mod tests {
     fn forward_equals_the_composition() {
         let mut rng = SplitMix64::new(11);
         for (nq, nm, d, heads) in SHAPES {
-            let (q, k, v) = (
-                random(&[nq, d], &mut rng),
-                random(&[nm, d], &mut rng),
-                random(&[nm, d], &mut rng),
-            );
+            let [q, k, v] = operands(nq, nm, d, &mut rng);
             let (want_o, want_p) = naive(&q, &k, &v, heads);
             for keep in [true, false] {
                 let (o, p) = attention(&q, &k, &v, heads, keep).unwrap();
@@ -342,11 +343,7 @@ mod tests {
     fn backward_equals_finite_differences() {
         let mut rng = SplitMix64::new(12);
         for (nq, nm, d, heads) in SHAPES {
-            let (q, k, v) = (
-                random(&[nq, d], &mut rng),
-                random(&[nm, d], &mut rng),
-                random(&[nm, d], &mut rng),
-            );
+            let [q, k, v] = operands(nq, nm, d, &mut rng);
             let g = random(&[nq, d], &mut rng);
             let (_, p) = attention(&q, &k, &v, heads, true).unwrap();
             let (dq, dk, dv) = attention_backward(&q, &k, &v, &p.unwrap(), &g, heads).unwrap();

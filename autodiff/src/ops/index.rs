@@ -507,18 +507,12 @@ mod tests {
             // <g, A x> = <Aᵀ g, x> for the adjoint.
             let g = Tensor::uniform(&[m, p, c], -1.0, 1.0, &mut rng);
             let dx = neighbor_sum_backward(&g, &table, k, &w, n);
-            let lhs: f64 = g
-                .data()
-                .iter()
-                .zip(y.data())
-                .map(|(&a, &b)| a as f64 * b as f64)
-                .sum();
-            let rhs: f64 = dx
-                .data()
-                .iter()
-                .zip(x.data())
-                .map(|(&a, &b)| a as f64 * b as f64)
-                .sum();
+            let dot = |a: &Tensor, b: &Tensor| -> f64 {
+                (a.data().iter().zip(b.data()))
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum()
+            };
+            let (lhs, rhs) = (dot(&g, &y), dot(&dx, &x));
             assert!((lhs - rhs).abs() < 1e-5, "{lhs} vs {rhs}");
         }
         assert!(neighbor_sum(&x, &[0, 8, 0, 0], 4, &Tensor::zeros(&[1, 4, 1])).is_err());
