@@ -19,7 +19,7 @@
 //! heads, each summing its blocks in order. No result depends on the thread count.
 
 use super::matmul::faer_seq;
-use super::reduce::{exp_nonpositive, lane_dot, lane_max, lane_sum};
+use super::reduce::{lane_dot, softmax_rows};
 use crate::{Error, Tensor};
 use faer::{Accum, MatMut, MatRef};
 use rayon::prelude::*;
@@ -92,36 +92,6 @@ impl Heads {
         }
         out
     }
-}
-
-/// Softmax of each `nm`-long row of `p`, in place: the engine's lane softmax
-/// (`reduce::softmax`), compiled for AVX2 when the CPU has it. Its exponentials are the
-/// attention's one compute-bound element-wise step (about 40 % of the forward at 768 tokens,
-/// single-threaded), and 8 lanes instead of SSE2's 4 took a 768 × 768 × 4-head softmax from 4.0
-/// to 2.7 ms. The same operations in the same order either way (no FMA contraction), so the
-/// same bits.
-fn softmax_rows(p: &mut [f32], nm: usize) {
-    #[inline(always)]
-    fn rows(p: &mut [f32], nm: usize) {
-        for row in p.chunks_exact_mut(nm) {
-            let m = lane_max(row);
-            row.iter_mut().for_each(|x| *x = exp_nonpositive(*x - m));
-            let inv = 1.0 / lane_sum(row, |x| x);
-            row.iter_mut().for_each(|x| *x *= inv);
-        }
-    }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn rows_avx2(p: &mut [f32], nm: usize) {
-            rows(p, nm)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { rows_avx2(p, nm) };
-        }
-    }
-    rows(p, nm)
 }
 
 /// o `[nq, d]` and, if `keep_probs`, the probabilities P `[H, nq, nm]` backward needs.
@@ -387,18 +357,5 @@ mod tests {
         );
         assert!(err(attention(&t(&[2, 8]), &t(&[0, 8]), &t(&[0, 8]), 2, false)).contains("empty"));
         assert!(err(attention(&t(&[8]), &t(&[3, 8]), &t(&[3, 8]), 2, false)).contains("q [8]"));
-    }
-
-    /// The AVX2 build of the row softmax gives the bits of `reduce::softmax`.
-    #[test]
-    fn row_softmax_is_the_engines_softmax_bit_for_bit() {
-        let mut rng = crate::rng::SplitMix64::new(21);
-        for nm in [1, 7, 16, 33, 768] {
-            let x = Tensor::uniform(&[5, nm], -30.0, 30.0, &mut rng);
-            let want = crate::ops::reduce::softmax(&x, 1).unwrap();
-            let mut got = x.data().to_vec();
-            softmax_rows(&mut got, nm);
-            assert_eq!(got, want.data(), "nm {nm}");
-        }
     }
 }
