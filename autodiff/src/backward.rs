@@ -215,13 +215,7 @@ fn rule(op: Op, g: Tensor, need: impl Fn(Var) -> bool) -> Result<Vec<(Var, Tenso
                 x_val.shape(),
                 g.data(),
                 x_val.data(),
-                |g, x| {
-                    if x > 0.0 {
-                        g
-                    } else {
-                        g * slope
-                    }
-                },
+                |g, x| ew::leaky_relu_grad(g, x, slope),
             )),
         ),
         Op::Exp { x, y } => give(

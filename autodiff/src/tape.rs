@@ -688,13 +688,7 @@ impl Tape {
 
     /// `x` if `x > 0` else `slope·x`; the derivative at 0 is `slope` (PyTorch).
     pub fn leaky_relu(&mut self, x: Var, slope: f32) -> Result<Var, Error> {
-        let y = ew::map(self.get(x, "leaky_relu")?, |v| {
-            if v > 0.0 {
-                v
-            } else {
-                v * slope
-            }
-        });
+        let y = ew::map(self.get(x, "leaky_relu")?, |v| ew::leaky_relu(v, slope));
         let x_val = self.keep(x);
         Ok(self.push(y, Op::LeakyRelu { x, slope, x_val }))
     }

@@ -25,6 +25,26 @@ pub(crate) fn map(x: &Tensor, f: impl Fn(f32) -> f32 + Sync) -> Tensor {
     Tensor::from_parts(x.shape().to_vec(), out)
 }
 
+/// LeakyReLU: v above 0, v · slope otherwise (so f'(0) = slope).
+#[inline(always)]
+pub(crate) fn leaky_relu(v: f32, slope: f32) -> f32 {
+    if v > 0.0 {
+        v
+    } else {
+        v * slope
+    }
+}
+
+/// LeakyReLU's backward: g where the input x was above 0, g · slope otherwise.
+#[inline(always)]
+pub(crate) fn leaky_relu_grad(g: f32, x: f32, slope: f32) -> f32 {
+    if x > 0.0 {
+        g
+    } else {
+        g * slope
+    }
+}
+
 /// `f(a_i, b_i)` for two equally long buffers (in parallel for large ones).
 pub(crate) fn zip_map(
     shape: &[usize],

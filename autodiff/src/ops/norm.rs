@@ -7,7 +7,7 @@
 
 use super::reduce::lane_sum_with;
 use super::PAR_ELEMENTS;
-use crate::ops::elementwise::CHUNK;
+use crate::ops::elementwise::{leaky_relu, leaky_relu_grad, CHUNK};
 use crate::tape::GroupLayout;
 use crate::{Error, Tensor};
 use rayon::prelude::*;
@@ -242,27 +242,6 @@ fn group_dims(
 }
 
 /// GroupNorm; sets are (sample, group) for NCHW, (group) over all points for point sets.
-/// LeakyReLU exactly as `Tape::leaky_relu` computes it.
-#[inline(always)]
-fn leaky(v: f32, slope: f32) -> f32 {
-    if v > 0.0 {
-        v
-    } else {
-        v * slope
-    }
-}
-
-/// The LeakyReLU backward of `Tape::leaky_relu` applied to g, its mask read off the output y:
-/// for slope ≥ 0, y > 0 exactly where the input was > 0.
-#[inline(always)]
-fn leaky_grad(g: f32, y: f32, slope: f32) -> f32 {
-    if y > 0.0 {
-        g
-    } else {
-        g * slope
-    }
-}
-
 /// GroupNorm, followed by LeakyReLU(`slope`) when one is given (applied as each value is
 /// written).
 #[allow(clippy::too_many_arguments)]
@@ -305,7 +284,9 @@ pub(crate) fn group_norm(
                         let pairs = d.iter_mut().zip(s);
                         match slope {
                             None => pairs.for_each(|(d, &s)| *d = s * scale + shift),
-                            Some(a) => pairs.for_each(|(d, &s)| *d = leaky(s * scale + shift, a)),
+                            Some(a) => {
+                                pairs.for_each(|(d, &s)| *d = leaky_relu(s * scale + shift, a))
+                            }
                         }
                     }
                 });
@@ -341,7 +322,9 @@ pub(crate) fn group_norm(
                     let terms = dst.iter_mut().zip(src).zip(&scale).zip(&shift);
                     match slope {
                         None => terms.for_each(|(((d, &v), &a), &b)| *d = v * a + b),
-                        Some(s) => terms.for_each(|(((d, &v), &a), &b)| *d = leaky(v * a + b, s)),
+                        Some(s) => {
+                            terms.for_each(|(((d, &v), &a), &b)| *d = leaky_relu(v * a + b, s))
+                        }
                     }
                 }
             });
@@ -378,15 +361,16 @@ pub(crate) fn group_norm_backward(
                 .zip(x.data().par_chunks(block).zip(g.data().par_chunks(block)))
                 .enumerate()
                 .map(|(set, (dxs, (xs, gs)))| {
-                    // Through the activation first, into a set-sized scratch that stays in
-                    // cache for the two passes below.
+                    // Through the activation first (its mask read off the output y: for
+                    // slope ≥ 0, y > 0 exactly where the input was), into a set-sized scratch
+                    // that stays in cache for the two passes below.
                     let through;
                     let gs = match leaky {
                         None => gs,
                         Some((a, y)) => {
                             let ys = &y.data()[set * block..set * block + gs.len()];
                             through = (gs.iter().zip(ys))
-                                .map(|(&g, &y)| leaky_grad(g, y, a))
+                                .map(|(&g, &y)| leaky_relu_grad(g, y, a))
                                 .collect::<Vec<f32>>();
                             &through[..]
                         }
@@ -430,7 +414,7 @@ pub(crate) fn group_norm_backward(
             // Through the activation first (both passes below read g).
             let through = leaky.map(|(a, y)| {
                 super::elementwise::zip_map(g.shape(), g.data(), y.data(), |g, y| {
-                    leaky_grad(g, y, a)
+                    leaky_relu_grad(g, y, a)
                 })
             });
             let gd = through.as_ref().unwrap_or(g).data();
@@ -576,7 +560,7 @@ mod tests {
             for slope in [0.1, 0.0] {
                 let (y, m2, r2) =
                     group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", Some(slope)).unwrap();
-                let want: Vec<f32> = pre.data().iter().map(|&v| leaky(v, slope)).collect();
+                let want: Vec<f32> = pre.data().iter().map(|&v| leaky_relu(v, slope)).collect();
                 assert_eq!(y.data(), &want[..], "{layout:?} forward");
                 assert_eq!((&m2, &r2), (&mean, &rstd));
                 // The activation's backward as Tape::leaky_relu's rule, from the pre-activation.
