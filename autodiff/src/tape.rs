@@ -851,12 +851,13 @@ impl Tape {
     /// in the `[nq, d]` result (ops/attention.rs). The probabilities are kept only for a
     /// gradient.
     pub fn attention(&mut self, q: Var, k: Var, v: Var, heads: usize) -> Result<Var, Error> {
-        let grad = self.training && [q, k, v].into_iter().any(|x| self.needs(x));
         let (qv, kv, vv) = (
             self.get(q, "attention")?,
             self.get(k, "attention")?,
             self.get(v, "attention")?,
         );
+        // After the checks of `get`, which name a foreign or released variable.
+        let grad = self.training && [q, k, v].into_iter().any(|x| self.needs(x));
         let (y, probs) = attention::attention(qv, kv, vv, heads, grad)?;
         let op = match probs {
             Some(probs) => Op::Attention {

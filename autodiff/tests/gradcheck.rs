@@ -670,6 +670,12 @@ fn vars_of_another_tape_are_rejected() {
     assert!(matches!(b.relu(xa), Err(Error::ForeignVar { .. })));
     assert!(matches!(b.get(xa, "test"), Err(Error::ForeignVar { .. })));
     assert!(matches!(b.take(xa), Err(Error::ForeignVar { .. })));
+    // One beyond the other tape's nodes, through an op of three operands.
+    let far = (0..2).fold(xa, |_, _| a.input(Tensor::full(&[1, 2], 1.0)));
+    assert!(matches!(
+        b.attention(far, far, far, 1),
+        Err(Error::ForeignVar { .. })
+    ));
     let y = a.sum(xa, &[], false).unwrap();
     let g = a.backward(y, &mut ParamStore::new()).unwrap();
     assert_eq!(g.wrt(xa).unwrap().data(), &[1.0, 1.0]);
