@@ -21,6 +21,7 @@
 //! one GEMM per sample, split over the threads inside.
 
 use super::matmul::{gemm, gemm_with, view};
+use super::winograd;
 use crate::{Conv2d, Error, Tensor};
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
@@ -305,15 +306,30 @@ impl Shift {
     /// zeros that the thrown-away columns of the last row read past the end. Padding per block
     /// keeps the input of the block's GEMMs in L2 and allocates nothing per call.
     fn pad_block(&self, xs: &[f32], r0: usize, r1: usize, buf: &mut Vec<f32>) {
-        let (wp, rows, c) = (self.wp(), self.block_rows(r0, r1), self.c);
+        let tail = (self.kw - 1) * self.d;
+        self.pad_rows(xs, r0, self.block_rows(r0, r1), self.wp(), tail, buf);
+    }
+
+    /// Padded rows `r0..r0 + rows` of sample `xs`, pixel-major `[rows, width, C]` with
+    /// `width ≥ Wp` (columns past Wp are zeros, as are rows past Hp), then `tail` zero pixels.
+    fn pad_rows(
+        &self,
+        xs: &[f32],
+        r0: usize,
+        rows: usize,
+        width: usize,
+        tail: usize,
+        buf: &mut Vec<f32>,
+    ) {
+        let c = self.c;
         buf.clear();
-        buf.resize((rows * wp + (self.kw - 1) * self.d) * c, 0.0);
+        buf.resize((rows * width + tail) * c, 0.0);
         for r in 0..rows {
             // Padded row r0 + r holds input row r0 + r − ph, when that is inside the image.
             let Some(y) = (r0 + r).checked_sub(self.ph).filter(|&y| y < self.h) else {
                 continue;
             };
-            let row = &mut buf[(r * wp + self.pw) * c..][..self.w * c];
+            let row = &mut buf[(r * width + self.pw) * c..][..self.w * c];
             // 16 pixels × 16 channels at a time, transposed through a local tile.
             for x0 in (0..self.w).step_by(TILE) {
                 let x1 = (x0 + TILE).min(self.w);
@@ -335,15 +351,17 @@ impl Shift {
     /// as many per sample as a multiple of the thread count when there is one sample (otherwise
     /// one thread runs an extra block while the other idles; per-block GEMM speed hardly depends
     /// on the rows, so the smaller blocks cost nothing; docs/performance.md).
-    fn blocks(&self, n: usize, pixels: usize) -> Vec<(usize, usize, usize)> {
+    /// Blocks hold a multiple of `unit` rows (but the last).
+    fn blocks(&self, n: usize, pixels: usize, unit: usize) -> Vec<(usize, usize, usize)> {
         let oh = self.oh();
-        let mut per_sample = oh.div_ceil((pixels / self.wp()).max(1));
+        let units = oh.div_ceil(unit);
+        let mut per_sample = units.div_ceil((pixels / (unit * self.wp())).max(1));
         if n == 1 {
             per_sample = per_sample
                 .next_multiple_of(rayon::current_num_threads())
-                .min(oh);
+                .min(units);
         }
-        let rows = oh.div_ceil(per_sample.max(1)).max(1);
+        let rows = units.div_ceil(per_sample.max(1)).max(1) * unit;
         (0..n)
             .flat_map(|s| {
                 (0..oh)
@@ -404,14 +422,64 @@ fn pack_groups(w: &[f32], s: &Shift, flip: bool) -> Vec<f32> {
     group_layout(s, flip).into_iter().map(|at| w[at]).collect()
 }
 
-/// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` by shifted GEMMs; `weights` as from
-/// `pack_groups` for this `s`.
-fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
-    let (oh, ow, wp, chw) = (s.oh(), s.ow(), s.wp(), s.c * s.h * s.w);
-    // Every element is written once, by the block that holds its row.
-    let mut out = crate::pool::overwritten(n * s.o * oh * ow);
-    let blocks = s.blocks(n, SHIFT_BLOCK_PIXELS);
-    let groups = s.groups();
+/// Stride-1 convolution `[N, C, H, W]` → `[N, O, OH, OW]` of the `[O, C, kh, kw]` weights `w`,
+/// or with `flip` of the adjoint convolution of those weights (the dX of a convolution; `s` is
+/// then the adjoint's shape): by Winograd F(2×2, 3×3) where [`winograd_pays`], else by
+/// shifted GEMMs.
+fn stride1_conv(
+    x: &[f32],
+    n: usize,
+    s: Shift,
+    w: &[f32],
+    flip: bool,
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    stride1_conv_by(x, n, s, w, flip, bias, winograd_pays(&s))
+}
+
+/// Whether Winograd beats the shifted GEMMs: a 3×3 undilated kernel with at least 64 input and
+/// output channels over at least 4096 output pixels. Its 16 products are [tiles, C]·[C, O]; at
+/// 32 channels they are too thin for faer and the transforms cost as much as they save, and a
+/// small map gives each block too few tiles (forward against the shifted GEMMs,
+/// docs/performance.md: 32 channels at 120×160 and 240×320 1.0–1.05×, 128 at 30×40 1.25×; 64 at
+/// 60×80 and 120×160 0.83×, 128 to 256 at 120×160 to 480×640 0.64–0.79×, 512 at 60×80 0.96×).
+fn winograd_pays(s: &Shift) -> bool {
+    s.kh == 3 && s.kw == 3 && s.d == 1 && s.c.min(s.o) >= 64 && s.oh() * s.ow() >= 4096
+}
+
+/// [`stride1_conv`] with the scheme chosen by the caller (`winograd` needs a 3×3 undilated
+/// kernel).
+fn stride1_conv_by(
+    x: &[f32],
+    n: usize,
+    s: Shift,
+    w: &[f32],
+    flip: bool,
+    bias: Option<&[f32]>,
+    winograd: bool,
+) -> Vec<f32> {
+    if !winograd {
+        return shifted_conv(x, n, s, &pack_groups(w, &s, flip), bias);
+    }
+    let (out, inp) = (s.o, s.c);
+    let u = winograd::filters(out, inp, |o, ch, i, j| {
+        w[if flip {
+            ((ch * out + o) * 3 + 2 - i) * 3 + 2 - j
+        } else {
+            ((o * inp + ch) * 3 + i) * 3 + j
+        }]
+    });
+    winograd_conv(x, n, s, &u, bias)
+}
+
+/// The output `[N, O, OH, OW]` cut into one column block per output-row block, each with its
+/// `(sample, first row, end row)`.
+fn row_block_jobs<'a>(
+    out: &'a mut [f32],
+    s: &Shift,
+    blocks: &[(usize, usize, usize)],
+) -> Vec<((usize, usize, usize), MatMut<'a, f32>)> {
+    let (oh, ow) = (s.oh(), s.ow());
     let mut jobs = Vec::with_capacity(blocks.len());
     let mut next = 0;
     for (sample, out_n) in out.chunks_mut(s.o * oh * ow).enumerate() {
@@ -424,56 +492,125 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
             next += 1;
         }
     }
-    jobs.into_par_iter().for_each_init(
-        || (Vec::new(), Vec::new()),
-        |(block, acc), ((sample, r0, r1), dst)| {
-            s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, block);
-            let len = (r1 - r0) * wp;
-            acc.resize(len * s.o, 0.0);
-            // Pixel-major ([O, len] column-major), so each window is the product's right
-            // operand, read in place; faer packs only the small weight matrix.
-            let mut accm = MatMut::from_column_major_slice_mut(&mut acc[..len * s.o], s.o, len);
-            let mut at = 0;
-            for (gi, &group) in groups.iter().enumerate() {
-                let depth = group.2 * s.c;
-                let wg = view(&weights[at..][..s.o * depth], s.o, depth, false);
-                at += s.o * depth;
-                let beta = if gi == 0 { Accum::Replace } else { Accum::Add };
-                let win = s.window(block, group, r0, r1);
-                super::matmul::faer_seq(accm.as_mut(), beta, wg, win);
-            }
-            // Back to channel-major with the bias, 16 pixels × 16 channels at a time through a
-            // local tile.
-            let mut rows: Vec<&mut [f32]> = dst
-                .row_iter_mut()
-                .map(|r| {
-                    r.try_as_row_major_mut()
-                        .expect("output rows are contiguous")
-                })
-                .map(|r| r.as_slice_mut())
-                .collect();
-            for oy in 0..r1 - r0 {
-                for x0 in (0..ow).step_by(TILE) {
-                    let x1 = (x0 + TILE).min(ow);
-                    let tile = &acc[(oy * wp + x0) * s.o..(oy * wp + x1) * s.o];
-                    for o0 in (0..s.o).step_by(TILE) {
-                        let o1 = (o0 + TILE).min(s.o);
-                        let mut t = Tile::default();
-                        for (tp, px) in t.0.iter_mut().zip(tile.chunks_exact(s.o)) {
-                            tp.load(&px[o0..o1]);
-                        }
-                        for (k, row) in rows[o0..o1].iter_mut().enumerate() {
-                            let out = &mut row[oy * ow + x0..oy * ow + x1];
-                            t.column(k, out);
-                            if let Some(b) = bias {
-                                out.iter_mut().for_each(|v| *v += b[o0 + k]);
-                            }
-                        }
+    jobs
+}
+
+/// Writes a pixel-major block `acc` (`rows` output rows of `stride` pixels, `o` values each;
+/// columns past OW ignored) into its channel-major column block `dst` (`[O, rows·OW]`) with
+/// the bias, 16 pixels × 16 channels at a time through a local tile.
+fn store_channel_major(
+    acc: &[f32],
+    stride: usize,
+    rows: usize,
+    ow: usize,
+    dst: MatMut<'_, f32>,
+    bias: Option<&[f32]>,
+) {
+    let o = dst.nrows();
+    let mut out_rows: Vec<&mut [f32]> = dst
+        .row_iter_mut()
+        .map(|r| {
+            r.try_as_row_major_mut()
+                .expect("output rows are contiguous")
+        })
+        .map(|r| r.as_slice_mut())
+        .collect();
+    for oy in 0..rows {
+        for x0 in (0..ow).step_by(TILE) {
+            let x1 = (x0 + TILE).min(ow);
+            let tile = &acc[(oy * stride + x0) * o..(oy * stride + x1) * o];
+            for o0 in (0..o).step_by(TILE) {
+                let o1 = (o0 + TILE).min(o);
+                let mut t = Tile::default();
+                for (tp, px) in t.0.iter_mut().zip(tile.chunks_exact(o)) {
+                    tp.load(&px[o0..o1]);
+                }
+                for (k, row) in out_rows[o0..o1].iter_mut().enumerate() {
+                    let out = &mut row[oy * ow + x0..oy * ow + x1];
+                    t.column(k, out);
+                    if let Some(b) = bias {
+                        out.iter_mut().for_each(|v| *v += b[o0 + k]);
                     }
                 }
             }
-        },
-    );
+        }
+    }
+}
+
+/// Stride-1 convolution by shifted GEMMs; `weights` as from `pack_groups` for this `s`.
+fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    let (oh, ow, wp, chw) = (s.oh(), s.ow(), s.wp(), s.c * s.h * s.w);
+    // Every element is written once, by the block that holds its row.
+    let mut out = crate::pool::overwritten(n * s.o * oh * ow);
+    let blocks = s.blocks(n, SHIFT_BLOCK_PIXELS, 1);
+    let groups = s.groups();
+    row_block_jobs(&mut out, &s, &blocks)
+        .into_par_iter()
+        .for_each_init(
+            || (Vec::new(), Vec::new()),
+            |(block, acc), ((sample, r0, r1), dst)| {
+                s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, block);
+                let len = (r1 - r0) * wp;
+                acc.resize(len * s.o, 0.0);
+                // Pixel-major ([O, len] column-major), so each window is the product's right
+                // operand, read in place; faer packs only the small weight matrix.
+                let mut accm = MatMut::from_column_major_slice_mut(&mut acc[..len * s.o], s.o, len);
+                let mut at = 0;
+                for (gi, &group) in groups.iter().enumerate() {
+                    let depth = group.2 * s.c;
+                    let wg = view(&weights[at..][..s.o * depth], s.o, depth, false);
+                    at += s.o * depth;
+                    let beta = if gi == 0 { Accum::Replace } else { Accum::Add };
+                    let win = s.window(block, group, r0, r1);
+                    super::matmul::faer_seq(accm.as_mut(), beta, wg, win);
+                }
+                store_channel_major(acc, wp, r1 - r0, ow, dst, bias);
+            },
+        );
+    out
+}
+
+/// Values of the transformed input and the products (16·tiles·(C + O)) per Winograd block:
+/// about 1 MB, so that both stay in L2 between the transforms and the 16 products.
+const WINOGRAD_BLOCK_VALUES: usize = 1 << 17;
+
+/// A 3×3 undilated stride-1 convolution by Winograd F(2×2, 3×3) (`winograd.rs`); `u` from
+/// `winograd::filters`. Per block of output rows (an even count but the last): the padded
+/// input rows, their transformed 4×4 tiles, 16 sequential faer products and the inverse
+/// transform into a pixel-major block, stored channel-major. Partial tiles at an odd last row
+/// or column read zero padding and their extra outputs are dropped.
+fn winograd_conv(x: &[f32], n: usize, s: Shift, u: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
+    let (oh, ow, chw) = (s.oh(), s.ow(), s.c * s.h * s.w);
+    let tiles_x = ow.div_ceil(2);
+    let width = 2 * tiles_x + 2;
+    let mut out = crate::pool::overwritten(n * s.o * oh * ow);
+    let pixels = 4 * WINOGRAD_BLOCK_VALUES / (16 * (s.c + s.o));
+    let blocks = s.blocks(n, pixels, 2);
+    row_block_jobs(&mut out, &s, &blocks)
+        .into_par_iter()
+        .for_each_init(
+            || (Vec::new(), Vec::new(), Vec::new(), Vec::new()),
+            |(block, v, m, acc), ((sample, r0, r1), dst)| {
+                let tiles = ((r1 - r0).div_ceil(2), tiles_x);
+                let t = tiles.0 * tiles.1;
+                let xs = &x[sample * chw..(sample + 1) * chw];
+                s.pad_rows(xs, r0, 2 * tiles.0 + 2, width, 0, block);
+                v.resize(16 * t * s.c, 0.0);
+                winograd::input_tiles(block, width, s.c, tiles, v);
+                m.resize(16 * t * s.o, 0.0);
+                for xi in 0..16 {
+                    super::matmul::faer_seq(
+                        MatMut::from_row_major_slice_mut(&mut m[xi * t * s.o..][..t * s.o], t, s.o),
+                        Accum::Replace,
+                        view(&v[xi * t * s.c..][..t * s.c], t, s.c, false),
+                        view(&u[xi * s.c * s.o..][..s.c * s.o], s.c, s.o, false),
+                    );
+                }
+                acc.resize(4 * t * s.o, 0.0);
+                winograd::output_tiles(m, s.o, tiles, acc);
+                store_channel_major(acc, 2 * tiles_x, r1 - r0, ow, dst, bias);
+            },
+        );
     out
 }
 
@@ -515,7 +652,7 @@ impl Tile {
 fn shifted_dw(x: &[f32], gy: &[f32], n: usize, s: Shift) -> Vec<f32> {
     let (oh, ow, wp) = (s.oh(), s.ow(), s.wp());
     let size = s.kh * s.kw * s.o * s.c;
-    let blocks = s.blocks(n, SHIFT_DW_BLOCK_PIXELS);
+    let blocks = s.blocks(n, SHIFT_DW_BLOCK_PIXELS, 1);
     let groups = s.groups();
     let chw = s.c * s.h * s.w;
     let partials: Vec<Vec<f32>> = blocks
@@ -574,8 +711,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
     let g = Geom::new(x.shape(), w.shape(), b.map(Tensor::shape), cfg)?;
     let shape = vec![g.n, g.o, g.oh, g.ow];
     if let Some(s) = g.shifted() {
-        let weights = pack_groups(w.data(), &s, false);
-        let out = shifted_conv(x.data(), g.n, s, &weights, b.map(Tensor::data));
+        let out = stride1_conv(x.data(), g.n, s, w.data(), false, b.map(Tensor::data));
         return Ok(Tensor::from_parts(shape, out));
     }
     if g.is_pointwise() {
@@ -717,8 +853,7 @@ pub(crate) fn conv2d_backward(
     let db = need_b.then(|| bias_gradient(gy, g.o, ohw));
     if let (Some(s), Some(adjoint)) = (g.shifted(), g.shifted_adjoint()) {
         let dx = need_x.then(|| {
-            let flipped = pack_groups(w.data(), &adjoint, true);
-            let dx = shifted_conv(gy.data(), g.n, adjoint, &flipped, None);
+            let dx = stride1_conv(gy.data(), g.n, adjoint, w.data(), true, None);
             Tensor::from_parts(x.shape().to_vec(), dx)
         });
         let dw = need_w.then(|| {
@@ -923,7 +1058,8 @@ mod tests {
         // (N, C, H, W, O, kh, kw, stride, pad, dilation): 3×3, 7×7 s2 (E1), 1×1 fast path,
         // 1×1 strided, dilated, rectangular strided, three (3×3, 3×3 s2, 1×1) with several row
         // blocks per sample, 5×5 unpadded; then stride 1 with a rectangular kernel, with several
-        // dW blocks per sample, and with padding beyond d·(k−1) (dX falls back to im2col).
+        // dW blocks per sample, and with padding beyond d·(k−1) (dX falls back to im2col); last,
+        // 3×3s at 64 channels (Winograd), an odd-sized one in one block, one in several.
         let cases = [
             (1, 3, 9, 11, 4, 3, 3, 1, 1, 1),
             (2, 2, 13, 12, 3, 7, 7, 2, 3, 1),
@@ -938,6 +1074,8 @@ mod tests {
             (1, 3, 8, 9, 2, 2, 3, 1, 1, 1),
             (2, 2, 70, 40, 3, 3, 3, 1, 1, 1),
             (1, 2, 6, 7, 2, 3, 3, 1, 3, 1),
+            (1, 64, 7, 9, 64, 3, 3, 1, 1, 1),
+            (1, 64, 21, 10, 72, 3, 3, 1, 0, 1),
         ];
         for &(n, c, h, wd, o, kh, kw, s, p, d) in &cases {
             let cfg = Conv2d::new(s, p, d);
@@ -964,6 +1102,34 @@ mod tests {
                 }
                 assert!((db.data()[oc] - s).abs() < 1e-4);
             }
+        }
+    }
+
+    /// Winograd forced on small channel counts (the automatic choice takes it from 64 on): the
+    /// forward and dX (the flipped adjoint) against the naive loops, with 8-channel lanes and
+    /// their tails, padded and unpadded, odd heights and widths (partial tiles), several blocks.
+    #[test]
+    fn winograd_matches_naive() {
+        let mut rng = SplitMix64::new(12);
+        // (N, C, H, W, O, pad)
+        for (n, c, h, wd, o, p) in [
+            (1, 3, 9, 11, 4, 1),
+            (2, 11, 9, 13, 10, 1),
+            (1, 9, 7, 8, 17, 0),
+            (1, 8, 40, 30, 16, 1),
+            (1, 2, 6, 7, 2, 2),
+        ] {
+            let cfg = Conv2d::new(1, p, 1);
+            let g = Geom::new(&[n, c, h, wd], &[o, c, 3, 3], None, cfg).unwrap();
+            let (s, adjoint) = (g.shifted().unwrap(), g.shifted_adjoint().unwrap());
+            let x = rand(&[n, c, h, wd], &mut rng);
+            let w = rand(&[o, c, 3, 3], &mut rng);
+            let b = rand(&[o], &mut rng);
+            let y = stride1_conv_by(x.data(), n, s, w.data(), false, Some(b.data()), true);
+            assert_close(&y, naive(&x, &w, Some(&b), cfg).data(), "winograd forward");
+            let gy = rand(&[n, o, g.oh, g.ow], &mut rng);
+            let dx = stride1_conv_by(gy.data(), n, adjoint, w.data(), true, None, true);
+            assert_close(&dx, &naive_backward(&x, &w, &gy, cfg).0, "winograd dx");
         }
     }
 

@@ -19,6 +19,7 @@ pub(crate) mod norm;
 pub(crate) mod reduce;
 pub(crate) mod resize;
 pub(crate) mod shape;
+mod winograd;
 
 /// Element counts above which element-wise loops are split across rayon threads; below it the
 /// fork/join overhead (a few µs) exceeds the work.
