@@ -426,14 +426,8 @@ pub(crate) fn group_norm_backward(
             // [dw | db] per block of rows, added in block order.
             let sums = block_sums(rows, c, 2 * c, |first, n| {
                 let mut acc = vec![0.0f64; 2 * c];
-                for row in first..first + n {
-                    let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
-                    let (dws, dbs) = acc.split_at_mut(c);
-                    for ch in 0..c {
-                        dws[ch] += (gs[ch] * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
-                        dbs[ch] += gs[ch] as f64;
-                    }
-                }
+                let span = first * c..(first + n) * c;
+                point_grad_sums(&xd[span.clone()], &gd[span], &mean_c, &rstd_c, &mut acc);
                 acc
             });
             dw.copy_from_slice(&sums[..c]);
@@ -450,20 +444,75 @@ pub(crate) fn group_norm_backward(
                 mean_ghx[gr] = (b / count) as f32;
             }
             let (mgh_c, mghx_c) = (spread(&mean_gh), spread(&mean_ghx));
+            let per_channel = [&mean_c[..], &rstd_c, wd, &mgh_c, &mghx_c];
             per_rows(&mut dx, c, |first, d| {
-                for (r, dxs) in d.chunks_mut(c).enumerate() {
-                    let row = first + r;
-                    let (xs, gs) = (&xd[row * c..(row + 1) * c], &gd[row * c..(row + 1) * c]);
-                    for ch in 0..c {
-                        let xh = (xs[ch] - mean_c[ch]) * rstd_c[ch];
-                        dxs[ch] = rstd_c[ch] * (gs[ch] * wd[ch] - mgh_c[ch] - xh * mghx_c[ch]);
-                    }
-                }
+                let span = first * c..first * c + d.len();
+                point_grad_dx(&xd[span.clone()], &gd[span], per_channel, d);
             });
         }
     }
     let f = |v: Vec<f64>| Tensor::from_parts(vec![c], v.into_iter().map(|v| v as f32).collect());
     [Tensor::from_parts(x.shape().to_vec(), dx), f(dw), f(db)]
+}
+
+/// Point-layout GroupNorm backward, Σ over rows of g·x̂ and of g per channel into
+/// `acc = [dw | db]` (rows of `c` = `mean_c.len()` values). Compiled for AVX2 when the CPU has
+/// it: the f64 sums are compute-bound, and 4 f64 lanes instead of the baseline's 2 (with
+/// [`point_grad_dx`]) took a backward of GroupNorm + LeakyReLU on [4774, 128] from 3.7 to 2.5 ms
+/// and on [10 000, 64] from 3.8 to 2.7. The same operations in the same order either way, so
+/// the same bits.
+fn point_grad_sums(x: &[f32], g: &[f32], mean_c: &[f32], rstd_c: &[f32], acc: &mut [f64]) {
+    #[inline(always)]
+    fn body(x: &[f32], g: &[f32], mean_c: &[f32], rstd_c: &[f32], acc: &mut [f64]) {
+        let c = mean_c.len();
+        let (dws, dbs) = acc.split_at_mut(c);
+        for (xs, gs) in x.chunks_exact(c).zip(g.chunks_exact(c)) {
+            for ch in 0..c {
+                dws[ch] += (gs[ch] * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
+                dbs[ch] += gs[ch] as f64;
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(x: &[f32], g: &[f32], m: &[f32], r: &[f32], acc: &mut [f64]) {
+            body(x, g, m, r, acc)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(x, g, mean_c, rstd_c, acc) };
+        }
+    }
+    body(x, g, mean_c, rstd_c, acc)
+}
+
+/// Point-layout GroupNorm backward, dx = rstd·(g·w − mean(g·w) − x̂·mean(g·w·x̂)) per row, with
+/// `[mean, rstd, w, mean(g·w), mean(g·w·x̂)]` spread per channel; AVX2 as [`point_grad_sums`].
+fn point_grad_dx(x: &[f32], g: &[f32], per_channel: [&[f32]; 5], dx: &mut [f32]) {
+    #[inline(always)]
+    fn body(x: &[f32], g: &[f32], [mean, rstd, w, mgh, mghx]: [&[f32]; 5], dx: &mut [f32]) {
+        let c = mean.len();
+        let rows = x.chunks_exact(c).zip(g.chunks_exact(c));
+        for ((xs, gs), dxs) in rows.zip(dx.chunks_exact_mut(c)) {
+            for ch in 0..c {
+                let xh = (xs[ch] - mean[ch]) * rstd[ch];
+                dxs[ch] = rstd[ch] * (gs[ch] * w[ch] - mgh[ch] - xh * mghx[ch]);
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(x: &[f32], g: &[f32], pc: [&[f32]; 5], dx: &mut [f32]) {
+            body(x, g, pc, dx)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(x, g, per_channel, dx) };
+        }
+    }
+    body(x, g, per_channel, dx)
 }
 
 #[cfg(test)]
