@@ -1,4 +1,4 @@
-//! 2-D convolution on faer GEMM, parallel over blocks of output rows, by one of two schemes.
+//! 2-D convolution on faer GEMM, parallel over blocks of output rows, by one of three schemes.
 //!
 //! Stride 1 (every 3×3 of the backbone's blocks): shifted GEMMs. Each block's input rows are
 //! zero-padded into a per-thread buffer, pixel-major (each pixel's C values together). Over the
@@ -10,7 +10,10 @@
 //! window in place instead of packing it). The Wp − OW columns past each row are computed and
 //! thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the same forward with the
 //! kernel flipped and transposed (padding d·(k−1) − p), dW_group += dY · windowᵀ with dY widened
-//! to Wp by zero columns, so the thrown-away columns contribute nothing.
+//! to Wp by zero columns, so the thrown-away columns contribute nothing. A 3×3 undilated kernel
+//! with at least 64 channels in and out over a large enough map takes Winograd F(2×2, 3×3)
+//! instead, for the forward and for dX (`winograd.rs`: 16 products of depth C per 2×2 output
+//! tile in place of 36 multiplies; the same padded pixel-major blocks; `winograd_pays`).
 //!
 //! Other strides: im2col. For a block of output rows of one sample, `cols` is the
 //! `[C·kh·kw, rows·OW]` matrix whose column (oy, ox) holds the receptive field of that output
