@@ -120,6 +120,9 @@ fn reductions() {
     check("logsumexp 0", vec![x.clone()], |t, v| {
         t.logsumexp(v[0], 0, false)
     });
+    check("logsumexp 1", vec![x.clone()], |t, v| {
+        t.logsumexp(v[0], 1, false)
+    });
     check("logsumexp 2 keepdim", vec![x.clone()], |t, v| {
         t.logsumexp(v[0], 2, true)
     });

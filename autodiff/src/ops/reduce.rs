@@ -202,26 +202,73 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     ))
 }
 
-/// d logsumexp: g · exp(x − lse), broadcast along `axis` (libm's expf: in this scattered loop
-/// it beat the lane exponential, 1.0–1.7 against 1.8–4.2 ms on a [1008, 413] matrix).
+/// d logsumexp: g · exp(x − lse), broadcast along `axis`, by contiguous rows ([`lse_grad_row`]).
 pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usize) -> Tensor {
     let (_, n, inner) = split_axis(x.shape(), axis);
     let (d, l, gd) = (x.data(), lse.data(), g.data());
     let mut dx = crate::pool::overwritten(x.numel());
-    per_outer(&mut dx, n * inner, n * inner, |o, dst| {
-        for k in 0..n {
-            for i in 0..inner {
-                let r = o * inner + i;
-                let at = k * inner + i;
-                dst[at] = if l[r] == f32::NEG_INFINITY {
-                    0.0
-                } else {
-                    gd[r] * (d[o * n * inner + at] - l[r]).exp()
-                };
-            }
+    // dx = g · e^(x − lse) (x − lse ≤ 0: lse is the max plus the log of a sum ≥ 1). Pieces of
+    // about CHUNK values: along the last axis whole rows of n (one lse each), else rows of
+    // `inner` values (row r of slice r / n, whose lse and g are `inner` contiguous values).
+    let (row, params) = if inner == 1 { (n, 1) } else { (inner, inner) };
+    let per = (CHUNK / row.max(1)).max(1);
+    let task = |(t, dst): (usize, &mut [f32])| {
+        for (i, out) in dst.chunks_exact_mut(row).enumerate() {
+            let r = t * per + i;
+            let o = if inner == 1 { r } else { r / n };
+            let at = o * params..(o + 1) * params;
+            lse_grad_row(out, &d[r * row..(r + 1) * row], &l[at.clone()], &gd[at]);
         }
-    });
+    };
+    if row > 0 {
+        if dx.len() >= PAR_ELEMENTS {
+            dx.par_chunks_mut(per * row).enumerate().for_each(task);
+        } else {
+            dx.chunks_mut(per * row).enumerate().for_each(task);
+        }
+    }
     Tensor::from_parts(x.shape().to_vec(), dx)
+}
+
+/// One row of [`logsumexp_backward`]: `out = g · e^(x − l)` (0 where l = −∞, an all −∞ slice),
+/// with `l`, `g` one value for the whole row or one per element. On the lane exponential
+/// ([`exp_nonpositive`]), compiled for AVX2 when the CPU has it. Against libm's `expf` in one
+/// index-computing loop over each slice (sequential when there was one slice), a [1008, 413]
+/// backward took 1.6 → 0.20 ms along columns and 1.0 → 0.18 ms along rows.
+fn lse_grad_row(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
+    #[inline(always)]
+    fn body(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
+        let term = |x: f32, l: f32, g: f32| {
+            let e = exp_nonpositive(x - l);
+            if l == f32::NEG_INFINITY {
+                0.0
+            } else {
+                g * e
+            }
+        };
+        if let ([l], [g]) = (l, g) {
+            out.iter_mut()
+                .zip(x)
+                .for_each(|(o, &x)| *o = term(x, *l, *g));
+        } else {
+            let params = l.iter().zip(g);
+            out.iter_mut()
+                .zip(x.iter().zip(params))
+                .for_each(|(o, (&x, (&l, &g)))| *o = term(x, l, g));
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
+            body(out, x, l, g)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(out, x, l, g) };
+        }
+    }
+    body(out, x, l, g)
 }
 
 /// Accumulators of the lane reductions: independent chains the compiler keeps in vector
