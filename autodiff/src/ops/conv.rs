@@ -6,9 +6,12 @@
 //! so a block of output rows is Σ_taps W_tap · (a window of the buffer): strided views, nothing
 //! materialised. With d = 1 the kw taps of a kernel row read kw·C consecutive values, so each
 //! kernel row is one GEMM of depth kw·C (3 GEMMs of depth 384 for a 3×3 on 128 channels, against
-//! 9 of depth 128 in a channel-major buffer, faster per block (docs/performance.md); faer reads the
-//! window in place instead of packing it). The Wp − OW columns past each row are computed and
-//! thrown away (2 of 322 for a 3×3 on 320 columns). Backward: dX is the same forward with the
+//! 9 of depth 128 in a channel-major buffer, faster per block (docs/performance.md)). The block's
+//! pixels are the product's rows (a channel-major accumulator += windowᵀ · W_rowᵀ), so faer's
+//! 24-row microkernel runs along pixels: with the output channels as rows, 32 or 128 of them
+//! left 8 rows to its narrow remainder kernel (32 channels at 120×160: 2.9 → 2.6 ms forward,
+//! docs/performance.md). The Wp − OW columns past each row are computed and thrown away (2 of
+//! 322 for a 3×3 on 320 columns). Backward: dX is the same forward with the
 //! kernel flipped and transposed (padding d·(k−1) − p), dW_group += dY · windowᵀ with dY widened
 //! to Wp by zero columns, so the thrown-away columns contribute nothing. A 3×3 undilated kernel
 //! with at least 64 channels in and out over a large enough map takes Winograd F(2×2, 3×3)
@@ -540,6 +543,36 @@ fn store_channel_major(
     }
 }
 
+/// Writes a channel-major block `acc` (`[O, len]`, rows of `stride` pixels; columns past OW
+/// ignored) into its column block `dst` (`[O, rows·OW]`) with the bias.
+fn store_rows(
+    acc: &[f32],
+    len: usize,
+    stride: usize,
+    rows: usize,
+    ow: usize,
+    mut dst: MatMut<'_, f32>,
+    bias: Option<&[f32]>,
+) {
+    for (o, mut row) in dst.as_mut().row_iter_mut().enumerate() {
+        let out = row
+            .as_mut()
+            .try_as_row_major_mut()
+            .expect("output rows are contiguous")
+            .as_slice_mut();
+        let src = &acc[o * len..(o + 1) * len];
+        let b = bias.map_or(0.0, |b| b[o]);
+        for oy in 0..rows {
+            for (d, &v) in out[oy * ow..(oy + 1) * ow]
+                .iter_mut()
+                .zip(&src[oy * stride..])
+            {
+                *d = v + b;
+            }
+        }
+    }
+}
+
 /// Stride-1 convolution by shifted GEMMs; `weights` as from `pack_groups` for this `s`.
 fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f32]>) -> Vec<f32> {
     let (oh, ow, wp, chw) = (s.oh(), s.ow(), s.wp(), s.c * s.h * s.w);
@@ -555,9 +588,7 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
                 s.pad_block(&x[sample * chw..(sample + 1) * chw], r0, r1, block);
                 let len = (r1 - r0) * wp;
                 acc.resize(len * s.o, 0.0);
-                // Pixel-major ([O, len] column-major), so each window is the product's right
-                // operand, read in place; faer packs only the small weight matrix.
-                let mut accm = MatMut::from_column_major_slice_mut(&mut acc[..len * s.o], s.o, len);
+                let mut accm = MatMut::from_column_major_slice_mut(&mut acc[..len * s.o], len, s.o);
                 let mut at = 0;
                 for (gi, &group) in groups.iter().enumerate() {
                     let depth = group.2 * s.c;
@@ -565,9 +596,9 @@ fn shifted_conv(x: &[f32], n: usize, s: Shift, weights: &[f32], bias: Option<&[f
                     at += s.o * depth;
                     let beta = if gi == 0 { Accum::Replace } else { Accum::Add };
                     let win = s.window(block, group, r0, r1);
-                    super::matmul::faer_seq(accm.as_mut(), beta, wg, win);
+                    super::matmul::faer_seq(accm.as_mut(), beta, win.transpose(), wg.transpose());
                 }
-                store_channel_major(acc, wp, r1 - r0, ow, dst, bias);
+                store_rows(acc, len, wp, r1 - r0, ow, dst, bias);
             },
         );
     out
