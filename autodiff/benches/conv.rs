@@ -15,7 +15,7 @@ use autodiff::{Conv2d, ParamStore, Tape, Tensor};
 type Case = (&'static str, [usize; 4], usize, usize, usize, usize);
 
 /// The keys are shared with torch_ref.py, which lists the same shapes.
-const CASES: [Case; 12] = [
+const CASES: [Case; 15] = [
     ("e2_3x3_128_240x320", [1, 128, 240, 320], 128, 3, 1, 1),
     ("e1_7x7s2_1_480x640", [1, 1, 480, 640], 128, 7, 2, 3),
     ("e3a_3x3s2_128_240x320", [1, 128, 240, 320], 256, 3, 2, 1),
@@ -29,6 +29,10 @@ const CASES: [Case; 12] = [
     ("cpu_e4b_3x3_128_30x40", [1, 128, 30, 40], 128, 3, 1, 1),
     ("cpu_d2_3x3_64_120x160", [1, 64, 120, 160], 64, 3, 1, 1),
     ("cpu_d1_3x3_32_240x320", [1, 32, 240, 320], 32, 3, 1, 1),
+    // The patch pyramid's first stride-2 BasicBlock at the cpu preset (128 channels, 24×32).
+    ("cpu_pyr_3x3s2_128_24x32", [1, 128, 24, 32], 128, 3, 2, 1),
+    ("cpu_pyr_3x3_128_12x16", [1, 128, 12, 16], 128, 3, 1, 1),
+    ("cpu_pyr_1x1s2_128_24x32", [1, 128, 24, 32], 128, 1, 2, 0),
 ];
 
 fn random(rng: &mut SplitMix64, shape: &[usize], bound: f32) -> Tensor {

@@ -23,7 +23,9 @@
 //! pixel (zeros in the padding). Then forward: Y_block = W · cols; backward: dW += dY_block ·
 //! colsᵀ and d cols = Wᵀ · dY_block, which col2im scatters into a slab of dX rows owned by the
 //! thread (consecutive blocks extend the same slab; slabs of different threads overlap by the
-//! kernel halo and are summed at the end). A 1×1, stride-1, unpadded convolution is neither:
+//! kernel halo and are summed at the end). Output maps of at most `WHOLE_MAP_PIXELS` (the patch
+//! pyramid's) take im2col at any stride, as one block per sample whose products are split over
+//! the threads. A 1×1, stride-1, unpadded convolution is neither:
 //! one GEMM per sample, split over the threads inside.
 
 use super::matmul::{gemm, gemm_with, view};
@@ -38,6 +40,12 @@ use rayon::prelude::*;
 /// Larger blocks gained nothing per pixel (docs/performance.md), and one row of 320 keeps 240
 /// blocks to balance over the threads.
 const BLOCK_PIXELS: usize = 320;
+
+/// Output maps of at most this many pixels (the patch pyramid's 12×16 and 6×8) are one im2col
+/// block per sample whose product is split over the threads, whatever the stride: cut into
+/// row blocks, each thread's product is too small to run at speed (128 channels at 12×16,
+/// stride 1, forward + backward: 2.7 ms by shifted GEMMs, docs/performance.md).
+const WHOLE_MAP_PIXELS: usize = BLOCK_PIXELS;
 
 /// Sizes of one convolution.
 #[derive(Clone, Copy, Debug)]
@@ -138,6 +146,22 @@ impl Geom {
             pw: span_w - self.p,
             d: self.d,
         })
+    }
+
+    /// Whether the output map is small enough for one im2col block per sample with the product
+    /// split over the threads ([`WHOLE_MAP_PIXELS`]).
+    fn whole_map(&self) -> bool {
+        self.oh * self.ow <= WHOLE_MAP_PIXELS
+    }
+
+    /// The product of one im2col block: split over the threads for a whole map, else sequential
+    /// (the blocks are spread over the threads instead).
+    fn block_par(&self, m: usize, n: usize, k: usize) -> Par {
+        if self.whole_map() {
+            super::matmul::gemm_par(m, n, k)
+        } else {
+            Par::Seq
+        }
     }
 
     /// Output-row blocks `(sample, first row, end row)`.
@@ -744,7 +768,7 @@ fn chunk_per_thread(blocks: usize) -> usize {
 pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result<Tensor, Error> {
     let g = Geom::new(x.shape(), w.shape(), b.map(Tensor::shape), cfg)?;
     let shape = vec![g.n, g.o, g.oh, g.ow];
-    if let Some(s) = g.shifted() {
+    if let Some(s) = g.shifted().filter(|_| !g.whole_map()) {
         let out = stride1_conv(x.data(), g.n, s, w.data(), false, b.map(Tensor::data));
         return Ok(Tensor::from_parts(shape, out));
     }
@@ -781,7 +805,7 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
             }
             im2col(&g, xs, r0, r1, cols);
             let cols = view(cols, g.ckk(), nb, false);
-            gemm_with(dst, b.is_some(), wv, cols, Par::Seq);
+            gemm_with(dst, b.is_some(), wv, cols, g.block_par(g.o, nb, g.ckk()));
         });
     Ok(Tensor::from_parts(shape, out))
 }
@@ -885,7 +909,7 @@ pub(crate) fn conv2d_backward(
     let (ohw, chw, ckk) = (g.oh * g.ow, g.c * g.h * g.w, g.ckk());
     let [need_x, need_w, need_b] = need;
     let db = need_b.then(|| bias_gradient(gy, g.o, ohw));
-    if let (Some(s), Some(adjoint)) = (g.shifted(), g.shifted_adjoint()) {
+    if let (Some(s), Some(adjoint), false) = (g.shifted(), g.shifted_adjoint(), g.whole_map()) {
         let dx = need_x.then(|| {
             let dx = stride1_conv(gy.data(), g.n, adjoint, w.data(), true, None);
             Tensor::from_parts(x.shape().to_vec(), dx)
@@ -928,7 +952,8 @@ pub(crate) fn conv2d_backward(
                             }
                             let dw = MatMut::from_row_major_slice_mut(&mut acc.dw, g.o, ckk);
                             im2col(&g, xs, r0, r1, &mut acc.cols);
-                            gemm_with(dw, true, gv, view(&acc.cols, ckk, nb, true), Par::Seq);
+                            let cols = view(&acc.cols, ckk, nb, true);
+                            gemm_with(dw, true, gv, cols, g.block_par(g.o, ckk, nb));
                         }
                         if need_x {
                             acc.dcols.resize(ckk * nb, 0.0);
@@ -937,7 +962,7 @@ pub(crate) fn conv2d_backward(
                                 ckk,
                                 nb,
                             );
-                            gemm_with(dcols, false, wt, gv, Par::Seq);
+                            gemm_with(dcols, false, wt, gv, g.block_par(ckk, nb, g.o));
                             let (lo, hi) = g.input_rows(r0, r1);
                             let row_len = g.c * g.w;
                             // Blocks arrive in order within a fold: extend the current slab if this
@@ -1092,8 +1117,10 @@ mod tests {
         // (N, C, H, W, O, kh, kw, stride, pad, dilation): 3×3, 7×7 s2 (E1), 1×1 fast path,
         // 1×1 strided, dilated, rectangular strided, three (3×3, 3×3 s2, 1×1) with several row
         // blocks per sample, 5×5 unpadded; then stride 1 with a rectangular kernel, with several
-        // dW blocks per sample, and with padding beyond d·(k−1) (dX falls back to im2col); last,
-        // 3×3s at 64 channels (Winograd), an odd-sized one in one block, one in several.
+        // dW blocks per sample, and with padding beyond d·(k−1) (dX falls back to im2col);
+        // 3×3s at 64 channels, an odd-sized one in one block, one in several. Stride-1 maps of
+        // at most WHOLE_MAP_PIXELS take im2col, so the last four repeat the 3×3, the dilated,
+        // the rectangular and the over-padded case on maps large enough for shifted GEMMs.
         let cases = [
             (1, 3, 9, 11, 4, 3, 3, 1, 1, 1),
             (2, 2, 13, 12, 3, 7, 7, 2, 3, 1),
@@ -1110,6 +1137,10 @@ mod tests {
             (1, 2, 6, 7, 2, 3, 3, 1, 3, 1),
             (1, 64, 7, 9, 64, 3, 3, 1, 1, 1),
             (1, 64, 21, 10, 72, 3, 3, 1, 0, 1),
+            (1, 3, 19, 21, 4, 3, 3, 1, 1, 1),
+            (1, 2, 20, 20, 3, 3, 3, 1, 2, 2),
+            (1, 3, 18, 20, 2, 2, 3, 1, 1, 1),
+            (1, 2, 16, 20, 2, 3, 3, 1, 3, 1),
         ];
         for &(n, c, h, wd, o, kh, kw, s, p, d) in &cases {
             let cfg = Conv2d::new(s, p, d);
