@@ -332,13 +332,31 @@ fn rule(op: Op, g: Tensor, need: impl Fn(Var) -> bool) -> Result<Vec<(Var, Tenso
             mean,
             rstd,
             leaky,
+            residual,
         } => {
             let leaky = leaky.as_ref().map(|(a, y)| (*a, y));
-            let [dx, dw, db] =
-                norm::group_norm_backward(&x_val, &w_val, &g, groups, layout, &mean, &rstd, leaky);
-            give(x, Some(dx));
-            give(w, Some(dw));
-            give(b, Some(db));
+            match (residual, leaky) {
+                // The residual's gradient is the activation's, which GroupNorm's backward then
+                // takes as its upstream.
+                (Some(r), Some((a, y))) => {
+                    let through = norm::leaky_relu_backward(&g, y, a);
+                    let [dx, dw, db] = norm::group_norm_backward(
+                        &x_val, &w_val, &through, groups, layout, &mean, &rstd, None,
+                    );
+                    give(x, Some(dx));
+                    give(w, Some(dw));
+                    give(b, Some(db));
+                    give(r, Some(through));
+                }
+                (_, leaky) => {
+                    let [dx, dw, db] = norm::group_norm_backward(
+                        &x_val, &w_val, &g, groups, layout, &mean, &rstd, leaky,
+                    );
+                    give(x, Some(dx));
+                    give(w, Some(dw));
+                    give(b, Some(db));
+                }
+            }
         }
 
         // Shape ops: route the gradient back to where each element came from.

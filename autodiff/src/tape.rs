@@ -167,7 +167,7 @@ ops! {
         rstd: Vec<f32>,
     },
     /// `leaky`: the slope of a fused LeakyReLU and the op's (activated) output, whose sign is
-    /// the pre-activation's for a slope ≥ 0.
+    /// the pre-activation's for a slope ≥ 0; `residual`: a tensor added before the activation.
     GroupNorm {
         x: Var,
         w: Var,
@@ -179,6 +179,7 @@ ops! {
         mean: Vec<f32>,
         rstd: Vec<f32>,
         leaky: Option<(f32, Tensor)>,
+        residual: Option<Var>,
     },
     /// `lens[i]` = extent of input i along `axis`.
     Concat { xs: Vec<Var>, axis: usize, lens: Vec<usize> },
@@ -214,7 +215,10 @@ impl Op {
                 v.extend(b);
                 v
             }
-            LayerNorm { x, w, b, .. } | GroupNorm { x, w, b, .. } => vec![*x, *w, *b],
+            LayerNorm { x, w, b, .. } => vec![*x, *w, *b],
+            GroupNorm {
+                x, w, b, residual, ..
+            } => [*x, *w, *b].into_iter().chain(*residual).collect(),
             Attention { q, k, v, .. } => vec![*q, *k, *v],
             Concat { xs, .. } => xs.clone(),
             ResizeBilinear { x, .. }
@@ -925,7 +929,7 @@ impl Tape {
         b: Var,
         eps: f32,
     ) -> Result<Var, Error> {
-        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, None)
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, None, None)
     }
 
     /// `leaky_relu(group_norm(x, ..), slope)` as one op: the activation is applied as the
@@ -941,7 +945,25 @@ impl Tape {
         eps: f32,
         slope: f32,
     ) -> Result<Var, Error> {
-        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, Some(slope))
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Nchw, Some(slope), None)
+    }
+
+    /// `leaky_relu(group_norm(x, ..) + residual, slope)` as one op (a residual block's sum and
+    /// activation, two passes over the map fewer each way): the same bits as the three ops.
+    /// `residual` has x's shape; `slope` ≥ 0 as for [`Tape::group_norm_leaky_relu`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn group_norm_add_leaky_relu(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+        residual: Var,
+        slope: f32,
+    ) -> Result<Var, Error> {
+        let layout = GroupLayout::Nchw;
+        self.group_norm_impl(x, groups, w, b, eps, layout, Some(slope), Some(residual))
     }
 
     /// GroupNorm of point features `[N, C]` where all N points form one sample
@@ -955,7 +977,23 @@ impl Tape {
         b: Var,
         eps: f32,
     ) -> Result<Var, Error> {
-        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, None)
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, None, None)
+    }
+
+    /// [`Tape::group_norm_add_leaky_relu`] on point features `[N, C]`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn group_norm_points_add_leaky_relu(
+        &mut self,
+        x: Var,
+        groups: usize,
+        w: Var,
+        b: Var,
+        eps: f32,
+        residual: Var,
+        slope: f32,
+    ) -> Result<Var, Error> {
+        let layout = GroupLayout::Points;
+        self.group_norm_impl(x, groups, w, b, eps, layout, Some(slope), Some(residual))
     }
 
     /// [`Tape::group_norm_leaky_relu`] on point features `[N, C]`.
@@ -968,7 +1006,7 @@ impl Tape {
         eps: f32,
         slope: f32,
     ) -> Result<Var, Error> {
-        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, Some(slope))
+        self.group_norm_impl(x, groups, w, b, eps, GroupLayout::Points, Some(slope), None)
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -981,12 +1019,15 @@ impl Tape {
         eps: f32,
         layout: GroupLayout,
         slope: Option<f32>,
+        residual: Option<Var>,
     ) -> Result<Var, Error> {
-        let op = match (layout, slope) {
-            (GroupLayout::Nchw, None) => "group_norm",
-            (GroupLayout::Nchw, Some(_)) => "group_norm_leaky_relu",
-            (GroupLayout::Points, None) => "group_norm_points",
-            (GroupLayout::Points, Some(_)) => "group_norm_points_leaky_relu",
+        let op = match (layout, slope, residual) {
+            (GroupLayout::Nchw, _, Some(_)) => "group_norm_add_leaky_relu",
+            (GroupLayout::Points, _, Some(_)) => "group_norm_points_add_leaky_relu",
+            (GroupLayout::Nchw, None, _) => "group_norm",
+            (GroupLayout::Nchw, Some(_), _) => "group_norm_leaky_relu",
+            (GroupLayout::Points, None, _) => "group_norm_points",
+            (GroupLayout::Points, Some(_), _) => "group_norm_points_leaky_relu",
         };
         if let Some(a) = slope.filter(|a| a.is_nan() || *a < 0.0) {
             return Err(Error::Invalid {
@@ -994,6 +1035,7 @@ impl Tape {
                 detail: format!("LeakyReLU slope {a}: must be at least 0"),
             });
         }
+        let residual_val = residual.map(|r| self.get(r, op)).transpose()?;
         let (y, mean, rstd) = norm::group_norm(
             self.get(x, op)?,
             groups,
@@ -1003,6 +1045,7 @@ impl Tape {
             layout,
             op,
             slope,
+            residual_val,
         )?;
         let (x_val, w_val) = (self.keep(x), self.keep(w));
         let leaky = slope.map(|a| (a, y.clone()));
@@ -1019,6 +1062,7 @@ impl Tape {
                 mean,
                 rstd,
                 leaky,
+                residual,
             },
         ))
     }

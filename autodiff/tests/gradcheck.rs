@@ -292,6 +292,21 @@ fn conv_gn_leaky_relu_block() {
         })
         .unwrap()
         .assert_ok("conv, then GN with the fused LReLU");
+    // The residual as an input of the conv's output shape ([1, 8, 7, 6]; [42, 8] as points).
+    // The sum moves the pre-activations, and with many seeds one lands within the step's reach
+    // of the kink, so the central difference (not the gradient) is off at the few inputs that
+    // move it (seeds 36 and 40 here, 41 and 42 for the points); the seeds below keep them clear.
+    // The fused op's bits equal the three ops' (norm.rs tests) and PyTorch's (parity.rs).
+    let with_residual: Vec<Tensor> = (inputs.iter().cloned())
+        .chain([rand(&[1, 8, 7, 6], -1.0, 1.0, 37)])
+        .collect();
+    fine_step
+        .run(&with_residual, |t, v| {
+            let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+            t.group_norm_add_leaky_relu(y, 2, v[3], v[4], 1e-5, v[5], 0.2)
+        })
+        .unwrap()
+        .assert_ok("conv, then GN with the fused residual and LReLU");
     fine_step
         .run(&inputs, |t, v| {
             let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
@@ -301,6 +316,18 @@ fn conv_gn_leaky_relu_block() {
         })
         .unwrap()
         .assert_ok("conv as points, then point GN with the fused LReLU");
+    let points_residual: Vec<Tensor> = (inputs.iter().cloned())
+        .chain([rand(&[42, 8], -1.0, 1.0, 38)])
+        .collect();
+    fine_step
+        .run(&points_residual, |t, v| {
+            let y = t.conv2d(v[0], v[1], Some(v[2]), Conv2d::new(1, 1, 1))?;
+            let y = t.reshape(y, &[8, 42])?;
+            let y = t.transpose(y, 0, 1)?;
+            t.group_norm_points_add_leaky_relu(y, 2, v[3], v[4], 1e-5, v[5], 0.2)
+        })
+        .unwrap()
+        .assert_ok("conv as points, then point GN with the fused residual and LReLU");
     let mut tape = Tape::new();
     let [x, w, b] = [&inputs[0], &inputs[3], &inputs[4]].map(|t| tape.input(t.clone()));
     let err = tape

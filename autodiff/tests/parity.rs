@@ -336,6 +336,17 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
             }
             .map_err(e)?
         }
+        "group_norm_add_leaky_relu" | "group_norm_points_add_leaky_relu" => {
+            let (groups, eps) = (case.usize_attr("groups")?, case.f32_attr("eps")?);
+            let (w, b, slope) = (var(v, "w")?, var(v, "b")?, case.f32_attr("slope")?);
+            let r = var(v, "r")?;
+            if case.op == "group_norm_add_leaky_relu" {
+                tape.group_norm_add_leaky_relu(x()?, groups, w, b, eps, r, slope)
+            } else {
+                tape.group_norm_points_add_leaky_relu(x()?, groups, w, b, eps, r, slope)
+            }
+            .map_err(e)?
+        }
         "concat" => {
             // Roles x0, x1, ... in order (fewer than ten, so lexical order is numeric order).
             let parts: Vec<Var> = v

@@ -7,7 +7,7 @@
 //! n_m = max(1, neighbours whose input features sum to > 0). Influences depend on geometry only,
 //! so they are constants of the tape.
 
-use super::layers::{free, GroupNorm, Unary, LEAKY_SLOPE};
+use super::layers::{free, GroupNorm, Unary};
 use super::weights::{BufferId, Builder, Weights};
 use autodiff::{Error, ParamId, Tape, Tensor, Var};
 use rayon::prelude::*;
@@ -263,8 +263,6 @@ impl KpResidualBlock {
         let r1 = self.unary1.forward(tape, w, x)?;
         let r2 = self.conv.forward(tape, w, r1, nb)?;
         free(tape, &[r1]);
-        let r = self.unary2.forward(tape, w, r2)?;
-        free(tape, &[r2]);
         let pooled = if self.strided {
             tape.gather_max(x, &nb.table, nb.k)?
         } else {
@@ -276,11 +274,9 @@ impl KpResidualBlock {
         };
         // x itself is the caller's (a block output it keeps).
         let temporaries: Vec<Var> = [pooled, s].into_iter().filter(|&v| v != x).collect();
-        let y = tape.add(r, s)?;
-        free(tape, &[r]);
+        let out = self.unary2.forward_add_leaky(tape, w, r2, s)?;
+        free(tape, &[r2]);
         free(tape, &temporaries);
-        let out = tape.leaky_relu(y, LEAKY_SLOPE)?;
-        free(tape, &[y]);
         Ok(out)
     }
 }

@@ -196,6 +196,31 @@ impl GroupNorm {
         let (gw, gb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
         tape.group_norm_points_leaky_relu(x, self.groups, gw, gb, NORM_EPS, LEAKY_SLOPE)
     }
+
+    /// LeakyReLU([`GroupNorm::forward`] + `residual`), a residual block's tail, as one op.
+    pub fn forward_add_leaky(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        x: Var,
+        residual: Var,
+    ) -> Result<Var, Error> {
+        let (gw, gb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
+        tape.group_norm_add_leaky_relu(x, self.groups, gw, gb, NORM_EPS, residual, LEAKY_SLOPE)
+    }
+
+    /// LeakyReLU([`GroupNorm::forward_points`] + `residual`), as one op.
+    pub fn forward_points_add_leaky(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        x: Var,
+        residual: Var,
+    ) -> Result<Var, Error> {
+        let (gw, gb) = (tape.param(&w.params, self.w), tape.param(&w.params, self.b));
+        let slope = LEAKY_SLOPE;
+        tape.group_norm_points_add_leaky_relu(x, self.groups, gw, gb, NORM_EPS, residual, slope)
+    }
 }
 
 /// `conv` → `norm` → optional LeakyReLU (vision3d's ConvBlock: `name.conv.*`, `name.norm.*`).
@@ -232,6 +257,21 @@ impl ConvGn {
         free(tape, &[c]);
         Ok(y)
     }
+
+    /// `conv` → `norm` → + `residual` → LeakyReLU (the activation after the sum, whatever
+    /// `act` says), the norm, sum and activation as one op.
+    pub fn forward_add_leaky(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        x: Var,
+        residual: Var,
+    ) -> Result<Var, Error> {
+        let c = self.conv.forward(tape, w, x)?;
+        let y = self.norm.forward_add_leaky(tape, w, c, residual)?;
+        free(tape, &[c]);
+        Ok(y)
+    }
 }
 
 /// ResNet BasicBlock: 3×3 (stride s) → GN → LReLU → 3×3 → GN, plus the identity or, when
@@ -258,19 +298,15 @@ impl BasicBlock {
 
     pub fn forward(&self, tape: &mut Tape, w: &Weights, x: Var) -> Result<Var, Error> {
         let r1 = self.conv1.forward(tape, w, x)?;
-        let r = self.conv2.forward(tape, w, r1)?;
-        free(tape, &[r1]);
         let s = match &self.shortcut {
             Some(proj) => proj.forward(tape, w, x)?,
             None => x,
         };
-        let y = tape.add(r, s)?;
-        free(tape, &[r]);
+        let out = self.conv2.forward_add_leaky(tape, w, r1, s)?;
+        free(tape, &[r1]);
         if s != x {
             free(tape, &[s]);
         }
-        let out = tape.leaky_relu(y, LEAKY_SLOPE)?;
-        free(tape, &[y]);
         Ok(out)
     }
 }
@@ -300,6 +336,21 @@ impl Unary {
         } else {
             self.norm.forward_points(tape, w, y)?
         };
+        free(tape, &[y]);
+        Ok(n)
+    }
+
+    /// `mlp` → `norm` → + `residual` → LeakyReLU (whatever `act` says), the norm, sum and
+    /// activation as one op.
+    pub fn forward_add_leaky(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        x: Var,
+        residual: Var,
+    ) -> Result<Var, Error> {
+        let y = self.mlp.forward(tape, w, x)?;
+        let n = self.norm.forward_points_add_leaky(tape, w, y, residual)?;
         free(tape, &[y]);
         Ok(n)
     }

@@ -242,8 +242,8 @@ fn group_dims(
 }
 
 /// GroupNorm; sets are (sample, group) for NCHW, (group) over all points for point sets.
-/// GroupNorm, followed by LeakyReLU(`slope`) when one is given (applied as each value is
-/// written).
+/// GroupNorm, plus `residual` (x's shape) and then LeakyReLU(`slope`) when given (applied as
+/// each value is written).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn group_norm(
     x: &Tensor,
@@ -254,9 +254,17 @@ pub(crate) fn group_norm(
     layout: GroupLayout,
     op: &'static str,
     slope: Option<f32>,
+    residual: Option<&Tensor>,
 ) -> Result<Normed, Error> {
     let (n, c, p) = group_dims(x, groups, layout, op)?;
     check_affine(op, x, c, w, b)?;
+    if let Some(r) = residual.filter(|r| r.shape() != x.shape()) {
+        return Err(Error::Shape {
+            op,
+            detail: format!("residual {:?} for x {:?}: must match", r.shape(), x.shape()),
+        });
+    }
+    let residual = residual.map(Tensor::data);
     let cpg = c / groups;
     let (wd, bd) = (w.data(), b.data());
     let mut y = crate::pool::filled(x.numel(), 0.0);
@@ -282,11 +290,18 @@ pub(crate) fn group_norm(
                             bd[c0 + ci] - *mean * *rstd * wd[c0 + ci],
                         );
                         let pairs = d.iter_mut().zip(s);
-                        match slope {
-                            None => pairs.for_each(|(d, &s)| *d = s * scale + shift),
-                            Some(a) => {
+                        let at = set * block + ci * p;
+                        match (slope, residual.map(|r| &r[at..at + s.len()])) {
+                            (None, None) => pairs.for_each(|(d, &s)| *d = s * scale + shift),
+                            (None, Some(r)) => {
+                                (pairs.zip(r)).for_each(|((d, &s), &r)| *d = s * scale + shift + r)
+                            }
+                            (Some(a), None) => {
                                 pairs.for_each(|(d, &s)| *d = leaky_relu(s * scale + shift, a))
                             }
+                            (Some(a), Some(r)) => (pairs.zip(r)).for_each(|((d, &s), &r)| {
+                                *d = leaky_relu(s * scale + shift + r, a)
+                            }),
                         }
                     }
                 });
@@ -318,12 +333,19 @@ pub(crate) fn group_norm(
                 .collect();
             per_rows(&mut y, c, |first, d| {
                 for (r, dst) in d.chunks_mut(c).enumerate() {
-                    let src = &xd[(first + r) * c..(first + r + 1) * c];
-                    let terms = dst.iter_mut().zip(src).zip(&scale).zip(&shift);
-                    match slope {
-                        None => terms.for_each(|(((d, &v), &a), &b)| *d = v * a + b),
-                        Some(s) => {
+                    let row = (first + r) * c..(first + r + 1) * c;
+                    let terms = dst.iter_mut().zip(&xd[row.clone()]).zip(&scale).zip(&shift);
+                    match (slope, residual.map(|res| &res[row])) {
+                        (None, None) => terms.for_each(|(((d, &v), &a), &b)| *d = v * a + b),
+                        (None, Some(res)) => (terms.zip(res))
+                            .for_each(|((((d, &v), &a), &b), &r)| *d = v * a + b + r),
+                        (Some(s), None) => {
                             terms.for_each(|(((d, &v), &a), &b)| *d = leaky_relu(v * a + b, s))
+                        }
+                        (Some(s), Some(res)) => {
+                            (terms.zip(res)).for_each(|((((d, &v), &a), &b), &r)| {
+                                *d = leaky_relu(v * a + b + r, s)
+                            })
                         }
                     }
                 }
@@ -331,6 +353,14 @@ pub(crate) fn group_norm(
         }
     }
     Ok((Tensor::from_parts(x.shape().to_vec(), y), means, rstds))
+}
+
+/// The gradient through LeakyReLU(`slope`) from its output `y` (for a slope ≥ 0, y > 0
+/// exactly where the input was).
+pub(crate) fn leaky_relu_backward(g: &Tensor, y: &Tensor, slope: f32) -> Tensor {
+    super::elementwise::zip_map(g.shape(), g.data(), y.data(), |g, y| {
+        leaky_relu_grad(g, y, slope)
+    })
 }
 
 /// Gradients (dx, dw, db) of GroupNorm; with `leaky` = (slope, the op's output), of GroupNorm
@@ -412,11 +442,7 @@ pub(crate) fn group_norm_backward(
         }
         GroupLayout::Points => {
             // Through the activation first (both passes below read g).
-            let through = leaky.map(|(a, y)| {
-                super::elementwise::zip_map(g.shape(), g.data(), y.data(), |g, y| {
-                    leaky_relu_grad(g, y, a)
-                })
-            });
+            let through = leaky.map(|(a, y)| leaky_relu_backward(g, y, a));
             let gd = through.as_ref().unwrap_or(g).data();
             let (xd, rows) = (x.data(), p);
             // The group statistics spread to one value per channel, so the row loops below run
@@ -553,8 +579,18 @@ mod tests {
         let x = Tensor::new(&[n, c, p], rng.uniform_vec(n * c * p, -2.0, 3.0)).unwrap();
         let w = Tensor::new(&[c], rng.uniform_vec(c, 0.5, 1.5)).unwrap();
         let b = Tensor::new(&[c], rng.uniform_vec(c, -1.0, 1.0)).unwrap();
-        let (y, _, _) =
-            group_norm(&x, groups, &w, &b, 1e-5, GroupLayout::Nchw, "gn", None).unwrap();
+        let (y, _, _) = group_norm(
+            &x,
+            groups,
+            &w,
+            &b,
+            1e-5,
+            GroupLayout::Nchw,
+            "gn",
+            None,
+            None,
+        )
+        .unwrap();
         let sets: Vec<Vec<usize>> = (0..n * groups)
             .map(|s| (s * 2 * p..(s + 1) * 2 * p).collect())
             .collect();
@@ -564,8 +600,18 @@ mod tests {
         }
         // Points: [N=7, C=6], 3 groups over all points.
         let xp = Tensor::new(&[7, c], rng.uniform_vec(7 * c, -2.0, 3.0)).unwrap();
-        let (y, _, _) =
-            group_norm(&xp, groups, &w, &b, 1e-5, GroupLayout::Points, "gnp", None).unwrap();
+        let (y, _, _) = group_norm(
+            &xp,
+            groups,
+            &w,
+            &b,
+            1e-5,
+            GroupLayout::Points,
+            "gnp",
+            None,
+            None,
+        )
+        .unwrap();
         let sets: Vec<Vec<usize>> = (0..groups)
             .map(|g| (0..7 * c).filter(|i| (i % c) / 2 == g).collect())
             .collect();
@@ -573,7 +619,7 @@ mod tests {
         for (a, e) in y.data().iter().zip(&want) {
             assert!((a - e).abs() < 1e-5, "{a} vs {e}");
         }
-        assert!(group_norm(&xp, 4, &w, &b, 1e-5, GroupLayout::Points, "gnp", None).is_err());
+        assert!(group_norm(&xp, 4, &w, &b, 1e-5, GroupLayout::Points, "gnp", None, None).is_err());
         assert!(group_norm(
             &xp,
             3,
@@ -582,6 +628,7 @@ mod tests {
             1e-5,
             GroupLayout::Points,
             "gnp",
+            None,
             None
         )
         .is_err());
@@ -605,10 +652,10 @@ mod tests {
             let w = Tensor::new(&[c], rng.uniform_vec(c, 0.5, 1.5)).unwrap();
             let b = Tensor::new(&[c], rng.uniform_vec(c, -1.0, 1.0)).unwrap();
             let (pre, mean, rstd) =
-                group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", None).unwrap();
+                group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", None, None).unwrap();
             for slope in [0.1, 0.0] {
                 let (y, m2, r2) =
-                    group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", Some(slope)).unwrap();
+                    group_norm(&x, groups, &w, &b, 1e-5, layout, "gn", Some(slope), None).unwrap();
                 let want: Vec<f32> = pre.data().iter().map(|&v| leaky_relu(v, slope)).collect();
                 assert_eq!(y.data(), &want[..], "{layout:?} forward");
                 assert_eq!((&m2, &r2), (&mean, &rstd));
@@ -638,6 +685,76 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// GroupNorm with the residual and LeakyReLU fused gives the bits of GroupNorm, the sum and
+    /// the activation as three tape ops: the output and the gradients of x, w, b and the
+    /// residual, on both layouts, for a slope > 0 and for 0; a residual of another shape is
+    /// refused.
+    #[test]
+    fn fused_residual_equals_the_three_ops_bit_for_bit() {
+        use crate::{ParamStore, Tape};
+        let mut rng = SplitMix64::new(10);
+        for shape in [vec![2, 32, 40, 50], vec![3000, 32]] {
+            let points = shape.len() == 2;
+            let numel: usize = shape.iter().product();
+            let mut values = |len, lo, hi| rng.uniform_vec(len, lo, hi);
+            let x = Tensor::new(&shape, values(numel, -2.0, 3.0)).unwrap();
+            let r = Tensor::new(&shape, values(numel, -1.5, 1.5)).unwrap();
+            let g = Tensor::new(&shape, values(numel, -1.0, 1.0)).unwrap();
+            let w = Tensor::new(&[32], values(32, 0.5, 1.5)).unwrap();
+            let b = Tensor::new(&[32], values(32, -1.0, 1.0)).unwrap();
+            for slope in [0.1, 0.0] {
+                let run = |fused: bool| {
+                    let mut tape = Tape::new();
+                    let [xv, rv, wv, bv] = [&x, &r, &w, &b].map(|t| tape.input(t.clone()));
+                    let y = match (fused, points) {
+                        (true, false) => {
+                            tape.group_norm_add_leaky_relu(xv, 8, wv, bv, 1e-5, rv, slope)
+                        }
+                        (true, true) => {
+                            tape.group_norm_points_add_leaky_relu(xv, 8, wv, bv, 1e-5, rv, slope)
+                        }
+                        (false, _) => {
+                            let n = if points {
+                                tape.group_norm_points(xv, 8, wv, bv, 1e-5)
+                            } else {
+                                tape.group_norm(xv, 8, wv, bv, 1e-5)
+                            };
+                            let s = tape.add(n.unwrap(), rv).unwrap();
+                            tape.leaky_relu(s, slope)
+                        }
+                    }
+                    .unwrap();
+                    let y_val = tape.value(y).clone();
+                    let grads = tape
+                        .backward_with(y, g.clone(), &mut ParamStore::new())
+                        .unwrap();
+                    let grad = |v| grads.wrt(v).expect("a gradient").data().to_vec();
+                    (y_val, [grad(xv), grad(wv), grad(bv), grad(rv)])
+                };
+                let (want_y, want) = run(false);
+                let (got_y, got) = run(true);
+                assert_eq!(
+                    got_y.data(),
+                    want_y.data(),
+                    "{shape:?} forward, slope {slope}"
+                );
+                let names = ["x", "w", "b", "residual"];
+                for (name, (got, want)) in names.iter().zip(got.iter().zip(&want)) {
+                    assert_eq!(got, want, "{shape:?} gradient of {name}, slope {slope}");
+                }
+            }
+        }
+        let mut tape = Tape::new();
+        let x = tape.input(Tensor::full(&[2, 32, 4, 5], 1.0));
+        let [w, b] = [(); 2].map(|_| tape.input(Tensor::full(&[32], 1.0)));
+        let short = tape.input(Tensor::zeros(&[2, 32, 4, 4]));
+        let err = tape.group_norm_add_leaky_relu(x, 8, w, b, 1e-5, short, 0.1);
+        assert!(err
+            .unwrap_err()
+            .to_string()
+            .contains("residual [2, 32, 4, 4]"));
     }
 
     #[test]
