@@ -776,7 +776,9 @@ pub fn conv2d(x: &Tensor, w: &Tensor, b: Option<&Tensor>, cfg: Conv2d) -> Result
         return Ok(Tensor::from_parts(shape, pointwise(x, w, b, &g)));
     }
     let (ohw, chw) = (g.oh * g.ow, g.c * g.h * g.w);
-    let mut out = crate::pool::filled(g.n * g.o * ohw, 0.0);
+    // Every block's columns are written: the bias, then the product added, or the product
+    // alone replacing them (the depth C·kh·kw is never empty).
+    let mut out = crate::pool::overwritten(g.n * g.o * ohw);
     let wv = view(w.data(), g.o, g.ckk(), false);
     // Split the output into one column block per job (disjoint faer views of each sample).
     let mut jobs = Vec::new();

@@ -478,7 +478,13 @@ fn linear_dims(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<(usize, usi
 /// `x · wᵀ + b` over the last axis of x.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor, Error> {
     let (rows, inp, outf) = linear_dims(x, w, b)?;
-    let mut out = crate::pool::filled(rows * outf, 0.0);
+    // The bias rows or a product that replaces dst write every element, unless there is
+    // neither a bias nor any depth.
+    let mut out = if b.is_some() || inp > 0 {
+        crate::pool::overwritten(rows * outf)
+    } else {
+        crate::pool::filled(rows * outf, 0.0)
+    };
     if let Some(b) = b {
         for row in out.chunks_mut(outf.max(1)) {
             row.copy_from_slice(b.data());
@@ -507,7 +513,12 @@ pub(crate) fn linear_backward(
     let rows = x.numel() / inp.max(1);
     let gv = view(g.data(), rows, outf, false);
     let dx = need[0].then(|| {
-        let mut d = crate::pool::filled(x.numel(), 0.0);
+        // A product that replaces dst writes every element, unless its depth is empty.
+        let mut d = if outf > 0 {
+            crate::pool::overwritten(x.numel())
+        } else {
+            crate::pool::filled(x.numel(), 0.0)
+        };
         gemm(
             MatMut::from_row_major_slice_mut(&mut d, rows, inp),
             false,

@@ -267,7 +267,8 @@ pub(crate) fn group_norm(
     let residual = residual.map(Tensor::data);
     let cpg = c / groups;
     let (wd, bd) = (w.data(), b.data());
-    let mut y = crate::pool::filled(x.numel(), 0.0);
+    // Every element is written below (each set's block, or each block of point rows).
+    let mut y = crate::pool::overwritten(x.numel());
     let (mut means, mut rstds) = (vec![0.0; n * groups], vec![0.0; n * groups]);
     match layout {
         GroupLayout::Nchw => {
@@ -380,7 +381,8 @@ pub(crate) fn group_norm_backward(
     let cpg = c / groups;
     let wd = w.data();
     let count = (cpg * p) as f64;
-    let mut dx = crate::pool::filled(x.numel(), 0.0);
+    // Every element is written below, as in the forward.
+    let mut dx = crate::pool::overwritten(x.numel());
     let (mut dw, mut db) = (vec![0.0f64; c], vec![0.0f64; c]);
     match layout {
         GroupLayout::Nchw => {
