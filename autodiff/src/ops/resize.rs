@@ -42,7 +42,8 @@ fn dims(
 pub(crate) fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor, Error> {
     let (planes, h, w) = dims(x.shape(), out_h, out_w, "resize_bilinear")?;
     let (ty, tx) = (taps(h, out_h), taps(w, out_w));
-    let mut out = crate::pool::filled(planes * out_h * out_w, 0.0);
+    // Every output pixel of every plane is written below.
+    let mut out = crate::pool::overwritten(planes * out_h * out_w);
     out.par_chunks_mut(out_h * out_w)
         .zip(x.data().par_chunks(h * w))
         .for_each(|(dst, src)| {
