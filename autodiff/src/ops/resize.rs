@@ -39,6 +39,10 @@ fn dims(
     Ok((x[0] * x[1], x[2], x[3]))
 }
 
+/// Separably: each source row is interpolated along x once (`rows`, one per source row),
+/// then each output row is the blend of its two rows along y, a contiguous loop. The same
+/// expressions as the four-tap formula per pixel, so the same bits, with the x taps computed
+/// per source row instead of twice per output row (docs/performance.md).
 pub(crate) fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<Tensor, Error> {
     let (planes, h, w) = dims(x.shape(), out_h, out_w, "resize_bilinear")?;
     let (ty, tx) = (taps(h, out_h), taps(w, out_w));
@@ -46,13 +50,18 @@ pub(crate) fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<
     let mut out = crate::pool::overwritten(planes * out_h * out_w);
     out.par_chunks_mut(out_h * out_w)
         .zip(x.data().par_chunks(h * w))
-        .for_each(|(dst, src)| {
-            for (oy, &(y0, y1, wy)) in ty.iter().enumerate() {
-                let (r0, r1) = (&src[y0 * w..(y0 + 1) * w], &src[y1 * w..(y1 + 1) * w]);
-                for (ox, &(x0, x1, wx)) in tx.iter().enumerate() {
-                    let top = (1.0 - wx) * r0[x0] + wx * r0[x1];
-                    let bottom = (1.0 - wx) * r1[x0] + wx * r1[x1];
-                    dst[oy * out_w + ox] = (1.0 - wy) * top + wy * bottom;
+        .for_each_init(Vec::new, |rows, (dst, src)| {
+            rows.clear();
+            for r in src.chunks_exact(w) {
+                rows.extend(
+                    tx.iter()
+                        .map(|&(x0, x1, wx)| (1.0 - wx) * r[x0] + wx * r[x1]),
+                );
+            }
+            for (d, &(y0, y1, wy)) in dst.chunks_exact_mut(out_w).zip(&ty) {
+                let (top, bottom) = (&rows[y0 * out_w..][..out_w], &rows[y1 * out_w..][..out_w]);
+                for ((d, &t), &b) in d.iter_mut().zip(top).zip(bottom) {
+                    *d = (1.0 - wy) * t + wy * b;
                 }
             }
         });
@@ -60,7 +69,8 @@ pub(crate) fn resize_bilinear(x: &Tensor, out_h: usize, out_w: usize) -> Result<
     Ok(Tensor::from_parts(vec![s[0], s[1], out_h, out_w], out))
 }
 
-/// Adjoint: every output gradient is spread onto its four taps with the same weights.
+/// Adjoint, separably as the forward: each output row's gradient is spread onto its two
+/// source rows along y (contiguous), then each of those rows onto its x taps.
 pub(crate) fn resize_bilinear_backward(g: &Tensor, in_shape: &[usize]) -> Tensor {
     let (out_h, out_w) = (g.shape()[2], g.shape()[3]);
     let (planes, h, w) =
@@ -69,14 +79,21 @@ pub(crate) fn resize_bilinear_backward(g: &Tensor, in_shape: &[usize]) -> Tensor
     let mut dx = crate::pool::filled(planes * h * w, 0.0);
     dx.par_chunks_mut(h * w)
         .zip(g.data().par_chunks(out_h * out_w))
-        .for_each(|(dst, src)| {
-            for (oy, &(y0, y1, wy)) in ty.iter().enumerate() {
-                for (ox, &(x0, x1, wx)) in tx.iter().enumerate() {
-                    let v = src[oy * out_w + ox];
-                    dst[y0 * w + x0] += (1.0 - wy) * (1.0 - wx) * v;
-                    dst[y0 * w + x1] += (1.0 - wy) * wx * v;
-                    dst[y1 * w + x0] += wy * (1.0 - wx) * v;
-                    dst[y1 * w + x1] += wy * wx * v;
+        .for_each_init(Vec::new, |rows, (dst, src)| {
+            rows.clear();
+            rows.resize(h * out_w, 0.0);
+            for (gr, &(y0, y1, wy)) in src.chunks_exact(out_w).zip(&ty) {
+                let top = &mut rows[y0 * out_w..][..out_w];
+                top.iter_mut()
+                    .zip(gr)
+                    .for_each(|(t, &v)| *t += (1.0 - wy) * v);
+                let bottom = &mut rows[y1 * out_w..][..out_w];
+                bottom.iter_mut().zip(gr).for_each(|(b, &v)| *b += wy * v);
+            }
+            for (d, r) in dst.chunks_exact_mut(w).zip(rows.chunks_exact(out_w)) {
+                for (&(x0, x1, wx), &v) in tx.iter().zip(r) {
+                    d[x0] += (1.0 - wx) * v;
+                    d[x1] += wx * v;
                 }
             }
         });
@@ -97,5 +114,49 @@ mod tests {
         let x = Tensor::new(&[1, 1, 1, 5], vec![1., 2., 3., 4., 5.]).unwrap();
         assert_eq!(resize_bilinear(&x, 1, 3).unwrap().data(), &[1., 3., 5.]);
         assert!(resize_bilinear(&Tensor::zeros(&[1, 2, 2]), 3, 3).is_err());
+    }
+
+    /// The separable forward against the four-tap formula per output pixel, bit for bit, and
+    /// its adjoint against the per-pixel scatter of the same weights, up and down in each
+    /// axis, with several planes.
+    #[test]
+    fn separable_passes_equal_the_four_tap_formula() {
+        let mut rng = crate::rng::SplitMix64::new(3);
+        for (h, w, oh, ow) in [
+            (5, 7, 11, 13),
+            (12, 9, 5, 20),
+            (1, 6, 3, 1),
+            (30, 40, 24, 32),
+        ] {
+            let x = Tensor::uniform(&[2, 3, h, w], -1.0, 1.0, &mut rng);
+            let g = Tensor::uniform(&[2, 3, oh, ow], -1.0, 1.0, &mut rng);
+            let (ty, tx) = (taps(h, oh), taps(w, ow));
+            let (mut want, mut want_dx) = (Vec::new(), vec![0.0f64; 6 * h * w]);
+            for plane in 0..6 {
+                let src = &x.data()[plane * h * w..][..h * w];
+                for (oy, &(y0, y1, wy)) in ty.iter().enumerate() {
+                    for (ox, &(x0, x1, wx)) in tx.iter().enumerate() {
+                        let top = (1.0 - wx) * src[y0 * w + x0] + wx * src[y0 * w + x1];
+                        let bottom = (1.0 - wx) * src[y1 * w + x0] + wx * src[y1 * w + x1];
+                        want.push((1.0 - wy) * top + wy * bottom);
+                        let v = g.data()[(plane * oh + oy) * ow + ox] as f64;
+                        let (wy, wx) = (wy as f64, wx as f64);
+                        let at = |y: usize, x: usize| plane * h * w + y * w + x;
+                        want_dx[at(y0, x0)] += (1.0 - wy) * (1.0 - wx) * v;
+                        want_dx[at(y0, x1)] += (1.0 - wy) * wx * v;
+                        want_dx[at(y1, x0)] += wy * (1.0 - wx) * v;
+                        want_dx[at(y1, x1)] += wy * wx * v;
+                    }
+                }
+            }
+            assert_eq!(resize_bilinear(&x, oh, ow).unwrap().data(), &want[..]);
+            let dx = resize_bilinear_backward(&g, x.shape());
+            for (got, want) in dx.data().iter().zip(&want_dx) {
+                assert!(
+                    (*got as f64 - want).abs() <= 1e-5 * (1.0 + want.abs()),
+                    "{got} vs {want}"
+                );
+            }
+        }
     }
 }
