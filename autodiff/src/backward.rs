@@ -335,27 +335,26 @@ fn rule(op: Op, g: Tensor, need: impl Fn(Var) -> bool) -> Result<Vec<(Var, Tenso
             residual,
         } => {
             let leaky = leaky.as_ref().map(|(a, y)| (*a, y));
-            match (residual, leaky) {
-                // The residual's gradient is the activation's, which GroupNorm's backward then
-                // takes as its upstream.
-                (Some(r), Some((a, y))) => {
-                    let through = norm::leaky_relu_backward(&g, y, a);
-                    let [dx, dw, db] = norm::group_norm_backward(
-                        &x_val, &w_val, &through, groups, layout, &mean, &rstd, None,
-                    );
-                    give(x, Some(dx));
-                    give(w, Some(dw));
-                    give(b, Some(db));
-                    give(r, Some(through));
+            // With a residual, the gradient through the activation is both the residual's and
+            // GroupNorm's upstream.
+            let (upstream, leaky, to_residual) = match residual {
+                Some(r) => {
+                    let through = match leaky {
+                        Some((a, y)) => norm::leaky_relu_backward(&g, y, a),
+                        None => g,
+                    };
+                    (through.clone(), None, Some((r, through)))
                 }
-                (_, leaky) => {
-                    let [dx, dw, db] = norm::group_norm_backward(
-                        &x_val, &w_val, &g, groups, layout, &mean, &rstd, leaky,
-                    );
-                    give(x, Some(dx));
-                    give(w, Some(dw));
-                    give(b, Some(db));
-                }
+                None => (g, leaky, None),
+            };
+            let [dx, dw, db] = norm::group_norm_backward(
+                &x_val, &w_val, &upstream, groups, layout, &mean, &rstd, leaky,
+            );
+            give(x, Some(dx));
+            give(w, Some(dw));
+            give(b, Some(db));
+            if let Some((r, through)) = to_residual {
+                give(r, Some(through));
             }
         }
 
