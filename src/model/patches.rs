@@ -504,6 +504,7 @@ fn sphere(members: impl Iterator<Item = ([f32; 3], bool)> + Clone) -> Option<Sph
 /// the *first* nearest member, and an invalid member is never counted. This drops all but one
 /// of the pixels without depth (all at the origin) and all but one point-patch padding column
 /// (all at [`SENTINEL`]), which is most of the search for sparse patches, and changes no result.
+#[derive(Default)]
 struct Members {
     x: Vec<f32>,
     y: Vec<f32>,
@@ -557,17 +558,17 @@ impl Members {
         sphere((0..self.len()).map(|i| (self.point(i), self.valid[i])))
     }
 
-    /// Axis-aligned bounds (min, max) of the valid members.
-    fn bounds(&self) -> Option<([f32; 3], [f32; 3])> {
+    /// The bounding box of the valid members (None without any).
+    fn bounds(&self) -> Option<BoundingBox> {
         (0..self.len())
             .filter(|&i| self.valid[i])
             .fold(None, |b, i| {
                 let p = self.point(i);
-                let (lo, hi) = b.unwrap_or((p, p));
-                Some((
-                    std::array::from_fn(|a| lo[a].min(p[a])),
-                    std::array::from_fn(|a| hi[a].max(p[a])),
-                ))
+                let b = b.unwrap_or(BoundingBox { lo: p, hi: p });
+                Some(BoundingBox {
+                    lo: std::array::from_fn(|a| b.lo[a].min(p[a])),
+                    hi: std::array::from_fn(|a| b.hi[a].max(p[a])),
+                })
             })
     }
 
@@ -580,25 +581,63 @@ impl Members {
             .sqrt()
     }
 
-    /// Whether a valid member lies within squared distance `reach2` of the box `bounds`.
-    fn any_near(&self, bounds: &([f32; 3], [f32; 3]), reach2: f32) -> bool {
-        let (lo, hi) = bounds;
-        (0..self.len()).any(|i| {
-            let p = self.point(i);
-            let gap: [f32; 3] = std::array::from_fn(|a| (lo[a] - p[a]).max(p[a] - hi[a]).max(0.0));
-            self.valid[i] && sq_norm(&gap) < reach2
-        })
+    /// The members (valid or not, order kept) within squared distance `reach2` of `bounds`: the
+    /// only ones that can be, or block, an overlap with a patch whose valid members lie in that
+    /// box (see [`patch_overlaps`]).
+    fn near(&self, bounds: &BoundingBox, reach2: f32) -> Members {
+        // Branch-free over the members so that it vectorises; then the kept ones are copied.
+        let keep: Vec<bool> = (0..self.len())
+            .map(|i| bounds.gap2(&self.point(i)) < reach2)
+            .collect();
+        let mut m = Members::default();
+        for (i, _) in keep.iter().enumerate().filter(|(_, &k)| k) {
+            m.x.push(self.x[i]);
+            m.y.push(self.y[i]);
+            m.z.push(self.z[i]);
+            m.sq.push(self.sq[i]);
+            m.row.push(self.row[i]);
+            m.col.push(self.col[i]);
+            m.valid.push(self.valid[i]);
+            m.valid_count += self.valid[i] as usize;
+        }
+        m
     }
 }
 
-/// The squared reach of the exact pre-test of a candidate pair. A pixel x can only be
-/// overlapped if d̂ = `pair_d2`(x, y) < radius_3d² (up to the sqrt's rounding, 2u) for some valid
-/// point y; d̂ errs from the true ‖x − y‖² by at most ~5u·(‖x‖ + ‖y‖)² (u = 2⁻²⁴: three roundings
+/// An axis-aligned box in 3D.
+#[derive(Debug, Clone, Copy)]
+struct BoundingBox {
+    lo: [f32; 3],
+    hi: [f32; 3],
+}
+
+impl BoundingBox {
+    /// Squared distance from `p` to the box (0 inside).
+    fn gap2(&self, p: &[f32; 3]) -> f32 {
+        let gap: [f32; 3] =
+            std::array::from_fn(|a| (self.lo[a] - p[a]).max(p[a] - self.hi[a]).max(0.0));
+        sq_norm(&gap)
+    }
+
+    /// Squared distance between the two boxes (0 when they meet).
+    fn gap2_box(&self, other: &BoundingBox) -> f32 {
+        let gap: [f32; 3] = std::array::from_fn(|a| {
+            (self.lo[a] - other.hi[a])
+                .max(other.lo[a] - self.hi[a])
+                .max(0.0)
+        });
+        sq_norm(&gap)
+    }
+}
+
+/// The squared reach of the exact pre-tests of a candidate pair. A pixel x can only be
+/// overlapped, or be the nearest pixel of an overlapped point y, if d̂ = `pair_d2`(x, y) <
+/// radius_3d² (up to the sqrt's rounding, 2u) for a valid y (and the other way round); d̂ errs from the true ‖x − y‖² by at most ~5u·(‖x‖ + ‖y‖)² (u = 2⁻²⁴: three roundings
 /// in each of ‖x‖², ⟨x, y⟩, ‖y‖², one in each of the two sums), so the true distance, and with
 /// it the distance to the point patch's bounding box, is below √(radius_3d²(1 + 2u) + 8u·B) with
 /// B = (2·`max_norm` + radius_3d)² ≥ (‖x‖ + ‖y‖)²; the last factor covers the rounding of the
 /// f32 box distance itself. `max_norm` bounds ‖x‖ over the valid pixels and ‖y‖ over the valid
-/// points.
+/// points (invalid pixels sit at the origin; padding, at the sentinel, is never that close).
 fn pre_test_reach2(radius_3d: f32, max_norm: f32) -> f32 {
     let u = f32::EPSILON / 2.0;
     let b = (2.0 * max_norm + radius_3d).powi(2);
@@ -611,10 +650,9 @@ fn pre_test_reach2(radius_3d: f32, max_norm: f32) -> f32 {
 /// overlapped when both ends are valid, the 3D distance is < radius_3d and the pixel distance
 /// < radius_2d. Returns (overlapped pixels, overlapped points).
 fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, usize) {
-    let kp = pcd.len();
-    let mut column_best = vec![f32::INFINITY; kp];
-    let mut column_arg = vec![0u32; kp];
-    let mut row = vec![0f32; kp];
+    if img.len() == 0 || pcd.len() == 0 {
+        return (0, 0);
+    }
     let close = |i: usize, j: usize, d2: f32| {
         let (dr, dc) = (img.row[i] - pcd.row[j], img.col[i] - pcd.col[j]);
         img.valid[i]
@@ -622,14 +660,48 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
             && d2.sqrt() < radii.radius_3d
             && (dr * dr + dc * dc).sqrt() < radii.radius_2d
     };
-    let mut overlapped_pixels = 0;
-    // Every loop below is branch-free over j so that it vectorises; the values are those of
-    // `pair_d2`, element-wise in the same order.
-    for i in 0..img.len() {
-        let (x, sx) = (img.point(i), img.sq[i]);
+    // The longer side runs in the inner, vectorised loop; either way round the distances are
+    // `pair_d2` with the pixel first, and both look-ups keep their first index on ties.
+    let (pixel_nearest, point_nearest) = if img.len() > pcd.len() {
+        let (points, pixels) = nearest_both_ways(pcd, img, |sp, dot, sx| sx - 2.0 * dot + sp);
+        (pixels, points)
+    } else {
+        nearest_both_ways(img, pcd, |sx, dot, sp| sx - 2.0 * dot + sp)
+    };
+    let overlapped_pixels = (0..img.len())
+        .filter(|&i| {
+            let (j, d2) = pixel_nearest[i];
+            close(i, j as usize, d2)
+        })
+        .count();
+    let overlapped_points = (0..pcd.len())
+        .filter(|&j| {
+            let (i, d2) = point_nearest[j];
+            close(i as usize, j, d2)
+        })
+        .count();
+    (overlapped_pixels, overlapped_points)
+}
+
+/// For every member of `outer` its nearest member of `inner` and the other way round, as
+/// (index, squared distance) with the first index on ties, the distance being
+/// max(`expanded`(‖outer‖², ⟨outer, inner⟩, ‖inner‖²), 0). Every loop is branch-free over the
+/// inner members so that it vectorises. Both sides are non-empty.
+fn nearest_both_ways(
+    outer: &Members,
+    inner: &Members,
+    expanded: impl Fn(f32, f32, f32) -> f32,
+) -> (Vec<(u32, f32)>, Vec<(u32, f32)>) {
+    let n = inner.len();
+    let mut column_best = vec![f32::INFINITY; n];
+    let mut column_arg = vec![0u32; n];
+    let mut row = vec![0f32; n];
+    let mut outer_nearest = Vec::with_capacity(outer.len());
+    for i in 0..outer.len() {
+        let (x, sx) = (outer.point(i), outer.sq[i]);
         for (j, r) in row.iter_mut().enumerate() {
-            let dot = x[0] * pcd.x[j] + x[1] * pcd.y[j] + x[2] * pcd.z[j];
-            *r = (sx - 2.0 * dot + pcd.sq[j]).max(0.0);
+            let dot = x[0] * inner.x[j] + x[1] * inner.y[j] + x[2] * inner.z[j];
+            *r = expanded(sx, dot, inner.sq[j]).max(0.0);
         }
         // Strict < keeps the first minimum of each column.
         for ((&d, best), arg) in row.iter().zip(&mut column_best).zip(&mut column_arg) {
@@ -637,28 +709,26 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
             *best = if closer { d } else { *best };
             *arg = if closer { i as u32 } else { *arg };
         }
-        if img.valid[i] {
-            let min = row.iter().copied().fold(f32::INFINITY, f32::min);
-            if let Some(j) = row.iter().position(|&d| d == min) {
-                overlapped_pixels += close(i, j, min) as usize;
-            }
-        }
+        let min = row.iter().copied().fold(f32::INFINITY, f32::min);
+        let first = row.iter().position(|&d| d == min).unwrap_or(0);
+        outer_nearest.push((first as u32, min));
     }
-    let overlapped_points = (0..kp)
-        .filter(|&j| pcd.valid[j] && close(column_arg[j] as usize, j, column_best[j]))
-        .count();
-    (overlapped_pixels, overlapped_points)
+    let inner_nearest = column_arg.into_iter().zip(column_best).collect();
+    (outer_nearest, inner_nearest)
 }
 
 /// The bilateral patch-pair overlaps of all three levels (§6.5), without the dense
 /// nodes × N₃ × members search: per level, the candidate pairs are the (image patch, point
 /// patch) pairs, both valid, whose centres are closer than R_img + R_pcd + radius_3d (expanded
-/// squared distance, then sqrt). A candidate then gets the nearest-member search only if some
-/// valid pixel lies within reach of the point patch's bounding box (`pre_test_reach2`, an
-/// O(members) test that rejects most candidates of the coarse levels). Neither filter drops a
-/// pair with overlap: a pixel is overlapped only with a valid point closer than radius_3d, which
-/// both tests keep (with a bound on float32 rounding); tests/model_matching.rs checks the result
-/// against the dense search over every pair of valid patches.
+/// squared distance, then sqrt). The nearest-member search of a candidate then runs only over
+/// the members within reach (`pre_test_reach2`) of the bounding box of the other side's valid
+/// members, and not at all when the two boxes are out of reach or no valid pixel is within it
+/// (most candidates of the coarse levels). No result changes: a pixel is overlapped only with a
+/// valid point closer than radius_3d, and a point only with a valid pixel, so every overlap's
+/// nearest member is kept, with every member tied with it; a member whose nearest member in the
+/// full search is out of reach is not overlapped, and its nearest in the kept ones is no
+/// closer. tests/model_matching.rs checks the result against the dense search over every pair
+/// of valid patches.
 ///
 /// `point_patches` is the partition of the level-0 cloud (§6.4) and `camera` those points moved
 /// by the transform and projected. Pairs with both ratios > 0 are returned level by level, and
@@ -737,7 +807,7 @@ pub fn patch_overlaps(
         .map(|(m, &valid)| valid.then(|| m.sphere()).flatten())
         .collect();
 
-    let point_bounds: Vec<Option<([f32; 3], [f32; 3])>> =
+    let point_bounds: Vec<Option<BoundingBox>> =
         point_members.iter().map(Members::bounds).collect();
     let point_norm = point_members
         .iter()
@@ -764,6 +834,8 @@ pub fn patch_overlaps(
             .collect();
         let image_spheres: Vec<Option<Sphere>> =
             image_members.par_iter().map(Members::sphere).collect();
+        let image_bounds: Vec<Option<BoundingBox>> =
+            image_members.par_iter().map(Members::bounds).collect();
         let candidates: Vec<(usize, usize)> = image_spheres
             .iter()
             .enumerate()
@@ -778,14 +850,17 @@ pub fn patch_overlaps(
         let found: Vec<PatchOverlap> = candidates
             .par_iter()
             .filter_map(|&(i, j)| {
-                let (img, pcd) = (&image_members[i], &point_members[j]);
-                // Most candidates of the coarse levels have no valid pixel near the point
-                // patch at all: an O(members) test instead of the O(members × K_p) search.
-                let bounds = point_bounds[j].as_ref()?;
-                if !img.any_near(bounds, reach2) {
+                let (ib, pb) = (image_bounds[i].as_ref()?, point_bounds[j].as_ref()?);
+                if ib.gap2_box(pb) >= reach2 {
                     return None;
                 }
-                let (ov_img, ov_pcd) = pair_overlap(img, pcd, radii);
+                let img = image_members[i].near(pb, reach2);
+                if img.valid_count == 0 {
+                    return None;
+                }
+                let pcd = point_members[j].near(ib, reach2);
+                let (ov_img, ov_pcd) = pair_overlap(&img, &pcd, radii);
+                let (img, pcd) = (&image_members[i], &point_members[j]);
                 let ratio_image = ov_img as f32 / img.valid_count as f32;
                 let ratio_points = ov_pcd as f32 / pcd.valid_count as f32;
                 (ratio_image > 0.0 && ratio_points > 0.0).then_some(PatchOverlap {
@@ -898,5 +973,47 @@ mod tests {
             project_points(&[], &t, [1.0; 4]),
             Err(PatchError::BadTransform(_))
         ));
+    }
+
+    /// Seeded members on a coarse lattice, so that many distances tie exactly.
+    fn lattice_members(rng: &mut crate::rng::SplitMix64, n: usize) -> Members {
+        Members::new((0..n).map(|_| {
+            let p = [0, 1, 2].map(|_| (rng.next_u64() % 4) as f32 * 0.25);
+            let pixel = [(rng.next_u64() % 8) as f32, (rng.next_u64() % 8) as f32];
+            (p, pixel, rng.next_u64() % 5 != 0)
+        }))
+    }
+
+    #[test]
+    fn nearest_both_ways_is_the_brute_force_either_way_round() {
+        let mut rng = crate::rng::SplitMix64::new(41);
+        for (na, nb) in [(1, 1), (3, 40), (40, 3), (17, 17), (100, 9)] {
+            let (a, b) = (lattice_members(&mut rng, na), lattice_members(&mut rng, nb));
+            let d = |i: usize, j: usize| pair_d2(a.sq[i], &a.point(i), b.sq[j], &b.point(j));
+            // First index of the minimum, by strict < in index order.
+            let first_min = |n: usize, f: &dyn Fn(usize) -> f32| {
+                (0..n).fold((0u32, f32::INFINITY), |best, k| {
+                    if f(k) < best.1 {
+                        (k as u32, f(k))
+                    } else {
+                        best
+                    }
+                })
+            };
+            let a_nearest: Vec<_> = (0..a.len())
+                .map(|i| first_min(b.len(), &|j| d(i, j)))
+                .collect();
+            let b_nearest: Vec<_> = (0..b.len())
+                .map(|j| first_min(a.len(), &|i| d(i, j)))
+                .collect();
+            let forward = nearest_both_ways(&a, &b, |sa, dot, sb| sa - 2.0 * dot + sb);
+            let swapped = nearest_both_ways(&b, &a, |sb, dot, sa| sa - 2.0 * dot + sb);
+            assert_eq!(
+                forward,
+                (a_nearest.clone(), b_nearest.clone()),
+                "{na} × {nb}"
+            );
+            assert_eq!(swapped, (b_nearest, a_nearest), "{na} × {nb} swapped");
+        }
     }
 }
