@@ -683,6 +683,9 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
     (overlapped_pixels, overlapped_points)
 }
 
+/// A member's nearest member on the other side: (index, squared distance).
+type Nearest = (u32, f32);
+
 /// For every member of `outer` its nearest member of `inner` and the other way round, as
 /// (index, squared distance) with the first index on ties, the distance being
 /// max(`expanded`(‖outer‖², ⟨outer, inner⟩, ‖inner‖²), 0). Every loop is branch-free over the
@@ -691,7 +694,7 @@ fn nearest_both_ways(
     outer: &Members,
     inner: &Members,
     expanded: impl Fn(f32, f32, f32) -> f32,
-) -> (Vec<(u32, f32)>, Vec<(u32, f32)>) {
+) -> (Vec<Nearest>, Vec<Nearest>) {
     let n = inner.len();
     let mut column_best = vec![f32::INFINITY; n];
     let mut column_arg = vec![0u32; n];
