@@ -512,31 +512,44 @@ pub(crate) fn linear_backward(
     let (outf, inp) = (w.shape()[0], w.shape()[1]);
     let rows = x.numel() / inp.max(1);
     let gv = view(g.data(), rows, outf, false);
-    let dx = need[0].then(|| {
-        // A product that replaces dst writes every element, unless its depth is empty.
-        let mut d = if outf > 0 {
-            crate::pool::overwritten(x.numel())
-        } else {
-            crate::pool::filled(x.numel(), 0.0)
-        };
-        gemm(
-            MatMut::from_row_major_slice_mut(&mut d, rows, inp),
-            false,
-            gv,
-            view(w.data(), outf, inp, false),
-        );
-        Tensor::from_parts(x.shape().to_vec(), d)
-    });
-    let dw = need[1].then(|| {
-        let mut d = crate::pool::filled(w.numel(), 0.0);
-        gemm(
-            MatMut::from_row_major_slice_mut(&mut d, outf, inp),
-            false,
-            view(g.data(), rows, outf, true),
-            view(x.data(), rows, inp, false),
-        );
-        Tensor::from_parts(w.shape().to_vec(), d)
-    });
+    // Both products below PAR_MIN_MACS would run on one thread one after the other: side by
+    // side instead, one per thread.
+    let side_by_side =
+        need[0] && need[1] && rows * inp * outf < PAR_MIN_MACS && rayon::current_num_threads() > 1;
+    let dx = || {
+        need[0].then(|| {
+            // A product that replaces dst writes every element, unless its depth is empty.
+            let mut d = if outf > 0 {
+                crate::pool::overwritten(x.numel())
+            } else {
+                crate::pool::filled(x.numel(), 0.0)
+            };
+            gemm(
+                MatMut::from_row_major_slice_mut(&mut d, rows, inp),
+                false,
+                gv,
+                view(w.data(), outf, inp, false),
+            );
+            Tensor::from_parts(x.shape().to_vec(), d)
+        })
+    };
+    let dw = || {
+        need[1].then(|| {
+            let mut d = crate::pool::filled(w.numel(), 0.0);
+            gemm(
+                MatMut::from_row_major_slice_mut(&mut d, outf, inp),
+                false,
+                view(g.data(), rows, outf, true),
+                view(x.data(), rows, inp, false),
+            );
+            Tensor::from_parts(w.shape().to_vec(), d)
+        })
+    };
+    let (dx, dw) = if side_by_side {
+        rayon::join(dx, dw)
+    } else {
+        (dx(), dw())
+    };
     // Column sums of G, as the adjoint of broadcasting b over the rows.
     let db = need[2].then(|| crate::ops::elementwise::sum_to(&g.view_as(&[rows, outf]), &[outf]));
     (dx, dw, db)
