@@ -382,6 +382,9 @@ fn rule(op: Op, g: Tensor, need: impl Fn(Var) -> bool) -> Result<Vec<(Var, Tenso
         Op::GatherRows { x, idx, in_shape } => {
             give(x, Some(index::scatter_add_rows(&g, &idx, &in_shape)))
         }
+        Op::GatherColumns { x, idx, in_shape } => {
+            give(x, Some(index::scatter_add_columns(&g, &idx, &in_shape)))
+        }
         Op::GatherMax {
             x,
             argmax,

@@ -188,6 +188,8 @@ ops! {
     Permute { x: Var, perm: Vec<usize> },
     /// Row gather; `idx[i] == rows` selects a zero row (sentinel).
     GatherRows { x: Var, idx: Arc<[u32]>, in_shape: Vec<usize> },
+    /// Column gather of a `[C, N]` matrix into rows; `idx[i] == N` selects a zero row.
+    GatherColumns { x: Var, idx: Arc<[u32]>, in_shape: Vec<usize> },
     /// `argmax[m·C + c]` = source row, or `index::SENTINEL_WON` when a sentinel's zero won.
     GatherMax { x: Var, argmax: Vec<u32>, in_shape: Vec<usize> },
     /// Weighted neighbour sums; the weights are constants (geometry), only x gets a gradient.
@@ -238,6 +240,7 @@ impl Op {
             | Reshape { x, .. }
             | Permute { x, .. }
             | GatherRows { x, .. }
+            | GatherColumns { x, .. }
             | GatherMax { x, .. }
             | NeighborSum { x, .. }
             | L2Normalize { x, .. }
@@ -1172,6 +1175,17 @@ impl Tape {
         let y = index::gather_rows(xv, &idx, sentinel, op)?;
         let in_shape = xv.shape().to_vec();
         Ok(self.push(y, Op::GatherRows { x, idx, in_shape }))
+    }
+
+    /// For x `[C, N]`, the columns `idx` as rows: `[idx.len(), C]`, row i = column `idx[i]`
+    /// (index N selects a zero row) — `gather_rows(transpose(x), idx)` without the transpose of
+    /// the whole matrix; the gradient scatter-adds back in index order (the same bits).
+    pub fn gather_columns(&mut self, x: Var, idx: impl Into<Arc<[u32]>>) -> Result<Var, Error> {
+        let idx = idx.into();
+        let xv = self.get(x, "gather_columns")?;
+        let y = index::gather_columns(xv, &idx)?;
+        let in_shape = xv.shape().to_vec();
+        Ok(self.push(y, Op::GatherColumns { x, idx, in_shape }))
     }
 
     /// For x `[N, C]` and an M×K neighbour `table` (row-major, `table.len() == M·K`), output

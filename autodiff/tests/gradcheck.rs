@@ -218,8 +218,11 @@ fn index_ops() {
     check("index_select", vec![x.clone()], |t, v| {
         t.index_select(v[0], vec![4, 0, 0, 2, 4, 4])
     });
-    check("gather_rows sentinel", vec![x], |t, v| {
+    check("gather_rows sentinel", vec![x.clone()], |t, v| {
         t.gather_rows(v[0], vec![5, 1, 5, 3, 1])
+    });
+    check("gather_columns sentinel", vec![x], |t, v| {
+        t.gather_columns(v[0], vec![3, 1, 0, 3, 2, 1])
     });
     // Values ≥ 0.05 from zero so a sentinel's zero never ties with a real neighbour.
     let x = away_from_zero(&[6, 4], 0.05, 30);

@@ -371,6 +371,7 @@ fn build(tape: &mut Tape, case: &Case, v: &Vars) -> Result<Var, String> {
             .map_err(e)?,
         "index_select" => tape.index_select(x()?, case.table("idx")?.1).map_err(e)?,
         "gather_rows" => tape.gather_rows(x()?, case.table("idx")?.1).map_err(e)?,
+        "gather_columns" => tape.gather_columns(x()?, case.table("idx")?.1).map_err(e)?,
         "gather_max" => {
             let (shape, table) = case.table("table")?;
             let k = case.usize_attr("k")?;

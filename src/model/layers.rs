@@ -107,10 +107,8 @@ impl Conv {
             })
             .collect();
         let flat = tape.reshape(x, &[c, hw])?;
-        let rows = tape.transpose(flat, 0, 1)?;
+        let gathered = tape.gather_columns(flat, windows)?;
         free(tape, &[flat]);
-        let gathered = tape.gather_rows(rows, windows)?;
-        free(tape, &[rows]);
         let taps = tape.reshape(gathered, &[pixels.len(), k * k * c])?;
         let kernel = tape.permute(cw, &[0, 2, 3, 1])?;
         let kernel = tape.reshape(kernel, &[out, k * k * c])?;

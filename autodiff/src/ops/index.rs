@@ -1,4 +1,4 @@
-//! Row gathers (with the neighbour-table sentinel), the weighted neighbour sums of KPConv and
+//! Row gathers (with the neighbour-table sentinel) and column gathers, the weighted neighbour sums of KPConv and
 //! the decoder, and the neighbourhood max-pool of the KPConv strided shortcut, with their
 //! scatter-add adjoints. Tables are `u32` (as the geometry builds them), row-major M×K, with
 //! the support count N as the sentinel.
@@ -60,6 +60,69 @@ pub(crate) fn gather_rows(
         }
     }
     Ok(Tensor::from_parts(shape, out))
+}
+
+/// Columns `idx` of a `[C, N]` matrix as the rows of `[idx.len(), C]` (a transpose and a row
+/// gather in one pass, for a few pixels of a channel-major map); index N gives a zero row.
+pub(crate) fn gather_columns(x: &Tensor, idx: &[u32]) -> Result<Tensor, Error> {
+    let &[c, n] = x.shape() else {
+        return Err(Error::Shape {
+            op: "gather_columns",
+            detail: format!("x must be [C, N], got {:?}", x.shape()),
+        });
+    };
+    if let Some(bad) = idx.iter().find(|&&i| i as usize > n) {
+        return Err(Error::Index {
+            op: "gather_columns",
+            detail: format!(
+                "column {bad} of a tensor of shape {:?} (allowed ≤ {n})",
+                x.shape()
+            ),
+        });
+    }
+    let mut out = crate::pool::overwritten(idx.len() * c);
+    let d = x.data();
+    let copy = |(dst, &i): (&mut [f32], &u32)| {
+        let i = i as usize;
+        if i < n {
+            dst.iter_mut()
+                .enumerate()
+                .for_each(|(ch, v)| *v = d[ch * n + i]);
+        } else {
+            dst.fill(0.0);
+        }
+    };
+    if c > 0 {
+        if out.len() >= PAR_ELEMENTS {
+            out.par_chunks_mut(c).zip(idx.par_iter()).for_each(copy);
+        } else {
+            out.chunks_mut(c).zip(idx.iter()).for_each(copy);
+        }
+    }
+    Ok(Tensor::from_parts(vec![idx.len(), c], out))
+}
+
+/// Adjoint of [`gather_columns`]: `[C, N]` with row i of g added into column `idx[i]`, in
+/// index order (the sums of [`scatter_add_rows`] on the transpose, bit for bit).
+pub(crate) fn scatter_add_columns(g: &Tensor, idx: &[u32], shape: &[usize]) -> Tensor {
+    let (c, n) = (shape[0], shape[1]);
+    let gd = g.data();
+    let mut out = crate::pool::filled(c * n, 0.0);
+    let channel = |(ch, dst): (usize, &mut [f32])| {
+        for (i, &j) in idx.iter().enumerate() {
+            if (j as usize) < n {
+                dst[j as usize] += gd[i * c + ch];
+            }
+        }
+    };
+    if n > 0 {
+        if c * n >= PAR_ELEMENTS {
+            out.par_chunks_mut(n).enumerate().for_each(channel);
+        } else {
+            out.chunks_mut(n).enumerate().for_each(channel);
+        }
+    }
+    Tensor::from_parts(shape.to_vec(), out)
 }
 
 /// A table's entries grouped by the source row they name: the entries naming row j are
@@ -420,6 +483,32 @@ mod tests {
             scatter_add_rows(&g, &[1, 2, 0, 1], &[2, 2]).data(),
             &[1., 1., 2., 2.]
         );
+    }
+
+    #[test]
+    fn gather_columns_is_the_transposed_row_gather_bit_for_bit() {
+        let mut rng = crate::rng::SplitMix64::new(43);
+        // Large enough for the parallel paths (PAR_ELEMENTS) and small; repeated indices and
+        // sentinels, so the backward sums several rows into a column.
+        for (c, n, m) in [(3, 5, 7), (32, 600, 2304)] {
+            let x = Tensor::uniform(&[c, n], -1.0, 1.0, &mut rng);
+            let idx: Vec<u32> = (0..m)
+                .map(|_| (rng.next_u64() % (n as u64 + 1)) as u32)
+                .collect();
+            let transposed = crate::ops::shape::permute(&x, &[1, 0]).unwrap();
+            let want = gather_rows(&transposed, &idx, true, "gather_rows").unwrap();
+            let got = gather_columns(&x, &idx).unwrap();
+            assert_eq!(got.shape(), want.shape());
+            assert_eq!(got.data(), want.data(), "{c}×{n}, {m} indices");
+            let g = Tensor::uniform(&[m, c], -1.0, 1.0, &mut rng);
+            let rows = scatter_add_rows(&g, &idx, &[n, c]);
+            let want = crate::ops::shape::permute(&rows, &[1, 0]).unwrap();
+            let got = scatter_add_columns(&g, &idx, &[c, n]);
+            assert_eq!(got.data(), want.data(), "{c}×{n}, {m} indices: backward");
+        }
+        let x = Tensor::zeros(&[2, 3]);
+        assert!(gather_columns(&x, &[4]).is_err());
+        assert!(gather_columns(&Tensor::zeros(&[6]), &[0]).is_err());
     }
 
     #[test]
