@@ -176,26 +176,40 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
             out,
         ));
     }
-    per_outer(&mut out, inner, n * inner, |o, dst| {
-        let base = o * n * inner;
-        for (i0, w) in lane_groups(inner) {
-            let mut m = [f32::NEG_INFINITY; LANES];
-            for k in 0..n {
-                let row = &d[base + k * inner + i0..][..w];
-                m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
-            }
-            let mut s = [0.0f64; LANES];
-            for k in 0..n {
-                let row = &d[base + k * inner + i0..][..w];
-                for ((s, &m), &v) in s.iter_mut().zip(&m).zip(row) {
-                    *s += exp_nonpositive(v - m) as f64;
-                }
-            }
-            for (j, o) in dst[i0..i0 + w].iter_mut().enumerate() {
-                *o = finish(m[j], s[j]);
+    // One task per lane group of one outer slice (a column block of a matrix reduced along its
+    // rows), so that a single slice, the loss's [R, C] along axis 0, still uses every thread.
+    let group = |(t, dst): (usize, &mut [f32])| {
+        let (o, i0) = (t / inner.div_ceil(LANES), t % inner.div_ceil(LANES) * LANES);
+        let (base, w) = (o * n * inner, dst.len());
+        let mut m = [f32::NEG_INFINITY; LANES];
+        for k in 0..n {
+            let row = &d[base + k * inner + i0..][..w];
+            m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
+        }
+        let mut s = [0.0f64; LANES];
+        for k in 0..n {
+            let row = &d[base + k * inner + i0..][..w];
+            for ((s, &m), &v) in s.iter_mut().zip(&m).zip(row) {
+                *s += exp_nonpositive(v - m) as f64;
             }
         }
-    });
+        for (j, o) in dst.iter_mut().enumerate() {
+            *o = finish(m[j], s[j]);
+        }
+    };
+    // Lane groups never straddle two outer slices: each slice's groups are cut on their own.
+    let groups = out
+        .chunks_mut(inner.max(1))
+        .flat_map(|slice| slice.chunks_mut(LANES));
+    if x.numel() >= PAR_ELEMENTS {
+        groups
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .enumerate()
+            .for_each(group);
+    } else {
+        groups.enumerate().for_each(group);
+    }
     Ok(Tensor::from_parts(
         axis_output_shape(x.shape(), axis, keepdim),
         out,
