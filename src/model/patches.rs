@@ -581,26 +581,36 @@ impl Members {
             .sqrt()
     }
 
-    /// The members (valid or not, order kept) within squared distance `reach2` of `bounds`: the
-    /// only ones that can be, or block, an overlap with a patch whose valid members lie in that
-    /// box (see [`patch_overlaps`]).
-    fn near(&self, bounds: &BoundingBox, reach2: f32) -> Members {
-        // Branch-free over the members so that it vectorises; then the kept ones are copied.
-        let keep: Vec<bool> = (0..self.len())
-            .map(|i| bounds.gap2(&self.point(i)) < reach2)
-            .collect();
-        let mut m = Members::default();
-        for (i, _) in keep.iter().enumerate().filter(|(_, &k)| k) {
-            m.x.push(self.x[i]);
-            m.y.push(self.y[i]);
-            m.z.push(self.z[i]);
-            m.sq.push(self.sq[i]);
-            m.row.push(self.row[i]);
-            m.col.push(self.col[i]);
-            m.valid.push(self.valid[i]);
-            m.valid_count += self.valid[i] as usize;
+    /// Replaces `out` by the members (valid or not, order kept) within squared distance
+    /// `reach2` of `bounds`: the only ones that can be, or block, an overlap with a patch whose
+    /// valid members lie in that box (see [`patch_overlaps`]). `out`'s storage is reused.
+    fn near_into(&self, bounds: &BoundingBox, reach2: f32, out: &mut Members) {
+        out.clear();
+        for i in (0..self.len()).filter(|&i| bounds.gap2(&self.point(i)) < reach2) {
+            out.x.push(self.x[i]);
+            out.y.push(self.y[i]);
+            out.z.push(self.z[i]);
+            out.sq.push(self.sq[i]);
+            out.row.push(self.row[i]);
+            out.col.push(self.col[i]);
+            out.valid.push(self.valid[i]);
+            out.valid_count += self.valid[i] as usize;
         }
-        m
+    }
+
+    fn clear(&mut self) {
+        for v in [
+            &mut self.x,
+            &mut self.y,
+            &mut self.z,
+            &mut self.sq,
+            &mut self.row,
+            &mut self.col,
+        ] {
+            v.clear();
+        }
+        self.valid.clear();
+        self.valid_count = 0;
     }
 }
 
@@ -644,12 +654,26 @@ fn pre_test_reach2(radius_3d: f32, max_norm: f32) -> f32 {
     (radius_3d * radius_3d * (1.0 + 2.0 * u) + 8.0 * u * b) * (1.0 + 8.0 * u)
 }
 
+/// One thread's buffers for the pair searches of [`patch_overlaps`], reused from pair to pair
+/// (a level has thousands of small pairs, where allocating them cost more than the search).
+#[derive(Default)]
+struct PairScratch {
+    img: Members,
+    pcd: Members,
+    search: NearestScratch,
+}
+
 /// §6.5 steps 3–5 for one pair: with d²ᵢⱼ = [`pair_d2`](image member i, point member j), each
 /// side's members look up their nearest member of the other side (first index on ties, every
 /// member taking part: invalid pixels at the origin, padding at the sentinel), and count as
 /// overlapped when both ends are valid, the 3D distance is < radius_3d and the pixel distance
 /// < radius_2d. Returns (overlapped pixels, overlapped points).
-fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, usize) {
+fn pair_overlap(
+    img: &Members,
+    pcd: &Members,
+    radii: OverlapRadii,
+    search: &mut NearestScratch,
+) -> (usize, usize) {
     if img.len() == 0 || pcd.len() == 0 {
         return (0, 0);
     }
@@ -662,23 +686,22 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
     };
     // The longer side runs in the inner, vectorised loop; either way round the distances are
     // `pair_d2` with the pixel first, and both look-ups keep their first index on ties.
-    let (pixel_nearest, point_nearest) = if img.len() > pcd.len() {
-        let (points, pixels) = nearest_both_ways(pcd, img, |sp, dot, sx| sx - 2.0 * dot + sp);
-        (pixels, points)
+    let swapped = img.len() > pcd.len();
+    if swapped {
+        search.run(pcd, img, |sp, dot, sx| sx - 2.0 * dot + sp);
     } else {
-        nearest_both_ways(img, pcd, |sx, dot, sp| sx - 2.0 * dot + sp)
+        search.run(img, pcd, |sx, dot, sp| sx - 2.0 * dot + sp);
+    }
+    let (pixel_nearest, point_nearest) = if swapped {
+        (&search.inner, &search.outer)
+    } else {
+        (&search.outer, &search.inner)
     };
-    let overlapped_pixels = (0..img.len())
-        .filter(|&i| {
-            let (j, d2) = pixel_nearest[i];
-            close(i, j as usize, d2)
-        })
+    let overlapped_pixels = (pixel_nearest.iter().enumerate())
+        .filter(|&(i, &(j, d2))| close(i, j as usize, d2))
         .count();
-    let overlapped_points = (0..pcd.len())
-        .filter(|&j| {
-            let (i, d2) = point_nearest[j];
-            close(i as usize, j, d2)
-        })
+    let overlapped_points = (point_nearest.iter().enumerate())
+        .filter(|&(j, &(i, d2))| close(i as usize, j, d2))
         .count();
     (overlapped_pixels, overlapped_points)
 }
@@ -686,38 +709,41 @@ fn pair_overlap(img: &Members, pcd: &Members, radii: OverlapRadii) -> (usize, us
 /// A member's nearest member on the other side: (index, squared distance).
 type Nearest = (u32, f32);
 
-/// For every member of `outer` its nearest member of `inner` and the other way round, as
-/// (index, squared distance) with the first index on ties, the distance being
-/// max(`expanded`(‖outer‖², ⟨outer, inner⟩, ‖inner‖²), 0). Every loop is branch-free over the
-/// inner members so that it vectorises. Both sides are non-empty.
-fn nearest_both_ways(
-    outer: &Members,
-    inner: &Members,
-    expanded: impl Fn(f32, f32, f32) -> f32,
-) -> (Vec<Nearest>, Vec<Nearest>) {
-    let n = inner.len();
-    let mut column_best = vec![f32::INFINITY; n];
-    let mut column_arg = vec![0u32; n];
-    let mut row = vec![0f32; n];
-    let mut outer_nearest = Vec::with_capacity(outer.len());
-    for i in 0..outer.len() {
-        let (x, sx) = (outer.point(i), outer.sq[i]);
-        for (j, r) in row.iter_mut().enumerate() {
-            let dot = x[0] * inner.x[j] + x[1] * inner.y[j] + x[2] * inner.z[j];
-            *r = expanded(sx, dot, inner.sq[j]).max(0.0);
+/// The two-way nearest-member search and its buffers.
+#[derive(Default)]
+struct NearestScratch {
+    /// For every member of the outer side, its nearest inner member; and the other way round.
+    outer: Vec<Nearest>,
+    inner: Vec<Nearest>,
+    row: Vec<f32>,
+}
+
+impl NearestScratch {
+    /// Fills `outer` and `inner` (first index on ties), the distance being
+    /// max(`expanded`(‖outer‖², ⟨outer, inner⟩, ‖inner‖²), 0). Every loop is branch-free over
+    /// the inner members so that it vectorises. Both sides are non-empty.
+    fn run(&mut self, outer: &Members, inner: &Members, expanded: impl Fn(f32, f32, f32) -> f32) {
+        let n = inner.len();
+        self.inner.clear();
+        self.inner.resize(n, (0, f32::INFINITY));
+        self.row.resize(n, 0.0);
+        self.outer.clear();
+        for i in 0..outer.len() {
+            let (x, sx) = (outer.point(i), outer.sq[i]);
+            for (j, r) in self.row.iter_mut().enumerate() {
+                let dot = x[0] * inner.x[j] + x[1] * inner.y[j] + x[2] * inner.z[j];
+                *r = expanded(sx, dot, inner.sq[j]).max(0.0);
+            }
+            // Strict < keeps the first minimum of each column.
+            for (&d, best) in self.row.iter().zip(&mut self.inner) {
+                let closer = d < best.1;
+                *best = if closer { (i as u32, d) } else { *best };
+            }
+            let min = self.row.iter().copied().fold(f32::INFINITY, f32::min);
+            let first = self.row.iter().position(|&d| d == min).unwrap_or(0);
+            self.outer.push((first as u32, min));
         }
-        // Strict < keeps the first minimum of each column.
-        for ((&d, best), arg) in row.iter().zip(&mut column_best).zip(&mut column_arg) {
-            let closer = d < *best;
-            *best = if closer { d } else { *best };
-            *arg = if closer { i as u32 } else { *arg };
-        }
-        let min = row.iter().copied().fold(f32::INFINITY, f32::min);
-        let first = row.iter().position(|&d| d == min).unwrap_or(0);
-        outer_nearest.push((first as u32, min));
     }
-    let inner_nearest = column_arg.into_iter().zip(column_best).collect();
-    (outer_nearest, inner_nearest)
 }
 
 /// The bilateral patch-pair overlaps of all three levels (§6.5), without the dense
@@ -850,20 +876,21 @@ pub fn patch_overlaps(
                 })
             })
             .collect();
-        let found: Vec<PatchOverlap> = candidates
+        let found: Vec<Option<PatchOverlap>> = candidates
             .par_iter()
-            .filter_map(|&(i, j)| {
+            .map_init(PairScratch::default, |scratch, &(i, j)| {
                 let (ib, pb) = (image_bounds[i].as_ref()?, point_bounds[j].as_ref()?);
                 if ib.gap2_box(pb) >= reach2 {
                     return None;
                 }
-                let img = image_members[i].near(pb, reach2);
-                if img.valid_count == 0 {
+                let (img, pcd) = (&image_members[i], &point_members[j]);
+                img.near_into(pb, reach2, &mut scratch.img);
+                if scratch.img.valid_count == 0 {
                     return None;
                 }
-                let pcd = point_members[j].near(ib, reach2);
-                let (ov_img, ov_pcd) = pair_overlap(&img, &pcd, radii);
-                let (img, pcd) = (&image_members[i], &point_members[j]);
+                pcd.near_into(ib, reach2, &mut scratch.pcd);
+                let (ov_img, ov_pcd) =
+                    pair_overlap(&scratch.img, &scratch.pcd, radii, &mut scratch.search);
                 let ratio_image = ov_img as f32 / img.valid_count as f32;
                 let ratio_points = ov_pcd as f32 / pcd.valid_count as f32;
                 (ratio_image > 0.0 && ratio_points > 0.0).then_some(PatchOverlap {
@@ -874,7 +901,7 @@ pub fn patch_overlaps(
                 })
             })
             .collect();
-        overlaps.extend(found);
+        overlaps.extend(found.into_iter().flatten());
     }
     Ok(overlaps)
 }
@@ -988,8 +1015,10 @@ mod tests {
     }
 
     #[test]
-    fn nearest_both_ways_is_the_brute_force_either_way_round() {
+    fn nearest_search_is_the_brute_force_either_way_round_in_reused_buffers() {
         let mut rng = crate::rng::SplitMix64::new(41);
+        // One scratch for every case, larger ones before smaller: nothing stale may leak.
+        let mut search = NearestScratch::default();
         for (na, nb) in [(1, 1), (3, 40), (40, 3), (17, 17), (100, 9)] {
             let (a, b) = (lattice_members(&mut rng, na), lattice_members(&mut rng, nb));
             let d = |i: usize, j: usize| pair_d2(a.sq[i], &a.point(i), b.sq[j], &b.point(j));
@@ -1009,14 +1038,12 @@ mod tests {
             let b_nearest: Vec<_> = (0..b.len())
                 .map(|j| first_min(a.len(), &|i| d(i, j)))
                 .collect();
-            let forward = nearest_both_ways(&a, &b, |sa, dot, sb| sa - 2.0 * dot + sb);
-            let swapped = nearest_both_ways(&b, &a, |sb, dot, sa| sa - 2.0 * dot + sb);
-            assert_eq!(
-                forward,
-                (a_nearest.clone(), b_nearest.clone()),
-                "{na} × {nb}"
-            );
-            assert_eq!(swapped, (b_nearest, a_nearest), "{na} × {nb} swapped");
+            search.run(&a, &b, |sa, dot, sb| sa - 2.0 * dot + sb);
+            assert_eq!(search.outer, a_nearest, "{na} × {nb}");
+            assert_eq!(search.inner, b_nearest, "{na} × {nb}");
+            search.run(&b, &a, |sb, dot, sa| sa - 2.0 * dot + sb);
+            assert_eq!(search.outer, b_nearest, "{na} × {nb} swapped");
+            assert_eq!(search.inner, a_nearest, "{na} × {nb} swapped");
         }
     }
 }
