@@ -319,18 +319,16 @@ pub(crate) fn neighbor_sum(
         // query cost more than the sum itself (the three interpolations of a cpu-preset
         // step: 12.3 → 6.7 ms forward).
         let queries = |(t, o): (usize, &mut [f32])| {
-            for (i, dst) in o.chunks_exact_mut(c).enumerate() {
-                let q = t * QUERIES_PER_TASK + i;
-                dst.fill(0.0);
-                for (&j, &w) in table[q * k..(q + 1) * k]
-                    .iter()
-                    .zip(&wd[q * k..(q + 1) * k])
-                {
-                    if let Some(row) = xd.get(j as usize * c..(j as usize + 1) * c) {
-                        dst.iter_mut().zip(row).for_each(|(d, &v)| *d += w * v);
-                    }
-                }
-            }
+            let first = t * QUERIES_PER_TASK;
+            let q = first..first + o.len() / c;
+            interpolation_sums(
+                o,
+                &table[q.start * k..q.end * k],
+                &wd[q.start * k..q.end * k],
+                xd,
+                c,
+                k,
+            );
         };
         if c > 0 {
             out.par_chunks_mut(QUERIES_PER_TASK * c)
@@ -361,6 +359,104 @@ pub(crate) fn neighbor_sum(
             .for_each(queries);
     }
     Ok(Tensor::from_parts(vec![m, p, c], out))
+}
+
+/// The interpolation's forward for consecutive queries: `out` row q = Σ_k w[q, k] · x[table[q,
+/// k]] over the query's K entries in table order (sentinels skipped). Compiled for AVX2 when
+/// the CPU has it (8 lanes instead of the baseline's 4; the same multiplies and adds, no
+/// fused ones, so the same bits).
+fn interpolation_sums(
+    out: &mut [f32],
+    table: &[u32],
+    weights: &[f32],
+    x: &[f32],
+    c: usize,
+    k: usize,
+) {
+    fn sums(out: &mut [f32], table: &[u32], weights: &[f32], x: &[f32], c: usize, k: usize) {
+        if k == 0 {
+            return out.fill(0.0);
+        }
+        for ((dst, row), wrow) in out
+            .chunks_exact_mut(c)
+            .zip(table.chunks_exact(k))
+            .zip(weights.chunks_exact(k))
+        {
+            dst.fill(0.0);
+            for (&j, &w) in row.iter().zip(wrow) {
+                if let Some(src) = x.get(j as usize * c..(j as usize + 1) * c) {
+                    dst.iter_mut().zip(src).for_each(|(d, &v)| *d += w * v);
+                }
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn sums_avx2(
+            out: &mut [f32],
+            table: &[u32],
+            weights: &[f32],
+            x: &[f32],
+            c: usize,
+            k: usize,
+        ) {
+            sums(out, table, weights, x, c, k)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { sums_avx2(out, table, weights, x, c, k) };
+        }
+    }
+    sums(out, table, weights, x, c, k)
+}
+
+/// The interpolation's adjoint for consecutive queries: w[q, k] · g[q] added into row
+/// table[q, k] of `dx`, query by query in table order (sentinels skipped); AVX2 as
+/// [`interpolation_sums`].
+fn interpolation_scatter(
+    dx: &mut [f32],
+    table: &[u32],
+    weights: &[f32],
+    g: &[f32],
+    c: usize,
+    k: usize,
+) {
+    fn scatter(dx: &mut [f32], table: &[u32], weights: &[f32], g: &[f32], c: usize, k: usize) {
+        if k == 0 {
+            return;
+        }
+        for ((gq, row), wrow) in g
+            .chunks_exact(c)
+            .zip(table.chunks_exact(k))
+            .zip(weights.chunks_exact(k))
+        {
+            for (&j, &w) in row.iter().zip(wrow) {
+                if let Some(dst) = dx.get_mut(j as usize * c..(j as usize + 1) * c) {
+                    dst.iter_mut().zip(gq).for_each(|(d, &v)| *d += w * v);
+                }
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn scatter_avx2(
+            dx: &mut [f32],
+            table: &[u32],
+            weights: &[f32],
+            g: &[f32],
+            c: usize,
+            k: usize,
+        ) {
+            scatter(dx, table, weights, g, c, k)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { scatter_avx2(dx, table, weights, g, c, k) };
+        }
+    }
+    scatter(dx, table, weights, g, c, k)
 }
 
 /// Queries per rayon task of the neighbour sums (one scratch of K rows per task).
@@ -415,21 +511,22 @@ pub(crate) fn neighbor_sum_backward(
     let per = m.div_ceil(blocks).max(1);
     let block = |b: usize| {
         let mut dx = crate::pool::filled(n * c, 0.0);
+        let queries = b * per..((b + 1) * per).min(m);
+        if p == 1 {
+            // One weight per neighbour: w · g[q] straight into each source row.
+            let (q, gq) = (&queries, &gd[queries.start * c..queries.end * c]);
+            interpolation_scatter(
+                &mut dx,
+                &table[q.start * k..q.end * k],
+                &wd[q.start * k..q.end * k],
+                gq,
+                c,
+                k,
+            );
+            return dx;
+        }
         let mut rows = vec![0.0f32; k * c];
-        for q in b * per..((b + 1) * per).min(m) {
-            if p == 1 {
-                // One weight per neighbour: w · g[q] straight into each source row.
-                let gq = &gd[q * c..(q + 1) * c];
-                for (&j, &w) in table[q * k..(q + 1) * k]
-                    .iter()
-                    .zip(&wd[q * k..(q + 1) * k])
-                {
-                    if let Some(dst) = dx.get_mut(j as usize * c..(j as usize + 1) * c) {
-                        dst.iter_mut().zip(gq).for_each(|(d, &g)| *d += w * g);
-                    }
-                }
-                continue;
-            }
+        for q in queries {
             // The K rows this query sends back, [K, P]·[P, C], added to their sources.
             gemm_with(
                 MatMut::from_row_major_slice_mut(&mut rows, k, c),
