@@ -190,10 +190,15 @@ fn output_tile<const L: usize>(
     ch: usize,
     out: &mut [f32],
 ) {
-    let load = |xi: usize| -> [f32; L] { m[xi * plane + src..][..L].try_into().expect("L values") };
+    // columns[q][r] = M[r][q]: plain loads (built with `array::from_fn`, the loads were not
+    // inlined into the AVX2 body: ~1 % of a cpu-preset training step in `try_from_fn`).
+    let mut columns = [[[0f32; L]; 4]; 4];
+    for (q, column) in columns.iter_mut().enumerate() {
+        for (r, v) in column.iter_mut().enumerate() {
+            v.copy_from_slice(&m[(4 * r + q) * plane + src..][..L]);
+        }
+    }
     // Rows first (Aᵀ M), then columns.
-    let columns: [[[f32; L]; 4]; 4] =
-        std::array::from_fn(|q| [load(q), load(4 + q), load(8 + q), load(12 + q)]);
     let s = [
         columns.map(|c| add(add(c[0], c[1]), c[2])),
         columns.map(|c| sub(sub(c[1], c[2]), c[3])),
