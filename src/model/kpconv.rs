@@ -85,9 +85,35 @@ pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
     // Every element is written below.
     let mut h = autodiff::pool::overwritten(m * k * p);
     h.par_chunks_mut(k * p).enumerate().for_each(|(q, row)| {
-        let qp = nb.queries[q];
-        for (slot, hs) in row.chunks_exact_mut(p).enumerate() {
-            let Some(s) = nb.supports.get(nb.table[q * k + slot] as usize) else {
+        let table = &nb.table[q * k..(q + 1) * k];
+        query_influences(nb.queries[q], table, nb.supports, &blocks, sigma, row);
+    });
+    Tensor::new(&[m, k, p], h).expect("M·K·P influences")
+}
+
+/// One query's `[K, P]` influences (the rows of [`influences`]). Compiled for AVX2 when the CPU
+/// has it: 8 lanes of square roots and divisions instead of the baseline's 4, each exact in
+/// both, so the same bits.
+fn query_influences(
+    query: [f32; 3],
+    table: &[u32],
+    supports: &[[f32; 3]],
+    blocks: &[[[f32; LANES]; 3]],
+    sigma: f32,
+    out: &mut [f32],
+) {
+    #[inline(always)]
+    fn body(
+        qp: [f32; 3],
+        table: &[u32],
+        supports: &[[f32; 3]],
+        blocks: &[[[f32; LANES]; 3]],
+        sigma: f32,
+        out: &mut [f32],
+    ) {
+        let p = out.len() / table.len().max(1);
+        for (&j, hs) in table.iter().zip(out.chunks_exact_mut(p.max(1))) {
+            let Some(s) = supports.get(j as usize) else {
                 hs.fill(0.0);
                 continue;
             };
@@ -102,8 +128,26 @@ pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
                 out.iter_mut().zip(lane).for_each(|(o, v)| *o = v);
             }
         }
-    });
-    Tensor::new(&[m, k, p], h).expect("M·K·P influences")
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(
+            qp: [f32; 3],
+            table: &[u32],
+            supports: &[[f32; 3]],
+            blocks: &[[[f32; LANES]; 3]],
+            sigma: f32,
+            out: &mut [f32],
+        ) {
+            body(qp, table, supports, blocks, sigma, out)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(query, table, supports, blocks, sigma, out) };
+        }
+    }
+    body(query, table, supports, blocks, sigma, out)
 }
 
 /// `[M, 1]` of 1 / max(1, number of neighbours whose feature row sums to > 0) (§3.3).
