@@ -38,11 +38,29 @@ fn check_affine(
 
 /// Mean and rstd of `v`, both sums in f64 over 8 interleaved partial sums: one running sum is a
 /// chain of dependent adds, which made the statistics of a large GroupNorm latency-bound.
+/// Compiled for AVX2 when the CPU has it (4 f64 lanes instead of 2, the same operations in the
+/// same order, so the same bits): GroupNorm + LeakyReLU forward on [1, 32, 120, 160] 0.20 ->
+/// 0.14 ms. (The backward's f64 sums gained nothing from the same treatment.)
 fn stats(v: &[f32], eps: f32) -> (f32, f32) {
-    let n = v.len().max(1) as f64;
-    let mean = lane_sum_with::<f64, 8>(v, |x| x as f64) / n;
-    let var = lane_sum_with::<f64, 8>(v, |x| (x as f64 - mean).powi(2)) / n;
-    (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
+    #[inline(always)]
+    fn body(v: &[f32], eps: f32) -> (f32, f32) {
+        let n = v.len().max(1) as f64;
+        let mean = lane_sum_with::<f64, 8>(v, |x| x as f64) / n;
+        let var = lane_sum_with::<f64, 8>(v, |x| (x as f64 - mean).powi(2)) / n;
+        (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(v: &[f32], eps: f32) -> (f32, f32) {
+            body(v, eps)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(v, eps) };
+        }
+    }
+    body(v, eps)
 }
 
 /// The two sums Σ f(a[i], b[i]) in f64, in the order of [`stats`]' sums.
