@@ -154,22 +154,10 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let d = x.data();
     let mut out = crate::pool::overwritten(outer * inner);
-    let finish = |m: f32, s: f64| {
-        if m == f32::NEG_INFINITY {
-            m
-        } else {
-            m + s.ln() as f32
-        }
-    };
     if inner == 1 {
         // The last axis: each slice is one contiguous row, reduced in lanes.
         per_outer(&mut out, 1, n, |o, dst| {
-            let row = &d[o * n..(o + 1) * n];
-            let m = lane_max(row);
-            dst[0] = finish(
-                m,
-                lane_sum_with::<f64, 8>(row, |v| exp_nonpositive(v - m) as f64),
-            );
+            dst[0] = lse_row(&d[o * n..(o + 1) * n]);
         });
         return Ok(Tensor::from_parts(
             axis_output_shape(x.shape(), axis, keepdim),
@@ -180,22 +168,7 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     // rows), so that a single slice, the loss's [R, C] along axis 0, still uses every thread.
     let group = |(t, dst): (usize, &mut [f32])| {
         let (o, i0) = (t / inner.div_ceil(LANES), t % inner.div_ceil(LANES) * LANES);
-        let (base, w) = (o * n * inner, dst.len());
-        let mut m = [f32::NEG_INFINITY; LANES];
-        for k in 0..n {
-            let row = &d[base + k * inner + i0..][..w];
-            m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
-        }
-        let mut s = [0.0f64; LANES];
-        for k in 0..n {
-            let row = &d[base + k * inner + i0..][..w];
-            for ((s, &m), &v) in s.iter_mut().zip(&m).zip(row) {
-                *s += exp_nonpositive(v - m) as f64;
-            }
-        }
-        for (j, o) in dst.iter_mut().enumerate() {
-            *o = finish(m[j], s[j]);
-        }
+        lse_columns(&d[o * n * inner..(o + 1) * n * inner], inner, i0, dst);
     };
     // Lane groups never straddle two outer slices: each slice's groups are cut on their own.
     let groups = out
@@ -214,6 +187,77 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
         axis_output_shape(x.shape(), axis, keepdim),
         out,
     ))
+}
+
+/// m + ln Σ exp(x − m) from the maximum m and the f64 sum (−inf for an all −inf slice).
+#[inline(always)]
+fn lse_finish(m: f32, s: f64) -> f32 {
+    if m == f32::NEG_INFINITY {
+        m
+    } else {
+        m + s.ln() as f32
+    }
+}
+
+/// logsumexp of one contiguous row. Compiled for AVX2 when the CPU has it (8 lanes of
+/// `exp_nonpositive` instead of 4; the same operations, no fused ones, so the same bits).
+fn lse_row(row: &[f32]) -> f32 {
+    #[inline(always)]
+    fn body(row: &[f32]) -> f32 {
+        let m = lane_max(row);
+        lse_finish(
+            m,
+            lane_sum_with::<f64, 8>(row, |v| exp_nonpositive(v - m) as f64),
+        )
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(row: &[f32]) -> f32 {
+            body(row)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(row) };
+        }
+    }
+    body(row)
+}
+
+/// logsumexp down the rows of the `[n, inner]` slice `d` for the `dst.len()` ≤ LANES columns
+/// from `i0` on; AVX2 as [`lse_row`].
+fn lse_columns(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
+    #[inline(always)]
+    fn body(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
+        let (n, w) = (d.len() / inner, dst.len());
+        let mut m = [f32::NEG_INFINITY; LANES];
+        for k in 0..n {
+            let row = &d[k * inner + i0..][..w];
+            m.iter_mut().zip(row).for_each(|(m, &v)| *m = m.max(v));
+        }
+        let mut s = [0.0f64; LANES];
+        for k in 0..n {
+            let row = &d[k * inner + i0..][..w];
+            for ((s, &m), &v) in s.iter_mut().zip(&m).zip(row) {
+                *s += exp_nonpositive(v - m) as f64;
+            }
+        }
+        for (j, o) in dst.iter_mut().enumerate() {
+            *o = lse_finish(m[j], s[j]);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
+            body(d, inner, i0, dst)
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above).
+            return unsafe { body_avx2(d, inner, i0, dst) };
+        }
+    }
+    body(d, inner, i0, dst)
 }
 
 /// d logsumexp: g · exp(x − lse), broadcast along `axis`, by contiguous rows ([`lse_grad_row`]).
