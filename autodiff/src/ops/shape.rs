@@ -32,16 +32,19 @@ pub(crate) fn concat(xs: &[&Tensor], axis: usize) -> Result<Tensor, Error> {
     }
     let mut shape = first.shape().to_vec();
     shape[axis] = xs.iter().map(|x| x.shape()[axis]).sum();
-    let (outer, _, inner) = split_axis(&shape, axis);
+    let (_, n, inner) = split_axis(&shape, axis);
     let mut out = crate::pool::overwritten(shape.iter().product());
-    let mut at = 0;
-    for o in 0..outer {
+    // Each outer index's output run is its inputs' blocks side by side.
+    let run = n * inner;
+    let copy = |o: usize, dst: &mut [f32]| {
+        let mut at = 0;
         for x in xs {
             let block = x.shape()[axis] * inner;
-            out[at..at + block].copy_from_slice(&x.data()[o * block..(o + 1) * block]);
+            dst[at..at + block].copy_from_slice(&x.data()[o * block..(o + 1) * block]);
             at += block;
         }
-    }
+    };
+    per_run(&mut out, run, copy);
     Ok(Tensor::from_parts(shape, out))
 }
 
@@ -60,24 +63,47 @@ pub(crate) fn slice(x: &Tensor, axis: usize, start: usize, end: usize) -> Result
     let (outer, n, inner) = split_axis(x.shape(), axis);
     let block = (end - start) * inner;
     let mut out = crate::pool::overwritten(outer * block);
-    for o in 0..outer {
-        out[o * block..(o + 1) * block]
-            .copy_from_slice(&x.data()[(o * n + start) * inner..(o * n + end) * inner]);
-    }
+    per_run(&mut out, block, |o, dst| {
+        dst.copy_from_slice(&x.data()[(o * n + start) * inner..(o * n + end) * inner])
+    });
     let mut shape = x.shape().to_vec();
     shape[axis] = end - start;
     Ok(Tensor::from_parts(shape, out))
+}
+
+/// Calls `f(o, run)` for each consecutive `run`-long piece of `out` (one per outer index):
+/// several per task, in parallel when `out` is large (a copy, so the split changes no bit).
+fn per_run(out: &mut [f32], run: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
+    if run == 0 {
+        return;
+    }
+    let per_task = (CHUNK / run).max(1);
+    let task = |(t, d): (usize, &mut [f32])| {
+        for (i, piece) in d.chunks_mut(run).enumerate() {
+            f(t * per_task + i, piece);
+        }
+    };
+    if out.len() >= PAR_ELEMENTS {
+        out.par_chunks_mut(per_task * run)
+            .enumerate()
+            .for_each(task);
+    } else {
+        out.chunks_mut(per_task * run).enumerate().for_each(task);
+    }
 }
 
 /// The adjoint of `slice`: `g` placed at `start` along `axis` in zeros of `shape`.
 pub(crate) fn unslice(g: &Tensor, shape: &[usize], axis: usize, start: usize) -> Tensor {
     let (outer, n, inner) = split_axis(shape, axis);
     let len = g.shape()[axis];
-    let mut out = crate::pool::filled(shape.iter().product(), 0.0);
-    for o in 0..outer {
-        out[(o * n + start) * inner..(o * n + start + len) * inner]
-            .copy_from_slice(&g.data()[o * len * inner..(o + 1) * len * inner]);
-    }
+    let mut out = crate::pool::overwritten(outer * n * inner);
+    per_run(&mut out, n * inner, |o, dst| {
+        let (before, rest) = dst.split_at_mut(start * inner);
+        let (inside, after) = rest.split_at_mut(len * inner);
+        before.fill(0.0);
+        inside.copy_from_slice(&g.data()[o * len * inner..(o + 1) * len * inner]);
+        after.fill(0.0);
+    });
     Tensor::from_parts(shape.to_vec(), out)
 }
 
