@@ -642,7 +642,8 @@ impl BoundingBox {
 
 /// The squared reach of the exact pre-tests of a candidate pair. A pixel x can only be
 /// overlapped, or be the nearest pixel of an overlapped point y, if d̂ = `pair_d2`(x, y) <
-/// radius_3d² (up to the sqrt's rounding, 2u) for a valid y (and the other way round); d̂ errs from the true ‖x − y‖² by at most ~5u·(‖x‖ + ‖y‖)² (u = 2⁻²⁴: three roundings
+/// radius_3d² (up to the sqrt's rounding, 2u) for a valid y (and the other way round); d̂ errs
+/// from the true ‖x − y‖² by at most ~5u·(‖x‖ + ‖y‖)² (u = 2⁻²⁴: three roundings
 /// in each of ‖x‖², ⟨x, y⟩, ‖y‖², one in each of the two sums), so the true distance, and with
 /// it the distance to the point patch's bounding box, is below √(radius_3d²(1 + 2u) + 8u·B) with
 /// B = (2·`max_norm` + radius_3d)² ≥ (‖x‖ + ‖y‖)²; the last factor covers the rounding of the
