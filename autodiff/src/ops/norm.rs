@@ -461,9 +461,10 @@ pub(crate) fn group_norm_backward(
             }
         }
         GroupLayout::Points => {
-            // Through the activation first (both passes below read g).
-            let through = leaky.map(|(a, y)| leaky_relu_backward(g, y, a));
-            let gd = through.as_ref().unwrap_or(g).data();
+            // Both passes below take g through the activation where they read it (its mask
+            // read off the output y) rather than from a tensor of its own.
+            let gd = g.data();
+            let leaky = leaky.map(|(a, y)| (y.data(), a));
             let (xd, rows) = (x.data(), p);
             // The group statistics spread to one value per channel, so the row loops below run
             // over contiguous channels with no channel-to-group division.
@@ -473,7 +474,15 @@ pub(crate) fn group_norm_backward(
             let sums = block_sums(rows, c, 2 * c, |first, n| {
                 let mut acc = vec![0.0f64; 2 * c];
                 let span = first * c..(first + n) * c;
-                point_grad_sums(&xd[span.clone()], &gd[span], &mean_c, &rstd_c, &mut acc);
+                let leaky = leaky.map(|(y, a)| (&y[span.clone()], a));
+                point_grad_sums(
+                    &xd[span.clone()],
+                    &gd[span],
+                    leaky,
+                    &mean_c,
+                    &rstd_c,
+                    &mut acc,
+                );
                 acc
             });
             dw.copy_from_slice(&sums[..c]);
@@ -493,7 +502,8 @@ pub(crate) fn group_norm_backward(
             let per_channel = [&mean_c[..], &rstd_c, wd, &mgh_c, &mghx_c];
             per_rows(&mut dx, c, |first, d| {
                 let span = first * c..first * c + d.len();
-                point_grad_dx(&xd[span.clone()], &gd[span], per_channel, d);
+                let leaky = leaky.map(|(y, a)| (&y[span.clone()], a));
+                point_grad_dx(&xd[span.clone()], &gd[span], leaky, per_channel, d);
             });
         }
     }
@@ -507,58 +517,143 @@ pub(crate) fn group_norm_backward(
 /// [`point_grad_dx`]) took a backward of GroupNorm + LeakyReLU on [4774, 128] from 3.7 to 2.5 ms
 /// and on [10 000, 64] from 3.8 to 2.7. The same operations in the same order either way, so
 /// the same bits.
-fn point_grad_sums(x: &[f32], g: &[f32], mean_c: &[f32], rstd_c: &[f32], acc: &mut [f64]) {
+fn point_grad_sums(
+    x: &[f32],
+    g: &[f32],
+    leaky: Option<(&[f32], f32)>,
+    mean_c: &[f32],
+    rstd_c: &[f32],
+    acc: &mut [f64],
+) {
     #[inline(always)]
-    fn body(x: &[f32], g: &[f32], mean_c: &[f32], rstd_c: &[f32], acc: &mut [f64]) {
+    fn body<const LEAKY: bool>(
+        x: &[f32],
+        g: &[f32],
+        (y, slope): (&[f32], f32),
+        mean_c: &[f32],
+        rstd_c: &[f32],
+        acc: &mut [f64],
+    ) {
         let c = mean_c.len();
         let (dws, dbs) = acc.split_at_mut(c);
-        for (xs, gs) in x.chunks_exact(c).zip(g.chunks_exact(c)) {
+        let rows = x.chunks_exact(c).zip(g.chunks_exact(c));
+        for ((xs, gs), ys) in rows.zip(y.chunks_exact(c)) {
             for ch in 0..c {
-                dws[ch] += (gs[ch] * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
-                dbs[ch] += gs[ch] as f64;
+                let g = upstream::<LEAKY>(gs[ch], ys[ch], slope);
+                dws[ch] += (g * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
+                dbs[ch] += g as f64;
             }
         }
     }
+    // Without the activation y is not read: g stands in for it.
+    let (is_leaky, ys) = match leaky {
+        Some(ys) => (true, ys),
+        None => (false, (g, 0.0)),
+    };
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(x: &[f32], g: &[f32], m: &[f32], r: &[f32], acc: &mut [f64]) {
-            body(x, g, m, r, acc)
+        unsafe fn body_avx2<const LEAKY: bool>(
+            x: &[f32],
+            g: &[f32],
+            ys: (&[f32], f32),
+            m: &[f32],
+            r: &[f32],
+            acc: &mut [f64],
+        ) {
+            body::<LEAKY>(x, g, ys, m, r, acc)
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(x, g, mean_c, rstd_c, acc) };
+            return unsafe {
+                if is_leaky {
+                    body_avx2::<true>(x, g, ys, mean_c, rstd_c, acc)
+                } else {
+                    body_avx2::<false>(x, g, ys, mean_c, rstd_c, acc)
+                }
+            };
         }
     }
-    body(x, g, mean_c, rstd_c, acc)
+    if is_leaky {
+        body::<true>(x, g, ys, mean_c, rstd_c, acc)
+    } else {
+        body::<false>(x, g, ys, mean_c, rstd_c, acc)
+    }
+}
+
+/// g as the point-layout kernels read it: through the fused LeakyReLU when `LEAKY` (from the
+/// output y), else as it is.
+#[inline(always)]
+fn upstream<const LEAKY: bool>(g: f32, y: f32, slope: f32) -> f32 {
+    if LEAKY {
+        leaky_relu_grad(g, y, slope)
+    } else {
+        g
+    }
 }
 
 /// Point-layout GroupNorm backward, dx = rstd·(g·w − mean(g·w) − x̂·mean(g·w·x̂)) per row, with
 /// `[mean, rstd, w, mean(g·w), mean(g·w·x̂)]` spread per channel; AVX2 as [`point_grad_sums`].
-fn point_grad_dx(x: &[f32], g: &[f32], per_channel: [&[f32]; 5], dx: &mut [f32]) {
+fn point_grad_dx(
+    x: &[f32],
+    g: &[f32],
+    leaky: Option<(&[f32], f32)>,
+    per_channel: [&[f32]; 5],
+    dx: &mut [f32],
+) {
     #[inline(always)]
-    fn body(x: &[f32], g: &[f32], [mean, rstd, w, mgh, mghx]: [&[f32]; 5], dx: &mut [f32]) {
+    fn body<const LEAKY: bool>(
+        x: &[f32],
+        g: &[f32],
+        (y, slope): (&[f32], f32),
+        [mean, rstd, w, mgh, mghx]: [&[f32]; 5],
+        dx: &mut [f32],
+    ) {
         let c = mean.len();
-        let rows = x.chunks_exact(c).zip(g.chunks_exact(c));
-        for ((xs, gs), dxs) in rows.zip(dx.chunks_exact_mut(c)) {
+        let rows = x
+            .chunks_exact(c)
+            .zip(g.chunks_exact(c))
+            .zip(y.chunks_exact(c));
+        for (((xs, gs), ys), dxs) in rows.zip(dx.chunks_exact_mut(c)) {
             for ch in 0..c {
+                let g = upstream::<LEAKY>(gs[ch], ys[ch], slope);
                 let xh = (xs[ch] - mean[ch]) * rstd[ch];
-                dxs[ch] = rstd[ch] * (gs[ch] * w[ch] - mgh[ch] - xh * mghx[ch]);
+                dxs[ch] = rstd[ch] * (g * w[ch] - mgh[ch] - xh * mghx[ch]);
             }
         }
     }
+    let (is_leaky, ys) = match leaky {
+        Some(ys) => (true, ys),
+        None => (false, (g, 0.0)),
+    };
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(x: &[f32], g: &[f32], pc: [&[f32]; 5], dx: &mut [f32]) {
-            body(x, g, pc, dx)
+        unsafe fn body_avx2<const LEAKY: bool>(
+            x: &[f32],
+            g: &[f32],
+            ys: (&[f32], f32),
+            pc: [&[f32]; 5],
+            dx: &mut [f32],
+        ) {
+            body::<LEAKY>(x, g, ys, pc, dx)
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(x, g, per_channel, dx) };
+            return unsafe {
+                if is_leaky {
+                    body_avx2::<true>(x, g, ys, per_channel, dx)
+                } else {
+                    body_avx2::<false>(x, g, ys, per_channel, dx)
+                }
+            };
         }
     }
-    body(x, g, per_channel, dx)
+    if is_leaky {
+        body::<true>(x, g, ys, per_channel, dx)
+    } else {
+        body::<false>(x, g, ys, per_channel, dx)
+    }
 }
 
 #[cfg(test)]
