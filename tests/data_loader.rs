@@ -4,6 +4,7 @@
 mod data_support;
 
 use data_support::*;
+use matr::data::augment::ImageAugmentation;
 use matr::data::loader::{
     epoch_order, load_sample, random_rigid_motion, BackgroundLoader, LoaderConfig, PreparedDataset,
 };
@@ -94,6 +95,57 @@ fn max_points_takes_a_seeded_random_subset() {
     bits.dedup();
     assert_eq!(bits.len(), 500, "a subset has no repeats");
     assert!(a.points.iter().all(|p| all.contains(p)));
+}
+
+#[test]
+fn image_augmentation_crops_image_depth_and_intrinsics_together() {
+    let ds = dataset();
+    let base = load_sample(ds, 2, &plain(), 0).unwrap();
+    let config = LoaderConfig {
+        image_augmentation: Some(ImageAugmentation::default()),
+        ..plain()
+    };
+    let aug = load_sample(ds, 2, &config, 0).unwrap();
+    assert_eq!(aug, load_sample(ds, 2, &config, 0).unwrap(), "seeded");
+    let (k, ka) = (&base.intrinsics, &aug.intrinsics);
+    assert_eq!((ka.fx(), ka.fy()), (k.fx(), k.fy()));
+    let (x0, y0) = (k.cx() - ka.cx(), k.cy() - ka.cy());
+    assert!(x0 >= 0.0 && y0 >= 0.0 && x0.fract() == 0.0 && y0.fract() == 0.0);
+    let (x0, y0) = (x0 as usize, y0 as usize);
+    assert!(aug.width < base.width && aug.height < base.height);
+    assert!(x0 + aug.width <= base.width && y0 + aug.height <= base.height);
+    for r in 0..aug.height {
+        for c in 0..aug.width {
+            assert_eq!(
+                aug.depth[r * aug.width + c],
+                base.depth[(r + y0) * base.width + c + x0]
+            );
+        }
+    }
+    // The ground truth follows: every augmented pair is an original pair moved by the corner.
+    assert!(!aug.correspondences.pixels.is_empty());
+    let original: std::collections::HashSet<([u32; 2], u32)> = base
+        .correspondences
+        .pixels
+        .iter()
+        .copied()
+        .zip(base.correspondences.point_indices.iter().copied())
+        .collect();
+    let inside = aug
+        .correspondences
+        .pixels
+        .iter()
+        .zip(&aug.correspondences.point_indices)
+        .filter(|&(&[r, c], &j)| original.contains(&([r + y0 as u32, c + x0 as u32], j)))
+        .count();
+    // Mutual nearest neighbours can change at the crop's border (pixels cut away), nowhere else.
+    assert!(
+        inside * 10 >= aug.correspondences.pixels.len() * 9,
+        "{inside} of {}",
+        aug.correspondences.pixels.len()
+    );
+    // Photometric changes: not the original grey values.
+    assert_ne!(aug.image[0], base.image[y0 * base.width + x0]);
 }
 
 #[test]

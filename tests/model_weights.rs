@@ -43,6 +43,66 @@ fn paper_presets_have_exactly_the_official_names_and_shapes() {
     }
 }
 
+/// The reference's image backbone at any widths: every tensor of the paper's (base = output =
+/// 128) with each channel dimension scaled to the base width, except `out_proj`'s output, which
+/// is the output width (decoder1_2 stays at the base width; `out_proj` maps base → output).
+fn reference_image_shapes(base: usize, out: usize) -> Vec<(String, Vec<usize>)> {
+    official()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("img_backbone."))
+        .map(|(n, shape)| {
+            let mut shape: Vec<usize> = shape
+                .iter()
+                .map(|&d| if d >= 128 { d / 128 * base } else { d })
+                .collect();
+            if n.starts_with("img_backbone.out_proj.") {
+                shape[0] = out;
+            }
+            (n, shape)
+        })
+        .collect()
+}
+
+#[test]
+fn image_backbone_follows_the_reference_rule_when_base_and_output_widths_differ() {
+    for (base, out) in [(32, 64), (16, 48), (24, 8)] {
+        let mut preset = Preset::load("cpu").unwrap();
+        preset.image.base_channels = base;
+        preset.image.output_channels = out;
+        let model = Model::new(&preset, 1);
+        let got: Vec<(String, Vec<usize>)> = model
+            .weights
+            .entries()
+            .filter(|(n, _, _)| n.starts_with("img_backbone."))
+            .map(|(n, t, _)| (n.to_string(), t.shape().to_vec()))
+            .collect();
+        let want = reference_image_shapes(base, out);
+        assert_eq!(
+            got.len(),
+            want.len(),
+            "base {base}, output {out}: entry count"
+        );
+        for (g, w) in got.iter().zip(&want) {
+            assert_eq!(g, w, "base {base}, output {out}");
+        }
+    }
+    let cpu = Model::new(&Preset::load("cpu").unwrap(), 1);
+    let shape = |name: &str| {
+        cpu.weights
+            .entries()
+            .find(|e| e.0 == name)
+            .map(|e| e.1.shape().to_vec())
+    };
+    assert_eq!(
+        shape("img_backbone.decoder1_2.1.conv.weight"),
+        Some(vec![32, 32, 3, 3])
+    );
+    assert_eq!(
+        shape("img_backbone.out_proj.conv.weight"),
+        Some(vec![64, 32, 1, 1])
+    );
+}
+
 #[test]
 fn paper_parameter_count_and_split() {
     let model = Model::new(&Preset::load("paper-7scenes").unwrap(), 1);

@@ -23,6 +23,8 @@ fn matr(args: &[&str]) {
 }
 
 /// The log without its timing field.
+/// The log's step and epoch lines without their times (the config line names the run's own
+/// options, which differ between the runs compared).
 fn log_without_times(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path)
         .unwrap()
@@ -32,6 +34,7 @@ fn log_without_times(path: &Path) -> Vec<serde_json::Value> {
             v.as_object_mut().unwrap().remove("ms");
             v
         })
+        .filter(|v| v["kind"] != "config")
         .collect()
 }
 
@@ -111,6 +114,25 @@ fn resumed_training_equals_an_uninterrupted_run() {
         "3 steps and an epoch line per epoch"
     );
     assert_eq!(la, lb);
+    // The first line records the run's options and its augmentation.
+    let first_line: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(a.join("log.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(first_line["kind"], "config", "{first_line}");
+    assert_eq!(first_line["seed"], 5);
+    assert!(
+        first_line["augmentation"]["image"]["zoom"].is_array(),
+        "{first_line}"
+    );
+    assert!(
+        first_line["augmentation"]["rigid"].is_string(),
+        "{first_line}"
+    );
     let steps = la
         .iter()
         .filter(|v| v["kind"] == "step" && v.get("loss").is_some())
@@ -212,6 +234,38 @@ fn resumed_training_equals_an_uninterrupted_run() {
     );
     assert!(!tmp.path().join("f/log.jsonl").exists());
 
+    // --init under the same preset from weights of an earlier architecture (one array of
+    // another shape): the arrays that fit are kept, the misfit starts afresh and is named.
+    let older = tmp.path().join("older.npz");
+    let mut members = matr::model::npz::read(&init).unwrap();
+    let at = members
+        .iter()
+        .position(|m| m.0 == "img_backbone.out_proj.conv.weight")
+        .unwrap();
+    members[at].1 = matr::model::npz::npy(&[16, 8, 1, 1], vec![0.5f32; 128]);
+    matr::model::npz::write(&older, &members).unwrap();
+    let mut args = vec![
+        "train".to_string(),
+        "--out".into(),
+        tmp.path().join("g").to_str().unwrap().into(),
+        "--init".into(),
+        older.to_str().unwrap().into(),
+    ];
+    args.extend(common.iter().map(|s| s.to_string()));
+    let out = Command::new(env!("CARGO_BIN_EXE_matr"))
+        .args(&args)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(
+            "shape changed, initialised afresh: img_backbone.out_proj.conv.weight: \
+             [16, 8, 1, 1] -> [16, 16, 1, 1]"
+        ),
+        "{stderr}"
+    );
+
     // A finished run's folder is not overwritten without --resume.
     let out = Command::new(env!("CARGO_BIN_EXE_matr"))
         .args(&args)
@@ -219,4 +273,105 @@ fn resumed_training_equals_an_uninterrupted_run() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("holds a training run"));
+}
+
+#[test]
+fn unseen_scene_validation_is_logged_kept_apart_and_selects_best() {
+    let tmp = TempDir::new("train-unseen");
+    let prepare = |scene: &str| -> String {
+        write_seven_scenes(tmp.path(), scene, "seq-01", 30);
+        let out = tmp.path().join(format!("prepared-{scene}"));
+        matr(&[
+            "prepare",
+            "--dataset",
+            "7scenes",
+            "--root",
+            tmp.path().join(scene).to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--image-stride",
+            "10",
+            "--min-overlap",
+            "0.3",
+            "--no-rescale",
+        ]);
+        out.to_str().unwrap().to_string()
+    };
+    let (room, other) = (prepare("room"), prepare("other"));
+    let tiny = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/model/tiny.json"),
+    )
+    .unwrap();
+    let preset = tmp.path().join("tiny-train.json");
+    std::fs::write(
+        &preset,
+        tiny.replace("\"max_points_train\": 30000", "\"max_points_train\": 1500")
+            .replace("\"max_points_test\": null", "\"max_points_test\": 1500"),
+    )
+    .unwrap();
+    let run = |out: &str, val: &str| {
+        let out = tmp.path().join(out);
+        let output = Command::new(env!("CARGO_BIN_EXE_matr"))
+            .args([
+                "train",
+                "--data",
+                &room,
+                "--val-data",
+                val,
+                "--preset",
+                preset.to_str().unwrap(),
+                "--out",
+                out.to_str().unwrap(),
+                "--epochs",
+                "1",
+                "--max-pairs",
+                "2",
+                "--val-pairs",
+                "2",
+                "--seed",
+                "5",
+            ])
+            .output()
+            .unwrap();
+        (out, output)
+    };
+    // A folder whose scene has training pairs is refused before anything is written.
+    let (out, output) = run("refused", &room);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(
+        stderr.contains("scene 'room' also has training pairs"),
+        "{stderr}"
+    );
+    assert!(!out.join("log.jsonl").exists());
+
+    let (out, output) = run("ok", &other);
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(stderr.contains("of unseen scenes"), "{stderr}");
+    let epoch = log_without_times(&out.join("log.jsonl"))
+        .into_iter()
+        .find(|v| v["kind"] == "epoch")
+        .unwrap();
+    assert_eq!(
+        epoch["unseen_pairs"].as_u64().unwrap() + epoch["unseen_without_loss"].as_u64().unwrap(),
+        2
+    );
+    assert!(
+        epoch.get("val_pir").is_some() && epoch.get("unseen_pir").is_some(),
+        "{epoch}"
+    );
+    assert_eq!(
+        epoch["best"], true,
+        "the first unseen validation is the best so far"
+    );
+    // best.npz and the weights record the scenes trained on.
+    for file in ["best.npz", "weights.npz"] {
+        let model = matr::model::Model::load(&out.join(file), None).unwrap();
+        assert_eq!(
+            model.trained_scenes,
+            Some(vec!["room".to_string()]),
+            "{file}"
+        );
+    }
 }

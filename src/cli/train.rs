@@ -39,12 +39,18 @@ pub struct TrainArgs {
     /// dropped) instead of the prepared splits; e.g. 0.154 holds out redkitchen frames 550–649.
     #[arg(long)]
     pub val_last: Option<f64>,
+    /// A prepared folder used only for validation, of scenes never trained on (repeat for
+    /// several); validated after every epoch beside the seen-scene split, `best.npz` keeps the
+    /// snapshot with the best unseen-scene RR (then IR).
+    #[arg(long)]
+    pub val_data: Vec<PathBuf>,
     /// Stop with a checkpoint after this many pairs (resume later with --resume).
     #[arg(long)]
     pub stop_after: Option<usize>,
     /// Start a new run from these weights instead of a random initialisation; the optimiser
     /// starts fresh. Their preset may differ in settings that shape no array (input size, point
-    /// caps); their neighbour limits are kept unless a point setting differs.
+    /// caps); arrays whose shape changed start from the initialisation (named on stderr); their
+    /// neighbour limits are kept unless a point setting differs.
     #[arg(long, conflicts_with = "resume")]
     pub init: Option<PathBuf>,
 }
@@ -74,6 +80,7 @@ pub fn run(args: &TrainArgs) -> Result<(), CliError> {
         max_pairs: args.max_pairs,
         val_pairs: args.val_pairs,
         val_last: args.val_last,
+        val_data: args.val_data.clone(),
         stop_after: args.stop_after,
         init: args.init.clone(),
     };

@@ -12,6 +12,7 @@
 //! (seed, e, i) alone, and the epoch's order from (seed, e); so the samples do not depend on timing,
 //! threads or which samples were loaded before.
 
+use super::augment::{ImageAugmentation, View};
 use super::colour::{grayscale, remove_mean};
 use super::metadata::{read_metadata, PairRecord};
 use super::splits::Split;
@@ -232,6 +233,8 @@ pub struct LoaderConfig {
     pub max_points: Option<usize>,
     /// Apply the training-time rigid augmentation and noise (docs/method/01-data.md §1.2 step 6).
     pub augment: bool,
+    /// The training-time image augmentation ([`super::augment`]), none for evaluation.
+    pub image_augmentation: Option<ImageAugmentation>,
     /// Shuffle the order every epoch.
     pub shuffle: bool,
     pub seed: u64,
@@ -249,6 +252,7 @@ impl LoaderConfig {
         LoaderConfig {
             max_points: Some(30_000),
             augment: true,
+            image_augmentation: Some(ImageAugmentation::default()),
             shuffle: true,
             seed,
             matching_radius_3d: 0.0375,
@@ -261,6 +265,7 @@ impl LoaderConfig {
         LoaderConfig {
             max_points,
             augment: false,
+            image_augmentation: None,
             shuffle: false,
             seed: DEFAULT_SEED,
             matching_radius_3d: 0.0375,
@@ -406,7 +411,7 @@ pub fn load_sample(
     let depth_path = root.join(&record.depth);
     let cloud_path = root.join(&record.cloud);
 
-    let intrinsics = Intrinsics::from_array(record.intrinsics).map_err(|e| {
+    let mut intrinsics = Intrinsics::from_array(record.intrinsics).map_err(|e| {
         DataError::format(&root.join("metadata.jsonl"), format!("{}: {e}", record.id))
     })?;
     let mut transform =
@@ -415,7 +420,8 @@ pub fn load_sample(
             problem: format!("{}: {e}", record.id),
         })?;
 
-    let depth = DepthImage::read_png(&depth_path).map_err(|e| DataError::about(&depth_path, e))?;
+    let mut depth =
+        DepthImage::read_png(&depth_path).map_err(|e| DataError::about(&depth_path, e))?;
     let decoded = image::open(&image_path)
         .map_err(|e| DataError::format(&image_path, format!("cannot read image: {e}")))?;
     let found = (decoded.width(), decoded.height());
@@ -439,6 +445,20 @@ pub fn load_sample(
     }
     if config.augment {
         augment(&mut points, &mut transform, &mut rng);
+    }
+    if let Some(augmentation) = &config.image_augmentation {
+        let view = View {
+            width: depth.width,
+            height: depth.height,
+            grey: image,
+            depth: depth.mm,
+            intrinsics,
+        };
+        let view = augmentation.apply(view, &mut rng);
+        image = view.grey;
+        intrinsics = view.intrinsics;
+        depth = DepthImage::new(view.width, view.height, view.depth)
+            .expect("the crop keeps one depth per pixel");
     }
     remove_mean(&mut image);
     let correspondences = ground_truth_correspondences(

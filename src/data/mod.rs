@@ -8,7 +8,9 @@
 //! - [`metadata`]: the `metadata.jsonl` records of docs/conventions.md;
 //! - [`prepare`]: fragments, overlaps, pairs and the prepared folder;
 //! - [`loader`]: prepared folder → training / evaluation samples, in the background;
+//! - [`augment`]: the training-time image augmentation (photometric changes, zoom and crop);
 
+pub mod augment;
 pub mod colour;
 pub mod loader;
 pub mod metadata;

@@ -86,8 +86,8 @@ impl ImageBackbone {
             decoder2_1: Conv::new(&mut b.scope("decoder2_1").scope("conv"), c1, c2, 1, 1),
             decoder2_2: decoder_pair(&mut b.scope("decoder2_2"), c2, c2, c1),
             decoder1_1: Conv::new(&mut b.scope("decoder1_1").scope("conv"), c1, c1, 1, 1),
-            decoder1_2: decoder_pair(&mut b.scope("decoder1_2"), c1, c1, out),
-            out_proj: Conv::new(&mut b.scope("out_proj").scope("conv"), out, out, 1, 1),
+            decoder1_2: decoder_pair(&mut b.scope("decoder1_2"), c1, c1, c1),
+            out_proj: Conv::new(&mut b.scope("out_proj").scope("conv"), c1, out, 1, 1),
         }
     }
 

@@ -112,6 +112,8 @@ pub struct Model {
     pub weights: Weights,
     /// Calibrated neighbour limits, when known (stored with the weights).
     pub neighbor_limits: Option<Vec<usize>>,
+    /// The scenes these weights were trained on, when recorded (`matr train` records them).
+    pub trained_scenes: Option<Vec<String>>,
     pub image: ImageBackbone,
     pub point: PointBackbone,
     pub transformer: FusionTransformer,
@@ -132,6 +134,7 @@ impl Model {
             preset: preset.clone(),
             weights,
             neighbor_limits: None,
+            trained_scenes: None,
             image,
             point,
             transformer,
@@ -153,10 +156,23 @@ impl Model {
 
     /// The model `file` describes, with its arrays (read from `path`, named in errors).
     pub fn from_weights_file(path: &Path, file: weights::WeightsFile) -> Result<Model, ModelError> {
-        let mut model = Model::new(&file.preset, 0);
+        Self::from_weights_file_reshaped(path, file, 0, weights::Reshaped::Refuse)
+            .map(|(model, _)| model)
+    }
+
+    /// [`Model::from_weights_file`], with arrays whose shape changed handled by `reshaped`:
+    /// those kept at the declared shape are initialised from `seed` and listed.
+    pub fn from_weights_file_reshaped(
+        path: &Path,
+        file: weights::WeightsFile,
+        seed: u64,
+        reshaped: weights::Reshaped,
+    ) -> Result<(Model, Vec<String>), ModelError> {
+        let mut model = Model::new(&file.preset, seed);
         model.neighbor_limits = file.neighbor_limits.clone();
-        file.load_into(path, &mut model.weights)?;
-        Ok(model)
+        model.trained_scenes = file.trained_scenes.clone();
+        let kept = file.load_into(path, &mut model.weights, reshaped)?;
+        Ok((model, kept))
     }
 
     /// Saves the weights with the preset and neighbour limits (atomically).
@@ -166,6 +182,7 @@ impl Model {
             &self.weights,
             &self.preset,
             self.neighbor_limits.as_deref(),
+            self.trained_scenes.as_deref(),
         )
     }
 

@@ -137,6 +137,10 @@ impl<'a> Builder<'a> {
 struct Config {
     preset: Preset,
     neighbor_limits: Option<Vec<usize>>,
+    /// The scenes the weights were trained on (absent in files from before it was recorded):
+    /// what `matr eval` tells seen from unseen scenes by.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    trained_scenes: Option<Vec<String>>,
 }
 
 /// Writes `weights` with their preset and neighbour limits to `path` (atomically).
@@ -145,6 +149,7 @@ pub fn save(
     weights: &Weights,
     preset: &Preset,
     neighbor_limits: Option<&[usize]>,
+    trained_scenes: Option<&[String]>,
 ) -> Result<(), ModelError> {
     let mut members: Vec<(String, Vec<u8>)> = weights
         .entries()
@@ -158,6 +163,7 @@ pub fn save(
     let config = Config {
         preset: preset.clone(),
         neighbor_limits: neighbor_limits.map(<[usize]>::to_vec),
+        trained_scenes: trained_scenes.map(<[String]>::to_vec),
     };
     let json = serde_json::to_string(&config).expect("the config always serialises");
     members.push((
@@ -172,6 +178,7 @@ pub fn save(
 pub struct WeightsFile {
     pub preset: Preset,
     pub neighbor_limits: Option<Vec<usize>>,
+    pub trained_scenes: Option<Vec<String>>,
     members: BTreeMap<String, Vec<u8>>,
 }
 
@@ -226,6 +233,7 @@ fn from_members(
         }
         None => None,
     };
+    let trained_scenes = config.as_ref().and_then(|c| c.trained_scenes.clone());
     let (preset, neighbor_limits) = match (preset, config) {
         (Some(name), config) => (
             Preset::load(name).map_err(ModelError::Preset)?,
@@ -252,6 +260,7 @@ fn from_members(
     Ok(WeightsFile {
         preset,
         neighbor_limits,
+        trained_scenes,
         members: map,
     })
 }
@@ -259,7 +268,16 @@ fn from_members(
 impl WeightsFile {
     /// Copies the file's arrays into `weights` (declared for `self.preset`), checking that
     /// every name exists with the declared shape as float32 and that no name is left over.
-    pub fn load_into(self, path: &Path, weights: &mut Weights) -> Result<(), ModelError> {
+    /// With [`Reshaped::KeepDeclared`], an array whose shape differs from the declared one is
+    /// skipped (the declared, freshly initialised tensor stays) and named in the returned list
+    /// as `name: file shape -> declared shape`; with [`Reshaped::Refuse`] it is an error.
+    pub fn load_into(
+        self,
+        path: &Path,
+        weights: &mut Weights,
+        reshaped: Reshaped,
+    ) -> Result<Vec<String>, ModelError> {
+        let mut kept = Vec::new();
         let mut members = self.members;
         let preset = &self.preset.name;
         let expected: Vec<(String, Vec<usize>)> = weights
@@ -276,6 +294,10 @@ impl WeightsFile {
             let file = npyz::NpyFile::new(&bytes[..])
                 .map_err(|e| ModelError::weights(path, format!("'{name}': {e}")))?;
             let found: Vec<usize> = file.shape().iter().map(|&s| s as usize).collect();
+            if &found != shape && reshaped == Reshaped::KeepDeclared {
+                kept.push(format!("{name}: {found:?} -> {shape:?}"));
+                continue;
+            }
             if &found != shape {
                 return Err(ModelError::weights(
                     path,
@@ -315,8 +337,18 @@ impl WeightsFile {
                 format!("unknown tensor '{name}' (not in preset {preset})"),
             ));
         }
-        Ok(())
+        Ok(kept)
     }
+}
+
+/// What [`WeightsFile::load_into`] does with an array whose shape differs from the declared one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Reshaped {
+    /// An error naming the array (loading a model).
+    Refuse,
+    /// Keep the declared tensor and report the array (`matr train --init` across an architecture
+    /// change: the arrays that still fit are reused, the others start from the initialisation).
+    KeepDeclared,
 }
 
 impl From<PresetError> for ModelError {

@@ -4,8 +4,10 @@
 //! line sits at x = epoch):
 //! 1. training losses (total, coarse, fine), each a trailing running mean over a twentieth of an
 //!    epoch, over the raw total per step as faint dots; the validation losses per epoch;
-//! 2. validation metrics per epoch in % (`val_pir`, `val_ir`, `val_fmr`, `val_rr` of the epoch lines), the
-//!    latest value of each in the legend.
+//! 2. validation metrics per epoch in % (`val_pir`, `val_ir`, `val_fmr`, `val_rr` of the epoch
+//!    lines, seen scenes, as lines with square markers; `unseen_pir` ... `unseen_rr`, unseen
+//!    scenes, as plain lines of the same colours), the latest value of each in the legend as
+//!    `seen/unseen`.
 //!
 //! The log is read leniently: the picture is a view, so a line that does not parse, or a value
 //! that is null or absent, is left out rather than an error. Text uses a built-in 5×7 bitmap font
@@ -60,6 +62,10 @@ pub const METRICS: [(&str, Rgb<u8>); 4] = [
 /// A metric's legend: its log key without the `val_` prefix.
 fn metric_name(key: &str) -> &str {
     key.strip_prefix("val_").unwrap_or(key)
+}
+/// The unseen-scene key of a seen-scene metric key.
+fn unseen_key(key: &str) -> String {
+    format!("unseen_{}", metric_name(key))
 }
 const RAW: Rgb<u8> = Rgb([190, 210, 235]);
 const BACKGROUND: Rgb<u8> = Rgb([255, 255, 255]);
@@ -233,39 +239,47 @@ pub fn render(text: &str, pairs_per_epoch: Option<usize>) -> RgbImage {
     }
 
     // Panel 2: validation metrics.
-    let title = "validation metrics (%)";
+    let title = "validation metrics (%): squares seen scenes, plain lines unseen scenes";
     text_at(&mut img, METRIC_PLOT.left, METRIC_PLOT.top - 42, title, INK);
-    let series: Vec<Vec<Option<(f64, f64)>>> = METRICS
+    let metric = |key: &str| -> Vec<Option<(f64, f64)>> {
+        run.epochs
+            .iter()
+            .map(|(x, v)| v[key].as_f64().map(|f| (*x, 100.0 * f)))
+            .collect()
+    };
+    let series: Vec<Vec<Option<(f64, f64)>>> = METRICS.iter().map(|(key, _)| metric(key)).collect();
+    let unseen: Vec<Vec<Option<(f64, f64)>>> = METRICS
         .iter()
-        .map(|(key, _)| {
-            run.epochs
-                .iter()
-                .map(|(x, v)| v[*key].as_f64().map(|f| (*x, 100.0 * f)))
-                .collect()
-        })
+        .map(|(key, _)| metric(&unseen_key(key)))
         .collect();
-    // Each metric's name with its latest value.
+    // Each metric's name with its latest values, seen/unseen.
+    let latest = |points: &[Option<(f64, f64)>]| match points.iter().rev().flatten().next() {
+        Some((_, v)) => format!("{v:.1}"),
+        None => "-".to_string(),
+    };
     let labels: Vec<(String, Rgb<u8>)> = METRICS
         .iter()
-        .zip(&series)
-        .map(
-            |((key, colour), points)| match points.iter().rev().flatten().next() {
-                Some((_, v)) => (format!("{} {v:.1}", metric_name(key)), *colour),
-                None => (metric_name(key).to_string(), *colour),
-            },
-        )
+        .zip(series.iter().zip(&unseen))
+        .map(|((key, colour), (seen, unseen))| {
+            let mut label = format!("{} {}", metric_name(key), latest(seen));
+            if unseen.iter().any(Option::is_some) {
+                label += &format!("/{}", latest(unseen));
+            }
+            (label, *colour)
+        })
         .collect();
     let labels: Vec<(&str, Rgb<u8>)> = labels.iter().map(|(k, c)| (k.as_str(), *c)).collect();
     legend(&mut img, METRIC_PLOT, &labels);
-    if series.iter().flatten().any(Option::is_some) {
+    if series.iter().chain(&unseen).flatten().any(Option::is_some) {
         let plot = Plot {
             rect: METRIC_PLOT,
             x: x_axis,
             y: Axis::nice(0.0, 100.0, 5),
         };
         plot.frame(&mut img);
-        for (points, (_, colour)) in series.iter().zip(METRICS) {
+        for ((points, unseen), (_, colour)) in series.iter().zip(&unseen).zip(METRICS) {
             plot.polyline(&mut img, points, colour, true);
+            plot.polyline(&mut img, unseen, colour, false);
         }
     } else {
         Plot::empty(&mut img, METRIC_PLOT, x_axis, "no validation metrics yet");

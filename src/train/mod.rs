@@ -60,12 +60,18 @@ pub struct TrainOptions {
     /// Validate on the last this fraction of every sequence's frames instead of the prepared
     /// splits ([`PreparedDataset::hold_out_last_frames`]).
     pub val_last: Option<f64>,
+    /// Prepared folders used only for validation (unseen scenes): every scene in them must have
+    /// no training pair. Validated after every epoch beside the seen-scene split, and the
+    /// snapshot with the best unseen-scene RR (then IR) is kept as `best.npz`.
+    pub val_data: Vec<PathBuf>,
     /// Stop (with a checkpoint) after this many pairs of this invocation, as an interrupted run
     /// would; `--resume` continues. For runs that must end before a deadline, and for tests.
     pub stop_after: Option<usize>,
     /// Start a new run from these weights instead of a seeded random initialisation. Their
-    /// arrays must fit `preset`, which may differ from the preset they were made with in
-    /// settings that shape no array (input size, point caps, ...; the differences are printed).
+    /// preset may differ from `preset` in settings that shape no array (input size, point caps,
+    /// ...; the differences are printed). When both presets declare the same shapes, an array
+    /// whose shape differs (an architecture change in the code) starts from the seeded
+    /// initialisation and is named on stderr; otherwise a misfit is refused.
     /// Their calibrated neighbour limits are kept unless the point settings differ, in which
     /// case they are calibrated anew.
     /// The optimiser starts fresh: for fine-tuning, and for continuing a run whose checkpoint is
@@ -95,6 +101,11 @@ pub enum TrainError {
     OutputExists {
         path: PathBuf,
     },
+    /// A `--val-data` folder holds a scene that also has training pairs.
+    SceneInTraining {
+        path: PathBuf,
+        scene: String,
+    },
 }
 
 impl fmt::Display for TrainError {
@@ -108,6 +119,12 @@ impl fmt::Display for TrainError {
             TrainError::OutputExists { path } => write!(
                 f,
                 "{}: holds a training run; resume it or choose another folder",
+                path.display()
+            ),
+            TrainError::SceneInTraining { path, scene } => write!(
+                f,
+                "{}: scene '{scene}' also has training pairs; --val-data takes scenes never \
+                 trained on",
                 path.display()
             ),
         }
@@ -151,6 +168,9 @@ struct State {
     /// Length of `log.jsonl` at the checkpoint: a resumed run cuts the lines written after it,
     /// so the log equals an uninterrupted run's.
     log_bytes: u64,
+    /// Unseen-scene (RR, IR) of `best.npz`, once an epoch has been validated on unseen scenes.
+    #[serde(default)]
+    best: Option<(f64, f64)>,
 }
 
 /// Outcome of a run.
@@ -171,6 +191,30 @@ fn network_input(
     let prepared = Prepared::from_sample(preset, sample, limits)?;
     let samples = prepared.fine_samples(preset, &sample.transform, rng)?;
     Ok((prepared, samples))
+}
+
+/// The log's first line: what the run was asked to do and the augmentation it trains with.
+fn config_line(opts: &TrainOptions, loader: &LoaderConfig) -> serde_json::Value {
+    let paths =
+        |p: &[PathBuf]| -> Vec<String> { p.iter().map(|p| p.display().to_string()).collect() };
+    serde_json::json!({
+        "kind": "config",
+        "preset": opts.preset.name,
+        "seed": opts.seed,
+        "epochs": opts.epochs,
+        "data": paths(&opts.data),
+        "val_data": paths(&opts.val_data),
+        "val_last": opts.val_last,
+        "max_pairs": opts.max_pairs,
+        "init": opts.init.as_ref().map(|p| p.display().to_string()),
+        "augmentation": {
+            "rigid": loader.augment.then_some(
+                "rotation U(0, 1)·0.1π/√3 about a random axis, translation N(0, (0.1/√3)²) per \
+                 axis, then point noise U(±0.0025) m"),
+            "image": loader.image_augmentation,
+        },
+        "max_points": loader.max_points,
+    })
 }
 
 /// Appends one JSON line to the log.
@@ -272,19 +316,38 @@ fn validation_pnp() -> RansacParams {
     RansacParams::default()
 }
 
-/// Over the first `n` validation pairs (no augmentation): the mean losses, pairs without a loss
+/// The validation sets: the seen-scene split (`--val-last` or the prepared splits: unseen
+/// viewpoints of trained places) and the unseen scenes (`--val-data`).
+pub struct ValSets {
+    pub seen: PreparedDataset,
+    pub unseen: PreparedDataset,
+}
+
+impl ValSets {
+    /// The pairs validated after each epoch: the first `n` of the seen split (file order), and
+    /// `n` spread evenly over the unseen pairs (so every unseen scene and sequence part is drawn).
+    fn indices(&self, n: usize) -> (Vec<usize>, Vec<usize>) {
+        let seen = (0..n.min(self.seen.len())).collect();
+        let m = self.unseen.len();
+        let unseen = (0..n.min(m)).map(|i| i * m / n.min(m)).collect();
+        (seen, unseen)
+    }
+}
+
+/// Over the validation pairs `indices` (no augmentation): the mean losses, pairs without a loss
 /// left out and counted, and the paper's metrics ([`crate::eval`]) averaged per scene, then over
-/// scenes, as `matr eval` does (`null` when undefined).
+/// scenes, as `matr eval` does (`null` when undefined); keys start with `prefix`.
 fn validate(
     model: &Model,
     val: &PreparedDataset,
-    n: usize,
+    indices: &[usize],
     seed: u64,
+    prefix: &str,
 ) -> Result<serde_json::Value, TrainError> {
     let config = LoaderConfig::evaluation(model.preset.point.max_points_test);
     let (mut coarse, mut fine, mut counted, mut without) = (0.0f64, 0.0f64, 0usize, 0usize);
     let mut metrics = Vec::new();
-    for index in 0..n.min(val.len()) {
+    for &index in indices {
         let sample = load_sample(val, index, &config, 0)?;
         let mut rng = SplitMix64::for_item(seed ^ 0x76_61_6c, 0, index as u64);
         let (prepared, samples) = network_input(&model.preset, &sample, model.limits(), &mut rng)?;
@@ -328,13 +391,22 @@ fn validate(
     };
     let figures = Summary::new(metrics).mean;
     let figure = |f: fn(&Figures) -> Option<f64>| serde_json::json!(figures.as_ref().and_then(f));
-    Ok(serde_json::json!({
-        "val_pairs": counted, "val_without_loss": without,
-        "val_coarse": mean(coarse), "val_fine": mean(fine),
-        "val_pir": figure(|f| Some(f.pir)), "val_ir": figure(|f| Some(f.ir)),
-        "val_fmr": figure(|f| Some(f.fmr)), "val_rr": figure(|f| Some(f.rr)),
-        "val_rre": figure(|f| f.rre_mean), "val_rte": figure(|f| f.rte_mean),
-    }))
+    let mut line = serde_json::Map::new();
+    for (key, value) in [
+        ("pairs", serde_json::json!(counted)),
+        ("without_loss", serde_json::json!(without)),
+        ("coarse", mean(coarse)),
+        ("fine", mean(fine)),
+        ("pir", figure(|f| Some(f.pir))),
+        ("ir", figure(|f| Some(f.ir))),
+        ("fmr", figure(|f| Some(f.fmr))),
+        ("rr", figure(|f| Some(f.rr))),
+        ("rre", figure(|f| f.rre_mean)),
+        ("rte", figure(|f| f.rte_mean)),
+    ] {
+        line.insert(format!("{prefix}{key}"), value);
+    }
+    Ok(serde_json::Value::Object(line))
 }
 
 /// Runs (or resumes) a training run; returns when `epochs` epochs are done.
@@ -354,13 +426,30 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             all.hold_out_last_frames(fraction)
         }
     };
+    let unseen = PreparedDataset::open_all(&opts.val_data)?;
+    let trained: std::collections::BTreeSet<&str> =
+        train_set.records.iter().map(|r| r.scene.as_str()).collect();
+    for (i, r) in unseen.records.iter().enumerate() {
+        if trained.contains(r.scene.as_str()) {
+            return Err(TrainError::SceneInTraining {
+                path: unseen.root_of(i).to_path_buf(),
+                scene: r.scene.clone(),
+            });
+        }
+    }
     train_set.check_files()?;
     val_set.check_files()?;
+    unseen.check_files()?;
     eprintln!(
-        "{} training pairs, {} validation pairs",
+        "{} training pairs, {} validation pairs of trained scenes, {} of unseen scenes",
         train_set.len(),
-        val_set.len()
+        val_set.len(),
+        unseen.len()
     );
+    let val_set = ValSets {
+        seen: val_set,
+        unseen,
+    };
     let train_set = std::sync::Arc::new(train_set);
     if train_set.is_empty() {
         return Err(TrainError::Data(DataError::Empty {
@@ -430,7 +519,8 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                 other => other.into(),
             })?;
             // Weights of another preset whose arrays fit this one's (an input size or a point
-            // cap changed, say) go on training under this preset; load_into checks the shapes.
+            // cap changed, say) go on training under this preset; arrays whose shape changed (an
+            // architecture change) start from the seeded initialisation, and are named.
             let changed = file.preset.differences(preset);
             if !changed.is_empty() {
                 eprintln!(
@@ -441,9 +531,27 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                     changed.join(", ")
                 );
             }
+            // When both presets declare the same shapes, an array of another shape comes from
+            // an architecture change in the code: it starts afresh. Otherwise the user asked
+            // for other widths, and a misfit is refused.
+            let shapes = |p: &Preset| -> Vec<Vec<usize>> {
+                Model::new(p, 0)
+                    .weights
+                    .entries()
+                    .map(|e| e.1.shape().to_vec())
+                    .collect()
+            };
+            let reshaped = if shapes(&file.preset) == shapes(preset) {
+                weights::Reshaped::KeepDeclared
+            } else {
+                weights::Reshaped::Refuse
+            };
             let recalibrate = file.preset.point != preset.point;
             let made_with = std::mem::replace(&mut file.preset, preset.clone()).name;
-            let mut model = Model::from_weights_file(path, file).map_err(|e| match e {
+            let (mut model, reinitialised) = Model::from_weights_file_reshaped(
+                path, file, opts.seed, reshaped,
+            )
+            .map_err(|e| match e {
                 ModelError::Weights { path, problem } => ModelError::Weights {
                     path,
                     problem: format!(
@@ -453,6 +561,12 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
                 },
                 other => other,
             })?;
+            for line in &reinitialised {
+                eprintln!(
+                    "{}: shape changed, initialised afresh: {line}",
+                    path.display()
+                );
+            }
             if recalibrate {
                 // The neighbour counts follow the point settings (density, radii), so the
                 // limits are calibrated anew, as a fresh run would.
@@ -500,7 +614,7 @@ fn calibrate(
 fn train_from(
     opts: &TrainOptions,
     train_set: &std::sync::Arc<PreparedDataset>,
-    val_set: &PreparedDataset,
+    val_set: &ValSets,
     mut model: Model,
     mut state: State,
     mut adam: Adam,
@@ -511,6 +625,15 @@ fn train_from(
     let mut config = LoaderConfig::training(opts.seed);
     config.max_points = Some(preset.point.max_points_train);
     let schedule = StepLr::new(preset.train.learning_rate, 1, preset.train.lr_decay);
+    if !log.exists() {
+        log_line(&log, config_line(opts, &config))?;
+    }
+    // The weights record every scene they were trained on (those of --init weights too).
+    let mut scenes: Vec<String> = model.trained_scenes.take().unwrap_or_default();
+    scenes.extend(train_set.records.iter().map(|r| r.scene.clone()));
+    scenes.sort();
+    scenes.dedup();
+    model.trained_scenes = Some(scenes);
     let mut last_checkpoint = Instant::now();
     let mut this_run = 0usize;
     while state.epoch < opts.epochs {
@@ -612,7 +735,25 @@ fn train_from(
             }
         }
         progress.finish();
-        let mut line = validate(&model, val_set, opts.val_pairs, opts.seed)?;
+        let (seen, unseen) = val_set.indices(opts.val_pairs);
+        let mut line = validate(&model, &val_set.seen, &seen, opts.seed, "val_")?;
+        if !unseen.is_empty() {
+            let more = validate(&model, &val_set.unseen, &unseen, opts.seed, "unseen_")?;
+            let best = (more["unseen_rr"].as_f64(), more["unseen_ir"].as_f64());
+            let best = (best.0.unwrap_or(-1.0), best.1.unwrap_or(-1.0));
+            if state.best.is_none_or(|b| best > b) {
+                state.best = Some(best);
+                model.save(&opts.out.join("best.npz"))?;
+                line["best"] = serde_json::json!(true);
+            }
+            line.as_object_mut()
+                .expect("validate returns an object")
+                .extend(
+                    more.as_object()
+                        .expect("validate returns an object")
+                        .clone(),
+                );
+        }
         line["kind"] = serde_json::json!("epoch");
         line["epoch"] = serde_json::json!(epoch + 1);
         line["steps"] = serde_json::json!(state.steps);
