@@ -270,11 +270,18 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
     if rr == 0.0 {
         assert_eq!(scenes[0]["rre_mean"], Value::Null);
     }
-    // The printed table: a header, the scene and the mean.
+    // The weights were trained on "heads" (other frames of it): a seen scene, by the weights'
+    // own record, in every line, in the summary and in the table.
+    assert_eq!(scenes[0]["kind"], "seen");
+    assert!(results.iter().all(|r| r["scene_kind"] == "seen"));
+    assert_eq!(summary["kinds"]["seen"]["ir"], scenes[0]["ir"]);
+    assert!(summary["kinds"].get("unseen").is_none());
+    // The printed table: a header, the scene, the mean over seen scenes and the mean.
     let lines: Vec<&str> = table.lines().collect();
-    assert_eq!(lines.len(), 3, "{table}");
+    assert_eq!(lines.len(), 4, "{table}");
     assert!(lines[0].contains("PIR") && lines[0].contains("RR"));
-    assert!(lines[1].starts_with("heads") && lines[2].starts_with("mean"));
+    assert!(lines[1].starts_with("heads") && lines[2].starts_with("mean, seen scenes"));
+    assert!(lines[3].starts_with("mean "));
 
     // Bad input: one line naming the file, a failure status, nothing left.
     let out = tmp.path().join("bad");

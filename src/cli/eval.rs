@@ -13,10 +13,12 @@ use crate::data::loader::{load_sample, LoaderConfig, PreparedDataset};
 use crate::data::metadata::PairRecord;
 use crate::data::splits::Split;
 use crate::eval::evaluate_sample;
-use crate::eval::metrics::{Figures, Summary, FMR_INLIER_RATIO, INLIER_DISTANCE, RR_RMSE};
+use crate::eval::metrics::{
+    Figures, PairMetrics, SceneKind, Summary, FMR_INLIER_RATIO, INLIER_DISTANCE, RR_RMSE,
+};
 use crate::model::npz;
 use crate::progress::Progress;
-use std::collections::HashSet;
+use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -116,6 +118,7 @@ fn select(args: &EvalArgs) -> Result<PreparedDataset, CliError> {
 struct ResultLine<'a> {
     #[serde(flatten)]
     record: &'a PairRecord,
+    scene_kind: SceneKind,
     correspondences: String,
     transform: Option<[[f64; 4]; 4]>,
     inlier_ratio: f64,
@@ -133,6 +136,7 @@ struct ResultLine<'a> {
 #[derive(serde::Serialize)]
 struct SceneRow<'a> {
     scene: &'a str,
+    kind: SceneKind,
     #[serde(flatten)]
     figures: &'a Figures,
 }
@@ -165,6 +169,8 @@ struct SummaryFile<'a> {
     thresholds: Thresholds,
     scenes: Vec<SceneRow<'a>>,
     mean: Option<&'a Figures>,
+    /// The mean over the scenes of each kind (seen, unseen, unknown) that has pairs.
+    kinds: BTreeMap<&'static str, Figures>,
 }
 
 /// Removes the temporary output folder unless the run completed.
@@ -232,6 +238,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     let mut results = Vec::new();
     let mut metrics = Vec::new();
     let (mut registered, mut ir_sum) = (0usize, 0.0f64);
+    let kind = |scene: &str| SceneKind::of(scene, model.trained_scenes.as_deref());
     for (i, record) in dataset.records.iter().enumerate() {
         let sample = load_sample(&dataset, i, &config, 0)?;
         let e =
@@ -245,6 +252,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
         let m = &e.metrics;
         let line = ResultLine {
             record,
+            scene_kind: kind(&record.scene),
             correspondences: file,
             transform: e.pnp.transform().map(|t| t.to_rows()),
             inlier_ratio: m.inlier_ratio,
@@ -273,6 +281,13 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     progress.finish();
     let seconds = start.elapsed().as_secs_f64();
 
+    let per_kind = kind_means(
+        dataset
+            .records
+            .iter()
+            .zip(&metrics)
+            .map(|(r, m)| (kind(&r.scene), r.scene.as_str(), *m)),
+    );
     let summary = Summary::new(
         dataset
             .records
@@ -308,9 +323,17 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
         scenes: summary
             .scenes
             .iter()
-            .map(|(scene, figures)| SceneRow { scene, figures })
+            .map(|(scene, figures)| SceneRow {
+                scene,
+                kind: kind(scene),
+                figures,
+            })
             .collect(),
         mean: summary.mean.as_ref(),
+        kinds: per_kind
+            .iter()
+            .map(|(k, f)| (k.name(), f.clone()))
+            .collect(),
     };
     let mut json = serde_json::to_vec_pretty(&file)?;
     json.push(b'\n');
@@ -322,7 +345,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     std::fs::rename(&staging.dir, &args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     staging.done = true;
 
-    print!("{}", table(&summary));
+    print!("{}", table(&summary, &per_kind));
     eprintln!(
         "evaluated {} pairs in {seconds:.1} s ({:.1} pairs per minute); wrote {}",
         dataset.len(),
@@ -332,9 +355,24 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     Ok(())
 }
 
+/// The mean over scenes of each scene kind that has pairs, in kind order.
+fn kind_means<'a>(
+    pairs: impl Iterator<Item = (SceneKind, &'a str, PairMetrics)>,
+) -> Vec<(SceneKind, Figures)> {
+    let mut by_kind: BTreeMap<SceneKind, Vec<(&str, PairMetrics)>> = BTreeMap::new();
+    for (kind, scene, m) in pairs {
+        by_kind.entry(kind).or_default().push((scene, m));
+    }
+    by_kind
+        .into_iter()
+        .filter_map(|(kind, pairs)| Summary::new(pairs).mean.map(|f| (kind, f)))
+        .collect()
+}
+
 /// The paper's table: per scene PIR / IR / FMR / RR in %, RRE (°) and RTE (m) mean and median
-/// over registered pairs, then the mean over scenes.
-pub fn table(summary: &Summary) -> String {
+/// over registered pairs, then the mean over the scenes of each kind (seen / unseen by the
+/// weights' training record) and over all scenes.
+pub fn table(summary: &Summary, kinds: &[(SceneKind, Figures)]) -> String {
     let pct = |v: f64| format!("{:.1}", 100.0 * v);
     let opt = |v: Option<f64>, digits: usize| v.map_or("-".into(), |v| format!("{v:.digits$}"));
     let width = summary
@@ -343,7 +381,7 @@ pub fn table(summary: &Summary) -> String {
         .map(|(s, _)| s.chars().count())
         .max()
         .unwrap_or(0)
-        .max(5);
+        .max(21);
     let mut out = format!(
         "{:<width$} {:>6} {:>6} {:>6} {:>6} {:>6} {:>8} {:>8} {:>8} {:>8}\n",
         "scene", "pairs", "PIR", "IR", "FMR", "RR", "RRE", "RRE med", "RTE", "RTE med"
@@ -365,6 +403,9 @@ pub fn table(summary: &Summary) -> String {
     };
     for (scene, f) in &summary.scenes {
         row(scene, f);
+    }
+    for (kind, f) in kinds {
+        row(&format!("mean, {} scenes", kind.name()), f);
     }
     if let Some(m) = &summary.mean {
         row("mean", m);

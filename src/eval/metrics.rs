@@ -240,6 +240,36 @@ impl Figures {
     }
 }
 
+/// Whether a scene was trained on, by the weights' own record of their training scenes
+/// ([`crate::model::Model::trained_scenes`]): a figure on unseen scenes measures matching, one on
+/// seen scenes (other viewpoints of trained places) also measures memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SceneKind {
+    Seen,
+    Unseen,
+    /// The weights carry no record of their training scenes.
+    Unknown,
+}
+
+impl SceneKind {
+    pub fn of(scene: &str, trained_scenes: Option<&[String]>) -> SceneKind {
+        match trained_scenes {
+            None => SceneKind::Unknown,
+            Some(t) if t.iter().any(|s| s == scene) => SceneKind::Seen,
+            Some(_) => SceneKind::Unseen,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SceneKind::Seen => "seen",
+            SceneKind::Unseen => "unseen",
+            SceneKind::Unknown => "unknown",
+        }
+    }
+}
+
 /// Per-scene figures (scenes sorted by name) and their unweighted mean.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Summary {
@@ -268,6 +298,18 @@ impl Summary {
 mod tests {
     use super::*;
     use nalgebra::{Matrix3, Rotation3, Vector3};
+
+    #[test]
+    fn scene_kinds_follow_the_weights_record() {
+        let trained = vec!["redkitchen".to_string(), "room-1000".to_string()];
+        assert_eq!(SceneKind::of("redkitchen", Some(&trained)), SceneKind::Seen);
+        assert_eq!(
+            SceneKind::of("room-1001", Some(&trained)),
+            SceneKind::Unseen
+        );
+        assert_eq!(SceneKind::of("redkitchen", None), SceneKind::Unknown);
+        assert_eq!(SceneKind::of("x", Some(&[])), SceneKind::Unseen);
+    }
 
     fn corr(pixel_point: [f32; 3], cloud_point: [f32; 3]) -> Correspondence {
         Correspondence {
