@@ -1,10 +1,14 @@
 //! Rendering speed of `matr synth`: `cargo bench --bench synth` (set SYNTH_BENCH_FRAMES to change
-//! the sequence length, 100 by default).
+//! the classic sequence length, 100 by default), then one varied room of `matr synth --rooms`
+//! (SYNTH_ROOM_FRAMES, 150 by default) at 640×480, the larger of its resolutions, rendered and
+//! prepared as `matr prepare --dataset 7scenes --no-rescale` does: the target is 30 s.
 
 use std::time::Instant;
 
+use matr::data::prepare::{prepare, DatasetKind, PrepareOptions};
+use matr::data::sequence::find_seven_scenes_sequences;
 use matr::geometry::Intrinsics;
-use matr::synth::{write_sequence, Scene, SensorNoise, SynthConfig};
+use matr::synth::{write_rooms, write_sequence, Scene, SensorNoise, SynthConfig};
 
 /// CPU seconds used by this process so far (Linux `/proc/self/stat`, 100 Hz ticks), to report
 /// figures that mean something on a shared machine; `None` elsewhere.
@@ -84,4 +88,48 @@ fn main() {
         cpu_note(cpu, frames)
     );
     std::fs::remove_dir_all(&out).expect("removing the benchmark output");
+
+    room_and_prepare();
+}
+
+/// A varied room rendered by [`write_rooms`] and prepared, the two timed apart.
+fn room_and_prepare() {
+    let frames: usize = std::env::var("SYNTH_ROOM_FRAMES")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(150);
+    let dir = std::env::temp_dir().join(format!("matr-synth-bench-room-{}", std::process::id()));
+    let mut template = SynthConfig::new(0);
+    template.frames = frames;
+    let t = Instant::now();
+    let cpu = cpu_seconds();
+    let rooms = write_rooms(&template, 1, Some((640, 480)), &dir.join("rooms"), |_| {})
+        .expect("writing the benchmark room");
+    let render = t.elapsed().as_secs_f64();
+    let render_cpu = cpu_note(cpu, frames);
+    let t = Instant::now();
+    let sequences = find_seven_scenes_sequences(&dir.join("rooms")).expect("readable rooms");
+    let options = PrepareOptions {
+        dataset: DatasetKind::SevenScenes,
+        image_stride: None,
+        min_overlap: DatasetKind::SevenScenes.default_min_overlap(),
+        rescale_colour: false,
+        force: false,
+    };
+    let summary = prepare(&sequences, &dir.join("bench"), &options).expect("prepare succeeds");
+    let prepared = t.elapsed().as_secs_f64();
+    let scene = Scene::varied(0);
+    println!(
+        "varied room {} ({}, {} primitives, path {}): {frames} frames 640x480 with noise in {render:.1} s{render_cpu}; \
+         prepare {:.1} s ({} fragments, {} pairs); total {:.1} s (target <= 30 s)",
+        rooms[0].scene_dir.display(),
+        scene.description(1).expect("a varied room describes itself")["kind"],
+        scene.object_count(),
+        scene.path_kind(0).name(),
+        prepared,
+        summary.fragments,
+        summary.pairs,
+        render + prepared
+    );
+    std::fs::remove_dir_all(&dir).expect("removing the benchmark output");
 }

@@ -6,7 +6,9 @@ use std::process::Command;
 
 use image::{ColorType, GenericImageView};
 use matr::geometry::{DepthImage, Intrinsics, Rigid};
-use matr::synth::{write_sequence, Scene, SensorNoise, SynthConfig, REGISTERED_COLOUR_MARKER};
+use matr::synth::{
+    room_camera, write_sequence, Scene, SensorNoise, SynthConfig, REGISTERED_COLOUR_MARKER,
+};
 use nalgebra::{Matrix3, Vector3};
 
 const W: u32 = 320;
@@ -595,5 +597,153 @@ fn prepare_refuses_the_seven_scenes_zoom_on_a_generated_scene() {
         String::from_utf8_lossy(&done.stderr)
     );
     assert!(out.join("metadata.jsonl").exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A varied room: the same seed gives the same bits (geometry, camera, path, exposure, blur and
+/// noise), and other seeds give other rooms and cameras.
+#[test]
+fn varied_rooms_are_deterministic_and_distinct() {
+    let render = |seed: u64| {
+        let scene = Scene::varied(seed);
+        let camera = room_camera(seed, Some((W, H)));
+        let path = scene.camera_path(6);
+        let effects = scene.frame_effects(0, 5, &path);
+        let noise = scene.sensor_noise();
+        let (rgb, depth) = scene.render_frame(
+            &path[5],
+            &camera.intrinsics,
+            W,
+            H,
+            Some(&noise),
+            &effects,
+            9,
+        );
+        (scene.room_size(), camera, rgb.into_raw(), depth.mm)
+    };
+    let a = render(11);
+    assert_eq!(a, render(11));
+    let others: Vec<_> = (12..16).map(render).collect();
+    for o in &others {
+        assert_ne!(a.0, o.0, "room sizes");
+        assert_ne!(a.1, o.1, "cameras");
+        assert_ne!(a.2, o.2, "colour");
+    }
+    // Resolution and focal length vary between rooms.
+    let cams: Vec<_> = (0..20).map(|s| room_camera(s, None)).collect();
+    assert!(cams.iter().any(|c| c.width == 320) && cams.iter().any(|c| c.width == 640));
+    let fx: Vec<f64> = cams
+        .iter()
+        .map(|c| c.intrinsics.fx() / c.width as f64)
+        .collect();
+    let (lo, hi) = fx
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(l, h), &f| (l.min(f), h.max(f)));
+    assert!(
+        lo >= 0.75 && hi <= 1.25 && hi - lo > 0.2,
+        "fx/W in {lo}..{hi}"
+    );
+}
+
+/// Exposure and blur touch only colour: a varied room's clean depth is the plain render's (so the
+/// label tests' exactness carries over), and without noise the writer adds no holes or blur.
+#[test]
+fn varied_room_clean_depth_is_the_geometry() {
+    let out = temp_dir("varied-clean");
+    let mut config = SynthConfig::room(21, Some((96, 72)));
+    config.frames = 3;
+    config.noise = None;
+    let written = write_sequence(&config, &out).unwrap();
+    let scene = Scene::varied(21);
+    let path = scene.camera_path(3);
+    for (i, pose) in path.iter().enumerate() {
+        let stem = written.sequence_dirs[0].join(format!("frame-{i:06}"));
+        let depth = image::open(stem.with_extension("depth.png")).unwrap();
+        let (_, plain) = scene.render(pose, &config.intrinsics, 96, 72);
+        assert_eq!(depth.to_luma16().as_raw(), &plain.mm, "frame {i}");
+        assert!(plain.mm.iter().all(|&d| d > 0), "clean depth has no holes");
+    }
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+/// The intrinsics file of a varied room says the focal length and principal point it was rendered
+/// with, at its own resolution.
+#[test]
+fn varied_room_intrinsics_file_matches_the_rendered_resolution() {
+    let out = temp_dir("varied-k");
+    for seed in [3, 4] {
+        let mut config = SynthConfig::room(seed, None);
+        config.frames = 1;
+        let written = write_sequence(&config, &out).unwrap();
+        let colour = image::open(written.sequence_dirs[0].join("frame-000000.color.png")).unwrap();
+        let (w, h) = colour.dimensions();
+        assert_eq!((w, h), (config.width, config.height));
+        let k = parse_matrix(&written.scene_dir.join("camera-intrinsics.txt"));
+        assert_eq!(k[0][0], config.intrinsics.fx());
+        assert_eq!(k[1][1], config.intrinsics.fy());
+        assert_eq!(
+            (k[0][2], k[1][2]),
+            (config.intrinsics.cx(), config.intrinsics.cy())
+        );
+        assert!((0.75..=1.25).contains(&(k[0][0] / w as f64)));
+        assert!((k[0][2] - w as f64 / 2.0).abs() <= 0.02 * w as f64 + 1e-9);
+        let marker = std::fs::read_to_string(written.scene_dir.join(REGISTERED_COLOUR_MARKER));
+        let marker: serde_json::Value = serde_json::from_str(&marker.unwrap()).unwrap();
+        assert_eq!(marker["camera"]["width"], w);
+        assert_eq!(marker["camera"]["intrinsics"][0], k[0][0]);
+    }
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+/// `matr synth --rooms 3` writes three distinct rooms that `matr prepare --dataset 7scenes
+/// --no-rescale` prepares from the dataset folder directly; `--rooms 0` is one error line.
+#[test]
+fn cli_rooms_writes_preparable_rooms() {
+    let dir = temp_dir("rooms");
+    let rooms = dir.join("rooms");
+    let rooms_s = rooms.to_str().unwrap();
+    let made = matr(&[
+        "synth", "--rooms", "3", "--seed", "40", "--frames", "26", "--width", "80", "--height",
+        "60", "--out", rooms_s,
+    ]);
+    assert!(
+        made.status.success(),
+        "{}",
+        String::from_utf8_lossy(&made.stderr)
+    );
+    let mut intrinsics = Vec::new();
+    for seed in 40..43 {
+        let scene = rooms.join(format!("room-{seed}"));
+        assert!(scene.join("seq-01/frame-000025.depth.png").exists());
+        intrinsics.push(std::fs::read(scene.join("camera-intrinsics.txt")).unwrap());
+    }
+    assert!(intrinsics[0] != intrinsics[1] && intrinsics[1] != intrinsics[2]);
+    let bench = dir.join("bench");
+    let prepared = matr(&[
+        "prepare",
+        "--dataset",
+        "7scenes",
+        "--no-rescale",
+        "--root",
+        rooms_s,
+        "--out",
+        bench.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&prepared.stderr);
+    assert!(prepared.status.success(), "{stderr}");
+    assert!(stderr.contains("3 sequences"), "{stderr}");
+    let metadata = std::fs::read_to_string(bench.join("metadata.jsonl")).unwrap();
+    for seed in 40..43 {
+        assert!(
+            metadata.contains(&format!("room-{seed}")),
+            "room-{seed} missing"
+        );
+    }
+
+    let bad = matr(&["synth", "--rooms", "0", "--out", rooms_s]);
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success());
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert!(stderr.contains("--rooms"), "{stderr}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -11,11 +11,17 @@
 //! - [`Scene::render`]`(&camera_to_world, &intrinsics, w, h)` ray-casts colour (Lambert shading from
 //!   one point light plus ambient) and depth along the optical axis (Z, not ray length) in mm;
 //!   [`Scene::render_noisy`] adds Kinect-like noise and holes ([`SensorNoise`]).
+//! - [`Scene::varied`]`(seed)` draws a room from a much wider domain (sizes and shapes, layouts,
+//!   plain and repetitive textures, lighting, exposure drift, motion blur, sensor noise, and per
+//!   sequence a walk, a rotation in place or close-range views; see `rooms.rs`), recorded with
+//!   its own [`room_camera`] (resolution and focal length): the training data of
+//!   `matr synth --rooms N`, written by [`write_rooms`] as `OUT/room-<seed>/seq-NN/…`.
 //! - [`write_sequence`]`(&config, out_dir)` writes one or more sequences of a scene:
 //!
 //! ```text
 //! OUT/<scene>/camera-intrinsics.txt           3×3 K (colour and depth share it: use --no-rescale)
-//! OUT/<scene>/synth.json                      {"generator", "seed", "colour_registered_to_depth"}:
+//! OUT/<scene>/synth.json                      {"generator", "seed", "colour_registered_to_depth"}
+//!                                             (+ "room", "camera" for a varied room):
 //!                                             `matr prepare` refuses the 585/525 zoom when it is there
 //! OUT/<scene>/seq-NN/frame-XXXXXX.color.png   8-bit RGB
 //! OUT/<scene>/seq-NN/frame-XXXXXX.depth.png   16-bit, mm along the optical axis, 0 = invalid
@@ -37,14 +43,16 @@
 //! ```
 
 mod render;
+mod rooms;
 mod scene;
 mod sequence;
 pub mod shapes;
 pub mod texture;
 
-pub use render::SensorNoise;
+pub use render::{Blur, FrameEffects, SensorNoise};
+pub use rooms::{room_camera, PathKind, RoomCamera};
 pub use scene::Scene;
 pub use sequence::{
-    format_matrix, frame_noise_seed, write_sequence, SynthConfig, SynthError, SynthOutput,
-    REGISTERED_COLOUR_MARKER,
+    format_matrix, frame_noise_seed, write_rooms, write_sequence, SynthConfig, SynthError,
+    SynthOutput, REGISTERED_COLOUR_MARKER,
 };

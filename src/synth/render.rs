@@ -1,4 +1,5 @@
-//! Ray-cast rendering of colour and depth, and a Kinect-like sensor noise model.
+//! Ray-cast rendering of colour and depth, a Kinect-like sensor noise model, and the per-frame
+//! exposure and motion blur of the varied rooms ([`FrameEffects`]).
 
 use image::RgbImage;
 use rayon::prelude::*;
@@ -41,6 +42,34 @@ impl Default for SensorNoise {
     }
 }
 
+/// What a frame's camera adds besides the sensor noise: an exposure gain on the light, and motion
+/// blur. [`Scene::frame_effects`] gives them per frame; [`FrameEffects::NONE`] is a still camera.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameEffects {
+    /// Multiplies the shaded colour before the tone curve (1 = the room's nominal exposure).
+    pub exposure: f32,
+    pub blur: Option<Blur>,
+}
+
+impl FrameEffects {
+    pub const NONE: FrameEffects = FrameEffects {
+        exposure: 1.0,
+        blur: None,
+    };
+}
+
+/// Motion blur: each pixel averages the sharp image along the path its surface point takes on the
+/// image while the shutter is open, the last `shutter` share of the motion from `previous` (the
+/// pose of the frame before). Depth is left sharp (the sensor's depth is not integrated alike).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Blur {
+    pub previous: Rigid,
+    pub shutter: f64,
+}
+
+/// At most this many samples along a pixel's blur streak.
+const BLUR_TAPS: usize = 8;
+
 /// Per-pixel render result before quantisation.
 struct RawFrame {
     width: usize,
@@ -77,7 +106,6 @@ impl Rect {
     }
 }
 
-const AMBIENT: f32 = 0.42;
 const TILE: usize = 16;
 
 impl Scene {
@@ -91,14 +119,15 @@ impl Scene {
         width: u32,
         height: u32,
     ) -> (RgbImage, DepthImage) {
-        let raw = self.trace(camera_to_world, intrinsics, width as usize, height as usize);
-        let rgb: Vec<u8> = raw
-            .colour
-            .par_iter()
-            .flat_map_iter(|p| p.map(to_u8))
-            .collect();
-        let depth: Vec<u16> = raw.z.par_iter().map(|&z| metres_to_mm(z)).collect();
-        images(width, height, rgb, depth)
+        self.render_frame(
+            camera_to_world,
+            intrinsics,
+            width,
+            height,
+            None,
+            &FrameEffects::NONE,
+            0,
+        )
     }
 
     /// As [`Scene::render`], then degraded by `noise`; `seed` picks the noise realisation.
@@ -111,7 +140,50 @@ impl Scene {
         noise: &SensorNoise,
         seed: u64,
     ) -> (RgbImage, DepthImage) {
-        let raw = self.trace(camera_to_world, intrinsics, width as usize, height as usize);
+        self.render_frame(
+            camera_to_world,
+            intrinsics,
+            width,
+            height,
+            Some(noise),
+            &FrameEffects::NONE,
+            seed,
+        )
+    }
+
+    /// Renders one frame with `effects` (exposure, motion blur) and, if given, sensor `noise`
+    /// (realisation `seed`, unused without noise). [`Scene::render`] and [`Scene::render_noisy`]
+    /// are this with [`FrameEffects::NONE`].
+    #[allow(clippy::too_many_arguments)] // the view, the image size and the three degradations
+    pub fn render_frame(
+        &self,
+        camera_to_world: &Rigid,
+        intrinsics: &Intrinsics,
+        width: u32,
+        height: u32,
+        noise: Option<&SensorNoise>,
+        effects: &FrameEffects,
+        seed: u64,
+    ) -> (RgbImage, DepthImage) {
+        let mut raw = self.trace(
+            camera_to_world,
+            intrinsics,
+            width as usize,
+            height as usize,
+            effects.exposure,
+        );
+        if let Some(blur) = &effects.blur {
+            raw.colour = motion_blur(&raw, camera_to_world, intrinsics, blur);
+        }
+        let Some(noise) = noise else {
+            let rgb: Vec<u8> = raw
+                .colour
+                .par_iter()
+                .flat_map_iter(|p| p.map(to_u8))
+                .collect();
+            let depth: Vec<u16> = raw.z.par_iter().map(|&z| metres_to_mm(z)).collect();
+            return images(width, height, rgb, depth);
+        };
         let (w, h) = (raw.width, raw.height);
         let holes = hole_mask(&raw, noise, seed);
         let depth: Vec<u16> = (0..w * h)
@@ -222,7 +294,14 @@ impl Scene {
         lists
     }
 
-    fn trace(&self, pose: &Rigid, k: &Intrinsics, width: usize, height: usize) -> RawFrame {
+    fn trace(
+        &self,
+        pose: &Rigid,
+        k: &Intrinsics,
+        width: usize,
+        height: usize,
+        exposure: f32,
+    ) -> RawFrame {
         let n = width * height;
         let tiles_x = width.div_ceil(TILE);
         let lists = if n == 0 {
@@ -276,11 +355,11 @@ impl Scene {
                     let dist2 = to_light.norm_squared();
                     let lambert = (hit.normal.dot(&to_light) / dist2.sqrt()).max(0.0);
                     // Soft sky term (surfaces facing up are brighter) plus one point light.
-                    let shade = AMBIENT * (0.85 + 0.15 * hit.normal.z as f32)
-                        + (lambert * 6.0 / (3.0 + dist2)) as f32;
+                    let shade = self.ambient * (0.85 + 0.15 * hit.normal.z as f32)
+                        + (lambert * self.light_power / (3.0 + dist2)) as f32;
                     // A cheap gamma-like tone curve (between x and √x) brightens the shadows.
                     colour_row[col] = albedo.map(|a| {
-                        let x = (a * shade).min(1.0);
+                        let x = (a * shade * exposure).min(1.0);
                         0.5 * (x + x.sqrt())
                     });
                     z_row[col] = hit.t;
@@ -341,6 +420,58 @@ fn metres_to_mm(z: f64) -> u16 {
     } else {
         0
     }
+}
+
+/// The colour of `raw` blurred along each pixel's image motion (see [`Blur`]): the pixel's
+/// surface point (from its depth) is projected into the previous view, and the sharp image is
+/// sampled bilinearly at up to [`BLUR_TAPS`] points from the pixel back along the shutter's share
+/// of that displacement. Streaks under half a pixel are left sharp.
+fn motion_blur(raw: &RawFrame, pose: &Rigid, k: &Intrinsics, blur: &Blur) -> Vec<[f32; 3]> {
+    let (w, h) = (raw.width, raw.height);
+    let to_previous = blur.previous.inverse() * *pose;
+    let sample = |x: f64, y: f64| -> [f32; 3] {
+        let (x, y) = (x.clamp(0.0, (w - 1) as f64), y.clamp(0.0, (h - 1) as f64));
+        let (c0, r0) = (x.floor() as usize, y.floor() as usize);
+        let (c1, r1) = ((c0 + 1).min(w - 1), (r0 + 1).min(h - 1));
+        let (fx, fy) = ((x - c0 as f64) as f32, (y - r0 as f64) as f32);
+        let at = |r: usize, c: usize| raw.colour[r * w + c];
+        let (a, b, c, d) = (at(r0, c0), at(r0, c1), at(r1, c0), at(r1, c1));
+        std::array::from_fn(|q| {
+            let top = a[q] + (b[q] - a[q]) * fx;
+            let bottom = c[q] + (d[q] - c[q]) * fx;
+            top + (bottom - top) * fy
+        })
+    };
+    (0..w * h)
+        .into_par_iter()
+        .map(|i| {
+            let (row, col) = ((i / w) as f64, (i % w) as f64);
+            let z = raw.z[i];
+            let p = V3::new((col - k.cx()) * z / k.fx(), (row - k.cy()) * z / k.fy(), z);
+            let q = to_previous.apply_vector(&p);
+            if q.z <= 1e-3 {
+                return raw.colour[i];
+            }
+            let (du, dv) = (
+                (k.fx() * q.x / q.z + k.cx() - col) * blur.shutter,
+                (k.fy() * q.y / q.z + k.cy() - row) * blur.shutter,
+            );
+            let length = du.hypot(dv);
+            if length < 0.5 {
+                return raw.colour[i];
+            }
+            let taps = (length.ceil() as usize + 1).min(BLUR_TAPS);
+            let mut sum = [0.0f32; 3];
+            for t in 0..taps {
+                let s = t as f64 / (taps - 1) as f64;
+                let c = sample(col + du * s, row + dv * s);
+                for q in 0..3 {
+                    sum[q] += c[q];
+                }
+            }
+            sum.map(|x| x / taps as f32)
+        })
+        .collect()
 }
 
 /// Which pixels lose their depth: grazing incidence, the far side of depth discontinuities
@@ -441,7 +572,7 @@ mod tests {
                     z.iter().any(|&z| z <= 1e-6) && z.iter().any(|&z| z > 0.0)
                 })
                 .count();
-            let raw = scene.trace(pose, &k, width, height);
+            let raw = scene.trace(pose, &k, width, height, 1.0);
             for row in 0..height {
                 for col in 0..width {
                     let d_cam = V3::new(

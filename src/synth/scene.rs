@@ -18,33 +18,62 @@ pub struct Scene {
     pub(crate) objects: Vec<Primitive>,
     pub(crate) materials: Vec<Material>,
     pub(crate) light: V3,
+    /// Scale of the point light's Lambert term (6 in the classic room).
+    pub(crate) light_power: f64,
+    /// Brightness of the soft sky term (0.42 in the classic room).
+    pub(crate) ambient: f32,
     /// Centre of the table top: what the camera circles and looks at.
-    table_top: V3,
+    pub(super) table_top: V3,
     /// Half-axes of the horizontal ellipse the camera path follows around the table.
-    orbit: (f64, f64),
-    seed: u64,
+    pub(super) orbit: (f64, f64),
+    pub(super) seed: u64,
+    /// The plan of a varied room ([`Scene::varied`]): its paths, exposure and blur; `None` for
+    /// the classic room of [`Scene::generate`].
+    pub(super) varied: Option<super::rooms::Plan>,
 }
 
 /// Collects primitives and materials while the layout is generated.
-struct Builder {
-    prims: Vec<Primitive>,
-    materials: Vec<Material>,
+pub(super) struct Builder {
+    pub(super) prims: Vec<Primitive>,
+    pub(super) materials: Vec<Material>,
+    /// Draw materials with [`Material::varied`] (the varied rooms) instead of [`Material::random`].
+    varied: bool,
 }
 
 impl Builder {
-    fn material(&mut self, rng: &mut SplitMix64, surface: Surface) -> u32 {
-        self.materials.push(Material::random(rng, surface));
+    pub(super) fn new(varied: bool) -> Builder {
+        Builder {
+            prims: Vec::new(),
+            materials: Vec::new(),
+            varied,
+        }
+    }
+
+    pub(super) fn material(&mut self, rng: &mut SplitMix64, surface: Surface) -> u32 {
+        self.materials.push(if self.varied {
+            Material::varied(rng, surface)
+        } else {
+            Material::random(rng, surface)
+        });
         (self.materials.len() - 1) as u32
     }
 
-    fn cuboid(&mut self, center: V3, half: V3, yaw: f64, material: u32) {
+    pub(super) fn cuboid(&mut self, center: V3, half: V3, yaw: f64, material: u32) {
         self.prims.push(Primitive {
             shape: Shape::Cuboid(Cuboid::new(center, half, yaw)),
             material,
         });
     }
 
-    fn cylinder(&mut self, x: f64, y: f64, radius: f64, z0: f64, z1: f64, material: u32) {
+    pub(super) fn cylinder(
+        &mut self,
+        x: f64,
+        y: f64,
+        radius: f64,
+        z0: f64,
+        z1: f64,
+        material: u32,
+    ) {
         self.prims.push(Primitive {
             shape: Shape::Cylinder(Cylinder {
                 center_x: x,
@@ -60,22 +89,23 @@ impl Builder {
 
 /// A horizontal frame along one wall: `origin` on the wall, `along` its direction, `inward` into
 /// the room, `yaw` of a box whose local x runs along the wall.
-struct Wall {
-    origin: V3,
-    along: V3,
-    inward: V3,
-    length: f64,
-    yaw: f64,
+pub(super) struct Wall {
+    pub(super) origin: V3,
+    pub(super) along: V3,
+    pub(super) inward: V3,
+    pub(super) length: f64,
+    pub(super) yaw: f64,
 }
 
 impl Wall {
-    fn at(&self, s: f64, depth: f64, z: f64) -> V3 {
+    pub(super) fn at(&self, s: f64, depth: f64, z: f64) -> V3 {
         self.origin + self.along * s + self.inward * depth + V3::new(0.0, 0.0, z)
     }
 }
 
 impl Scene {
-    /// Generates a room from `seed`; the same seed always gives the same scene.
+    /// Generates the classic room from `seed` (the room of `matr synth --seed S` and `matr demo`);
+    /// the same seed always gives the same scene. [`Scene::varied`] draws from a wider domain.
     pub fn generate(seed: u64) -> Scene {
         let mut rng = SplitMix64::new(seed);
         let mut layout = rng.fork();
@@ -84,10 +114,7 @@ impl Scene {
         let sx = rng.range(3.8, 4.4);
         let sy = rng.range(4.5, 5.5);
         let sz = rng.range(2.55, 2.85);
-        let mut b = Builder {
-            prims: Vec::new(),
-            materials: Vec::new(),
-        };
+        let mut b = Builder::new(false);
         let wall_mats = [
             b.material(&mut looks, Surface::Wall),
             b.material(&mut looks, Surface::Wall),
@@ -111,158 +138,22 @@ impl Scene {
 
         // Central table with legs, things on it, and chairs around it.
         let table_center = V3::new(rng.range(-0.15, 0.15), rng.range(-0.2, 0.2), 0.0);
-        let table_yaw = rng.range(-0.4, 0.4);
-        let (tl, tw) = (rng.range(0.45, 0.6), rng.range(0.32, 0.42)); // half length, half width
-        let th = rng.range(0.72, 0.78);
-        let table_mat = b.material(&mut looks, Surface::Furniture);
-        let leg_mat = b.material(&mut looks, Surface::Furniture);
-        let rot = |yaw: f64, v: V3| Rotation3::from_axis_angle(&V3::z_axis(), yaw) * v;
-        b.cuboid(
-            table_center + V3::new(0.0, 0.0, th - 0.02),
-            V3::new(tl, tw, 0.02),
-            table_yaw,
-            table_mat,
-        );
-        for (lx, ly) in [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)] {
-            let p = table_center
-                + rot(table_yaw, V3::new(lx * (tl - 0.06), ly * (tw - 0.06), 0.0))
-                + V3::new(0.0, 0.0, (th - 0.04) / 2.0);
-            b.cuboid(
-                p,
-                V3::new(0.025, 0.025, (th - 0.04) / 2.0),
-                table_yaw,
-                leg_mat,
-            );
-        }
-        let mut placed: Vec<(f64, f64, f64)> = Vec::new(); // (x, y, radius) in table coordinates
-        for _ in 0..rng.below(4) + 5 {
-            let r = rng.range(0.035, 0.12);
-            let (x, y) = (rng.range(-tl + r, tl - r), rng.range(-tw + r, tw - r));
-            if placed
-                .iter()
-                .any(|&(px, py, pr)| (px - x).hypot(py - y) < pr + r + 0.01)
-            {
-                continue;
-            }
-            placed.push((x, y, r));
-            let p = table_center + rot(table_yaw, V3::new(x, y, 0.0));
-            let mat = b.material(&mut looks, Surface::Object);
-            if rng.chance(0.5) {
-                let h = rng.range(0.04, 0.3);
-                let half = V3::new(r * 0.7, r * rng.range(0.4, 0.7), h / 2.0);
-                b.cuboid(
-                    p + V3::new(0.0, 0.0, th + h / 2.0),
-                    half,
-                    rng.range(-3.0, 3.0),
-                    mat,
-                );
-            } else {
-                let h = rng.range(0.06, 0.3);
-                b.cylinder(p.x, p.y, r * rng.range(0.4, 0.8), th, th + h, mat);
-            }
-        }
-        let chair_mat = b.material(&mut looks, Surface::Furniture);
-        for k in 0..rng.below(3) + 2 {
-            // Chairs sit at the table's long sides, facing it, pulled out by varying amounts.
-            let side = if k % 2 == 0 { 1.0 } else { -1.0 };
-            let along = rng.range(-tl * 0.6, tl * 0.6);
-            let out = tw + rng.range(0.15, 0.35);
-            let yaw = table_yaw
-                + rng.range(-0.3, 0.3)
-                + if side > 0.0 {
-                    0.0
-                } else {
-                    std::f64::consts::PI
-                };
-            let seat = table_center + rot(table_yaw, V3::new(along, side * out, 0.0));
-            let sh = 0.45;
-            b.cuboid(
-                seat + V3::new(0.0, 0.0, sh),
-                V3::new(0.21, 0.21, 0.025),
-                yaw,
-                chair_mat,
-            );
-            let back = seat + rot(yaw, V3::new(0.0, 0.19, 0.0));
-            b.cuboid(
-                back + V3::new(0.0, 0.0, sh + 0.22),
-                V3::new(0.2, 0.02, 0.2),
-                yaw,
-                chair_mat,
-            );
-            for (lx, ly) in [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)] {
-                let p = seat + rot(yaw, V3::new(lx * 0.18, ly * 0.18, 0.0));
-                b.cuboid(
-                    p + V3::new(0.0, 0.0, sh / 2.0),
-                    V3::new(0.018, 0.018, sh / 2.0),
-                    yaw,
-                    chair_mat,
-                );
-            }
-        }
+        let table = table_set(&mut b, rng, &mut looks, table_center, (5, 4), (2, 3));
 
         // Furniture along the walls, leaving the corners' clearance and random gaps.
-        let walls = [
-            Wall {
-                origin: V3::new(-sx / 2.0, sy / 2.0, 0.0),
-                along: V3::new(0.0, -1.0, 0.0),
-                inward: V3::new(1.0, 0.0, 0.0),
-                length: sy,
-                yaw: -std::f64::consts::FRAC_PI_2,
-            },
-            Wall {
-                origin: V3::new(sx / 2.0, -sy / 2.0, 0.0),
-                along: V3::new(0.0, 1.0, 0.0),
-                inward: V3::new(-1.0, 0.0, 0.0),
-                length: sy,
-                yaw: std::f64::consts::FRAC_PI_2,
-            },
-            Wall {
-                origin: V3::new(-sx / 2.0, -sy / 2.0, 0.0),
-                along: V3::new(1.0, 0.0, 0.0),
-                inward: V3::new(0.0, 1.0, 0.0),
-                length: sx,
-                yaw: 0.0,
-            },
-            Wall {
-                origin: V3::new(sx / 2.0, sy / 2.0, 0.0),
-                along: V3::new(-1.0, 0.0, 0.0),
-                inward: V3::new(0.0, -1.0, 0.0),
-                length: sx,
-                yaw: std::f64::consts::PI,
-            },
-        ];
+        let walls = outer_walls(sx, sy);
         for wall in &walls {
-            let mut s = rng.range(0.0, 0.3);
-            while s < wall.length - 0.5 {
-                let width = rng.range(0.5, 1.2).min(wall.length - s - 0.02);
-                let kind = rng.next_f64();
-                let mid = s + width / 2.0;
-                if kind < 0.3 {
-                    cabinet(&mut b, rng, &mut looks, wall, mid, width);
-                } else if kind < 0.55 {
-                    shelf(&mut b, rng, &mut looks, wall, mid, width);
-                } else if kind < 0.75 {
-                    sideboard(&mut b, rng, &mut looks, wall, mid, width);
-                } else if kind < 0.9 {
-                    bin_or_lamp(&mut b, rng, &mut looks, wall, mid);
-                }
-                // Posters above low furniture or empty wall.
-                if rng.chance(0.55) {
-                    let mat = b.material(&mut looks, Surface::Poster);
-                    let (pw, ph) = (rng.range(0.2, width.min(0.8) / 2.0), rng.range(0.15, 0.4));
-                    let z = rng.range(1.3, (sz - ph - 0.15).max(1.35)) + ph;
-                    b.cuboid(
-                        wall.at(mid, 0.006, z),
-                        V3::new(pw, 0.006, ph),
-                        wall.yaw,
-                        mat,
-                    );
-                }
-                s += width + rng.range(0.02, 0.4);
-            }
+            furnish_wall(
+                &mut b,
+                rng,
+                &mut looks,
+                wall,
+                sz,
+                &Furnishing::CLASSIC,
+                |_| true,
+            );
         }
 
-        let table_top = table_center + V3::new(0.0, 0.0, th);
         // The orbit is centred on the room and keeps ~0.3 m from the deepest wall furniture
         // (0.63 m) and passes at least ~0.4 m above anything on the table.
         let orbit = (sx / 2.0 - 0.95, sy / 2.0 - 0.95);
@@ -272,9 +163,12 @@ impl Scene {
             objects: b.prims,
             materials: b.materials,
             light,
-            table_top,
+            light_power: 6.0,
+            ambient: 0.42,
+            table_top: table.top,
             orbit,
             seed,
+            varied: None,
         }
     }
 
@@ -304,6 +198,9 @@ impl Scene {
     /// motion as [`Scene::camera_path`], with its own start, direction and sway, so several
     /// sequences of one room can serve as separate training and test recordings.
     pub fn sequence_path(&self, sequence: usize, frames: usize) -> Vec<Rigid> {
+        if let Some(plan) = &self.varied {
+            return plan.path(self, sequence).poses(frames);
+        }
         let mut rng = SplitMix64::new(hash2(self.seed ^ 0xCA3E_7A7B, sequence as u64));
         let tau = std::f64::consts::TAU;
         let direction = if rng.chance(0.5) { 1.0 } else { -1.0 };
@@ -350,6 +247,237 @@ pub(crate) fn look_at(eye: &V3, forward: &V3, roll: f64) -> Rigid {
     Rigid {
         rotation: *rotation.to_rotation_matrix().matrix(),
         translation: *eye,
+    }
+}
+
+/// The four walls of the room `[-sx/2, sx/2] × [-sy/2, sy/2]`, each seen from inside.
+pub(super) fn outer_walls(sx: f64, sy: f64) -> [Wall; 4] {
+    [
+        Wall {
+            origin: V3::new(-sx / 2.0, sy / 2.0, 0.0),
+            along: V3::new(0.0, -1.0, 0.0),
+            inward: V3::new(1.0, 0.0, 0.0),
+            length: sy,
+            yaw: -std::f64::consts::FRAC_PI_2,
+        },
+        Wall {
+            origin: V3::new(sx / 2.0, -sy / 2.0, 0.0),
+            along: V3::new(0.0, 1.0, 0.0),
+            inward: V3::new(-1.0, 0.0, 0.0),
+            length: sy,
+            yaw: std::f64::consts::FRAC_PI_2,
+        },
+        Wall {
+            origin: V3::new(-sx / 2.0, -sy / 2.0, 0.0),
+            along: V3::new(1.0, 0.0, 0.0),
+            inward: V3::new(0.0, 1.0, 0.0),
+            length: sx,
+            yaw: 0.0,
+        },
+        Wall {
+            origin: V3::new(sx / 2.0, sy / 2.0, 0.0),
+            along: V3::new(-1.0, 0.0, 0.0),
+            inward: V3::new(0.0, -1.0, 0.0),
+            length: sx,
+            yaw: std::f64::consts::PI,
+        },
+    ]
+}
+
+/// A table and what it carries, as placed by [`table_set`].
+pub(super) struct Table {
+    /// Centre of the top surface.
+    pub(super) top: V3,
+    /// Half length and half width of the top.
+    pub(super) half: (f64, f64),
+}
+
+/// A table standing at `table_center` (on the floor) with legs, `rng.below(objects.1) +
+/// objects.0` tries at placing things on it and `rng.below(chairs.1) + chairs.0` chairs at its long
+/// sides.
+pub(super) fn table_set(
+    b: &mut Builder,
+    rng: &mut SplitMix64,
+    looks: &mut SplitMix64,
+    table_center: V3,
+    objects: (usize, usize),
+    chairs: (usize, usize),
+) -> Table {
+    let table_yaw = rng.range(-0.4, 0.4);
+    let (tl, tw) = (rng.range(0.45, 0.6), rng.range(0.32, 0.42)); // half length, half width
+    let th = rng.range(0.72, 0.78);
+    let table_mat = b.material(looks, Surface::Furniture);
+    let leg_mat = b.material(looks, Surface::Furniture);
+    let rot = |yaw: f64, v: V3| Rotation3::from_axis_angle(&V3::z_axis(), yaw) * v;
+    b.cuboid(
+        table_center + V3::new(0.0, 0.0, th - 0.02),
+        V3::new(tl, tw, 0.02),
+        table_yaw,
+        table_mat,
+    );
+    for (lx, ly) in [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)] {
+        let p = table_center
+            + rot(table_yaw, V3::new(lx * (tl - 0.06), ly * (tw - 0.06), 0.0))
+            + V3::new(0.0, 0.0, (th - 0.04) / 2.0);
+        b.cuboid(
+            p,
+            V3::new(0.025, 0.025, (th - 0.04) / 2.0),
+            table_yaw,
+            leg_mat,
+        );
+    }
+    let tries = rng.below(objects.1) + objects.0;
+    objects_on_top(b, rng, looks, table_center, table_yaw, (tl, tw), th, tries);
+    let chair_mat = b.material(looks, Surface::Furniture);
+    for k in 0..rng.below(chairs.1) + chairs.0 {
+        // Chairs sit at the table's long sides, facing it, pulled out by varying amounts.
+        let side = if k % 2 == 0 { 1.0 } else { -1.0 };
+        let along = rng.range(-tl * 0.6, tl * 0.6);
+        let out = tw + rng.range(0.15, 0.35);
+        let yaw = table_yaw
+            + rng.range(-0.3, 0.3)
+            + if side > 0.0 {
+                0.0
+            } else {
+                std::f64::consts::PI
+            };
+        let seat = table_center + rot(table_yaw, V3::new(along, side * out, 0.0));
+        let sh = 0.45;
+        b.cuboid(
+            seat + V3::new(0.0, 0.0, sh),
+            V3::new(0.21, 0.21, 0.025),
+            yaw,
+            chair_mat,
+        );
+        let back = seat + rot(yaw, V3::new(0.0, 0.19, 0.0));
+        b.cuboid(
+            back + V3::new(0.0, 0.0, sh + 0.22),
+            V3::new(0.2, 0.02, 0.2),
+            yaw,
+            chair_mat,
+        );
+        for (lx, ly) in [(-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0)] {
+            let p = seat + rot(yaw, V3::new(lx * 0.18, ly * 0.18, 0.0));
+            b.cuboid(
+                p + V3::new(0.0, 0.0, sh / 2.0),
+                V3::new(0.018, 0.018, sh / 2.0),
+                yaw,
+                chair_mat,
+            );
+        }
+    }
+    Table {
+        top: table_center + V3::new(0.0, 0.0, th),
+        half: (tl, tw),
+    }
+}
+
+/// Up to `tries` boxes and cylinders standing on a top of half extents `(tl, tw)` centred at
+/// `center` (horizontally), turned by `yaw`, at height `th`; a try that would touch an earlier one
+/// is dropped.
+#[allow(clippy::too_many_arguments)] // the top's geometry plus the builder and both streams
+pub(super) fn objects_on_top(
+    b: &mut Builder,
+    rng: &mut SplitMix64,
+    looks: &mut SplitMix64,
+    center: V3,
+    yaw: f64,
+    (tl, tw): (f64, f64),
+    th: f64,
+    tries: usize,
+) {
+    let rot = |yaw: f64, v: V3| Rotation3::from_axis_angle(&V3::z_axis(), yaw) * v;
+    let mut placed: Vec<(f64, f64, f64)> = Vec::new(); // (x, y, radius) in table coordinates
+    for _ in 0..tries {
+        let r = rng.range(0.035, 0.12);
+        let (x, y) = (rng.range(-tl + r, tl - r), rng.range(-tw + r, tw - r));
+        if placed
+            .iter()
+            .any(|&(px, py, pr)| (px - x).hypot(py - y) < pr + r + 0.01)
+        {
+            continue;
+        }
+        placed.push((x, y, r));
+        let p = center + rot(yaw, V3::new(x, y, 0.0));
+        let mat = b.material(looks, Surface::Object);
+        if rng.chance(0.5) {
+            let h = rng.range(0.04, 0.3);
+            let half = V3::new(r * 0.7, r * rng.range(0.4, 0.7), h / 2.0);
+            b.cuboid(
+                p + V3::new(0.0, 0.0, th + h / 2.0),
+                half,
+                rng.range(-3.0, 3.0),
+                mat,
+            );
+        } else {
+            let h = rng.range(0.06, 0.3);
+            b.cylinder(p.x, p.y, r * rng.range(0.4, 0.8), th, th + h, mat);
+        }
+    }
+}
+
+/// How densely [`furnish_wall`] lines a wall: the classic room's figures, or a varied room's.
+pub(super) struct Furnishing {
+    /// Widths of a furniture slot, metres.
+    pub(super) width: (f64, f64),
+    /// Gaps between slots, metres.
+    pub(super) gap: (f64, f64),
+    /// Cumulative chances of a cabinet, shelf, sideboard, bin or lamp (else the slot stays empty).
+    pub(super) kinds: [f64; 4],
+    pub(super) poster: f64,
+}
+
+impl Furnishing {
+    pub(super) const CLASSIC: Furnishing = Furnishing {
+        width: (0.5, 1.2),
+        gap: (0.02, 0.4),
+        kinds: [0.3, 0.55, 0.75, 0.9],
+        poster: 0.55,
+    };
+}
+
+/// Furniture and posters along one wall in slots of random width, leaving the corners' clearance
+/// and random gaps; a slot whose footprint (0.3 m out from the wall) `keep` rejects stays empty.
+pub(super) fn furnish_wall(
+    b: &mut Builder,
+    rng: &mut SplitMix64,
+    looks: &mut SplitMix64,
+    wall: &Wall,
+    sz: f64,
+    f: &Furnishing,
+    keep: impl Fn(V3) -> bool,
+) {
+    let mut s = rng.range(0.0, 0.3);
+    while s < wall.length - 0.5 {
+        let width = rng.range(f.width.0, f.width.1).min(wall.length - s - 0.02);
+        let kind = rng.next_f64();
+        let mid = s + width / 2.0;
+        if !keep(wall.at(mid, 0.3, 0.0)) {
+            s += width + rng.range(f.gap.0, f.gap.1);
+            continue;
+        }
+        if kind < f.kinds[0] {
+            cabinet(b, rng, looks, wall, mid, width);
+        } else if kind < f.kinds[1] {
+            shelf(b, rng, looks, wall, mid, width);
+        } else if kind < f.kinds[2] {
+            sideboard(b, rng, looks, wall, mid, width);
+        } else if kind < f.kinds[3] {
+            bin_or_lamp(b, rng, looks, wall, mid);
+        }
+        // Posters above low furniture or empty wall.
+        if rng.chance(f.poster) {
+            let mat = b.material(looks, Surface::Poster);
+            let (pw, ph) = (rng.range(0.2, width.min(0.8) / 2.0), rng.range(0.15, 0.4));
+            let z = rng.range(1.3, (sz - ph - 0.15).max(1.35)) + ph;
+            b.cuboid(
+                wall.at(mid, 0.006, z),
+                V3::new(pw, 0.006, ph),
+                wall.yaw,
+                mat,
+            );
+        }
+        s += width + rng.range(f.gap.0, f.gap.1);
     }
 }
 

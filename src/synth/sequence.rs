@@ -1,4 +1,5 @@
-//! Writing a rendered sequence to disk in the 7-Scenes layout, atomically.
+//! Writing a rendered sequence to disk in the 7-Scenes layout, atomically, and a dataset folder of
+//! varied rooms ([`write_rooms`]).
 
 use std::fmt;
 use std::fs;
@@ -10,6 +11,7 @@ use image::{ImageBuffer, Pixel, PixelWithColorType};
 use rayon::prelude::*;
 
 use super::render::SensorNoise;
+use super::rooms::room_camera;
 use super::scene::Scene;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::progress::Progress;
@@ -34,6 +36,9 @@ pub struct SynthConfig {
     pub force: bool,
     /// Draw a progress bar on stderr.
     pub progress: bool,
+    /// Render [`Scene::varied`]`(seed)` (with its exposure drift and motion blur) instead of the
+    /// classic [`Scene::generate`]`(seed)`.
+    pub varied: bool,
 }
 
 impl SynthConfig {
@@ -51,6 +56,27 @@ impl SynthConfig {
             scene_name: format!("synth-{seed}"),
             force: false,
             progress: false,
+            varied: false,
+        }
+    }
+
+    /// One sequence of 100 frames of the varied room `seed`, folder `room-<seed>`, with the
+    /// room's own camera ([`room_camera`]: its resolution unless `size` is given, and its
+    /// intrinsics) and sensor noise.
+    pub fn room(seed: u64, size: Option<(u32, u32)>) -> SynthConfig {
+        let camera = room_camera(seed, size);
+        SynthConfig {
+            seed,
+            frames: 100,
+            sequences: 1,
+            width: camera.width,
+            height: camera.height,
+            intrinsics: camera.intrinsics,
+            noise: Some(Scene::varied(seed).sensor_noise()),
+            scene_name: format!("room-{seed}"),
+            force: false,
+            progress: false,
+            varied: true,
         }
     }
 }
@@ -235,6 +261,52 @@ pub fn write_sequence(config: &SynthConfig, out_dir: &Path) -> Result<SynthOutpu
     })
 }
 
+/// Renders `rooms` varied rooms into `out_dir/room-<seed>` for the seeds `first_seed`,
+/// `first_seed + 1`, … (wrapping), each as [`SynthConfig::room`] with the frames, sequences, noise
+/// switch, `force` and `progress` of `template` (its seed, name, size and intrinsics are the
+/// room's own; `size` fixes the resolution of every room). Rooms are written one after the
+/// other, each atomically as [`write_sequence`] does, so an interruption leaves only whole rooms.
+/// `out_dir` is then a dataset folder of scenes for `matr prepare --dataset 7scenes --no-rescale`.
+pub fn write_rooms(
+    template: &SynthConfig,
+    rooms: usize,
+    size: Option<(u32, u32)>,
+    out_dir: &Path,
+    mut done: impl FnMut(&SynthOutput),
+) -> Result<Vec<SynthOutput>, SynthError> {
+    if rooms == 0 {
+        return Err(SynthError::InvalidConfig("rooms must be at least 1".into()));
+    }
+    let configs: Vec<SynthConfig> = (0..rooms as u64)
+        .map(|i| {
+            let mut c = SynthConfig::room(template.seed.wrapping_add(i), size);
+            c.frames = template.frames;
+            c.sequences = template.sequences;
+            if template.noise.is_none() {
+                c.noise = None;
+            }
+            c.force = template.force;
+            c.progress = template.progress;
+            c
+        })
+        .collect();
+    // Every room's settings are checked, and nothing is overwritten, before the first is rendered.
+    for c in &configs {
+        validate(c)?;
+        let dir = out_dir.join(&c.scene_name);
+        if dir.exists() && !c.force {
+            return Err(SynthError::OutputExists(dir));
+        }
+    }
+    let mut outputs = Vec::with_capacity(rooms);
+    for c in &configs {
+        let out = write_sequence(c, out_dir)?;
+        done(&out);
+        outputs.push(out);
+    }
+    Ok(outputs)
+}
+
 /// The noise realisation of frame `frame` of sequence `sequence` of the scene of `seed`, so that
 /// a frame rendered in memory (`matr demo`) equals the one `matr synth` writes.
 pub fn frame_noise_seed(seed: u64, sequence: usize, frame: usize) -> u64 {
@@ -265,31 +337,56 @@ fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError>
             [0.0, 0.0, 1.0],
         ]),
     )?;
+    let scene = if config.varied {
+        Scene::varied(config.seed)
+    } else {
+        Scene::generate(config.seed)
+    };
+    // A varied room also records what was drawn: the room, its paths and the camera.
+    let room = match scene.description(config.sequences) {
+        Some(room) => format!(
+            ", \"room\": {room}, \"camera\": {}",
+            serde_json::json!({
+                "width": config.width,
+                "height": config.height,
+                "intrinsics": k.to_array(),
+                "noise": config.noise.is_some(),
+            })
+        ),
+        None => String::new(),
+    };
     write_text(
         &scene_dir.join(REGISTERED_COLOUR_MARKER),
         &format!(
-            "{{\"generator\": \"matr synth\", \"seed\": {}, \"colour_registered_to_depth\": true}}\n",
+            "{{\"generator\": \"matr synth\", \"seed\": {}, \"colour_registered_to_depth\": true{room}}}\n",
             config.seed
         ),
     )?;
-    let scene = Scene::generate(config.seed);
-    let jobs: Vec<(usize, usize, Rigid)> = (0..config.sequences)
-        .flat_map(|s| {
-            let path = scene.sequence_path(s, config.frames);
-            path.into_iter()
-                .enumerate()
-                .map(move |(i, pose)| (s, i, pose))
-        })
+    let paths: Vec<Vec<Rigid>> = (0..config.sequences)
+        .map(|s| scene.sequence_path(s, config.frames))
         .collect();
-    let progress = config.progress.then(|| Progress::new("synth", jobs.len()));
-    jobs.par_iter().try_for_each(|&(s, i, ref pose)| {
-        let (rgb, depth) = match &config.noise {
-            Some(noise) => {
-                let seed = frame_noise_seed(config.seed, s, i);
-                scene.render_noisy(pose, k, config.width, config.height, noise, seed)
-            }
-            None => scene.render(pose, k, config.width, config.height),
-        };
+    let jobs: Vec<(usize, usize)> = (0..config.sequences)
+        .flat_map(|s| (0..config.frames).map(move |i| (s, i)))
+        .collect();
+    let progress = config
+        .progress
+        .then(|| Progress::new(config.scene_name.clone(), jobs.len()));
+    jobs.par_iter().try_for_each(|&(s, i)| {
+        let pose = &paths[s][i];
+        let mut effects = scene.frame_effects(s, i, &paths[s]);
+        if config.noise.is_none() {
+            effects.blur = None; // clean frames: no sensor noise, no holes, no blur
+        }
+        let seed = frame_noise_seed(config.seed, s, i);
+        let (rgb, depth) = scene.render_frame(
+            pose,
+            k,
+            config.width,
+            config.height,
+            config.noise.as_ref(),
+            &effects,
+            seed,
+        );
         let stem = scene_dir
             .join(sequence_name(s))
             .join(format!("frame-{i:06}"));

@@ -1,11 +1,14 @@
 //! Procedural surface textures, evaluated in each object's own surface coordinates (metres) so a
 //! point looks the same from every view — that is what makes features matchable across frames.
 //!
-//! Every material is a base pattern (checker, stripes, marble, brick, wood planks, tiles, spots)
-//! with per-cell random colours (no two bricks or stripes alike, so nothing repeats exactly) under
-//! a multi-octave value-noise overlay. Octaves finer than about two pixels are faded out and hard
-//! edges are box-filtered over the pixel footprint, so textures do not alias into view-dependent
-//! noise.
+//! [`Material::random`] (the classic room) draws a base pattern (checker, stripes, marble, brick,
+//! wood planks, tiles, spots) with per-cell random colours (no two bricks or stripes alike, so
+//! nothing repeats exactly) under a multi-octave value-noise overlay. [`Material::varied`] (the
+//! rooms of `matr synth --rooms`) also draws the surfaces matching finds hard: near-uniform paint
+//! ([`Pattern::Plain`]) and exactly repeating grids, bands and boards, with little overlay, and
+//! lends any surface any pattern family. Octaves finer than about two pixels are faded out and
+//! hard edges are box-filtered over the pixel footprint, so textures do not alias into
+//! view-dependent noise.
 
 use crate::rng::{hash2, unit_f32, SplitMix64};
 
@@ -31,6 +34,14 @@ pub enum Pattern {
     Tiles { cell: f32, grout: f32 },
     /// Discs of random radius and colour scattered one per `cell`-sized cell over a noisy background.
     Spots { cell: f32 },
+    /// One flat colour: a low-texture surface (only the overlay varies it).
+    Plain,
+    /// Lines `line` wide every `cell` in both directions, all alike: a repetitive surface.
+    Grid { cell: f32, line: f32 },
+    /// Two-colour stripes of period `period`, the first colour covering `duty` of it, all alike.
+    Bands { period: f32, duty: f32 },
+    /// An exact two-colour checkerboard of side `cell` (no per-square variation).
+    Board { cell: f32 },
 }
 
 /// What a material is for: decides the pattern family and colours.
@@ -53,6 +64,8 @@ pub struct Material {
     pub angle: f32,
     /// Amplitude of the multiplicative multi-scale noise overlay.
     pub detail: f32,
+    /// Weight of the large-scale tint `palette[3]` (0.35 in the classic room).
+    pub tint: f32,
     pub seed: u64,
 }
 
@@ -225,8 +238,80 @@ impl Material {
             palette,
             angle,
             detail,
+            tint: 0.35,
             seed,
         }
+    }
+
+    /// A material of the varied rooms: for `surface`, with some probability near-uniform or
+    /// exactly repetitive (how likely depends on the surface: plain walls and ceilings are common),
+    /// else a [`Material::random`] of `surface` or, a third of the time, of another surface kind
+    /// (striped floors, brick furniture), with a wider range of overlay strength.
+    pub fn varied(rng: &mut SplitMix64, surface: Surface) -> Material {
+        let (plain, repetitive) = match surface {
+            Surface::Wall => (0.3, 0.25),
+            Surface::Ceiling => (0.5, 0.2),
+            Surface::Floor => (0.15, 0.3),
+            Surface::Furniture => (0.2, 0.15),
+            Surface::Object => (0.1, 0.2),
+            Surface::Poster => (0.0, 0.2),
+        };
+        let pick = rng.next_f64();
+        if pick < plain + repetitive {
+            let seed = rng.next_u64();
+            let hue = rng.next_f64();
+            let palette = palette(rng, hue, (0.0, 0.7), (0.2, 0.95));
+            let pattern = if pick < plain {
+                Pattern::Plain
+            } else {
+                match rng.below(3) {
+                    0 => {
+                        let cell = rng.range(0.05, 0.6) as f32;
+                        Pattern::Grid {
+                            cell,
+                            line: cell * rng.range(0.03, 0.15) as f32,
+                        }
+                    }
+                    1 => Pattern::Bands {
+                        period: rng.range(0.03, 0.3) as f32,
+                        duty: rng.range(0.2, 0.6) as f32,
+                    },
+                    _ => Pattern::Board {
+                        cell: rng.range(0.05, 0.4) as f32,
+                    },
+                }
+            };
+            let angle = if rng.chance(0.7) {
+                0.0
+            } else {
+                rng.range(-0.8, 0.8) as f32
+            };
+            return Material {
+                pattern,
+                palette,
+                angle,
+                detail: rng.range(0.01, 0.08) as f32,
+                tint: rng.range(0.0, 0.15) as f32,
+                seed,
+            };
+        }
+        const KINDS: [Surface; 6] = [
+            Surface::Wall,
+            Surface::Floor,
+            Surface::Ceiling,
+            Surface::Furniture,
+            Surface::Object,
+            Surface::Poster,
+        ];
+        let kind = if rng.chance(1.0 / 3.0) {
+            KINDS[rng.below(KINDS.len())]
+        } else {
+            surface
+        };
+        let mut m = Material::random(rng, kind);
+        m.detail = rng.range(0.1, 0.5) as f32;
+        m.tint = rng.range(0.1, 0.45) as f32;
+        m
     }
 
     /// Albedo at surface coordinates `uv` (metres) of face `face`, for a pixel covering about
@@ -253,10 +338,14 @@ impl Material {
             Pattern::Wood { plank, ring } => wood(u, v, plank, ring, fp, pal, seed),
             Pattern::Tiles { cell, grout } => tiles(u, v, cell, grout, fp, pal, seed),
             Pattern::Spots { cell } => spots(u, v, cell, fp, pal, seed),
+            Pattern::Plain => pal[0],
+            Pattern::Grid { cell, line } => grid(u, v, cell, line, fp, pal),
+            Pattern::Bands { period, duty } => bands(u, period, duty, fp, pal),
+            Pattern::Board { cell } => board(u, v, cell, fp, pal),
         };
         // Multi-scale overlay from ~1 m blotches down to the pixel footprint, and a large tint.
         let grain = 1.0 + self.detail * 2.0 * fbm(u, v, 0.7, fp, seed ^ 0xD00D);
-        let tint = 0.35 * smooth01(value_noise(u / 1.3, v / 1.3, seed ^ 0x7157));
+        let tint = self.tint * smooth01(value_noise(u / 1.3, v / 1.3, seed ^ 0x7157));
         let mut out = [0.0; 3];
         for k in 0..3 {
             out[k] = (mix(base[k], pal[3][k], tint) * grain).clamp(0.0, 1.0);
@@ -578,6 +667,48 @@ fn spots(u: f32, v: f32, cell: f32, fp: f32, pal: &[Rgb; 4], seed: u64) -> Rgb {
     out
 }
 
+/// Share of the window [f - w, f + w] (cell units) covered by the bands [k + a, k + b] of the
+/// cells k = -1, 0, 1 around it: a repeating feature box-filtered across cell borders.
+#[inline]
+fn periodic_coverage(f: f32, w: f32, a: f32, b: f32) -> f32 {
+    let w = w.min(0.5);
+    (coverage(f, w, a - 1.0, b - 1.0) + coverage(f, w, a, b) + coverage(f, w, a + 1.0, b + 1.0))
+        .min(1.0)
+}
+
+fn grid(u: f32, v: f32, cell: f32, line: f32, fp: f32, pal: &[Rgb; 4]) -> Rgb {
+    let ((_, fx), (_, fy)) = (split(u / cell), split(v / cell));
+    let (g, w) = (0.5 * line / cell, fp / cell);
+    let lx = periodic_coverage(fx, w, -g, g);
+    let ly = periodic_coverage(fy, w, -g, g);
+    mix3(&pal[0], &pal[1], 1.0 - (1.0 - lx) * (1.0 - ly))
+}
+
+fn bands(u: f32, period: f32, duty: f32, fp: f32, pal: &[Rgb; 4]) -> Rgb {
+    let (_, f) = split(u / period);
+    mix3(
+        &pal[1],
+        &pal[0],
+        periodic_coverage(f, fp / period, 0.0, duty),
+    )
+}
+
+fn board(u: f32, v: f32, cell: f32, fp: f32, pal: &[Rgb; 4]) -> Rgb {
+    let ((i, fx), (j, fy)) = (split(u / cell), split(v / cell));
+    let wx = band_weights(fx, fp / cell);
+    let wy = band_weights(fy, fp / cell);
+    let mut out = [0.0; 3];
+    for (di, a) in wx.iter().enumerate() {
+        for (dj, b) in wy.iter().enumerate() {
+            let c = &pal[((i + di as i32 + j + dj as i32) & 1) as usize];
+            for k in 0..3 {
+                out[k] += a * b * c[k];
+            }
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -689,5 +820,44 @@ mod tests {
                 assert!(var > 1e-3, "{surface:?} {:?}: variance {var}", m.pattern);
             }
         }
+    }
+
+    #[test]
+    fn varied_materials_include_plain_and_exactly_repeating_surfaces() {
+        let mut rng = SplitMix64::new(2);
+        let (mut plain, mut repeating) = (0, 0);
+        for _ in 0..200 {
+            let m = Material::varied(&mut rng, Surface::Wall);
+            let c = m.albedo([0.3, 0.7], 1, 0.002);
+            assert!(c.iter().all(|x| (0.0..=1.0).contains(x)));
+            let pal = &m.palette;
+            match m.pattern {
+                Pattern::Plain => plain += 1,
+                Pattern::Grid { cell, line } => {
+                    repeating += 1;
+                    for i in 0..50 {
+                        let (u, v) = (i as f32 * 0.0137, i as f32 * 0.0291);
+                        let a = grid(u, v, cell, line, 0.001, pal);
+                        let b = grid(u + 3.0 * cell, v - 2.0 * cell, cell, line, 0.001, pal);
+                        assert!((0..3).all(|k| (a[k] - b[k]).abs() < 1e-3));
+                    }
+                }
+                Pattern::Bands { .. } | Pattern::Board { .. } => repeating += 1,
+                _ => {}
+            }
+        }
+        // Walls: 30 % plain, 25 % repetitive.
+        assert!((35..85).contains(&plain), "{plain} plain");
+        assert!((25..75).contains(&repeating), "{repeating} repeating");
+    }
+
+    #[test]
+    fn periodic_coverage_filters_across_cell_borders() {
+        // A line centred on the border, seen through a window straddling it, is fully covered.
+        assert!((periodic_coverage(0.99, 0.005, -0.05, 0.05) - 1.0).abs() < 1e-6);
+        assert!((periodic_coverage(0.01, 0.005, -0.05, 0.05) - 1.0).abs() < 1e-6);
+        assert_eq!(periodic_coverage(0.5, 0.01, -0.05, 0.05), 0.0);
+        // A window wider than the line sees its share.
+        assert!((periodic_coverage(0.0, 0.2, -0.05, 0.05) - 0.25).abs() < 1e-6);
     }
 }
