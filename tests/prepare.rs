@@ -509,3 +509,143 @@ fn prepare_rejects_an_overlap_threshold_outside_0_1() {
         );
     }
 }
+
+/// The figure in a "label check passed: median depth disagreement X mm" line, in mm.
+fn passed_figure(stderr: &str, sequence: &str) -> f64 {
+    let key = format!("{sequence}: label check passed: median depth disagreement ");
+    let at = stderr
+        .find(&key)
+        .unwrap_or_else(|| panic!("no label check line: {stderr}"));
+    let rest = &stderr[at + key.len()..];
+    rest.split_whitespace().next().unwrap().parse().unwrap()
+}
+
+/// The label check: a correct synthetic sequence passes (its figure printed), generated scenes
+/// are held to 5 mm, and inverted poses or a wrong depth scale are refused in one line naming
+/// the sequence and the figure, leaving no output.
+#[test]
+fn label_check_passes_correct_labels_and_refuses_wrong_ones() {
+    let tmp = TempDir::new("prep-labels");
+    let seq = write_seven_scenes(tmp.path(), "room", "seq-01", 30);
+    let out = tmp.path().join("out");
+    let (ok, err) = try_prepare(&seq, &out, &["--dataset", "7scenes", "--image-stride", "5"]);
+    assert!(ok, "{err}");
+    let figure = passed_figure(&err, "room/seq-01");
+    assert!(figure < 2.0, "{figure} mm on exact renders");
+    assert!(err.contains("(bar 20 mm)"), "{err}");
+
+    let refused = |root: &Path, extra: &[&str], sequence: &str, what: &str| {
+        let out = tmp.path().join("refused");
+        let (ok, err) = try_prepare(root, &out, extra);
+        let last = err.trim().lines().last().unwrap_or_default().to_string();
+        assert!(!ok, "{what}: prepared: {err}");
+        assert!(
+            last.starts_with("matr: ")
+                && last.contains(&format!("label check failed for {sequence}")),
+            "{what}: {last}"
+        );
+        assert!(
+            last.contains("mm (bar 20 mm)") || last.contains("fewer than half"),
+            "{what}: no figure in {last}"
+        );
+        assert!(!out.exists(), "{what}: output left");
+        assert!(leftovers(tmp.path()).iter().all(|n| n == "out"), "{what}");
+    };
+    // Inverted poses (world-to-camera files read as camera-to-world).
+    let inverted = tmp.path().join("inv/room/seq-01");
+    std::fs::create_dir_all(&inverted).unwrap();
+    for entry in std::fs::read_dir(&seq).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if let Some(digits) = name.strip_suffix(".pose.txt") {
+            let i: usize = digits.trim_start_matches("frame-").parse().unwrap();
+            write_pose(&inverted.join(&name), &pose(i).try_inverse().unwrap());
+        } else {
+            std::fs::copy(&path, inverted.join(&name)).unwrap();
+        }
+    }
+    std::fs::copy(
+        tmp.path().join("room/camera-intrinsics.txt"),
+        tmp.path().join("inv/room/camera-intrinsics.txt"),
+    )
+    .unwrap();
+    refused(
+        &inverted,
+        &["--dataset", "7scenes", "--image-stride", "5"],
+        "room/seq-01",
+        "inverted poses",
+    );
+    // A depth scale off by 2 (millimetres read as 500 per metre) on a capture of one's own that
+    // walks 1.5 cm a frame: the scale shows in the fused fragment only through the camera's
+    // translation (the slow drift of `pose` hides it below 5 mm).
+    let walk = tmp.path().join("walk");
+    std::fs::create_dir_all(walk.join("images")).unwrap();
+    std::fs::create_dir_all(walk.join("depth")).unwrap();
+    let mut poses = String::new();
+    for i in 0..30 {
+        let mut m = pose(i);
+        m[(2, 3)] = -0.4 - 0.015 * i as f64;
+        let (mm, rgb) = render_with(&m, WIDTH, HEIGHT, K);
+        write_rgb(
+            &walk.join(format!("images/{i:03}.png")),
+            &rgb,
+            WIDTH,
+            HEIGHT,
+        );
+        write_depth(&walk.join(format!("depth/{i:03}.png")), &mm, WIDTH, HEIGHT);
+        let row: Vec<String> = m.transpose().iter().map(|v| format!("{v:.17e}")).collect();
+        poses.push_str(&format!("{}\n", row.join(" ")));
+    }
+    std::fs::write(walk.join("poses.txt"), poses).unwrap();
+    let common = [
+        "--dataset",
+        "poses",
+        "--intrinsics",
+        "150,150,80,60",
+        "--image-stride",
+        "5",
+    ];
+    let (ok, err) = try_prepare(&walk, &tmp.path().join("walk-out"), &common);
+    assert!(ok, "{err}");
+    assert!(passed_figure(&err, "walk/walk") < 2.0, "{err}");
+    let mut wrong = common.to_vec();
+    wrong.extend(["--depth-scale", "500"]);
+    refused(&walk, &wrong, "walk/walk", "depth scale off by 2");
+
+    // `matr synth --no-noise` output is held to the generated bar; with its Kinect-like noise
+    // (about 9 mm of disagreement by itself), to the real one.
+    for (noise, bar) in [(false, "(bar 5 mm)"), (true, "(bar 20 mm)")] {
+        let synth = tmp.path().join(format!("synth-{noise}"));
+        let mut args = vec![
+            "synth",
+            "--out",
+            synth.to_str().unwrap(),
+            "--frames",
+            "30",
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--scene",
+            "gen",
+        ];
+        if !noise {
+            args.push("--no-noise");
+        }
+        let (ok, _, err) = matr(&args);
+        assert!(ok, "{err}");
+        let (ok, err) = try_prepare(
+            &synth.join("gen"),
+            &tmp.path().join(format!("synth-{noise}-out")),
+            &[
+                "--dataset",
+                "7scenes",
+                "--no-rescale",
+                "--image-stride",
+                "5",
+            ],
+        );
+        assert!(ok, "{err}");
+        assert!(err.contains(bar), "noise {noise}: {err}");
+    }
+}

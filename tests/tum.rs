@@ -549,16 +549,15 @@ fn synthetic_tum_sequence_prepares_against_independent_computation() {
     assert!(ok && err.contains("from --intrinsics"), "{err}");
     std::fs::remove_file(&intrinsics_path).unwrap();
     let out3 = tmp.path().join("out3");
+    // The default is used, and since these frames were rendered with 150 px, not 525, the label
+    // check refuses the result.
     let (ok, err) = try_prepare(&seq, &out3, &["--dataset", "tum", "--min-overlap", "0"]);
     assert!(
-        ok && err.contains("525, 525, 319.5, 239.5 (the TUM RGB-D default"),
+        !ok && err.contains("525, 525, 319.5, 239.5 (the TUM RGB-D default")
+            && err.contains("label check failed for desk/desk"),
         "{err}"
     );
-    let records = read_jsonl(&out3.join("metadata.jsonl"));
-    assert_eq!(
-        records[0]["intrinsics"],
-        serde_json::json!([525.0, 525.0, 319.5, 239.5])
-    );
+    assert!(!out3.exists());
 }
 
 /// The real 347 frames at the paper's protocol: every kept pair's overlap equals a per-pixel k-d
@@ -796,7 +795,7 @@ fn bad_tum_input_is_reported_and_leaves_no_output() {
         &["--dataset", "7scenes", "--intrinsics", "1,1,1,1"],
     );
     assert!(
-        !ok && err.contains("--intrinsics applies to --dataset tum only"),
+        !ok && err.contains("--intrinsics applies to --dataset tum or poses only"),
         "{err}"
     );
 

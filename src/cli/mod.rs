@@ -110,17 +110,24 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
 
 /// `--intrinsics fx,fy,cx,cy`, validated; the error names the flag and its value.
 pub(crate) fn parse_intrinsics(text: &str) -> Result<crate::geometry::Intrinsics, String> {
+    let [fx, fy, cx, cy] = parse_intrinsics_values(text)?;
+    crate::geometry::Intrinsics::new(fx, fy, cx, cy)
+        .map_err(|e| format!("--intrinsics {text:?}: {e}"))
+}
+
+/// `--intrinsics fx,fy,cx,cy` as four finite numbers, signs unchecked (`matr prepare` accepts a
+/// negative focal length: a mirrored camera axis).
+pub(crate) fn parse_intrinsics_values(text: &str) -> Result<[f64; 4], String> {
     let expected = || format!("--intrinsics {text:?}: expected four numbers fx,fy,cx,cy");
     let values: Vec<f64> = text
         .split(',')
         .map(|v| v.trim().parse::<f64>())
         .collect::<Result<_, _>>()
         .map_err(|_| expected())?;
-    let [fx, fy, cx, cy] = values[..] else {
-        return Err(expected());
-    };
-    crate::geometry::Intrinsics::new(fx, fy, cx, cy)
-        .map_err(|e| format!("--intrinsics {text:?}: {e}"))
+    match values[..] {
+        [fx, fy, cx, cy] if values.iter().all(|v| v.is_finite()) => Ok([fx, fy, cx, cy]),
+        _ => Err(expected()),
+    }
 }
 
 /// `--weights FILE [--preset NAME]` loaded; a file that needs a preset is told to take `--preset`.

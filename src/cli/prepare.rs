@@ -1,10 +1,16 @@
 //! `matr prepare` (see docs/commands.md): RGB-D sequences → a prepared benchmark folder.
 
 use super::CliError;
+use crate::data::poses::{
+    read_poses_sequence, Matching, PoseDirection, PoseFormat, PosesOptions, PosesSequence,
+    POSES_DEPTH_SCALE,
+};
 use crate::data::prepare::{prepare, DatasetKind, PrepareOptions};
+use crate::data::sequence::AxisMirror;
 use crate::data::sequence::{find_rgbd_v2_sequences, find_seven_scenes_sequences, Sequence};
 use crate::data::tum::{
-    find_tum_sequences, TumOptions, TumSequence, MAX_GROUND_TRUTH_GAP, TUM_DEPTH_SCALE,
+    find_tum_sequences, TumOptions, TumSequence, GROUND_TRUTH, MAX_GROUND_TRUTH_GAP,
+    TUM_DEPTH_SCALE,
 };
 use std::path::PathBuf;
 use std::time::Instant;
@@ -20,6 +26,31 @@ pub enum DatasetArg {
     /// TUM RGB-D (rgb.txt, depth.txt, groundtruth.txt; colour registered to depth).
     #[value(name = "tum")]
     Tum,
+    /// A capture of your own: an image folder, a depth folder, a pose per line and a K file.
+    #[value(name = "poses")]
+    Poses,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum MatchArg {
+    /// images/NAME.* with depth/NAME.png.
+    Stem,
+    /// The n-th image with the n-th depth file (name order, digit runs as numbers).
+    Order,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum PosesFormatArg {
+    /// 16 numbers (row-major 4x4) or 12 (3x4) per line.
+    Matrix,
+    /// `timestamp tx ty tz qx qy qz qw` per line.
+    Tum,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+pub enum PoseDirectionArg {
+    CameraToWorld,
+    WorldToCamera,
 }
 
 #[derive(clap::Args, Debug)]
@@ -47,13 +78,38 @@ pub struct PrepareArgs {
     /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
     #[arg(long)]
     pub no_rescale: bool,
-    /// tum: intrinsics "fx,fy,cx,cy" of every sequence (default: a camera-intrinsics.txt in the
-    /// sequence folder or its parent, else the dataset's 525,525,319.5,239.5).
+    /// tum, poses: intrinsics "fx,fy,cx,cy"; a negative focal length mirrors that axis (tum
+    /// default: a camera-intrinsics.txt in the sequence folder or its parent, else
+    /// 525,525,319.5,239.5; poses default: the --intrinsics-file).
     #[arg(long)]
     pub intrinsics: Option<String>,
-    /// tum: depth PNG units per metre (default 5000, the Kinect sequences of TUM RGB-D).
+    /// tum, poses: depth PNG units per metre (default 5000 for tum, 1000 for poses).
     #[arg(long)]
     pub depth_scale: Option<f64>,
+    /// tum: the ground-truth file of each sequence folder.
+    #[arg(long, value_name = "NAME")]
+    pub ground_truth: Option<String>,
+    /// poses: the image folder, relative to --root.
+    #[arg(long, value_name = "DIR")]
+    pub images: Option<PathBuf>,
+    /// poses: the depth folder, relative to --root.
+    #[arg(long, value_name = "DIR")]
+    pub depths: Option<PathBuf>,
+    /// poses: the pose file (one pose per image, in name order), relative to --root.
+    #[arg(long, value_name = "FILE")]
+    pub poses: Option<PathBuf>,
+    /// poses: the 3x3 K file, relative to --root (read without --intrinsics).
+    #[arg(long, value_name = "FILE")]
+    pub intrinsics_file: Option<PathBuf>,
+    /// poses: pair depth files with images by file stem or by rank (default stem).
+    #[arg(long = "match", value_enum)]
+    pub matching: Option<MatchArg>,
+    /// poses: the layout of a pose line (default matrix).
+    #[arg(long, value_enum)]
+    pub poses_format: Option<PosesFormatArg>,
+    /// poses: which way the poses map (default camera-to-world).
+    #[arg(long, value_enum)]
+    pub pose_direction: Option<PoseDirectionArg>,
     /// Replace an existing output folder.
     #[arg(long)]
     pub force: bool,
@@ -65,6 +121,7 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
         DatasetArg::SevenScenes => DatasetKind::SevenScenes,
         DatasetArg::RgbdV2 => DatasetKind::RgbdV2,
         DatasetArg::Tum => DatasetKind::Tum,
+        DatasetArg::Poses => DatasetKind::Poses,
     };
     let min_overlap = args.min_overlap.unwrap_or(dataset.default_min_overlap());
     if !(0.0..=1.0).contains(&min_overlap) {
@@ -77,20 +134,33 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
         )
         .into());
     }
-    if dataset != DatasetKind::Tum {
-        for (given, flag) in [
-            (args.intrinsics.is_some(), "--intrinsics"),
-            (args.depth_scale.is_some(), "--depth-scale"),
-        ] {
-            if given {
-                return Err(format!("{flag} applies to --dataset tum only").into());
-            }
+    let reader_flags = [
+        (args.intrinsics.is_some(), "--intrinsics", "tum or poses"),
+        (args.depth_scale.is_some(), "--depth-scale", "tum or poses"),
+        (args.ground_truth.is_some(), "--ground-truth", "tum"),
+        (args.images.is_some(), "--images", "poses"),
+        (args.depths.is_some(), "--depths", "poses"),
+        (args.poses.is_some(), "--poses", "poses"),
+        (args.intrinsics_file.is_some(), "--intrinsics-file", "poses"),
+        (args.matching.is_some(), "--match", "poses"),
+        (args.poses_format.is_some(), "--poses-format", "poses"),
+        (args.pose_direction.is_some(), "--pose-direction", "poses"),
+    ];
+    for (given, flag, datasets) in reader_flags {
+        let applies = match dataset {
+            DatasetKind::Tum => datasets.contains("tum"),
+            DatasetKind::Poses => datasets.contains("poses"),
+            DatasetKind::SevenScenes | DatasetKind::RgbdV2 => false,
+        };
+        if given && !applies {
+            return Err(format!("{flag} applies to --dataset {datasets} only").into());
         }
     }
     let sequences = match dataset {
         DatasetKind::SevenScenes => find_seven_scenes_sequences(&args.root)?,
         DatasetKind::RgbdV2 => find_rgbd_v2_sequences(&args.root)?,
         DatasetKind::Tum => read_tum(args)?,
+        DatasetKind::Poses => read_poses(args)?,
     };
     let options = PrepareOptions {
         dataset,
@@ -121,20 +191,114 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
     Ok(())
 }
 
-/// Reads the TUM sequences of `--root` and says on stderr, per sequence, how its frames were
-/// found and which intrinsics it uses.
-fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
-    let depth_scale = args.depth_scale.unwrap_or(TUM_DEPTH_SCALE);
+/// `--depth-scale`, or `default`; a positive number.
+fn depth_scale(args: &PrepareArgs, default: f64) -> Result<f64, CliError> {
+    let depth_scale = args.depth_scale.unwrap_or(default);
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(format!("--depth-scale {depth_scale}: expected a positive number").into());
     }
+    Ok(depth_scale)
+}
+
+/// `--intrinsics` as four numbers, signs unchecked.
+fn intrinsics_values(args: &PrepareArgs) -> Result<Option<[f64; 4]>, CliError> {
+    Ok(args
+        .intrinsics
+        .as_deref()
+        .map(super::parse_intrinsics_values)
+        .transpose()?)
+}
+
+/// ", y axis mirrored (fy < 0)" and the like, or nothing.
+fn describe_mirror(mirror: &AxisMirror) -> String {
+    match (mirror.x, mirror.y) {
+        (false, false) => String::new(),
+        (true, false) => "; fx < 0: x axis mirrored".into(),
+        (false, true) => "; fy < 0: y axis mirrored".into(),
+        (true, true) => "; fx, fy < 0: x and y axes mirrored".into(),
+    }
+}
+
+/// Reads the capture of `--root` and says on stderr what was found.
+fn read_poses(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
+    let options = PosesOptions {
+        images: args.images.clone().unwrap_or_else(|| "images".into()),
+        depths: args.depths.clone().unwrap_or_else(|| "depth".into()),
+        poses: args.poses.clone().unwrap_or_else(|| "poses.txt".into()),
+        intrinsics_file: args
+            .intrinsics_file
+            .clone()
+            .unwrap_or_else(|| "K.txt".into()),
+        intrinsics: intrinsics_values(args)?,
+        depth_scale: depth_scale(args, POSES_DEPTH_SCALE)?,
+        matching: match args.matching.unwrap_or(MatchArg::Stem) {
+            MatchArg::Stem => Matching::Stem,
+            MatchArg::Order => Matching::Order,
+        },
+        format: match args.poses_format.unwrap_or(PosesFormatArg::Matrix) {
+            PosesFormatArg::Matrix => PoseFormat::Matrix,
+            PosesFormatArg::Tum => PoseFormat::Tum,
+        },
+        direction: match args
+            .pose_direction
+            .unwrap_or(PoseDirectionArg::CameraToWorld)
+        {
+            PoseDirectionArg::CameraToWorld => PoseDirection::CameraToWorld,
+            PoseDirectionArg::WorldToCamera => PoseDirection::WorldToCamera,
+        },
+    };
+    let capture = read_poses_sequence(&args.root, &options)?;
+    eprintln!("{}", describe_poses(&capture, &options));
+    Ok(vec![capture.sequence])
+}
+
+fn describe_poses(s: &PosesSequence, options: &PosesOptions) -> String {
+    let seq = &s.sequence;
+    let k = seq.intrinsics;
+    let source = match &s.intrinsics_file {
+        Some(path) => format!("from {}", path.display()),
+        None => "from --intrinsics".into(),
+    };
+    let unmatched = match s.unmatched_depths {
+        0 => String::new(),
+        n => format!(" ({n} depth files without an image)"),
+    };
+    format!(
+        "{}: {} frames{unmatched}, depth matched by {}, poses {} {}; depth scale {} per \
+         metre; intrinsics {}, {}, {}, {} ({source}){}",
+        seq.dir.display(),
+        seq.frames.len(),
+        match options.matching {
+            Matching::Stem => "file stem",
+            Matching::Order => "order",
+        },
+        match options.format {
+            PoseFormat::Matrix => "as matrices",
+            PoseFormat::Tum => "as TUM lines",
+        },
+        match options.direction {
+            PoseDirection::CameraToWorld => "camera-to-world",
+            PoseDirection::WorldToCamera => "world-to-camera",
+        },
+        seq.depth_scale,
+        k.fx(),
+        k.fy(),
+        k.cx(),
+        k.cy(),
+        describe_mirror(&s.mirror)
+    )
+}
+
+/// Reads the TUM sequences of `--root` and says on stderr, per sequence, how its frames were
+/// found and which intrinsics it uses.
+fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
     let options = TumOptions {
-        intrinsics: args
-            .intrinsics
-            .as_deref()
-            .map(super::parse_intrinsics)
-            .transpose()?,
-        depth_scale,
+        intrinsics: intrinsics_values(args)?,
+        depth_scale: depth_scale(args, TUM_DEPTH_SCALE)?,
+        ground_truth: args
+            .ground_truth
+            .clone()
+            .unwrap_or_else(|| GROUND_TRUTH.into()),
     };
     let sequences = find_tum_sequences(&args.root, &options)?;
     for s in &sequences {
@@ -146,7 +310,12 @@ fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
 fn describe(s: &TumSequence) -> String {
     let seq = &s.sequence;
     let found = if s.from_associations_file {
-        format!("{} pairs listed in associations.txt", s.associated)
+        let order = if s.associations_swapped {
+            ", depth first"
+        } else {
+            ""
+        };
+        format!("{} pairs listed in associations.txt{order}", s.associated)
     } else {
         format!(
             "{} of {} colour and {} depth images associated by timestamp",
@@ -156,7 +325,7 @@ fn describe(s: &TumSequence) -> String {
     let k = seq.intrinsics;
     format!(
         "{}: {} frames ({found}; {} dropped: no ground truth within {} ms); depth scale {} per \
-         metre; intrinsics {}, {}, {}, {} ({})",
+         metre; intrinsics {}, {}, {}, {} ({}){}",
         seq.dir.display(),
         seq.frames.len(),
         s.dropped,
@@ -166,6 +335,7 @@ fn describe(s: &TumSequence) -> String {
         k.fy(),
         k.cx(),
         k.cy(),
-        s.intrinsics_source
+        s.intrinsics_source,
+        describe_mirror(&s.mirror)
     )
 }

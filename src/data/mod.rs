@@ -2,6 +2,7 @@
 //!
 //! - [`sequence`]: 7-Scenes-style RGB-D sequences (also SUN3D / 3DMatch frames) and RGB-D Scenes V2;
 //! - [`tum`]: TUM RGB-D sequences (listed by timestamp, associated, poses interpolated);
+//! - [`poses`]: users' own captures (image and depth folders, a pose per line, a K file);
 //! - [`splits`]: the official 7-Scenes sequence split and the train / val rule;
 //! - [`colour`]: the 7-Scenes 585/525 colour zoom and the grayscale conversion of
 //!   docs/method/01-data.md §1.2;
@@ -12,6 +13,7 @@
 pub mod colour;
 pub mod loader;
 pub mod metadata;
+pub mod poses;
 pub mod prepare;
 pub mod sequence;
 pub mod splits;
@@ -47,6 +49,12 @@ pub enum DataError {
     OutputExists { path: PathBuf },
     /// An option is out of range (its field name and why); no file is involved.
     InvalidOption { name: &'static str, problem: String },
+    /// A sequence's fused fragments disagree with its images' depth under the ground truth
+    /// (`prepare`'s label check): its poses, depth scale or intrinsics are read wrong.
+    LabelCheck {
+        path: PathBuf,
+        check: Box<prepare::LabelCheck>,
+    },
 }
 
 impl DataError {
@@ -115,6 +123,14 @@ impl fmt::Display for DataError {
                 path.display()
             ),
             DataError::InvalidOption { name, problem } => write!(f, "option {name}: {problem}"),
+            DataError::LabelCheck { path, check } => write!(
+                f,
+                "{}: label check failed for {}: {check}; the fragments do not fit the images' \
+                 depth under the ground truth: check the pose direction, the depth scale and the \
+                 intrinsics (a negative focal length included)",
+                path.display(),
+                check.sequence
+            ),
         }
     }
 }

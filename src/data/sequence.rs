@@ -399,3 +399,56 @@ pub fn find_rgbd_v2_sequences(root: &Path) -> Result<Vec<Sequence>, DataError> {
     }
     Ok(sequences)
 }
+
+/// Which camera axes a calibration with a negative focal length mirrors (see
+/// [`standard_camera`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct AxisMirror {
+    /// fx < 0: image columns run against the pose's x axis.
+    pub x: bool,
+    /// fy < 0: image rows run against the pose's y axis (ICL-NUIM's published fy = −480).
+    pub y: bool,
+}
+
+impl AxisMirror {
+    pub fn is_identity(&self) -> bool {
+        !self.x && !self.y
+    }
+
+    /// A camera-to-world pose of the given camera as the pose of the standard camera (x right,
+    /// y down in the image) in the mirrored world: with F = diag(±1, ±1, 1) the given camera's
+    /// point X is the standard camera's F·X, so x_w = R·X + t = R·F·(F·X) + t, and mirroring the
+    /// world by F too gives F·x_w = (F·R·F)·(F·X) + F·t: the pose (F·R·F, F·t). F·R·F is a
+    /// rotation (det F² = 1), so every frame's pose stays rigid and the fragments fused from
+    /// them are the mirror image of the scene as the poses describe it, consistent with the
+    /// images seen through |fx|, |fy|.
+    pub fn apply(&self, camera_to_world: &Rigid) -> Rigid {
+        let f = Vector3::new(
+            if self.x { -1.0 } else { 1.0 },
+            if self.y { -1.0 } else { 1.0 },
+            1.0,
+        );
+        let f = nalgebra::Matrix3::from_diagonal(&f);
+        Rigid {
+            rotation: f * camera_to_world.rotation * f,
+            translation: f * camera_to_world.translation,
+        }
+    }
+}
+
+/// The standard camera of intrinsics given as `[fx, fy, cx, cy]` with possibly negative focal
+/// lengths: |fx|, |fy| and the principal point, and the axes a negative focal length mirrors
+/// (to apply to every pose with [`AxisMirror::apply`]). With fy < 0 the projection row =
+/// fy·Y/Z + cy grows as Y decreases, i.e. the calibration's camera y axis points up the image;
+/// the pipeline (back-projection, PnP, the network) assumes y down, so the poses are converted
+/// instead of the images.
+pub fn standard_camera(
+    k: [f64; 4],
+) -> Result<(Intrinsics, AxisMirror), crate::geometry::camera::CameraError> {
+    let [fx, fy, cx, cy] = k;
+    let mirror = AxisMirror {
+        x: fx < 0.0,
+        y: fy < 0.0,
+    };
+    Ok((Intrinsics::new(fx.abs(), fy.abs(), cx, cy)?, mirror))
+}

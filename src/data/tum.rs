@@ -14,7 +14,10 @@
 //! are taken by increasing time difference (ties by colour, then depth timestamp) and each
 //! frame is used at most once. An `associations.txt` in the sequence folder
 //! (`t_colour colour_file t_depth depth_file`, the output of `associate.py`) replaces this when
-//! present.
+//! present. Its colour and depth columns are told apart by the files: when the first listed
+//! "colour" file is a 16-bit grey PNG and the first "depth" file is not, the columns were
+//! written depth first (ICL-NUIM's `associations.txt`) and are swapped
+//! ([`TumSequence::associations_swapped`]).
 //!
 //! **Poses.** The pose of a frame is the ground truth at its colour timestamp t, interpolated
 //! between the samples around t: translation linearly, rotation by slerp (the shorter way).
@@ -26,9 +29,18 @@
 //! above sequences, and each sequence's ground truth has its own world frame).
 //!
 //! **Intrinsics**, by priority: given by the caller (`--intrinsics`); a `camera-intrinsics.txt`
-//! in the sequence folder or its parent; else [`TUM_DEFAULT_INTRINSICS`].
+//! in the sequence folder or its parent; else [`TUM_DEFAULT_INTRINSICS`]. Given intrinsics may
+//! have a negative focal length (ICL-NUIM's published fy = −480: image rows run against the
+//! poses' y axis); the poses are then converted to the standard camera by
+//! [`super::sequence::AxisMirror::apply`].
+//!
+//! The ground-truth file is `groundtruth.txt` unless the caller names another (ICL-NUIM's
+//! `livingRoom2.gt.freiburg`, the same format).
 
-use super::sequence::{file_name, intrinsics_file, list_dir, read_intrinsics, Frame, Sequence};
+use super::sequence::{
+    file_name, intrinsics_file, list_dir, read_intrinsics, standard_camera, AxisMirror, Frame,
+    Sequence,
+};
 use super::DataError;
 use crate::geometry::{Intrinsics, Rigid};
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
@@ -62,10 +74,13 @@ pub const ASSOCIATIONS: &str = "associations.txt";
 /// How to read TUM sequences.
 #[derive(Clone, Debug)]
 pub struct TumOptions {
-    /// Intrinsics for every sequence, overriding files and the default.
-    pub intrinsics: Option<Intrinsics>,
+    /// Intrinsics `[fx, fy, cx, cy]` for every sequence, overriding files and the default; a
+    /// focal length may be negative (see the module doc).
+    pub intrinsics: Option<[f64; 4]>,
     /// Depth PNG units per metre.
     pub depth_scale: f64,
+    /// The ground-truth file's name in each sequence folder.
+    pub ground_truth: String,
 }
 
 impl Default for TumOptions {
@@ -73,6 +88,7 @@ impl Default for TumOptions {
         TumOptions {
             intrinsics: None,
             depth_scale: TUM_DEPTH_SCALE,
+            ground_truth: GROUND_TRUTH.to_string(),
         }
     }
 }
@@ -116,6 +132,10 @@ pub struct TumSequence {
     pub from_associations_file: bool,
     /// Associated frames dropped for want of ground truth within [`MAX_GROUND_TRUTH_GAP`].
     pub dropped: usize,
+    /// Whether `associations.txt` listed depth first (its columns were swapped).
+    pub associations_swapped: bool,
+    /// The axes a negative focal length of the given intrinsics mirrored.
+    pub mirror: AxisMirror,
 }
 
 /// One line of a listing: a timestamp and a file, with the line it came from.
@@ -421,10 +441,20 @@ fn listed_file(dir: &Path, entry: &Stamped, listing: &Path) -> Result<PathBuf, D
 }
 
 /// True iff `dir` holds any file of a TUM RGB-D sequence (then the others are required).
-pub fn is_tum_sequence(dir: &Path) -> bool {
-    [COLOUR_LISTING, DEPTH_LISTING, GROUND_TRUTH, ASSOCIATIONS]
+pub fn is_tum_sequence(dir: &Path, ground_truth: &str) -> bool {
+    [COLOUR_LISTING, DEPTH_LISTING, ground_truth, ASSOCIATIONS]
         .iter()
         .any(|f| dir.join(f).is_file())
+}
+
+/// Whether `path` is a 16-bit grey PNG (a depth image), from its header alone.
+fn is_depth_png(path: &Path) -> bool {
+    use image::ImageDecoder;
+    image::ImageReader::open(path)
+        .ok()
+        .and_then(|r| r.with_guessed_format().ok())
+        .and_then(|r| r.into_decoder().ok())
+        .is_some_and(|d| d.color_type() == image::ColorType::L16)
 }
 
 /// Reads one TUM RGB-D sequence folder (see the module doc). Every listed file must exist, and
@@ -432,8 +462,16 @@ pub fn is_tum_sequence(dir: &Path) -> bool {
 pub fn read_tum_sequence(dir: &Path, options: &TumOptions) -> Result<TumSequence, DataError> {
     let associations = dir.join(ASSOCIATIONS);
     let from_associations_file = associations.is_file();
+    let mut associations_swapped = false;
     let (colour, depth, pairs, colour_listing, depth_listing) = if from_associations_file {
-        let (colour, depth) = read_associations(&associations)?;
+        let (mut colour, mut depth) = read_associations(&associations)?;
+        if is_depth_png(&dir.join(&colour[0].file)) && !is_depth_png(&dir.join(&depth[0].file)) {
+            std::mem::swap(&mut colour, &mut depth);
+            associations_swapped = true;
+            // The first column was checked to increase, so the new depth column is used once;
+            // the new colour column was checked for repeats only.
+            check_increasing(colour.iter().map(|e| (e.time, e.line)), &associations)?;
+        }
         let pairs = (0..colour.len()).map(|i| (i, i)).collect();
         (colour, depth, pairs, associations.clone(), associations)
     } else {
@@ -463,13 +501,33 @@ pub fn read_tum_sequence(dir: &Path, options: &TumOptions) -> Result<TumSequence
             ),
         });
     }
-    let gt_path = dir.join(GROUND_TRUTH);
+    let gt_path = dir.join(&options.ground_truth);
     let gt = read_ground_truth(&gt_path)?;
+    let (intrinsics, mirror, intrinsics_source) = match (options.intrinsics, intrinsics_file(dir)) {
+        (Some(k), _) => {
+            let (k, mirror) = standard_camera(k).map_err(|e| DataError::InvalidOption {
+                name: "intrinsics",
+                problem: e.to_string(),
+            })?;
+            (k, mirror, IntrinsicsSource::Given)
+        }
+        (None, Some(path)) => (
+            read_intrinsics(&path)?,
+            AxisMirror::default(),
+            IntrinsicsSource::File(path),
+        ),
+        (None, None) => (
+            Intrinsics::from_array(TUM_DEFAULT_INTRINSICS).expect("valid constant"),
+            AxisMirror::default(),
+            IntrinsicsSource::Default,
+        ),
+    };
     let mut frames = Vec::with_capacity(pairs.len());
     for &(i, j) in &pairs {
         let Some(camera_to_world) = gt.pose_at(colour[i].time, MAX_GROUND_TRUTH_GAP) else {
             continue;
         };
+        let camera_to_world = mirror.apply(&camera_to_world);
         frames.push(Frame {
             number: frames.len() as u32,
             colour: colour_files[i].clone(),
@@ -488,14 +546,6 @@ pub fn read_tum_sequence(dir: &Path, options: &TumOptions) -> Result<TumSequence
             ),
         });
     }
-    let (intrinsics, intrinsics_source) = match (options.intrinsics, intrinsics_file(dir)) {
-        (Some(k), _) => (k, IntrinsicsSource::Given),
-        (None, Some(path)) => (read_intrinsics(&path)?, IntrinsicsSource::File(path)),
-        (None, None) => (
-            Intrinsics::from_array(TUM_DEFAULT_INTRINSICS).expect("valid constant"),
-            IntrinsicsSource::Default,
-        ),
-    };
     let name = file_name(dir);
     Ok(TumSequence {
         dropped: pairs.len() - frames.len(),
@@ -503,6 +553,8 @@ pub fn read_tum_sequence(dir: &Path, options: &TumOptions) -> Result<TumSequence
         colour_listed: colour.len(),
         depth_listed: depth.len(),
         from_associations_file,
+        associations_swapped,
+        mirror,
         intrinsics_source,
         sequence: Sequence {
             scene: name.clone(),
@@ -524,12 +576,12 @@ pub fn find_tum_sequences(
     if !root.is_dir() {
         return Err(DataError::format(root, "not a folder"));
     }
-    if is_tum_sequence(root) {
+    if is_tum_sequence(root, &options.ground_truth) {
         return Ok(vec![read_tum_sequence(root, options)?]);
     }
     let sequences = list_dir(root)?
         .into_iter()
-        .filter(|p| p.is_dir() && is_tum_sequence(p))
+        .filter(|p| p.is_dir() && is_tum_sequence(p, &options.ground_truth))
         .map(|p| read_tum_sequence(&p, options))
         .collect::<Result<Vec<_>, _>>()?;
     if sequences.is_empty() {

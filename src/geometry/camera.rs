@@ -122,6 +122,16 @@ impl Intrinsics {
     /// Reads a whitespace-separated 3×3 matrix `fx 0 cx / 0 fy cy / 0 0 1`
     /// (`camera-intrinsics.txt`). Skew and the last row are checked, not silently ignored.
     pub fn read_file(path: &Path) -> Result<Self, CameraError> {
+        let [fx, fy, cx, cy] = Self::read_file_values(path)?;
+        Self::new(fx, fy, cx, cy).map_err(|e| CameraError::BadFile {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })
+    }
+
+    /// [`Self::read_file`]'s `[fx, fy, cx, cy]` before the sign check, for readers that accept a
+    /// negative focal length (a mirrored camera axis, `data::sequence::standard_camera`).
+    pub fn read_file_values(path: &Path) -> Result<[f64; 4], CameraError> {
         let text = std::fs::read_to_string(path).map_err(|e| CameraError::Io {
             path: path.to_path_buf(),
             message: format!("cannot read: {e}"),
@@ -132,7 +142,7 @@ impl Intrinsics {
         })
     }
 
-    fn parse_matrix(text: &str) -> Result<Self, String> {
+    fn parse_matrix(text: &str) -> Result<[f64; 4], String> {
         let values: Vec<f64> = text
             .split_whitespace()
             .map(|t| {
@@ -157,7 +167,7 @@ impl Intrinsics {
         if values[8] != 1.0 {
             return Err(format!("K[2][2] is {}, expected 1", values[8]));
         }
-        Self::new(values[0], values[4], values[2], values[5]).map_err(|e| e.to_string())
+        Ok([values[0], values[4], values[2], values[5]])
     }
 
     /// Pixel (row, col) of a camera-frame point, as floats: no rounding and no bounds check;

@@ -15,7 +15,7 @@
 //!
 //! ```text
 //! OUT/<scene>/camera-intrinsics.txt           3×3 K (colour and depth share it: use --no-rescale)
-//! OUT/<scene>/synth.json                      {"generator", "seed", "colour_registered_to_depth"}:
+//! OUT/<scene>/synth.json                      {"generator", "seed", "colour_registered_to_depth", "sensor_noise"}:
 //!                                             `matr prepare` refuses the 585/525 zoom when it is there
 //! OUT/<scene>/seq-NN/frame-XXXXXX.color.png   8-bit RGB
 //! OUT/<scene>/seq-NN/frame-XXXXXX.depth.png   16-bit, mm along the optical axis, 0 = invalid

@@ -268,8 +268,10 @@ fn render_into(config: &SynthConfig, scene_dir: &Path) -> Result<(), SynthError>
     write_text(
         &scene_dir.join(REGISTERED_COLOUR_MARKER),
         &format!(
-            "{{\"generator\": \"matr synth\", \"seed\": {}, \"colour_registered_to_depth\": true}}\n",
-            config.seed
+            "{{\"generator\": \"matr synth\", \"seed\": {}, \"colour_registered_to_depth\": true, \
+             \"sensor_noise\": {}}}\n",
+            config.seed,
+            config.noise.is_some()
         ),
     )?;
     let scene = Scene::generate(config.seed);

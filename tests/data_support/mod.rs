@@ -82,14 +82,20 @@ fn texture(p: Vector3<f64>) -> [u8; 3] {
 /// Renders frame `i`: (depth mm, rgb). Depth is the camera-frame Z of the hit (the ray's
 /// camera direction has Z = 1), rounded to millimetres.
 pub fn render(i: usize) -> (Vec<u16>, Vec<u8>) {
-    let m = pose(i);
+    render_with(&pose(i), WIDTH, HEIGHT, K)
+}
+
+/// Renders the room seen from camera-to-world pose `m` through intrinsics `k` at `w × h`:
+/// pixel (v, u) shows the ray ((u − cx)/fx, (v − cy)/fy, 1) of the pose's camera frame, so a
+/// negative focal length renders a camera whose axis runs against the image's.
+pub fn render_with(m: &Matrix4<f64>, w: u32, h: u32, k: [f64; 4]) -> (Vec<u16>, Vec<u8>) {
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
     let o: Vector3<f64> = m.fixed_view::<3, 1>(0, 3).into_owned();
-    let mut depth = Vec::with_capacity((WIDTH * HEIGHT) as usize);
-    let mut rgb = Vec::with_capacity((WIDTH * HEIGHT * 3) as usize);
-    for v in 0..HEIGHT {
-        for u in 0..WIDTH {
-            let d_cam = Vector3::new((u as f64 - K[2]) / K[0], (v as f64 - K[3]) / K[1], 1.0);
+    let mut depth = Vec::with_capacity((w * h) as usize);
+    let mut rgb = Vec::with_capacity((w * h * 3) as usize);
+    for v in 0..h {
+        for u in 0..w {
+            let d_cam = Vector3::new((u as f64 - k[2]) / k[0], (v as f64 - k[3]) / k[1], 1.0);
             let (z, hit) = cast(o, r * d_cam);
             depth.push((z * 1000.0).round() as u16);
             rgb.extend(texture(hit));
@@ -98,7 +104,7 @@ pub fn render(i: usize) -> (Vec<u16>, Vec<u8>) {
     (depth, rgb)
 }
 
-fn write_pose(path: &Path, m: &Matrix4<f64>) {
+pub fn write_pose(path: &Path, m: &Matrix4<f64>) {
     let mut text = String::new();
     for r in 0..4 {
         let row: Vec<String> = (0..4).map(|c| format!("{:.17e}", m[(r, c)])).collect();
@@ -108,14 +114,14 @@ fn write_pose(path: &Path, m: &Matrix4<f64>) {
     std::fs::write(path, text).unwrap();
 }
 
-fn write_depth(path: &Path, depth: &[u16], w: u32, h: u32) {
+pub fn write_depth(path: &Path, depth: &[u16], w: u32, h: u32) {
     image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, depth.to_vec())
         .unwrap()
         .save(path)
         .unwrap();
 }
 
-fn write_rgb(path: &Path, rgb: &[u8], w: u32, h: u32) {
+pub fn write_rgb(path: &Path, rgb: &[u8], w: u32, h: u32) {
     image::RgbImage::from_raw(w, h, rgb.to_vec())
         .unwrap()
         .save(path)
