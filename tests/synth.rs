@@ -550,10 +550,12 @@ fn prepare_refuses_the_seven_scenes_zoom_on_a_generated_scene() {
         scenes.to_str().unwrap(),
         "--frames",
         "26",
+        // 160×120, not smaller: at 64×48 a pixel spans 5 cm at 3 m, and the label check's 5 mm
+        // bar for noise-free scenes (docs/method/14-dataset-preparation.md §14.3) no longer holds.
         "--width",
-        "64",
+        "160",
         "--height",
-        "48",
+        "120",
         "--no-noise",
         "--seed",
         "5",
