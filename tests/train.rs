@@ -361,6 +361,15 @@ fn unseen_scene_validation_is_logged_kept_apart_and_selects_best() {
         epoch.get("val_pir").is_some() && epoch.get("unseen_pir").is_some(),
         "{epoch}"
     );
+    // Per folder too; with one folder the mean over folders is that folder's figure.
+    assert_eq!(
+        epoch["unseen_prepared-other"]["rr"], epoch["unseen_rr"],
+        "{epoch}"
+    );
+    assert_eq!(
+        epoch["unseen_prepared-other"]["pairs"], epoch["unseen_pairs"],
+        "{epoch}"
+    );
     assert_eq!(
         epoch["best"], true,
         "the first unseen validation is the best so far"

@@ -61,8 +61,10 @@ pub struct TrainOptions {
     /// splits ([`PreparedDataset::hold_out_last_frames`]).
     pub val_last: Option<f64>,
     /// Prepared folders used only for validation (unseen scenes): every scene in them must have
-    /// no training pair. Validated after every epoch beside the seen-scene split, and the
-    /// snapshot with the best unseen-scene RR (then IR) is kept as `best.npz`.
+    /// no training pair. After every epoch, `val_pairs` pairs of each (spread evenly over it) are
+    /// validated beside the seen-scene split, logged per folder (`unseen_<folder>`) and as the
+    /// mean over folders (`unseen_*`); the snapshot with the best mean unseen RR (then IR) is kept
+    /// as `best.npz`.
     pub val_data: Vec<PathBuf>,
     /// Stop (with a checkpoint) after this many pairs of this invocation, as an interrupted run
     /// would; `--resume` continues. For runs that must end before a deadline, and for tests.
@@ -317,33 +319,82 @@ fn validation_pnp() -> RansacParams {
 }
 
 /// The validation sets: the seen-scene split (`--val-last` or the prepared splits: unseen
-/// viewpoints of trained places) and the unseen scenes (`--val-data`).
+/// viewpoints of trained places) and each `--val-data` folder of unseen scenes, by name.
 pub struct ValSets {
     pub seen: PreparedDataset,
-    pub unseen: PreparedDataset,
+    pub unseen: Vec<(String, PreparedDataset)>,
 }
 
-impl ValSets {
-    /// The pairs validated after each epoch: the first `n` of the seen split (file order), and
-    /// `n` spread evenly over the unseen pairs (so every unseen scene and sequence part is drawn).
-    fn indices(&self, n: usize) -> (Vec<usize>, Vec<usize>) {
-        let seen = (0..n.min(self.seen.len())).collect();
-        let m = self.unseen.len();
-        let unseen = (0..n.min(m)).map(|i| i * m / n.min(m)).collect();
-        (seen, unseen)
+/// `n` of `len` pairs spread evenly (every scene and sequence part of a folder is drawn).
+fn spread(n: usize, len: usize) -> Vec<usize> {
+    let n = n.min(len);
+    (0..n).map(|i| i * len / n).collect()
+}
+
+/// What validation found on a set of pairs.
+struct Validation {
+    /// Pairs with a loss, their mean coarse and fine losses, and pairs without one.
+    counted: usize,
+    coarse: f64,
+    fine: f64,
+    without: usize,
+    /// The paper's metrics averaged per scene, then over scenes, as `matr eval` does.
+    figures: Option<Figures>,
+}
+
+impl Validation {
+    /// The log's keys, each `prefix` + name (`null` when undefined).
+    fn line(&self, prefix: &str) -> serde_json::Map<String, serde_json::Value> {
+        let mean = |s: f64| {
+            if self.counted > 0 {
+                serde_json::json!(s / self.counted as f64)
+            } else {
+                serde_json::Value::Null
+            }
+        };
+        let figure =
+            |f: fn(&Figures) -> Option<f64>| serde_json::json!(self.figures.as_ref().and_then(f));
+        let mut line = serde_json::Map::new();
+        for (key, value) in [
+            ("pairs", serde_json::json!(self.counted)),
+            ("without_loss", serde_json::json!(self.without)),
+            ("coarse", mean(self.coarse)),
+            ("fine", mean(self.fine)),
+            ("pir", figure(|f| Some(f.pir))),
+            ("ir", figure(|f| Some(f.ir))),
+            ("fmr", figure(|f| Some(f.fmr))),
+            ("rr", figure(|f| Some(f.rr))),
+            ("rre", figure(|f| f.rre_mean)),
+            ("rte", figure(|f| f.rte_mean)),
+        ] {
+            line.insert(format!("{prefix}{key}"), value);
+        }
+        line
+    }
+
+    /// Several folders' validations as one: losses over all their pairs, metrics as the mean
+    /// over folders (each folder's own mean over its scenes), so that one folder of many
+    /// generated rooms does not outweigh a folder of one real scene.
+    fn over_folders(parts: &[Validation]) -> Validation {
+        let figures: Vec<&Figures> = parts.iter().filter_map(|p| p.figures.as_ref()).collect();
+        Validation {
+            counted: parts.iter().map(|p| p.counted).sum(),
+            coarse: parts.iter().map(|p| p.coarse).sum(),
+            fine: parts.iter().map(|p| p.fine).sum(),
+            without: parts.iter().map(|p| p.without).sum(),
+            figures: Figures::mean_over(&figures),
+        }
     }
 }
 
-/// Over the validation pairs `indices` (no augmentation): the mean losses, pairs without a loss
-/// left out and counted, and the paper's metrics ([`crate::eval`]) averaged per scene, then over
-/// scenes, as `matr eval` does (`null` when undefined); keys start with `prefix`.
+/// Over the validation pairs `indices` (no augmentation): the summed losses of the pairs that
+/// have one, and the paper's metrics ([`crate::eval`]).
 fn validate(
     model: &Model,
     val: &PreparedDataset,
     indices: &[usize],
     seed: u64,
-    prefix: &str,
-) -> Result<serde_json::Value, TrainError> {
+) -> Result<Validation, TrainError> {
     let config = LoaderConfig::evaluation(model.preset.point.max_points_test);
     let (mut coarse, mut fine, mut counted, mut without) = (0.0f64, 0.0f64, 0usize, 0usize);
     let mut metrics = Vec::new();
@@ -382,31 +433,13 @@ fn validate(
         })?;
         metrics.push((val.records[index].scene.as_str(), evaluation.metrics));
     }
-    let mean = |s: f64| {
-        if counted > 0 {
-            serde_json::json!(s / counted as f64)
-        } else {
-            serde_json::Value::Null
-        }
-    };
-    let figures = Summary::new(metrics).mean;
-    let figure = |f: fn(&Figures) -> Option<f64>| serde_json::json!(figures.as_ref().and_then(f));
-    let mut line = serde_json::Map::new();
-    for (key, value) in [
-        ("pairs", serde_json::json!(counted)),
-        ("without_loss", serde_json::json!(without)),
-        ("coarse", mean(coarse)),
-        ("fine", mean(fine)),
-        ("pir", figure(|f| Some(f.pir))),
-        ("ir", figure(|f| Some(f.ir))),
-        ("fmr", figure(|f| Some(f.fmr))),
-        ("rr", figure(|f| Some(f.rr))),
-        ("rre", figure(|f| f.rre_mean)),
-        ("rte", figure(|f| f.rte_mean)),
-    ] {
-        line.insert(format!("{prefix}{key}"), value);
-    }
-    Ok(serde_json::Value::Object(line))
+    Ok(Validation {
+        counted,
+        coarse,
+        fine,
+        without,
+        figures: Summary::new(metrics).mean,
+    })
 }
 
 /// Runs (or resumes) a training run; returns when `epochs` epochs are done.
@@ -426,25 +459,41 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
             all.hold_out_last_frames(fraction)
         }
     };
-    let unseen = PreparedDataset::open_all(&opts.val_data)?;
     let trained: std::collections::BTreeSet<&str> =
         train_set.records.iter().map(|r| r.scene.as_str()).collect();
-    for (i, r) in unseen.records.iter().enumerate() {
-        if trained.contains(r.scene.as_str()) {
+    let mut unseen = Vec::new();
+    for root in &opts.val_data {
+        let folder = PreparedDataset::open(root)?;
+        if let Some(r) = folder
+            .records
+            .iter()
+            .find(|r| trained.contains(r.scene.as_str()))
+        {
             return Err(TrainError::SceneInTraining {
-                path: unseen.root_of(i).to_path_buf(),
+                path: root.clone(),
                 scene: r.scene.clone(),
             });
         }
+        folder.check_files()?;
+        let name = root.file_name().map_or_else(
+            || root.display().to_string(),
+            |n| n.to_string_lossy().into_owned(),
+        );
+        if unseen.iter().any(|(n, _)| *n == name) {
+            return Err(TrainError::Data(DataError::format(
+                root,
+                format!("a second --val-data folder named '{name}'"),
+            )));
+        }
+        unseen.push((name, folder));
     }
     train_set.check_files()?;
     val_set.check_files()?;
-    unseen.check_files()?;
     eprintln!(
         "{} training pairs, {} validation pairs of trained scenes, {} of unseen scenes",
         train_set.len(),
         val_set.len(),
-        unseen.len()
+        unseen.iter().map(|(_, f)| f.len()).sum::<usize>()
     );
     let val_set = ValSets {
         seen: val_set,
@@ -735,24 +784,31 @@ fn train_from(
             }
         }
         progress.finish();
-        let (seen, unseen) = val_set.indices(opts.val_pairs);
-        let mut line = validate(&model, &val_set.seen, &seen, opts.seed, "val_")?;
-        if !unseen.is_empty() {
-            let more = validate(&model, &val_set.unseen, &unseen, opts.seed, "unseen_")?;
-            let best = (more["unseen_rr"].as_f64(), more["unseen_ir"].as_f64());
-            let best = (best.0.unwrap_or(-1.0), best.1.unwrap_or(-1.0));
-            if state.best.is_none_or(|b| best > b) {
-                state.best = Some(best);
+        let seen: Vec<usize> = (0..opts.val_pairs.min(val_set.seen.len())).collect();
+        let mut line = serde_json::Value::Object(
+            validate(&model, &val_set.seen, &seen, opts.seed)?.line("val_"),
+        );
+        if !val_set.unseen.is_empty() {
+            let mut parts = Vec::new();
+            for (name, folder) in &val_set.unseen {
+                let indices = spread(opts.val_pairs, folder.len());
+                let part = validate(&model, folder, &indices, opts.seed)?;
+                line[format!("unseen_{name}")] = serde_json::Value::Object(part.line(""));
+                parts.push(part);
+            }
+            let unseen = Validation::over_folders(&parts);
+            let rank = unseen
+                .figures
+                .as_ref()
+                .map_or((-1.0, -1.0), |f| (f.rr, f.ir));
+            if state.best.is_none_or(|b| rank > b) {
+                state.best = Some(rank);
                 model.save(&opts.out.join("best.npz"))?;
                 line["best"] = serde_json::json!(true);
             }
             line.as_object_mut()
-                .expect("validate returns an object")
-                .extend(
-                    more.as_object()
-                        .expect("validate returns an object")
-                        .clone(),
-                );
+                .expect("a validation line is an object")
+                .extend(unseen.line("unseen_"));
         }
         line["kind"] = serde_json::json!("epoch");
         line["epoch"] = serde_json::json!(epoch + 1);
