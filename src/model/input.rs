@@ -62,6 +62,25 @@ pub fn original_pixel(resized: Option<((u32, u32), (u32, u32))>, [row, col]: [u3
     }
 }
 
+/// Resizes grey values of any range with the image crate's triangle filter. Its float resize
+/// clamps every output to [0, 1], which would flatten the negative half of a mean-removed image,
+/// so the values are shifted (and, beyond a unit range, scaled) into [0, 1] around it: the filter
+/// is linear with weights summing to one, so this is the unclamped resize; values already in
+/// [0, 1] pass through bit for bit.
+fn resize_grey(grey: Vec<f32>, (w, h): (u32, u32), to: (u32, u32)) -> Vec<f32> {
+    let lo = grey.iter().copied().fold(0.0f32, f32::min);
+    let hi = grey.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let span = (hi - lo).max(1.0);
+    let unit = grey.into_iter().map(|v| (v - lo) / span).collect();
+    let buf: ImageBuffer<Luma<f32>, Vec<f32>> =
+        ImageBuffer::from_raw(w, h, unit).expect("one value per pixel");
+    resize(&buf, to.0, to.1, FilterType::Triangle)
+        .into_raw()
+        .into_iter()
+        .map(|v| v * span + lo)
+        .collect()
+}
+
 /// Prepares `image` (any colour type), `depth` (same size as the image) and `cloud` (fragment
 /// frame) for `preset`, with the pyramid at `limits`.
 pub fn prepare(
@@ -106,11 +125,7 @@ pub fn prepare_grey(
     let resized = ((w, h) != target).then_some(((w, h), target));
     let mut grey = match resized {
         None => grey,
-        Some(_) => {
-            let buf: ImageBuffer<Luma<f32>, Vec<f32>> =
-                ImageBuffer::from_raw(w, h, grey).expect("one value per pixel");
-            resize(&buf, target.0, target.1, FilterType::Triangle).into_raw()
-        }
+        Some(_) => resize_grey(grey, (w, h), target),
     };
     remove_mean(&mut grey);
     // Depth is resampled by nearest neighbour: averaging across an edge would invent depths.
@@ -214,6 +229,25 @@ impl Prepared {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn resizing_keeps_negative_values_and_unit_ones_bit_for_bit() {
+        // A mean-removed image: the clamping float resize would set every negative output to 0.
+        let (w, h) = (16u32, 12u32);
+        let unit: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 101) as f32 / 100.0).collect();
+        let mean = unit.iter().sum::<f32>() / unit.len() as f32;
+        let centred: Vec<f32> = unit.iter().map(|v| v - mean).collect();
+        let a = resize_grey(unit.clone(), (w, h), (8, 6));
+        let b = resize_grey(centred, (w, h), (8, 6));
+        assert!(b.iter().any(|&v| v < -0.05), "negative values survive: {b:?}");
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - mean - y).abs() < 1e-5, "{x} - {mean} vs {y}");
+        }
+        // Values in [0, 1] go through the filter unchanged.
+        let buf: ImageBuffer<Luma<f32>, Vec<f32>> = ImageBuffer::from_raw(w, h, unit).unwrap();
+        let direct = resize(&buf, 8, 6, FilterType::Triangle).into_raw();
+        assert_eq!(a, direct);
+    }
 
     #[test]
     fn halving_keeps_pixel_centres() {
