@@ -512,7 +512,7 @@ fn write_image(
     tmp: &Path,
 ) -> Result<(), DataError> {
     let colour = image::open(&frame.colour)
-        .map_err(|e| DataError::format(&frame.colour, format!("cannot read image: {e}")))?
+        .map_err(|e| DataError::format(&frame.colour, super::colour::image_error_sentence(&e)))?
         .to_rgb8();
     if colour.dimensions() != size {
         return Err(DataError::SizeMismatch {

@@ -77,7 +77,7 @@ impl DepthImage {
             .map_err(|e| io(format!("cannot read: {e}")))?;
         let decoded = reader
             .decode()
-            .map_err(|e| io(format!("cannot decode: {e}")))?;
+            .map_err(|e| io(crate::data::colour::image_error_sentence(&e)))?;
         match decoded {
             DynamicImage::ImageLuma16(buffer) => {
                 let (width, height) = (buffer.width() as usize, buffer.height() as usize);
