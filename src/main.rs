@@ -1,7 +1,10 @@
 fn main() {
     let cli = matr::cli::parse_args();
-    if let Err(e) = matr::cli::run(cli) {
-        eprintln!("matr: {e}");
-        std::process::exit(1);
+    match matr::cli::run(cli) {
+        Ok(finished) => std::process::exit(finished.exit_code()),
+        Err(e) => {
+            eprintln!("matr: {e}");
+            std::process::exit(1);
+        }
     }
 }

@@ -1,7 +1,7 @@
 //! Bad input to every command (issue 10): a missing or corrupt file, an empty cloud, a cloud with
 //! NaNs, intrinsics that do not parse, weights of another preset or with a missing tensor, a
 //! truncated checkpoint, a prepared folder with a missing file, a depth of another size than its
-//! image, and arguments the parser rejects. Each gets ONE line `matr: …` naming the file or flag,
+//! image, degenerate images and clouds, and arguments the parser rejects. Each gets ONE line `matr: …` naming the file or flag,
 //! a non-zero exit, and leaves nothing behind (no output file, an untouched run folder).
 //! `prepare`, `pnp` and `synth` have their own such tests (tests/prepare.rs, tests/tum.rs,
 //! tests/pnp_cli.rs, tests/synth.rs); this file covers the parser, `info`, `features`, `train`.
@@ -261,7 +261,32 @@ fn features_refuses_bad_inputs_and_writes_nothing() {
     features(&image, &empty_cloud, &[], &["empty.npy", "no points"]);
     features(&image, &dir.join("absent.ply"), &[], &["absent.ply"]);
     features(&dir.join("absent.png"), &good_cloud, &[], &["absent.png"]);
-    features(&garbage, &good_cloud, &[], &["garbage.png"]);
+    features(
+        &garbage,
+        &good_cloud,
+        &[],
+        &["garbage.png: is not a readable PNG: the file is truncated or corrupt"],
+    );
+    // The degenerate inputs `matr register` refuses, by the same check (tests/register.rs has
+    // every case).
+    let flat = dir.join("flat.png");
+    image::GrayImage::from_pixel(64, 48, image::Luma([77]))
+        .save(&flat)
+        .unwrap();
+    features(
+        &flat,
+        &good_cloud,
+        &[],
+        &["flat.png: the image has no texture"],
+    );
+    let few = dir.join("few.npy");
+    write_npy(&few, &cloud[..60]);
+    features(
+        &image,
+        &few,
+        &[],
+        &["few.npy", "60 points, fewer than the 128"],
+    );
     let line = features(
         &image,
         &good_cloud,

@@ -1,8 +1,10 @@
 //! `matr eval` end to end on a small synthetic prepared folder with the tiny preset: the files
 //! follow docs/conventions.md ("Evaluation output"), two runs are byte-identical, the
 //! correspondence files reproduce the transforms through `matr pnp`, `--val-last` reproduces the
-//! validation figures `matr train --val-last` logs, and bad input fails with one line naming the
-//! file and leaves no output.
+//! validation figures `matr train --val-last` logs, every pair carries the verdict, and bad input
+//! fails with one line naming the file and leaves no output. `matr calibrate` is tested on
+//! synthetic `matr eval` outputs: its precision target, the refusal of seen scenes, and the copy
+//! of the weights that differs only by the calibration.
 
 mod data_support;
 
@@ -276,12 +278,33 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
     assert!(results.iter().all(|r| r["scene_kind"] == "seen"));
     assert_eq!(summary["kinds"]["seen"]["ir"], scenes[0]["ir"]);
     assert!(summary["kinds"].get("unseen").is_none());
-    // The printed table: a header, the scene, the mean over seen scenes and the mean.
+    // Every pair is judged by the verdict (the default rule: these weights have no calibration),
+    // with its features, and the verdict's precision and recall are in the summary.
+    for r in &results {
+        let confidence = r["confidence"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&confidence));
+        assert_eq!(r["trusted"], confidence >= 0.5, "{r}");
+        assert_eq!(
+            r["verdict_features"]["inliers"],
+            r["pnp_inliers"].as_f64().unwrap()
+        );
+    }
+    let verdict = &summary["verdict"];
+    assert_eq!(verdict["rule"], "default");
+    let trusted = results.iter().filter(|r| r["trusted"] == true).count();
+    assert_eq!(verdict["kinds"]["seen"]["trusted"], trusted);
+    assert_eq!(verdict["all"]["pairs"], results.len());
+    assert_eq!(verdict["all"]["registered"], scenes[0]["registered"]);
+    // The printed table: a header, the scene, the mean over seen scenes and the mean; then the
+    // verdict's header, its seen-scene row and its all-scene row.
     let lines: Vec<&str> = table.lines().collect();
-    assert_eq!(lines.len(), 4, "{table}");
+    assert_eq!(lines.len(), 7, "{table}");
     assert!(lines[0].contains("PIR") && lines[0].contains("RR"));
     assert!(lines[1].starts_with("heads") && lines[2].starts_with("mean, seen scenes"));
     assert!(lines[3].starts_with("mean "));
+    assert!(lines[4].starts_with("verdict: default rule") && lines[4].contains("precision"));
+    assert!(lines[5].trim_start().starts_with("seen scenes"));
+    assert!(lines[6].trim_start().starts_with("all scenes"));
 
     // Bad input: one line naming the file, a failure status, nothing left.
     let out = tmp.path().join("bad");
@@ -341,4 +364,217 @@ fn eval_writes_the_contract_files_reproducibly_and_fails_cleanly() {
     let err = fails(&[&["eval", "--out", a.to_str().unwrap()], &common[..]].concat());
     assert!(err.contains("already exists"), "{err}");
     assert!(a.join("summary.json").is_file());
+}
+
+/// A `matr eval` output folder made by hand: `summary.json` with the preset, and one
+/// `results.jsonl` line per (scene, kind, features, registered).
+fn fake_eval(dir: &Path, preset: &str, lines: &[(String, &str, Value, bool)]) {
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(
+        dir.join("summary.json"),
+        serde_json::json!({ "preset": preset }).to_string(),
+    )
+    .unwrap();
+    let text: String = lines
+        .iter()
+        .enumerate()
+        .map(|(i, (scene, kind, features, registered))| {
+            let line = serde_json::json!({
+                "id": format!("{scene}/seq-01/img{i:06}"),
+                "scene": scene,
+                "scene_kind": kind,
+                "registered": registered,
+                "trusted": false,
+                "verdict_features": features,
+            });
+            format!("{line}\n")
+        })
+        .collect();
+    std::fs::write(dir.join("results.jsonl"), text).unwrap();
+}
+
+/// Features whose registration follows the inlier count: pair i of n has 10 + 4i inliers, and
+/// registers from 150 inliers on (one exception each way, so the fit is not trivial).
+fn features_of(i: usize) -> (Value, bool) {
+    let inliers = 10.0 + 4.0 * i as f64;
+    let f = serde_json::json!({
+        "inliers": inliers,
+        "inlier_fraction": inliers / 500.0,
+        "hull_fraction": 0.3 + 0.001 * (i % 7) as f64,
+        "spread_3d_m": 0.6,
+        "score": 0.85,
+        "residual_px": 2.5 + 0.1 * (i % 5) as f64,
+        "coarse_agreement": 0.5,
+    });
+    let registered = (inliers >= 150.0) != (i == 60 || i == 20);
+    (f, registered)
+}
+
+#[test]
+fn calibrate_fits_on_unseen_scenes_only_and_embeds_the_rule() {
+    use matr::model::{preset::Preset, Model};
+    let tmp = TempDir::new("calibrate");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let preset = Preset::load(root.join("fixtures/model/tiny.json").to_str().unwrap()).unwrap();
+    let mut model = Model::new(&preset, 1);
+    model.trained_scenes = Some(vec!["kitchen".into()]);
+    let weights = tmp.path().join("w.npz");
+    model.save(&weights).unwrap();
+    let weights_s = weights.to_str().unwrap();
+
+    // 100 unseen pairs over two scenes, and 30 of the trained scene (all "registered" and
+    // with few inliers, which would wreck the fit were they used).
+    let mut lines = Vec::new();
+    for i in 0..100 {
+        let (f, r) = features_of(i);
+        lines.push((format!("room-{}", i % 2), "unseen", f, r));
+    }
+    for i in 0..30 {
+        lines.push(("kitchen".to_string(), "seen", features_of(i).0, true));
+    }
+    let eval = tmp.path().join("eval");
+    fake_eval(&eval, "tiny", &lines);
+    let out = tmp.path().join("calibrated.npz");
+    let (success, stdout, stderr) = matr(&[
+        "calibrate",
+        "--eval",
+        eval.to_str().unwrap(),
+        "--weights",
+        weights_s,
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(success, "{stderr}");
+    assert!(
+        stderr.contains("left out 30 pairs") && stderr.contains("kitchen (30)"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("fitted on 100 pairs of 2 unseen scenes"),
+        "{stderr}"
+    );
+    let rule: Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(rule["source"], "fitted");
+    let fit = &rule["fit"];
+    assert_eq!(fit["pairs"], 100);
+    assert!(fit["precision"].as_f64().unwrap() >= 0.95, "{fit}");
+    assert!(fit["recall"].as_f64().unwrap() >= 0.9, "{fit}");
+    assert_eq!(fit["scenes"], serde_json::json!(["room-0", "room-1"]));
+
+    // The copy loads with the rule, and differs from the weights only in matr_config, whose
+    // JSON gained the rule as its last key and kept every other byte.
+    let loaded = Model::load(&out, None).unwrap();
+    let embedded = loaded.verdict.clone().unwrap();
+    assert_eq!(serde_json::to_value(&embedded).unwrap()["fit"], *fit);
+    let (before, after) = (
+        matr::model::npz::read(&weights).unwrap(),
+        matr::model::npz::read(&out).unwrap(),
+    );
+    assert_eq!(before.len(), after.len());
+    let config = |members: &[(String, Vec<u8>)]| {
+        let bytes = &members.iter().find(|m| m.0 == "matr_config").unwrap().1;
+        let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
+        String::from_utf8(npy.into_vec::<u8>().unwrap()).unwrap()
+    };
+    for (a, b) in before.iter().zip(&after) {
+        assert_eq!(a.0, b.0);
+        if a.0 != "matr_config" {
+            assert!(a.1 == b.1, "{} changed", a.0);
+        }
+    }
+    let (old, new) = (config(&before), config(&after));
+    assert!(new.starts_with(old.strip_suffix('}').unwrap()), "{new}");
+    assert!(new[old.len() - 1..].starts_with(",\"verdict\":{"), "{new}");
+    // Calibrating the calibrated copy again replaces its rule, and keeps the same prefix.
+    let again = tmp.path().join("again.npz");
+    let (success, _, stderr) = matr(&[
+        "calibrate",
+        "--eval",
+        eval.to_str().unwrap(),
+        "--weights",
+        out.to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert!(success, "{stderr}");
+    assert_eq!(config(&matr::model::npz::read(&again).unwrap()), new);
+
+    // Only seen pairs: refused, nothing written.
+    let seen_only = tmp.path().join("seen");
+    fake_eval(&seen_only, "tiny", &lines[100..]);
+    let refused = tmp.path().join("refused.npz");
+    let err = fails(&[
+        "calibrate",
+        "--eval",
+        seen_only.to_str().unwrap(),
+        "--weights",
+        weights_s,
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    assert!(err.contains("refusing to fit on trained scenes"), "{err}");
+    assert!(!refused.exists());
+    // A line marked unseen whose scene the weights were trained on is left out too.
+    let mislabelled = tmp.path().join("mislabelled");
+    let marked: Vec<_> = lines[100..]
+        .iter()
+        .map(|(s, _, f, r)| (s.clone(), "unseen", f.clone(), *r))
+        .collect();
+    fake_eval(&mislabelled, "tiny", &marked);
+    let err = fails(&[
+        "calibrate",
+        "--eval",
+        mislabelled.to_str().unwrap(),
+        "--weights",
+        weights_s,
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    assert!(err.contains("refusing to fit on trained scenes"), "{err}");
+    // Weights without a record of their training scenes cannot tell unseen pairs.
+    let unrecorded = tmp.path().join("unrecorded.npz");
+    Model::new(&preset, 1).save(&unrecorded).unwrap();
+    let err = fails(&[
+        "calibrate",
+        "--eval",
+        eval.to_str().unwrap(),
+        "--weights",
+        unrecorded.to_str().unwrap(),
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    assert!(err.contains("no record of the scenes"), "{err}");
+    // Another preset's evaluation, and pairs none of which registered.
+    let other = tmp.path().join("other");
+    fake_eval(&other, "cpu", &lines[..100]);
+    let err = fails(&[
+        "calibrate",
+        "--eval",
+        other.to_str().unwrap(),
+        "--weights",
+        weights_s,
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    assert!(
+        err.contains("preset") && err.contains("summary.json"),
+        "{err}"
+    );
+    let hopeless = tmp.path().join("hopeless");
+    let none: Vec<_> = lines[..100]
+        .iter()
+        .map(|(s, k, f, _)| (s.clone(), *k, f.clone(), false))
+        .collect();
+    fake_eval(&hopeless, "tiny", &none);
+    let err = fails(&[
+        "calibrate",
+        "--eval",
+        hopeless.to_str().unwrap(),
+        "--weights",
+        weights_s,
+        "--out",
+        refused.to_str().unwrap(),
+    ]);
+    assert!(err.contains("cannot be calibrated"), "{err}");
+    assert!(!refused.exists());
 }

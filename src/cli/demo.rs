@@ -7,8 +7,9 @@
 //! (five frames after the fragment: a view it was not built from) as the image, with its depth.
 //! It is registered as `matr register --depth` would (LO-RANSAC, seed S) and scored against the
 //! truth with the paper's metrics (docs/method/11-evaluation.md §11.1): RMSE over the fragment,
-//! registered iff < 0.1 m, RRE, RTE, IR (3D, 5 cm). stdout gets one JSON object, stderr the same
-//! in words, and the picture of [`crate::viz`] goes to `--out`.
+//! registered iff < 0.1 m, RRE, RTE, IR (3D, 5 cm), beside the verdict registration gives itself
+//! without the truth (docs/verdict.md). stdout gets one JSON object, stderr the same in words,
+//! and the picture of [`crate::viz`] goes to `--out`.
 
 use super::CliError;
 use super::PnpMode;
@@ -16,6 +17,7 @@ use crate::data::prepare::{fuse_views, overlap, FragmentIndex, ImagePoints, FRAM
 use crate::eval::metrics;
 use crate::eval::register::register_pair;
 use crate::geometry::{Intrinsics, Rigid};
+use crate::model::input::screen;
 use crate::model::Model;
 use crate::synth::{frame_noise_seed, Scene, SensorNoise};
 use crate::viz;
@@ -55,6 +57,9 @@ struct DemoOutput {
     inliers: usize,
     correspondences: usize,
     overlap: f64,
+    trusted: bool,
+    confidence: f64,
+    reason: Option<String>,
     seconds: f64,
 }
 
@@ -98,8 +103,12 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
 
     let model = Model::load_bytes(WEIGHTS, Path::new(WEIGHTS_NAME))?;
     let image = DynamicImage::ImageRgb8(rgb);
+    // The checks `matr register` makes of its inputs (a generated scene always passes them).
+    screen(&model.preset, &image, &k, &cloud).map_err(|d| format!("generated scene: {d}"))?;
     let params = PnpMode::Lo.params(args.seed);
     let r = register_pair(&model, &image, Some(&depth), &k, &cloud, &params)?;
+    let (rule, default_rule) = model.verdict_rule();
+    let verdict = rule.judge(&r.features, r.outcome.transform().is_some());
     let estimate = r.outcome.transform();
     let inliers_3d = r
         .correspondences
@@ -112,8 +121,11 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
     let rre = estimate.map(|e| metrics::rotation_error_deg(&truth, e));
     let rte = estimate.map(|e| metrics::translation_error(&truth, e));
     let registered = rmse.is_some_and(|v| v < metrics::RR_RMSE);
-    viz::write_png(&args.out, &r.picture(&image, &k, params.threshold_px))
-        .map_err(|e| format!("{}: {e}", args.out.display()))?;
+    viz::write_png(
+        &args.out,
+        &r.picture(&image, &k, params.threshold_px, &verdict),
+    )
+    .map_err(|e| format!("{}: {e}", args.out.display()))?;
     let seconds = start.elapsed().as_secs_f64();
 
     eprintln!(
@@ -156,6 +168,15 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
             or_none(rmse, "m")
         );
     }
+    eprintln!(
+        "verdict{}: {}",
+        if default_rule {
+            " (the default rule: these weights carry no calibration)"
+        } else {
+            ""
+        },
+        verdict.headline()
+    );
     eprintln!("wrote {} in {seconds:.1} s", args.out.display());
     let json = serde_json::to_string(&DemoOutput {
         registered,
@@ -168,6 +189,9 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
         inliers: r.outcome.inlier_count(),
         correspondences: m,
         overlap,
+        trusted: verdict.trusted,
+        confidence: verdict.confidence,
+        reason: verdict.reason.clone(),
         seconds,
     })?;
     println!("{json}");

@@ -7,6 +7,9 @@
 //! correspondence file of a pair is its id with every byte outside `[A-Za-z0-9_.-]` (so every
 //! `/`), and a leading `.`, written `%XX` ([`corr_file_name`]). The files hold no timings, so two
 //! runs with the same inputs, seed and thread count are byte-identical; timings go to stderr.
+//! Every pair is also judged by the weights' verdict rule (docs/verdict.md), as `matr register`
+//! would judge it, and the verdict's precision and recall against `registered` are reported per
+//! scene kind.
 
 use super::{CliError, PnpMode};
 use crate::data::loader::{load_sample, LoaderConfig, PreparedDataset};
@@ -16,6 +19,7 @@ use crate::eval::evaluate_sample;
 use crate::eval::metrics::{
     Figures, PairMetrics, SceneKind, Summary, FMR_INLIER_RATIO, INLIER_DISTANCE, RR_RMSE,
 };
+use crate::eval::verdict::{precision_recall, VerdictFeatures};
 use crate::model::npz;
 use crate::progress::Progress;
 use std::collections::{BTreeMap, HashSet};
@@ -131,6 +135,44 @@ struct ResultLine<'a> {
     coarse_pairs: usize,
     pnp_inliers: usize,
     pnp_iterations: usize,
+    trusted: bool,
+    confidence: f64,
+    verdict_features: VerdictFeatures,
+}
+
+/// The verdict's figures over a set of pairs: trusted ones, truly registered ones, and the
+/// precision (registered among trusted) and recall (trusted among registered), `None` without a
+/// denominator.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+struct VerdictFigures {
+    pairs: usize,
+    trusted: usize,
+    registered: usize,
+    precision: Option<f64>,
+    recall: Option<f64>,
+}
+
+impl VerdictFigures {
+    fn of(pairs: &[(bool, bool)]) -> VerdictFigures {
+        let (trusted, registered, precision, recall) = precision_recall(pairs.iter().copied());
+        VerdictFigures {
+            pairs: pairs.len(),
+            trusted,
+            registered,
+            precision,
+            recall,
+        }
+    }
+}
+
+#[derive(serde::Serialize)]
+struct VerdictSummary {
+    /// `default` or `fitted`, and the rule's threshold on the confidence.
+    rule: String,
+    threshold: f64,
+    /// Per scene kind with pairs, then over every pair.
+    kinds: BTreeMap<&'static str, VerdictFigures>,
+    all: VerdictFigures,
 }
 
 #[derive(serde::Serialize)]
@@ -171,6 +213,7 @@ struct SummaryFile<'a> {
     mean: Option<&'a Figures>,
     /// The mean over the scenes of each kind (seen, unseen, unknown) that has pairs.
     kinds: BTreeMap<&'static str, Figures>,
+    verdict: VerdictSummary,
 }
 
 /// Removes the temporary output folder unless the run completed.
@@ -223,6 +266,13 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     }
     let pnp = args.pnp.params(args.seed);
     let config = LoaderConfig::evaluation(model.preset.point.max_points_test);
+    let (rule, default_rule) = model.verdict_rule();
+    if default_rule {
+        eprintln!(
+            "{} carries no verdict calibration: judging with the default rule (docs/verdict.md)",
+            args.weights.display()
+        );
+    }
 
     let mut staging_name = args.out.as_os_str().to_owned();
     staging_name.push(format!(".tmp-{}", std::process::id()));
@@ -237,6 +287,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     let progress = Progress::new("eval", dataset.len());
     let mut results = Vec::new();
     let mut metrics = Vec::new();
+    let mut judged: Vec<(SceneKind, bool, bool)> = Vec::new();
     let (mut registered, mut ir_sum) = (0usize, 0.0f64);
     let kind = |scene: &str| SceneKind::of(scene, model.trained_scenes.as_deref());
     for (i, record) in dataset.records.iter().enumerate() {
@@ -250,6 +301,8 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
             &npz::npy(&[e.pixels.len(), 5], rows),
         )?;
         let m = &e.metrics;
+        let verdict = rule.judge(&e.verdict, e.pnp.transform().is_some());
+        judged.push((kind(&record.scene), verdict.trusted, m.registered));
         let line = ResultLine {
             record,
             scene_kind: kind(&record.scene),
@@ -265,6 +318,9 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
             coarse_pairs: e.coarse_pairs,
             pnp_inliers: e.pnp.inlier_count(),
             pnp_iterations: e.pnp.iterations(),
+            trusted: verdict.trusted,
+            confidence: verdict.confidence,
+            verdict_features: e.verdict,
         };
         results.extend(serde_json::to_vec(&line)?);
         results.push(b'\n');
@@ -288,6 +344,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
             .zip(&metrics)
             .map(|(r, m)| (kind(&r.scene), r.scene.as_str(), *m)),
     );
+    let verdict = verdict_summary(&rule.source, rule.threshold, &judged);
     let summary = Summary::new(
         dataset
             .records
@@ -334,6 +391,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
             .iter()
             .map(|(k, f)| (k.name(), f.clone()))
             .collect(),
+        verdict,
     };
     let mut json = serde_json::to_vec_pretty(&file)?;
     json.push(b'\n');
@@ -346,6 +404,7 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
     staging.done = true;
 
     print!("{}", table(&summary, &per_kind));
+    print!("{}", verdict_table(&file.verdict));
     eprintln!(
         "evaluated {} pairs in {seconds:.1} s ({:.1} pairs per minute); wrote {}",
         dataset.len(),
@@ -353,6 +412,56 @@ pub fn run(args: &EvalArgs) -> Result<(), CliError> {
         args.out.display()
     );
     Ok(())
+}
+
+/// The verdict's figures per scene kind and over all of `judged` (kind, trusted, registered).
+fn verdict_summary(
+    source: &str,
+    threshold: f64,
+    judged: &[(SceneKind, bool, bool)],
+) -> VerdictSummary {
+    let mut by_kind: BTreeMap<SceneKind, Vec<(bool, bool)>> = BTreeMap::new();
+    for &(kind, t, r) in judged {
+        by_kind.entry(kind).or_default().push((t, r));
+    }
+    let all: Vec<(bool, bool)> = judged.iter().map(|&(_, t, r)| (t, r)).collect();
+    VerdictSummary {
+        rule: source.to_string(),
+        threshold,
+        kinds: by_kind
+            .into_iter()
+            .map(|(k, pairs)| (k.name(), VerdictFigures::of(&pairs)))
+            .collect(),
+        all: VerdictFigures::of(&all),
+    }
+}
+
+/// The verdict's lines under the table: per kind and over all pairs, how many pairs were trusted
+/// and the precision and recall of trusting them (in %, `-` without a denominator).
+fn verdict_table(v: &VerdictSummary) -> String {
+    let pct = |x: Option<f64>| x.map_or("-".into(), |x| format!("{:.1}", 100.0 * x));
+    let title = format!("verdict: {} rule, threshold {:.3}", v.rule, v.threshold);
+    let width = title.chars().count().max(24);
+    let mut out = format!(
+        "{title:<width$} {:>6} {:>8} {:>10} {:>9} {:>7}\n",
+        "pairs", "trusted", "registered", "precision", "recall"
+    );
+    let mut row = |name: &str, f: &VerdictFigures| {
+        out.push_str(&format!(
+            "{:<width$} {:>6} {:>8} {:>10} {:>9} {:>7}\n",
+            format!("  {name}"),
+            f.pairs,
+            f.trusted,
+            f.registered,
+            pct(f.precision),
+            pct(f.recall)
+        ));
+    };
+    for (kind, f) in &v.kinds {
+        row(&format!("{kind} scenes"), f);
+    }
+    row("all scenes", &v.all);
+    out
 }
 
 /// The mean over scenes of each scene kind that has pairs, in kind order.

@@ -4,7 +4,6 @@
 
 use super::CliError;
 use crate::data::sequence::read_pose_txt;
-use crate::geometry::{read_cloud, DepthImage};
 use crate::model::input::prepare;
 use crate::model::network::{forward_eval, forward_train, FineMap};
 use crate::model::npz;
@@ -89,30 +88,17 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     let limits = args.limits.as_deref().map(parse_limits).transpose()?;
     let model = super::load_model(&args.weights, args.preset.as_deref())?;
     let limits = limits.unwrap_or_else(|| model.limits().to_vec());
-    let image = image::open(&args.image).map_err(|e| format!("{}: {e}", args.image.display()))?;
-    let depth = args
-        .depth
-        .as_ref()
-        .map(|p| DepthImage::read_png(p).map_err(|e| e.to_string()))
-        .transpose()?;
-    if let (Some(d), Some(path)) = (&depth, &args.depth) {
-        if (d.width as u32, d.height as u32) != (image.width(), image.height()) {
-            return Err(format!(
-                "{}: the depth is {}×{} but the image {} is {}×{}",
-                path.display(),
-                d.width,
-                d.height,
-                args.image.display(),
-                image.width(),
-                image.height()
-            )
-            .into());
-        }
-    }
-    let cloud = read_cloud(&args.cloud).map_err(|e| e.to_string())?;
-    if cloud.is_empty() {
-        return Err(format!("{}: the cloud has no points", args.cloud.display()).into());
-    }
+    let super::PairFiles {
+        image,
+        depth,
+        cloud,
+    } = super::read_pair(
+        &model.preset,
+        &args.image,
+        args.depth.as_deref(),
+        &args.cloud,
+        &k,
+    )?;
     let pose = args
         .pose
         .as_ref()

@@ -5,6 +5,7 @@
 //! machine-readable results (`matr pnp`'s JSON). Flag values may start with `-`, so that
 //! `--threshold -1` reaches the range check instead of being taken for a flag.
 
+mod calibrate;
 mod demo;
 mod eval;
 mod features;
@@ -19,6 +20,27 @@ use clap::{Parser, Subcommand};
 
 /// A command failed; the message names the file or argument and the problem.
 pub type CliError = Box<dyn std::error::Error + Send + Sync>;
+
+/// How a command that ran ended: `Done` exits 0; `NotTrusted` (`matr register` with a pose the
+/// verdict does not trust, docs/verdict.md) exits [`EXIT_NOT_TRUSTED`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Finished {
+    Done,
+    NotTrusted,
+}
+
+/// `matr register`'s exit status when it ran but its verdict does not trust the pose (1 is bad
+/// input, 2 a rejected argument).
+pub const EXIT_NOT_TRUSTED: i32 = 3;
+
+impl Finished {
+    pub fn exit_code(self) -> i32 {
+        match self {
+            Finished::Done => 0,
+            Finished::NotTrusted => EXIT_NOT_TRUSTED,
+        }
+    }
+}
 
 #[derive(Parser, Debug)]
 #[command(
@@ -37,6 +59,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Fit the verdict's rule on `matr eval` outputs of unseen scenes; writes calibrated weights.
+    Calibrate(calibrate::CalibrateArgs),
     /// Evaluate weights on prepared folders: results.jsonl, corr/, summary.json and the table.
     Eval(eval::EvalArgs),
     /// The whole pipeline on a generated scene with the shipped weights (no files needed).
@@ -88,24 +112,81 @@ fn first_paragraph(rendered: &str) -> String {
     text.strip_prefix("error: ").unwrap_or(&text).to_string()
 }
 
-pub fn run(cli: Cli) -> Result<(), CliError> {
+pub fn run(cli: Cli) -> Result<Finished, CliError> {
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new()
             .num_threads(n as usize)
             .build_global()
             .map_err(|e| format!("--threads {n}: {e}"))?;
     }
-    match cli.command {
+    let done = match cli.command {
+        Command::Register(args) => return register::run(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Features(args) => features::run(&args),
         Command::Info(args) => info::run(&args),
         Command::Pnp(args) => pnp::run(&args),
         Command::Prepare(args) => prepare::run(&args),
-        Command::Register(args) => register::run(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Train(args) => train::run(&args),
+    };
+    done.map(|()| Finished::Done)
+}
+
+/// One's own pair as `matr register` and `matr features` take it: the image, its depth if given,
+/// the cloud.
+pub(crate) struct PairFiles {
+    pub image: image::DynamicImage,
+    pub depth: Option<crate::geometry::DepthImage>,
+    pub cloud: Vec<[f32; 3]>,
+}
+
+/// Reads `image`, `depth` (same size) and `cloud`, and refuses degenerate ones for `preset`
+/// ([`crate::model::input::screen`]) before any network runs; errors name the file (or
+/// `--intrinsics`) in one sentence.
+pub(crate) fn read_pair(
+    preset: &crate::model::preset::Preset,
+    image: &std::path::Path,
+    depth: Option<&std::path::Path>,
+    cloud: &std::path::Path,
+    k: &crate::geometry::Intrinsics,
+) -> Result<PairFiles, CliError> {
+    use crate::model::input::{screen, Degenerate};
+    let decoded = crate::data::colour::read_image(image)?;
+    let depth = match depth {
+        None => None,
+        Some(p) => {
+            let d = crate::geometry::DepthImage::read_png(p).map_err(|e| e.to_string())?;
+            if (d.width as u32, d.height as u32) != (decoded.width(), decoded.height()) {
+                return Err(format!(
+                    "{}: the depth is {}×{} but the image {} is {}×{}",
+                    p.display(),
+                    d.width,
+                    d.height,
+                    image.display(),
+                    decoded.width(),
+                    decoded.height()
+                )
+                .into());
+            }
+            Some(d)
+        }
+    };
+    let points = crate::geometry::read_cloud(cloud).map_err(|e| e.to_string())?;
+    if points.is_empty() {
+        return Err(format!("{}: the cloud has no points", cloud.display()).into());
     }
+    screen(preset, &decoded, k, &points).map_err(|d| match d {
+        Degenerate::Image(why) => format!("{}: {why}", image.display()),
+        Degenerate::Cloud(why) => format!("{}: {why}", cloud.display()),
+        Degenerate::Intrinsics(why) => format!("--intrinsics: {why}"),
+    })?;
+    Ok(PairFiles {
+        image: decoded,
+        depth,
+        cloud: points,
+    })
 }
 
 /// `--intrinsics fx,fy,cx,cy`, validated; the error names the flag and its value.

@@ -3,17 +3,19 @@
 //! (the keys of `matr pnp` first):
 //!
 //! `{"transform": 4×4 row-major cloud → camera or null, "inliers": n, "iterations": k,
-//!   "correspondences": m, "mode": "lo"|"reference", "seed": s, "threshold": 8.0}`
+//!   "correspondences": m, "mode": "lo"|"reference", "seed": s, "threshold": 8.0,
+//!   "trusted": bool, "confidence": c, "reason": text or null, "verdict_features": {…}}`
 //!
-//! `--out` writes the same JSON, `--viz` the picture of [`crate::viz`], both atomically and only
-//! once every input has been read and the registration has run.
+//! The inputs are read and screened ([`super::read_pair`]) before the network runs. `--out`
+//! writes the same JSON, `--viz` the picture of [`crate::viz`] with the verdict's banner, both
+//! atomically and only once the registration has run; then a pose the verdict does not trust
+//! (docs/verdict.md) ends with [`super::EXIT_NOT_TRUSTED`] and its reason on stderr.
 
-use super::{CliError, PnpMode};
+use super::{CliError, Finished, PnpMode};
 use crate::eval::register::register_pair;
-use crate::geometry::{read_cloud, DepthImage};
+use crate::eval::verdict::VerdictFeatures;
 use crate::pnp::PnpOutcome;
 use crate::viz;
-use image::DynamicImage;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args, Debug)]
@@ -63,37 +65,10 @@ struct RegisterOutput {
     mode: &'static str,
     seed: u64,
     threshold: f64,
-}
-
-/// The image, its depth if given, and the cloud.
-type Inputs = (DynamicImage, Option<DepthImage>, Vec<[f32; 3]>);
-
-fn read_inputs(args: &RegisterArgs) -> Result<Inputs, CliError> {
-    let image = image::open(&args.image)
-        .map_err(|e| format!("{}: cannot read the image: {e}", args.image.display()))?;
-    let depth = match &args.depth {
-        None => None,
-        Some(p) => {
-            let d = DepthImage::read_png(p).map_err(|e| format!("{}: {e}", p.display()))?;
-            if (d.width as u32, d.height as u32) != (image.width(), image.height()) {
-                return Err(format!(
-                    "{}: the depth is {}×{} but the image {}×{}",
-                    p.display(),
-                    d.width,
-                    d.height,
-                    image.width(),
-                    image.height()
-                )
-                .into());
-            }
-            Some(d)
-        }
-    };
-    let cloud = read_cloud(&args.cloud).map_err(|e| e.to_string())?;
-    if cloud.is_empty() {
-        return Err(format!("{}: the cloud has no points", args.cloud.display()).into());
-    }
-    Ok((image, depth, cloud))
+    trusted: bool,
+    confidence: f64,
+    reason: Option<String>,
+    verdict_features: VerdictFeatures,
 }
 
 fn write_json(path: &Path, json: &str) -> Result<(), CliError> {
@@ -101,10 +76,27 @@ fn write_json(path: &Path, json: &str) -> Result<(), CliError> {
         .map_err(|e| format!("{}: {e}", path.display()).into())
 }
 
-pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
+pub fn run(args: &RegisterArgs) -> Result<Finished, CliError> {
     let k = super::parse_intrinsics(&args.intrinsics)?;
-    let (image, depth, cloud) = read_inputs(args)?;
     let model = super::load_model(&args.weights, args.preset.as_deref())?;
+    let super::PairFiles {
+        image,
+        depth,
+        cloud,
+    } = super::read_pair(
+        &model.preset,
+        &args.image,
+        args.depth.as_deref(),
+        &args.cloud,
+        &k,
+    )?;
+    let (rule, default_rule) = model.verdict_rule();
+    if default_rule {
+        eprintln!(
+            "{} carries no verdict calibration: judging with the default rule (docs/verdict.md)",
+            args.weights.display()
+        );
+    }
     let params = args.pnp.params(args.seed);
     let r = register_pair(&model, &image, depth.as_ref(), &k, &cloud, &params)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
@@ -124,6 +116,7 @@ pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
     if let PnpOutcome::NoPose { reason, .. } = &r.outcome {
         eprintln!("no pose: {reason}");
     }
+    let verdict = rule.judge(&r.features, r.outcome.transform().is_some());
     let json = serde_json::to_string(&RegisterOutput {
         transform: r.outcome.transform().map(|t| t.to_rows()),
         inliers: r.outcome.inlier_count(),
@@ -132,14 +125,23 @@ pub fn run(args: &RegisterArgs) -> Result<(), CliError> {
         mode: params.mode.name(),
         seed: params.seed,
         threshold: params.threshold_px,
+        trusted: verdict.trusted,
+        confidence: verdict.confidence,
+        reason: verdict.reason.clone(),
+        verdict_features: r.features,
     })?;
     if let Some(path) = &args.viz {
-        viz::write_png(path, &r.picture(&image, &k, params.threshold_px))
+        viz::write_png(path, &r.picture(&image, &k, params.threshold_px, &verdict))
             .map_err(|e| format!("{}: {e}", path.display()))?;
     }
     if let Some(path) = &args.out {
         write_json(path, &json)?;
     }
     println!("{json}");
-    Ok(())
+    eprintln!("{}", verdict.headline());
+    Ok(if verdict.trusted {
+        Finished::Done
+    } else {
+        Finished::NotTrusted
+    })
 }

@@ -243,7 +243,9 @@ impl Figures {
 /// Whether a scene was trained on, by the weights' own record of their training scenes
 /// ([`crate::model::Model::trained_scenes`]): a figure on unseen scenes measures matching, one on
 /// seen scenes (other viewpoints of trained places) also measures memory.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum SceneKind {
     Seen,

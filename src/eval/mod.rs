@@ -16,10 +16,12 @@
 
 pub mod metrics;
 pub mod register;
+pub mod verdict;
 
 use crate::data::loader::Sample;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::model::input::{original_pixel, Prepared};
+use crate::model::matching::CoarsePair;
 use crate::model::network::{forward_eval, Correspondence, FineMap};
 use crate::model::{Model, ModelError};
 use crate::pnp::{solve_pnp_ransac, PnpError, PnpOutcome, RansacParams};
@@ -38,6 +40,8 @@ pub struct PairEvaluation {
     /// Predicted patch pairs (coarse matching).
     pub coarse_pairs: usize,
     pub pnp: PnpOutcome,
+    /// What registration itself sees of its result ([`verdict`]).
+    pub verdict: verdict::VerdictFeatures,
     pub metrics: PairMetrics,
 }
 
@@ -75,13 +79,16 @@ impl From<ModelError> for EvalError {
 }
 
 /// The correspondences' pixels mapped back to the frame of the image as given
-/// ([`original_pixel`]), and PnP-RANSAC there with that image's `intrinsics`.
+/// ([`original_pixel`]), PnP-RANSAC there with that image's `intrinsics`, and the verdict's
+/// features of the result (with the `coarse` pairs the correspondences came from).
 fn pnp_in_given_frame(
+    model: &Model,
     correspondences: &[Correspondence],
+    coarse: &[CoarsePair],
     prepared: &Prepared,
     intrinsics: &Intrinsics,
     pnp: &RansacParams,
-) -> Result<(Vec<[f64; 2]>, PnpOutcome), EvalError> {
+) -> Result<(Vec<[f64; 2]>, PnpOutcome, verdict::VerdictFeatures), EvalError> {
     let pixels: Vec<[f64; 2]> = correspondences
         .iter()
         .map(|c| original_pixel(prepared.resized, c.pixel))
@@ -91,7 +98,16 @@ fn pnp_in_given_frame(
         .map(|c| Vector3::from(c.cloud_point.map(f64::from)))
         .collect();
     let outcome = solve_pnp_ransac(&points, &pixels, intrinsics, pnp).map_err(EvalError::Pnp)?;
-    Ok((pixels, outcome))
+    let features = verdict::VerdictFeatures::measure(
+        &model.preset,
+        prepared,
+        intrinsics,
+        correspondences,
+        &pixels,
+        coarse,
+        &outcome,
+    );
+    Ok((pixels, outcome, features))
 }
 
 /// Evaluates a sample loaded without augmentation (`LoaderConfig::evaluation`): its points are
@@ -123,7 +139,14 @@ pub fn evaluate_prepared(
     )?;
     drop(tape);
     let correspondences = &out.correspondences;
-    let (pixels, outcome) = pnp_in_given_frame(correspondences, prepared, intrinsics, pnp)?;
+    let (pixels, outcome, features) = pnp_in_given_frame(
+        model,
+        correspondences,
+        &out.coarse,
+        prepared,
+        intrinsics,
+        pnp,
+    )?;
     let points: Vec<[f64; 3]> = correspondences
         .iter()
         .map(|c| c.cloud_point.map(f64::from))
@@ -142,6 +165,7 @@ pub fn evaluate_prepared(
         points,
         coarse_pairs: out.coarse.len(),
         pnp: outcome,
+        verdict: features,
         metrics,
     })
 }

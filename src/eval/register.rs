@@ -4,6 +4,7 @@
 //! ([`crate::model::input::original_pixel`]) and the threshold is in the given image's pixels (8 px at 640×480, the
 //! reference's input, whatever the preset's size).
 
+use super::verdict::{Verdict, VerdictFeatures};
 use super::EvalError;
 use crate::geometry::{DepthImage, Intrinsics};
 use crate::model::input::{prepare, Prepared};
@@ -26,6 +27,8 @@ pub struct Registration {
     /// The correspondences' pixels (row, col) in the frame of the image as given.
     pub pixels: Vec<[f64; 2]>,
     pub outcome: PnpOutcome,
+    /// What registration sees of its result, for the verdict ([`super::verdict`]).
+    pub features: VerdictFeatures,
     /// The network's time per module, and PnP-RANSAC's, milliseconds.
     pub times: ModuleTimes,
     pub pnp_ms: f64,
@@ -38,12 +41,14 @@ impl Registration {
     }
 
     /// The picture of this registration ([`crate::viz`]) on `image` as given, whose intrinsics
-    /// are `k`; inliers by reprojection under `threshold_px`, the RANSAC threshold.
+    /// are `k`; inliers by reprojection under `threshold_px`, the RANSAC threshold; `verdict`
+    /// drawn as its banner.
     pub fn picture(
         &self,
         image: &DynamicImage,
         k: &Intrinsics,
         threshold_px: f64,
+        verdict: &Verdict,
     ) -> image::RgbImage {
         let rgb = image.to_rgb8();
         let points = self.points();
@@ -62,6 +67,10 @@ impl Registration {
             inliers: &inliers,
             cloud: &self.cloud,
             pose,
+            banner: Some(viz::Banner {
+                text: &verdict.headline(),
+                trusted: verdict.trusted,
+            }),
         })
     }
 }
@@ -89,13 +98,21 @@ pub fn register_pair(
     let eval = forward_eval(&mut tape, model, &prepared.pair(None), FineMap::Patches)?;
     drop(tape);
     let clock = Instant::now();
-    let (pixels, outcome) = super::pnp_in_given_frame(&eval.correspondences, &prepared, k, params)?;
+    let (pixels, outcome, features) = super::pnp_in_given_frame(
+        model,
+        &eval.correspondences,
+        &eval.coarse,
+        &prepared,
+        k,
+        params,
+    )?;
     Ok(Registration {
         pnp_ms: clock.elapsed().as_secs_f64() * 1e3,
         times: eval.times,
         correspondences: eval.correspondences,
         pixels,
         outcome,
+        features,
         cloud,
         prepared,
     })

@@ -1,7 +1,8 @@
 //! One's own pair in the form the network takes (docs/method/01-data.md §1.2): the grey,
 //! mean-removed image and the depth at the preset's size (resized when they differ, with the
 //! intrinsics scaled to match), and the cloud's graph pyramid with the model's neighbour limits.
-//! `matr features` and `matr register` share it.
+//! `matr features` and `matr register` share it, and [`screen`], which refuses degenerate inputs
+//! before the network runs (`matr demo` too).
 
 use super::network::PairInput;
 use super::point_backbone::PointGraph;
@@ -13,6 +14,111 @@ use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig, Rigi
 use crate::rng::SplitMix64;
 use image::imageops::{resize, FilterType};
 use image::{DynamicImage, ImageBuffer, Luma};
+
+/// Images must not be flatter than this grey standard deviation (grey in [0, 1]; about 1.3 of
+/// 255 levels): a constant image has nothing to match, and its mean-removed input is zero.
+pub const MIN_GREY_STD: f64 = 0.005;
+/// A cloud whose covariance has its second largest eigenvalue below this square (metres) lies
+/// on one line or at one point: no pose can be found from it (a plane is fine: PnP handles it).
+pub const MIN_CLOUD_SPREAD_M: f64 = 0.001;
+
+/// The smallest image as given (width, height) for `preset`: two pixels per cell of its coarse
+/// grid each way, so that every cell of the finest patch level holds pixels of its own instead of
+/// one pixel's interpolation (64×48 for a 24×32 grid).
+pub fn min_image_size(preset: &Preset) -> (u32, u32) {
+    let [gh, gw] = preset.image.coarse_grid;
+    (2 * gw as u32, 2 * gh as u32)
+}
+
+/// The fewest cloud points for `preset`: one point patch's worth (`patch_points`), since every
+/// coarse node gathers that many nearest points and with fewer each patch is the whole cloud.
+pub fn min_cloud_points(preset: &Preset) -> usize {
+    preset.point.patch_points
+}
+
+/// A degenerate input, refused before the network runs ([`screen`]): which input, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Degenerate {
+    Image(String),
+    Cloud(String),
+    Intrinsics(String),
+}
+
+impl std::fmt::Display for Degenerate {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Degenerate::Image(why) | Degenerate::Cloud(why) | Degenerate::Intrinsics(why) => {
+                f.write_str(why)
+            }
+        }
+    }
+}
+
+/// Refuses inputs no registration can come from: an image smaller than [`min_image_size`] or
+/// flatter than [`MIN_GREY_STD`], a cloud with fewer than [`min_cloud_points`] points or on one
+/// line or point ([`MIN_CLOUD_SPREAD_M`]), or intrinsics whose principal point lies more than one
+/// image size beyond the image's border.
+pub fn screen(
+    preset: &Preset,
+    image: &DynamicImage,
+    k: &Intrinsics,
+    cloud: &[[f32; 3]],
+) -> Result<(), Degenerate> {
+    let (w, h) = (image.width(), image.height());
+    let (min_w, min_h) = min_image_size(preset);
+    if w < min_w || h < min_h {
+        return Err(Degenerate::Image(format!(
+            "the image is {w}×{h} pixels, smaller than the {min_w}×{min_h} the preset {} needs \
+             (two pixels per cell of its {}×{} coarse grid)",
+            preset.name, preset.image.coarse_grid[0], preset.image.coarse_grid[1]
+        )));
+    }
+    let grey = grayscale(image);
+    let n = grey.len() as f64;
+    let mean = grey.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let std = (grey.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n).sqrt();
+    if std < MIN_GREY_STD {
+        return Err(Degenerate::Image(format!(
+            "the image has no texture (grey standard deviation {:.2} of 255 levels, below {:.2})",
+            255.0 * std,
+            255.0 * MIN_GREY_STD
+        )));
+    }
+    let (cx, cy) = (k.cx(), k.cy());
+    let (wf, hf) = (w as f64, h as f64);
+    if !(-wf..=2.0 * wf).contains(&cx) || !(-hf..=2.0 * hf).contains(&cy) {
+        return Err(Degenerate::Intrinsics(format!(
+            "the principal point ({cx}, {cy}) lies more than one image size outside the {w}×{h} \
+             image"
+        )));
+    }
+    let need = min_cloud_points(preset);
+    if cloud.len() < need {
+        return Err(Degenerate::Cloud(format!(
+            "the cloud has {} points, fewer than the {need} of one point patch of the preset {}",
+            cloud.len(),
+            preset.name
+        )));
+    }
+    let points: Vec<nalgebra::Vector3<f64>> = cloud
+        .iter()
+        .map(|p| nalgebra::Vector3::from(p.map(f64::from)))
+        .collect();
+    let e = crate::eval::verdict::covariance_eigenvalues(&points);
+    let floor = MIN_CLOUD_SPREAD_M * MIN_CLOUD_SPREAD_M;
+    if e[1] < floor {
+        let shape = if e[0] < floor {
+            "at one point"
+        } else {
+            "on one line"
+        };
+        return Err(Degenerate::Cloud(format!(
+            "the cloud's points all lie {shape} (within {} mm): no pose can be found from it",
+            MIN_CLOUD_SPREAD_M * 1e3
+        )));
+    }
+    Ok(())
+}
 
 /// A prepared pair; borrow it as a [`PairInput`] with [`Prepared::pair`].
 pub struct Prepared {

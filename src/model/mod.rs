@@ -114,6 +114,8 @@ pub struct Model {
     pub neighbor_limits: Option<Vec<usize>>,
     /// The scenes these weights were trained on, when recorded (`matr train` records them).
     pub trained_scenes: Option<Vec<String>>,
+    /// The verdict's rule calibrated for these weights, when they carry one (docs/verdict.md).
+    pub verdict: Option<crate::eval::verdict::VerdictRule>,
     pub image: ImageBackbone,
     pub point: PointBackbone,
     pub transformer: FusionTransformer,
@@ -135,6 +137,7 @@ impl Model {
             weights,
             neighbor_limits: None,
             trained_scenes: None,
+            verdict: None,
             image,
             point,
             transformer,
@@ -171,6 +174,7 @@ impl Model {
         let mut model = Model::new(&file.preset, seed);
         model.neighbor_limits = file.neighbor_limits.clone();
         model.trained_scenes = file.trained_scenes.clone();
+        model.verdict = file.verdict.clone();
         let kept = file.load_into(path, &mut model.weights, reshaped)?;
         Ok((model, kept))
     }
@@ -184,6 +188,15 @@ impl Model {
             self.neighbor_limits.as_deref(),
             self.trained_scenes.as_deref(),
         )
+    }
+
+    /// The verdict's rule: the calibrated one, else the documented default (`true` when it is the
+    /// default, which callers say on stderr).
+    pub fn verdict_rule(&self) -> (crate::eval::verdict::VerdictRule, bool) {
+        match &self.verdict {
+            Some(rule) => (rule.clone(), false),
+            None => (crate::eval::verdict::VerdictRule::default(), true),
+        }
     }
 
     /// The neighbour limits to build pyramids with: calibrated ones, else the preset's default.

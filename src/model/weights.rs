@@ -10,6 +10,7 @@
 use super::npz::{self, NpzError};
 use super::preset::{Preset, PresetError};
 use super::ModelError;
+use crate::eval::verdict::VerdictRule;
 use crate::rng::SplitMix64;
 use autodiff::{ParamId, ParamStore, Tensor};
 use std::collections::BTreeMap;
@@ -141,6 +142,11 @@ struct Config {
     /// what `matr eval` tells seen from unseen scenes by.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     trained_scenes: Option<Vec<String>>,
+    /// The verdict's rule fitted for these weights (`matr calibrate`; docs/verdict.md); absent
+    /// until calibrated, and dropped by anything that saves new weights (training), since a
+    /// calibration holds only for the weights it was fitted on. Always the last key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    verdict: Option<VerdictRule>,
 }
 
 /// Writes `weights` with their preset and neighbour limits to `path` (atomically).
@@ -164,6 +170,7 @@ pub fn save(
         preset: preset.clone(),
         neighbor_limits: neighbor_limits.map(<[usize]>::to_vec),
         trained_scenes: trained_scenes.map(<[String]>::to_vec),
+        verdict: None,
     };
     let json = serde_json::to_string(&config).expect("the config always serialises");
     members.push((
@@ -179,6 +186,7 @@ pub struct WeightsFile {
     pub preset: Preset,
     pub neighbor_limits: Option<Vec<usize>>,
     pub trained_scenes: Option<Vec<String>>,
+    pub verdict: Option<VerdictRule>,
     members: BTreeMap<String, Vec<u8>>,
 }
 
@@ -234,6 +242,7 @@ fn from_members(
         None => None,
     };
     let trained_scenes = config.as_ref().and_then(|c| c.trained_scenes.clone());
+    let verdict = config.as_ref().and_then(|c| c.verdict.clone());
     let (preset, neighbor_limits) = match (preset, config) {
         (Some(name), config) => (
             Preset::load(name).map_err(ModelError::Preset)?,
@@ -261,8 +270,55 @@ fn from_members(
         preset,
         neighbor_limits,
         trained_scenes,
+        verdict,
         members: map,
     })
+}
+
+/// Writes to `out` a copy of the weights file `path` with `rule` as its verdict (`matr
+/// calibrate`): every member unchanged but `matr_config`, whose JSON keeps its bytes and gains
+/// (or replaces) the last key `"verdict"`.
+pub fn write_with_verdict(path: &Path, out: &Path, rule: &VerdictRule) -> Result<(), ModelError> {
+    let mut members = npz::read(path)?;
+    let Some(slot) = members.iter_mut().find(|m| m.0 == CONFIG_ENTRY) else {
+        return Err(ModelError::NoConfig {
+            path: path.to_path_buf(),
+        });
+    };
+    let bad = |e: String| ModelError::weights(path, format!("{CONFIG_ENTRY}: {e}"));
+    let raw: Vec<u8> = npyz::NpyFile::new(&slot.1[..])
+        .and_then(|f| f.into_vec())
+        .map_err(|e| bad(e.to_string()))?;
+    let json = config_with_verdict(&raw, rule).map_err(bad)?;
+    slot.1 = npz::npy(&[json.len()], json);
+    npz::write(out, &members).map_err(ModelError::Npz)
+}
+
+/// `raw` (a `matr_config` JSON object) with `"verdict": rule` as its last key: the bytes before
+/// it are `raw`'s own, without its earlier verdict if it has one (written by
+/// [`write_with_verdict`], hence last: cut at its key, and checked by parsing what is left).
+fn config_with_verdict(raw: &[u8], rule: &VerdictRule) -> Result<Vec<u8>, String> {
+    const KEY: &str = ",\"verdict\":";
+    let not_config = |e: serde_json::Error| format!("not a matr configuration: {e}");
+    let config: Config = serde_json::from_slice(raw).map_err(not_config)?;
+    let text = std::str::from_utf8(raw).map_err(|e| e.to_string())?;
+    let body = match (&config.verdict, text.rfind(KEY)) {
+        (None, _) => text
+            .trim_end()
+            .strip_suffix('}')
+            .ok_or("not a JSON object")?,
+        (Some(_), Some(at)) => {
+            let rest: Config =
+                serde_json::from_str(&format!("{}}}", &text[..at])).map_err(not_config)?;
+            if rest.verdict.is_some() {
+                return Err("its verdict is not its last key".into());
+            }
+            &text[..at]
+        }
+        (Some(_), None) => return Err("its verdict is not its last key".into()),
+    };
+    let rule = serde_json::to_string(rule).map_err(|e| e.to_string())?;
+    Ok(format!("{body},\"verdict\":{rule}}}").into_bytes())
 }
 
 impl WeightsFile {

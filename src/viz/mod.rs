@@ -14,6 +14,8 @@
 //! - **Links**, as in the paper's figures: up to [`MAX_LINKS`] correspondences (evenly spaced in
 //!   their order) joined from their pixel on the left to their point's projection on the right,
 //!   half transparent, in their inlier colour.
+//! - **Banner** (when given): the verdict (docs/verdict.md) as one line of text across the top of
+//!   both panels on a band, green when the pose is trusted and red when not.
 //!
 //! Coordinates are pixels (row, col), centres at integers (docs/conventions.md); the poses map the
 //! fragment frame into the camera (`cloud_to_image`).
@@ -81,6 +83,36 @@ pub struct Figure<'a> {
     pub cloud: &'a [[f32; 3]],
     /// The estimated cloud → camera transform, if PnP found one.
     pub pose: Option<&'a Rigid>,
+    pub banner: Option<Banner<'a>>,
+}
+
+/// A line of text over the top of the picture on a band of its verdict's colour.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Banner<'a> {
+    pub text: &'a str,
+    pub trusted: bool,
+}
+
+/// The band's colours: a darker green and red than the dots', so white text reads on them.
+const TRUSTED_BAND: Rgb<u8> = Rgb([20, 130, 40]);
+const DISTRUSTED_BAND: Rgb<u8> = Rgb([170, 25, 25]);
+
+/// Draws `banner` across the top of `out`: the font at one pixel per font pixel per 640 pixels
+/// of width (at least 1), on a band 0.85 opaque.
+fn draw_banner(out: &mut RgbImage, banner: &Banner) {
+    let scale = (out.width() as i64 / 640).clamp(1, 3);
+    let pad = 2 * scale;
+    let band = if banner.trusted {
+        TRUSTED_BAND
+    } else {
+        DISTRUSTED_BAND
+    };
+    for row in 0..draw::GLYPH_HEIGHT * scale + 2 * pad {
+        for col in 0..out.width() as i64 {
+            draw::blend(out, row, col, band, 0.85);
+        }
+    }
+    draw::text(out, [pad, pad], banner.text, Rgb([255, 255, 255]), scale);
 }
 
 /// A camera-frame point's pixel (row, col) and depth, when in front of the camera.
@@ -100,6 +132,9 @@ pub fn render(fig: &Figure) -> RgbImage {
     let Some(pose) = fig.pose else {
         for m in fig.matches {
             draw::disc(&mut out, m.pixel, DOT_RADIUS, OUTLIER, 1.0);
+        }
+        if let Some(b) = &fig.banner {
+            draw_banner(&mut out, b);
         }
         return out;
     };
@@ -128,6 +163,9 @@ pub fn render(fig: &Figure) -> RgbImage {
     }
     for (i, m) in fig.matches.iter().enumerate() {
         draw::disc(&mut out, m.pixel, DOT_RADIUS, colour(i), 1.0);
+    }
+    if let Some(b) = &fig.banner {
+        draw_banner(&mut out, b);
     }
     out
 }
@@ -213,6 +251,7 @@ mod tests {
             inliers: &[],
             cloud: &cloud,
             pose: Some(&pose),
+            banner: None,
         };
         let out = render(&fig);
         assert_eq!(out.dimensions(), (80, 30));
@@ -252,6 +291,7 @@ mod tests {
             inliers: &[],
             cloud: &cloud,
             pose: Some(&pose),
+            banner: None,
         };
         let out = render(&fig);
         // The near point is the 2nd percentile: the blue end of the colours used.
@@ -294,9 +334,39 @@ mod tests {
             inliers: &[true, false],
             cloud: &[],
             pose: Some(&pose),
+            banner: None,
         };
         let out = render(&fig);
         assert_eq!(*out.get_pixel(28, 15), INLIER);
         assert_eq!(*out.get_pixel(5, 5), OUTLIER);
+    }
+
+    #[test]
+    fn the_banner_takes_its_verdict_colour_and_carries_text() {
+        let image = RgbImage::from_pixel(40, 30, Rgb([90, 90, 90]));
+        let draw = |trusted| {
+            render(&Figure {
+                image: &image,
+                intrinsics: &k(),
+                matches: &[],
+                inliers: &[],
+                cloud: &[],
+                pose: None,
+                banner: Some(Banner {
+                    text: "NOT TRUSTED",
+                    trusted,
+                }),
+            })
+        };
+        let (good, bad) = (draw(true), draw(false));
+        // Row 0 is band only (the text starts at row 2); below the band the picture is as before.
+        assert!(good.get_pixel(79, 0).0[1] > good.get_pixel(79, 0).0[0]);
+        assert!(bad.get_pixel(79, 0).0[0] > bad.get_pixel(79, 0).0[1]);
+        let white = (0..11)
+            .flat_map(|r| (0..80).map(move |c| (c, r)))
+            .filter(|&(c, r)| bad.get_pixel(c, r).0 == [255; 3])
+            .count();
+        assert!(white > 20, "{white} text pixels");
+        assert_eq!(bad.get_pixel(10, 20).0, [90; 3]);
     }
 }
