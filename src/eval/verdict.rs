@@ -302,9 +302,10 @@ fn sigmoid(z: f64) -> f64 {
 
 impl Default for VerdictRule {
     /// The rule of weights without a calibration (docs/verdict.md): floors of 30 inliers, a hull
-    /// of 10 % of the image and 5 cm across the main line, then a logistic part on the inlier
+    /// of 30 % of the image and 5 cm across the main line, then a logistic part on the inlier
     /// count and fraction alone, centred on 60 inliers and 30 %; trusted at 0.5. Conservative:
-    /// it asks for more evidence than a fitted rule usually does.
+    /// the hull is what told near misses (RMSE 0.1–0.2 m with 100–230 inliers, hulls under 30 %)
+    /// from registrations in the one measurement behind it (docs/verdict.md).
     fn default() -> Self {
         let mut mean = [0.0; NUM_FEATURES];
         let mut scale = [1.0; NUM_FEATURES];
@@ -315,7 +316,7 @@ impl Default for VerdictRule {
         VerdictRule {
             source: "default".into(),
             min_inliers: 30.0,
-            min_hull_fraction: 0.1,
+            min_hull_fraction: 0.3,
             min_spread_3d_m: 0.05,
             mean,
             scale,
