@@ -399,7 +399,7 @@ impl VerdictRule {
             .unwrap_or(0);
         untrusted(
             format!(
-                "{} (confidence {confidence:.2} < {:.2})",
+                "{} (below the threshold {:.2})",
                 SHORTFALL[worst], self.threshold
             ),
             confidence,

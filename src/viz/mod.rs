@@ -98,9 +98,11 @@ const TRUSTED_BAND: Rgb<u8> = Rgb([20, 130, 40]);
 const DISTRUSTED_BAND: Rgb<u8> = Rgb([170, 25, 25]);
 
 /// Draws `banner` across the top of `out`: the font at one pixel per font pixel per 640 pixels
-/// of width (at least 1), on a band 0.85 opaque.
+/// of width (1 to 3), smaller when the text would not fit, on a band 0.85 opaque.
 fn draw_banner(out: &mut RgbImage, banner: &Banner) {
-    let scale = (out.width() as i64 / 640).clamp(1, 3);
+    let width = out.width() as i64;
+    let fits = width / (banner.text.chars().count() as i64 * draw::GLYPH_ADVANCE).max(1);
+    let scale = (width / 640).min(fits).clamp(1, 3);
     let pad = 2 * scale;
     let band = if banner.trusted {
         TRUSTED_BAND
