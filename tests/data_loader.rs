@@ -530,4 +530,10 @@ fn hold_out_last_frames_splits_by_frame() {
     );
     // Records keep their folders: every sample still loads.
     load_sample(&val, 0, &plain(), 0).unwrap();
+
+    // A tail too short to hold a whole validation pair: the sequence is not cut, every pair
+    // trains (none is lost to straddling the cut).
+    let (train, val) = ds.hold_out_last_frames(0.1);
+    assert!(val.is_empty());
+    assert_eq!(ids(&train), ids(ds));
 }

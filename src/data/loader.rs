@@ -168,8 +168,9 @@ impl PreparedDataset {
     /// validation should use): frame numbers ≥ ceil((1 − fraction)·n), n = the sequence's last
     /// fragment frame + 1. Returns (train, val): a pair is validation when its image and its whole
     /// fragment lie in the held-out frames, training when both lie before them; pairs that
-    /// straddle the cut are in neither. Test pairs of the prepared splits are not taken here:
-    /// call it on the train and val pairs.
+    /// straddle the cut are in neither. A sequence with no validation pair is not cut (all its
+    /// pairs train). Test pairs of the prepared splits are not taken here: call it on the train
+    /// and val pairs.
     pub fn hold_out_last_frames(&self, fraction: f64) -> (PreparedDataset, PreparedDataset) {
         let key = |i: usize| {
             (
@@ -195,7 +196,21 @@ impl PreparedDataset {
                 None
             }
         };
-        let sides: Vec<Option<bool>> = (0..self.records.len()).map(side).collect();
+        // A sequence too short for its tail to hold a whole validation pair (a generated room of
+        // a few fragments) is not cut: all its pairs train rather than straddle the cut.
+        let mut validates: HashMap<(usize, &String, &String), bool> = HashMap::new();
+        for i in 0..self.records.len() {
+            *validates.entry(key(i)).or_insert(false) |= side(i) == Some(true);
+        }
+        let sides: Vec<Option<bool>> = (0..self.records.len())
+            .map(|i| {
+                if validates[&key(i)] {
+                    side(i)
+                } else {
+                    Some(false)
+                }
+            })
+            .collect();
         let subset = |want: bool| {
             let mut d = self.clone();
             let mut sides = sides.iter();

@@ -340,12 +340,17 @@ mod tests {
     fn resizing_keeps_negative_values_and_unit_ones_bit_for_bit() {
         // A mean-removed image: the clamping float resize would set every negative output to 0.
         let (w, h) = (16u32, 12u32);
-        let unit: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 101) as f32 / 100.0).collect();
+        let unit: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 37) % 101) as f32 / 100.0)
+            .collect();
         let mean = unit.iter().sum::<f32>() / unit.len() as f32;
         let centred: Vec<f32> = unit.iter().map(|v| v - mean).collect();
         let a = resize_grey(unit.clone(), (w, h), (8, 6));
         let b = resize_grey(centred, (w, h), (8, 6));
-        assert!(b.iter().any(|&v| v < -0.05), "negative values survive: {b:?}");
+        assert!(
+            b.iter().any(|&v| v < -0.05),
+            "negative values survive: {b:?}"
+        );
         for (x, y) in a.iter().zip(&b) {
             assert!((x - mean - y).abs() < 1e-5, "{x} - {mean} vs {y}");
         }
