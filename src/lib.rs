@@ -8,6 +8,7 @@
 //! - [`data`]: dataset readers, the benchmark builder (`matr prepare`) and the sample loader;
 //! - [`eval`]: the paper's metrics and the evaluation of one pair (`matr eval`, validation);
 //! - [`synth`]: the procedural indoor scene generator (`matr synth`);
+//! - [`map`]: maps of whole places and relocalisation in them (`matr map`, `matr localize`);
 //! - [`viz`]: the picture of a registration (`matr register --viz`, `matr demo`);
 //! - [`cli`]: the `matr` command line.
 
@@ -15,6 +16,7 @@ pub mod cli;
 pub mod data;
 pub mod eval;
 pub mod geometry;
+pub mod map;
 pub mod model;
 pub mod pnp;
 pub mod progress;

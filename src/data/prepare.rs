@@ -709,7 +709,7 @@ pub fn prepare(
 
 /// A scene written by `matr synth` has its colour registered to its depth: the 7-Scenes zoom
 /// would shift every pixel's label by up to about 40 px at the borders, silently.
-fn refuse_zoom_of_registered_colour(sequences: &[Sequence]) -> Result<(), DataError> {
+pub(crate) fn refuse_zoom_of_registered_colour(sequences: &[Sequence]) -> Result<(), DataError> {
     let marker = sequences
         .iter()
         .filter_map(|seq| seq.dir.parent())

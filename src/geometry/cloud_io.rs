@@ -503,16 +503,47 @@ fn read_ply_body(
 
 /// Writes a binary little-endian PLY with float x, y, z (atomically).
 pub fn write_ply(path: &Path, points: &[[f32; 3]]) -> Result<(), CloudError> {
+    write_ply_with(path, points, None)
+}
+
+/// [`write_ply`] with a uchar red, green, blue per point (`matr map`'s cloud, for viewers).
+pub fn write_ply_coloured(
+    path: &Path,
+    points: &[[f32; 3]],
+    colours: &[[u8; 3]],
+) -> Result<(), CloudError> {
+    if colours.len() != points.len() {
+        return Err(CloudError::Io {
+            path: path.to_path_buf(),
+            message: format!("{} colours for {} points", colours.len(), points.len()),
+        });
+    }
+    write_ply_with(path, points, Some(colours))
+}
+
+fn write_ply_with(
+    path: &Path,
+    points: &[[f32; 3]],
+    colours: Option<&[[u8; 3]]>,
+) -> Result<(), CloudError> {
+    let rgb = if colours.is_some() {
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+    } else {
+        ""
+    };
     let header = format!(
         "ply\nformat binary_little_endian 1.0\ncomment written by matr\nelement vertex {}\n\
-         property float x\nproperty float y\nproperty float z\nend_header\n",
+         property float x\nproperty float y\nproperty float z\n{rgb}end_header\n",
         points.len()
     );
-    let mut bytes = Vec::with_capacity(header.len() + 12 * points.len());
+    let mut bytes = Vec::with_capacity(header.len() + 15 * points.len());
     bytes.extend_from_slice(header.as_bytes());
-    for p in points {
+    for (i, p) in points.iter().enumerate() {
         for c in p {
             bytes.extend_from_slice(&c.to_le_bytes());
+        }
+        if let Some(colours) = colours {
+            bytes.extend_from_slice(&colours[i]);
         }
     }
     write_atomic(path, &bytes).map_err(|e| CloudError::Io {

@@ -11,9 +11,10 @@ use rayon::prelude::*;
 /// Bits per axis of the packed voxel key; 2²¹ voxels per axis (52 km at 2.5 cm) is plenty indoors.
 const KEY_BITS: u32 = 21;
 
-/// Multiplicative hash for the packed voxel keys (SipHash is needlessly slow for trusted u64s).
+/// Multiplicative hash for the packed voxel keys (SipHash is needlessly slow for trusted u64s);
+/// the map's fusion ([`crate::map::build`]) keys its voxels the same way.
 #[derive(Default)]
-struct KeyHasher(u64);
+pub(crate) struct KeyHasher(u64);
 
 impl Hasher for KeyHasher {
     fn finish(&self) -> u64 {

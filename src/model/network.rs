@@ -461,3 +461,79 @@ pub fn forward_eval(
         overlaps,
     })
 }
+
+/// The coarse stage alone (§7.1) of one image against several clouds, for ranking the clouds
+/// (`matr localize` without a prior, [`crate::map::localize`]): the image backbone runs once
+/// (the transformer takes only its coarse map L4), then per cloud the point backbone, the
+/// transformer, the patch pyramid and coarse matching, each on its own inference tape, with the
+/// image-node validity of [`forward_eval`]. Each cloud gets the coarse pairs
+/// [`forward_eval`] would give on its pair (the same operations on the same values); what is
+/// saved is the fine stage and all but one image backbone pass.
+///
+/// `image` and `depth_mm` are at the preset's size (as [`PairInput`]'s), `intrinsics` too.
+pub fn coarse_stage(
+    model: &Model,
+    image: &[f32],
+    depth_mm: Option<&[f32]>,
+    intrinsics: [f32; 4],
+    graphs: &[&PointGraph],
+) -> Result<Vec<Vec<CoarsePair>>, ModelError> {
+    let p = &model.preset;
+    let (h, w) = (p.image.height, p.image.width);
+    if image.len() != h * w {
+        return Err(ModelError::Input(format!(
+            "image of {} pixels for a {h}×{w} preset",
+            image.len()
+        )));
+    }
+    let weights = &model.weights;
+    let patches = ImagePatches::for_preset(p).map_err(ModelError::Patches)?;
+    let depth = match depth_mm {
+        Some(d) => Some(back_project(d, h, w, intrinsics).map_err(ModelError::Patches)?),
+        None => None,
+    };
+    let image_valid = patches
+        .node_validity(depth.as_ref())
+        .map_err(ModelError::Patches)?;
+    let l4 = {
+        let mut tape = Tape::inference();
+        let x = tape.constant(Tensor::new(&[1, 1, h, w], image.to_vec()).map_err(engine)?);
+        // The backbone has no exit before its fine head: one pixel keeps that head negligible.
+        let img = model
+            .image
+            .forward(&mut tape, weights, x, FinePixels::Only(&[0]))
+            .map_err(engine)?;
+        tape.value(img.l4).clone()
+    };
+    graphs
+        .iter()
+        .map(|graph| {
+            let mut tape = Tape::inference();
+            let l4 = tape.constant(l4.clone());
+            let pcd = model
+                .point
+                .forward(&mut tape, weights, graph)
+                .map_err(engine)?;
+            let fused = model
+                .transformer
+                .forward(&mut tape, weights, l4, pcd.stages[3], &graph.points[3])
+                .map_err(engine)?;
+            let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
+            let image_nodes = model
+                .pyramid
+                .forward(&mut tape, weights, fused.image)
+                .map_err(engine)?;
+            let point_patches =
+                partition_points(&graph.points[0], &graph.points[3], p.point.patch_points)
+                    .map_err(|e| ModelError::Input(format!("point patches: {e}")))?;
+            coarse_matching(
+                tape.value(image_nodes),
+                tape.value(point_nodes),
+                &image_valid,
+                &point_patches.node_valid,
+                &p.matching,
+            )
+            .map_err(ModelError::Matching)
+        })
+        .collect()
+}
