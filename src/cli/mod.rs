@@ -9,6 +9,8 @@ mod demo;
 mod eval;
 mod features;
 pub mod info;
+mod localize;
+mod map;
 mod pnp;
 mod prepare;
 pub mod register;
@@ -39,10 +41,16 @@ pub struct Cli {
 pub enum Command {
     /// Evaluate weights on prepared folders: results.jsonl, corr/, summary.json and the table.
     Eval(eval::EvalArgs),
+    /// Localise every held-out image of sequences in a map: median errors, 5 cm / 5°, 10 cm / 10°.
+    EvalLocalize(localize::EvalLocalizeArgs),
     /// The whole pipeline on a generated scene with the shipped weights (no files needed).
     Demo(demo::DemoArgs),
     /// Run the network on one pair and write its inputs and every output to one .npz.
     Features(features::FeaturesArgs),
+    /// Localise one image in a map: candidate crops, registration, the pose in map coordinates.
+    Localize(localize::LocalizeArgs),
+    /// Fuse every frame of RGB-D sequences into one coloured map cut into crops (map file + PLY).
+    Map(map::MapArgs),
     /// A model's configuration and parameter table, or a check of a weights file.
     Info(info::InfoArgs),
     /// PnP-RANSAC on an (M, 5) correspondence array: row, col, x, y, z.
@@ -97,6 +105,9 @@ pub fn run(cli: Cli) -> Result<(), CliError> {
     }
     match cli.command {
         Command::Eval(args) => eval::run(&args),
+        Command::EvalLocalize(args) => localize::run_eval(&args),
+        Command::Localize(args) => localize::run(&args),
+        Command::Map(args) => map::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Features(args) => features::run(&args),
         Command::Info(args) => info::run(&args),
