@@ -12,8 +12,8 @@
 //!   the barycentre of its points, the mean colour of their pixels and the first frame that saw
 //!   it. Points in voxel order (x, then y, then z); the same inputs give the same bits.
 //! - **Crops** ([`build::cut_crops`]): axis-aligned cubes of side `crop_size` (3 m by default,
-//!   the extent of a prepared 7-Scenes fragment: their 2nd–98th percentile boxes measure about
-//!   2–4 m) centred on the grid of step [`CROP_STEP`]` · crop_size` anchored at the origin, so
+//!   fragment-sized: on redkitchen the crops' median count, 25 729 points, is that of a prepared
+//!   fragment, about 27 000; the fragments' extents themselves were not measured) centred on the grid of step [`CROP_STEP`]` · crop_size` anchored at the origin, so
 //!   neighbouring crops overlap by a quarter and a point lies in 1 to 8 crops. A cube holding fewer than
 //!   [`MIN_CROP_POINTS`] points is no crop. Each crop keeps its point indices, its `cameras` (the
 //!   map frames that first saw one of its voxels, with how many) and a local frame for the
