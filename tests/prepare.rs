@@ -649,3 +649,21 @@ fn label_check_passes_correct_labels_and_refuses_wrong_ones() {
         assert!(err.contains(bar), "noise {noise}: {err}");
     }
 }
+
+#[test]
+fn hidden_folders_are_not_scenes() {
+    // An interrupted `matr synth` leaves `.<scene>.partial-<pid>`: not data.
+    let tmp = TempDir::new("prep-hidden");
+    write_seven_scenes(tmp.path(), "room", "seq-01", 30);
+    write_seven_scenes(tmp.path(), ".room2.partial-7", "seq-01", 30);
+    let out = tmp.path().join("out");
+    let (ok, err) = try_prepare(
+        tmp.path(),
+        &out,
+        &["--dataset", "7scenes", "--image-stride", "5"],
+    );
+    assert!(ok, "{err}");
+    let records = read_jsonl(&out.join("metadata.jsonl"));
+    assert!(!records.is_empty());
+    assert!(records.iter().all(|r| r["scene"] == "room"), "{records:?}");
+}

@@ -162,9 +162,9 @@ pub fn run(args: &DemoArgs) -> Result<(), CliError> {
         eprintln!("registered: RMSE below 0.1 m");
     } else {
         eprintln!(
-            "NOT registered (RMSE {} ≥ 0.1 m or no pose): the shipped weights register held-out \
-             7-Scenes views but have not learnt generated rooms yet (weights/README.md), so this \
-             failure is expected; the pipeline ran end to end",
+            "NOT registered (RMSE {} ≥ 0.1 m or no pose): the shipped weights are an early \
+             snapshot of a training run that has not learnt unseen places yet \
+             (weights/README.md); the pipeline ran end to end",
             or_none(rmse, "m")
         );
     }

@@ -104,11 +104,14 @@ pub fn read_intrinsics(path: &Path) -> Result<Intrinsics, DataError> {
     Intrinsics::read_file(path).map_err(|e| DataError::about(path, e))
 }
 
+/// The entries of `dir`, sorted, without hidden ones: a name starting with '.' is no data (a
+/// writer's partial output such as `matr synth`'s `.room.partial-<pid>` of an interrupted run).
 pub(crate) fn list_dir(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut entries = std::fs::read_dir(dir)
         .map_err(|e| DataError::io(dir, e))?
         .map(|entry| entry.map(|e| e.path()).map_err(|e| DataError::io(dir, e)))
         .collect::<Result<Vec<_>, _>>()?;
+    entries.retain(|p| !file_name(p).starts_with('.'));
     entries.sort();
     Ok(entries)
 }
