@@ -50,28 +50,20 @@ impl Registration {
         threshold_px: f64,
         verdict: &Verdict,
     ) -> image::RgbImage {
-        let rgb = image.to_rgb8();
         let points = self.points();
-        let pose = self.outcome.transform();
-        let inliers = viz::reprojection_inliers(&self.pixels, &points, k, pose, threshold_px);
-        let matches: Vec<viz::Match> = self
-            .pixels
-            .iter()
-            .zip(&points)
-            .map(|(&pixel, &point)| viz::Match { pixel, point })
-            .collect();
-        viz::render(&viz::Figure {
-            image: &rgb,
-            intrinsics: k,
-            matches: &matches,
-            inliers: &inliers,
-            cloud: &self.cloud,
-            pose,
-            banner: Some(viz::Banner {
+        viz::registration_picture(
+            image,
+            k,
+            &self.pixels,
+            &points,
+            &self.cloud,
+            self.outcome.transform(),
+            threshold_px,
+            Some(viz::Banner {
                 text: &verdict.headline(),
                 trusted: verdict.trusted,
             }),
-        })
+        )
     }
 }
 

@@ -121,7 +121,6 @@ impl Localization {
         k: &Intrinsics,
         threshold_px: f64,
     ) -> image::RgbImage {
-        let rgb = image.to_rgb8();
         let crop_to_world = map.crops[self.crop].crop_to_world;
         let points: Vec<[f32; 3]> = self
             .registration
@@ -129,26 +128,17 @@ impl Localization {
             .iter()
             .map(|p| crop_to_world.apply_f32(p))
             .collect();
-        let pose = Some(&self.world_to_camera);
-        let inliers =
-            viz::reprojection_inliers(&self.registration.pixels, &points, k, pose, threshold_px);
-        let matches: Vec<viz::Match> = self
-            .registration
-            .pixels
-            .iter()
-            .zip(&points)
-            .map(|(&pixel, &point)| viz::Match { pixel, point })
-            .collect();
-        viz::render(&viz::Figure {
-            image: &rgb,
-            intrinsics: k,
-            matches: &matches,
-            inliers: &inliers,
-            cloud: &map.points,
-            pose,
-            // Localisation has no verdict yet: the inlier gate decides.
-            banner: None,
-        })
+        // Localisation has no verdict yet: the inlier gate decides.
+        viz::registration_picture(
+            image,
+            k,
+            &self.registration.pixels,
+            &points,
+            &map.points,
+            Some(&self.world_to_camera),
+            threshold_px,
+            None,
+        )
     }
 }
 

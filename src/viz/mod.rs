@@ -70,6 +70,39 @@ pub fn reprojection_inliers(
         .collect()
 }
 
+/// The picture of a registration: the correspondences (`pixels` in the image as given, `points`
+/// in `cloud`'s frame), green where they reproject within `threshold_px` under `pose`, beside
+/// `cloud` projected with `pose`, under `banner`. `matr register`, `matr demo` and
+/// `matr localize` draw through it.
+#[allow(clippy::too_many_arguments)]
+pub fn registration_picture(
+    image: &image::DynamicImage,
+    k: &Intrinsics,
+    pixels: &[[f64; 2]],
+    points: &[[f32; 3]],
+    cloud: &[[f32; 3]],
+    pose: Option<&Rigid>,
+    threshold_px: f64,
+    banner: Option<Banner>,
+) -> RgbImage {
+    let rgb = image.to_rgb8();
+    let inliers = reprojection_inliers(pixels, points, k, pose, threshold_px);
+    let matches: Vec<Match> = pixels
+        .iter()
+        .zip(points)
+        .map(|(&pixel, &point)| Match { pixel, point })
+        .collect();
+    render(&Figure {
+        image: &rgb,
+        intrinsics: k,
+        matches: &matches,
+        inliers: &inliers,
+        cloud,
+        pose,
+        banner,
+    })
+}
+
 /// What one picture shows.
 pub struct Figure<'a> {
     /// The image as given.
