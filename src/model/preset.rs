@@ -393,6 +393,19 @@ mod tests {
     }
 
     #[test]
+    fn image_radii_are_the_references_scaled_to_the_input_width() {
+        // The reference's 8 / 12 px are at 640 px wide; a preset at another width must scale
+        // them, or its labels ask for matches looser (or tighter) than the PnP tolerance.
+        for name in Preset::built_in_names() {
+            let p = Preset::load(name).unwrap();
+            let scale = p.image.width as f32 / 640.0;
+            assert_eq!(p.loss.matching_radius_2d, 8.0 * scale, "{name}");
+            assert_eq!(p.loss.fine_negative_radius_2d, 12.0 * scale, "{name}");
+            assert_eq!(p.image.height * 4, p.image.width * 3, "{name}: 4:3 input");
+        }
+    }
+
+    #[test]
     fn differences_name_the_settings_that_differ() {
         let a = Preset::load("paper-7scenes").unwrap();
         let b = Preset::load("paper-rgbdv2").unwrap();
