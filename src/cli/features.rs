@@ -4,10 +4,9 @@
 
 use super::CliError;
 use crate::data::sequence::read_pose_txt;
+use crate::model::dump::pair_arrays;
 use crate::model::input::prepare;
-use crate::model::network::{forward_eval, forward_train, FineMap};
 use crate::model::npz;
-use autodiff::{Tape, Tensor};
 use std::path::PathBuf;
 
 #[derive(clap::Args, Debug)]
@@ -47,29 +46,6 @@ pub struct FeaturesArgs {
     pub out: PathBuf,
 }
 
-/// Members of the output archive, in order.
-#[derive(Default)]
-struct Archive(Vec<(String, Vec<u8>)>);
-
-impl Archive {
-    fn floats(&mut self, name: &str, shape: &[usize], data: &[f32]) {
-        self.0
-            .push((name.to_string(), npz::npy(shape, data.iter().copied())));
-    }
-
-    fn tensor(&mut self, name: &str, t: &Tensor) {
-        self.floats(name, t.shape(), t.data());
-    }
-
-    fn ints(&mut self, name: &str, shape: &[usize], data: impl Iterator<Item = i64>) {
-        self.0.push((name.to_string(), npz::npy(shape, data)));
-    }
-
-    fn points(&mut self, name: &str, p: &[[f32; 3]]) {
-        self.floats(name, &[p.len(), 3], &p.concat());
-    }
-}
-
 fn parse_limits(text: &str) -> Result<Vec<usize>, CliError> {
     let bad = || format!("--limits {text:?}: expected four positive integers a,b,c,d");
     let v: Vec<usize> = text
@@ -106,131 +82,26 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
         .transpose()?;
     let prepared = prepare(&model.preset, &image, depth.as_ref(), &k, &cloud, &limits)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
-    if let Some((from, to)) = prepared.resized {
-        eprintln!(
-            "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
-            from.0, from.1, to.0, to.1, prepared.intrinsics
-        );
+    if let Some(note) = prepared.resize_note() {
+        eprintln!("{note}");
     }
-    let transform = pose.map(|t| t.to_f32_row_major());
-    let pair = prepared.pair(transform);
-    let (h, w) = (model.preset.image.height, model.preset.image.width);
-    let mut out = Archive::default();
-    out.floats("image", &[h, w], &prepared.image);
-    if let Some(d) = &prepared.depth_mm {
-        out.floats("depth", &[h, w], d);
-    }
-    out.floats("intrinsics", &[4], &prepared.intrinsics);
-    if let Some(t) = &transform {
-        out.floats("transform", &[4, 4], t);
-    }
-    out.ints("limits", &[4], limits.iter().map(|&l| l as i64));
-    let g = &prepared.graph;
-    for (l, p) in g.points.iter().enumerate() {
-        out.points(&format!("points_{l}"), p);
-    }
-    for (kind, tables) in [
-        ("neighbors", &g.neighbors),
-        ("subsampling", &g.subsampling),
-        ("upsampling", &g.upsampling),
-    ] {
-        for (l, (table, width)) in tables.iter().enumerate() {
-            let rows = table.len().checked_div(*width).unwrap_or(0);
-            out.ints(
-                &format!("{kind}_{l}"),
-                &[rows, *width],
-                table.iter().map(|&i| i as i64),
-            );
-        }
-    }
-
-    let mut tape = Tape::inference();
-    let eval = forward_eval(&mut tape, &model, &pair, FineMap::Full)?;
-    let f = &eval.features;
-    let named = f.named();
-    for (name, v) in &named {
-        out.tensor(
-            name,
-            tape.get(*v, "matr features").map_err(|e| e.to_string())?,
-        );
-    }
-    let pp = &f.point_patches;
-    out.ints(
-        "point_patches",
-        &[pp.num_nodes, pp.width],
-        pp.indices.iter().map(|&i| i as i64),
+    let dump = pair_arrays(&model, &prepared, &limits, pose, args.seed)?;
+    eprintln!(
+        "{} coarse pairs, {} fine correspondences",
+        dump.coarse_pairs, dump.correspondences
     );
-    if let Some(ov) = &eval.overlaps {
-        out.ints(
-            "overlap_nodes",
-            &[ov.len(), 2],
-            ov.iter()
-                .flat_map(|o| [o.image_node as i64, o.point_node as i64]),
-        );
-        let ratios: Vec<f32> = ov
-            .iter()
-            .flat_map(|o| [o.ratio_image, o.ratio_points])
-            .collect();
-        out.floats("overlap_ratios", &[ov.len(), 2], &ratios);
+    match dump.losses {
+        Some(Some((coarse, fine))) => eprintln!("coarse loss {coarse:.6}, fine loss {fine:.6}"),
+        Some(None) => eprintln!(
+            "no loss: a circle loss has no row or column with both a positive and a negative"
+        ),
+        None => {}
     }
-    let c = &eval.coarse;
-    out.ints(
-        "coarse_nodes",
-        &[c.len(), 2],
-        c.iter()
-            .flat_map(|p| [p.image_node as i64, p.point_node as i64]),
+    npz::write(&args.out, &dump.arrays)?;
+    eprintln!(
+        "wrote {} arrays to {}",
+        dump.arrays.len(),
+        args.out.display()
     );
-    out.floats(
-        "coarse_distances",
-        &[c.len()],
-        &c.iter().map(|p| p.distance).collect::<Vec<_>>(),
-    );
-    let m = &eval.correspondences;
-    out.ints(
-        "fine_pixels",
-        &[m.len(), 2],
-        m.iter()
-            .flat_map(|c| [c.pixel[0] as i64, c.pixel[1] as i64]),
-    );
-    out.ints("fine_points", &[m.len()], m.iter().map(|c| c.point as i64));
-    out.floats(
-        "fine_scores",
-        &[m.len()],
-        &m.iter().map(|c| c.score).collect::<Vec<_>>(),
-    );
-    out.points(
-        "fine_pixel_points",
-        &m.iter().map(|c| c.pixel_point).collect::<Vec<_>>(),
-    );
-    out.points(
-        "fine_cloud_points",
-        &m.iter().map(|c| c.cloud_point).collect::<Vec<_>>(),
-    );
-    eprintln!("{} coarse pairs, {} fine correspondences", c.len(), m.len());
-    drop(tape);
-
-    if let (Some(t), true) = (pose, prepared.depth_mm.is_some()) {
-        // Both losses on a training tape, with ground-truth pairs at the network's input size.
-        let mut rng = crate::rng::SplitMix64::new(args.seed);
-        let samples = prepared.fine_samples(&model.preset, &t, &mut rng)?;
-        out.ints(
-            "loss_samples",
-            &[samples.len(), 2],
-            samples.iter().flat_map(|s| [s.0 as i64, s.1 as i64]),
-        );
-        let mut tape = Tape::new();
-        match forward_train(&mut tape, &model, &pair, &samples)? {
-            Some(step) => {
-                out.floats("coarse_loss", &[1], &[step.coarse]);
-                out.floats("fine_loss", &[1], &[step.fine]);
-                eprintln!("coarse loss {:.6}, fine loss {:.6}", step.coarse, step.fine);
-            }
-            None => eprintln!(
-                "no loss: a circle loss has no row or column with both a positive and a negative"
-            ),
-        }
-    }
-    npz::write(&args.out, &out.0)?;
-    eprintln!("wrote {} arrays to {}", out.0.len(), args.out.display());
     Ok(())
 }

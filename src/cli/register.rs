@@ -100,11 +100,8 @@ pub fn run(args: &RegisterArgs) -> Result<Finished, CliError> {
     let params = args.pnp.params(args.seed);
     let r = register_pair(&model, &image, depth.as_ref(), &k, &cloud, &params)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
-    if let Some((from, to)) = r.prepared.resized {
-        eprintln!(
-            "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
-            from.0, from.1, to.0, to.1, r.prepared.intrinsics
-        );
+    if let Some(note) = r.prepared.resize_note() {
+        eprintln!("{note}");
     }
     eprintln!(
         "{} correspondences, {} inliers; network {:.0} ms, PnP {:.0} ms",

@@ -131,6 +131,17 @@ pub struct Prepared {
 }
 
 impl Prepared {
+    /// One line for the user when the image was resized: from what, to what, with which
+    /// intrinsics.
+    pub fn resize_note(&self) -> Option<String> {
+        self.resized.map(|(from, to)| {
+            format!(
+                "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
+                from.0, from.1, to.0, to.1, self.intrinsics
+            )
+        })
+    }
+
     pub fn pair(&self, transform: Option<[f32; 16]>) -> PairInput<'_> {
         PairInput {
             image: &self.image,

@@ -13,9 +13,11 @@
 //!   (no parameters);
 //! - [`matching`]: coarse and fine matching at test time (no parameters);
 //! - [`input`]: an image, depth and cloud prepared for the network (resize, pyramid);
+//! - [`dump`]: every input and output of one pair as named arrays (`matr features`);
 //! - [`network`]: the whole model on one pair, `forward_train` (losses) and `forward_eval`
 //!   (matching).
 
+pub mod dump;
 pub mod image_backbone;
 pub mod input;
 pub mod kpconv;
