@@ -14,13 +14,11 @@
 //!   `state.json` names the files, so a run stopped at any moment resumes from the last complete
 //!   checkpoint;
 //! - `weights.npz`: the weights after the last finished epoch (no optimiser state);
-//! - `curves.png`: the log drawn ([`curves`]), after every epoch and on resume.
+//! - `curves.png`: the log drawn ([`crate::viz::curves`]), after every epoch and on resume.
 //!
 //! Determinism: the epoch order, the augmentation and the fine loss's sampling are seeded per
 //! (seed, epoch, record), so a resumed run reproduces the uninterrupted one bit for bit on the
 //! same thread count.
-
-pub mod curves;
 
 use crate::data::loader::PreparedDataset;
 use crate::data::loader::{epoch_order, load_sample, BackgroundLoader, LoaderConfig, Sample};
@@ -145,6 +143,17 @@ impl From<ModelError> for TrainError {
     fn from(e: ModelError) -> Self {
         TrainError::Model(e)
     }
+}
+
+/// Draws the log `log` ([`crate::viz::curves`]) into `out` (atomically); `pairs_per_epoch`
+/// places the steps of an unfinished epoch.
+pub fn write_curves(
+    log: &Path,
+    out: &Path,
+    pairs_per_epoch: Option<usize>,
+) -> Result<(), TrainError> {
+    let text = std::fs::read_to_string(log).map_err(io(log))?;
+    crate::viz::write_png(out, &crate::viz::curves::render(&text, pairs_per_epoch)).map_err(io(out))
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -542,7 +551,7 @@ pub fn train(opts: &TrainOptions) -> Result<TrainSummary, TrainError> {
         let pairs = opts
             .max_pairs
             .map_or(train_set.len(), |n| n.min(train_set.len()));
-        curves::write(&log, &opts.out.join("curves.png"), Some(pairs))?;
+        write_curves(&log, &opts.out.join("curves.png"), Some(pairs))?;
         eprintln!(
             "resuming epoch {} after {} pairs ({} steps) from {}",
             state.epoch + 1,
@@ -816,7 +825,7 @@ fn train_from(
         line["skipped"] = serde_json::json!(state.skipped);
         line["lr"] = serde_json::json!(adam.lr);
         log_line(&log, line)?;
-        curves::write(&log, &opts.out.join("curves.png"), Some(order.len()))?;
+        write_curves(&log, &opts.out.join("curves.png"), Some(order.len()))?;
         state.epoch += 1;
         state.position = 0;
         checkpoint(&ckpt_dir, &log, &model, &adam, &mut state)?;

@@ -1,6 +1,6 @@
 //! Raster primitives on an 8-bit RGB image: lines, discs, square splats, a depth colormap and
 //! text in a built-in 5×7 bitmap font (upper case, digits, a little punctuation: no font file or
-//! dependency), shared by the registration picture and `curves.png`.
+//! dependency), shared by the registration picture and `curves.png`; `alpha` 1 paints exactly.
 //!
 //! Coordinates are pixels (row, col) as floats, pixel centres at integers (docs/conventions.md);
 //! a shape is rounded to whole pixels and clipped to the image, so anything may be drawn partly or
@@ -16,6 +16,20 @@ pub fn blend(img: &mut RgbImage, row: i64, col: i64, colour: Rgb<u8>, alpha: f32
     let p = img.get_pixel_mut(col as u32, row as u32);
     for (old, new) in p.0.iter_mut().zip(colour.0) {
         *old = (*old as f32 * (1.0 - alpha) + new as f32 * alpha).round() as u8;
+    }
+}
+
+/// Paints row `row` over the columns `cols` (clipped to the image).
+pub fn hline(img: &mut RgbImage, row: i64, cols: std::ops::RangeInclusive<i64>, colour: Rgb<u8>) {
+    for col in cols {
+        blend(img, row, col, colour, 1.0);
+    }
+}
+
+/// Paints column `col` over the rows `rows` (clipped to the image).
+pub fn vline(img: &mut RgbImage, col: i64, rows: std::ops::RangeInclusive<i64>, colour: Rgb<u8>) {
+    for row in rows {
+        blend(img, row, col, colour, 1.0);
     }
 }
 

@@ -20,6 +20,7 @@
 //! Coordinates are pixels (row, col), centres at integers (docs/conventions.md); the poses map the
 //! fragment frame into the camera (`cloud_to_image`).
 
+pub mod curves;
 pub mod draw;
 
 use crate::geometry::{Intrinsics, Rigid};

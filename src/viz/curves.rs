@@ -13,10 +13,8 @@
 //! that is null or absent, is left out rather than an error. Text uses the built-in 5×7 bitmap font
 //! of [`crate::viz::draw::text`] drawn at twice its size. Image rows grow downwards; the plot rectangles are public for tests.
 
-use super::TrainError;
-use crate::viz::draw::{self, walk_line};
+use super::draw::{self, walk_line};
 use image::{Rgb, RgbImage};
-use std::path::Path;
 
 pub const WIDTH: u32 = 960;
 pub const HEIGHT: u32 = 720;
@@ -75,21 +73,6 @@ const INK: Rgb<u8> = Rgb([40, 40, 40]);
 const SCALE: i32 = 2;
 const ADVANCE: i32 = draw::GLYPH_ADVANCE as i32 * SCALE;
 const TEXT_HEIGHT: i32 = draw::GLYPH_HEIGHT as i32 * SCALE;
-
-/// Draws `log` (the text of a `log.jsonl`) and writes it to `out` atomically.
-/// `pairs_per_epoch` places the steps of an epoch that has no epoch line yet (see [`render`]).
-pub fn write(log: &Path, out: &Path, pairs_per_epoch: Option<usize>) -> Result<(), TrainError> {
-    let text = std::fs::read_to_string(log).map_err(super::io(log))?;
-    let picture = render(&text, pairs_per_epoch);
-    let mut bytes = std::io::Cursor::new(Vec::new());
-    picture
-        .write_to(&mut bytes, image::ImageFormat::Png)
-        .map_err(|e| TrainError::Io {
-            path: out.to_path_buf(),
-            source: std::io::Error::other(e),
-        })?;
-    crate::geometry::write_atomic(out, bytes.get_ref()).map_err(super::io(out))
-}
 
 /// One trained step: x and its (total, coarse, fine) losses.
 struct Step {
@@ -485,9 +468,7 @@ fn segment(img: &mut RgbImage, a: (i32, i32), b: (i32, i32), colour: Rgb<u8>, cl
 }
 
 fn put(img: &mut RgbImage, col: i32, row: i32, colour: Rgb<u8>) {
-    if col >= 0 && row >= 0 && (col as u32) < img.width() && (row as u32) < img.height() {
-        img.put_pixel(col as u32, row as u32, colour);
-    }
+    draw::blend(img, row as i64, col as i64, colour, 1.0);
 }
 
 fn put_in(img: &mut RgbImage, col: i32, row: i32, colour: Rgb<u8>, clip: Rect) {
@@ -501,15 +482,11 @@ fn put_in(img: &mut RgbImage, col: i32, row: i32, colour: Rgb<u8>, clip: Rect) {
 }
 
 fn hline(img: &mut RgbImage, from: i32, to: i32, row: i32, colour: Rgb<u8>) {
-    for col in from..=to {
-        put(img, col, row, colour);
-    }
+    draw::hline(img, row as i64, from as i64..=to as i64, colour);
 }
 
 fn vline(img: &mut RgbImage, col: i32, from: i32, to: i32, colour: Rgb<u8>) {
-    for row in from..=to {
-        put(img, col, row, colour);
-    }
+    draw::vline(img, col as i64, from as i64..=to as i64, colour);
 }
 
 /// `text` with its top-left corner at (col, row), in the shared bitmap font at [`SCALE`].

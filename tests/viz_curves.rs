@@ -1,8 +1,9 @@
-//! `curves.png` (src/train/curves.rs): synthetic logs drawn where the axes say they must be, and
+//! `curves.png` (src/viz/curves.rs, written by `matr::train::write_curves`): synthetic logs drawn where the axes say they must be, and
 //! logs without steps, without epoch lines or with garbage drawn without a panic.
 
 use image::{Rgb, RgbImage};
-use matr::train::curves::{
+use matr::train::write_curves;
+use matr::viz::curves::{
     self, Rect, COARSE, HEIGHT, LOSS_PLOT, METRICS, METRIC_PLOT, TOTAL, WIDTH,
 };
 use std::collections::BTreeSet;
@@ -112,7 +113,7 @@ fn write_leaves_only_the_png() {
     let log = dir.join("log.jsonl");
     std::fs::write(&log, constant_log()).unwrap();
     let out = dir.join("curves.png");
-    curves::write(&log, &out, None).unwrap();
+    write_curves(&log, &out, None).unwrap();
     let img = image::open(&out).unwrap().to_rgb8();
     assert!(img == curves::render(&constant_log(), None));
     let mut names: Vec<_> = std::fs::read_dir(&dir)
@@ -121,7 +122,7 @@ fn write_leaves_only_the_png() {
         .collect();
     names.sort();
     assert_eq!(names, ["curves.png", "log.jsonl"]);
-    let missing = curves::write(&dir.join("absent.jsonl"), &out, None).unwrap_err();
+    let missing = write_curves(&dir.join("absent.jsonl"), &out, None).unwrap_err();
     assert!(missing.to_string().contains("absent.jsonl"), "{missing}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
