@@ -19,9 +19,9 @@
 //! Run: `cargo bench --bench model` (needs the shared data; the PyTorch side when .venv exists);
 //! `MATR_BENCH_ONLY=image` (or `point`, `model`) measures those rows only.
 
-use matr::data::loader::ground_truth_correspondences;
 use matr::data::prepare::fuse_fragment;
 use matr::data::sequence::find_seven_scenes_sequences;
+use matr::geometry::ground_truth_correspondences;
 use matr::geometry::{DepthImage, Intrinsics};
 use matr::model::input::prepare;
 use matr::model::network::{forward_eval, forward_train, FineMap, ModuleTimes, PairInput};

@@ -6,7 +6,7 @@ mod data_support;
 
 use data_support::*;
 use matr::data::loader::{load_sample, LoaderConfig, PreparedDataset};
-use matr::model::input::Prepared;
+use matr::eval::prepare_sample;
 use matr::model::preset::Preset;
 use nalgebra::{Matrix4, Rotation3, Unit, UnitQuaternion, Vector3};
 use serde_json::Value;
@@ -142,7 +142,7 @@ fn a_three_by_two_capture_prepares_and_loads_with_scaled_intrinsics() {
     for index in 0..dataset.records.len() {
         let sample = load_sample(&dataset, index, &LoaderConfig::evaluation(None), 0).unwrap();
         assert_eq!((sample.width, sample.height), (96, 64));
-        let input = Prepared::from_sample(&preset, &sample, &limits).unwrap();
+        let input = prepare_sample(&preset, &sample, &limits).unwrap();
         let (sx, sy) = (64.0 / 96.0, 48.0 / 64.0);
         let scaled = [
             k[0] * sx,

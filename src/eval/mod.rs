@@ -19,10 +19,11 @@ pub mod register;
 pub mod verdict;
 
 use crate::data::loader::Sample;
-use crate::geometry::{Intrinsics, Rigid};
-use crate::model::input::{original_pixel, Prepared};
+use crate::geometry::{DepthImage, Intrinsics, Rigid};
+use crate::model::input::{original_pixel, prepare_grey, Prepared};
 use crate::model::matching::CoarsePair;
 use crate::model::network::{forward_eval, Correspondence, FineMap};
+use crate::model::preset::Preset;
 use crate::model::{Model, ModelError};
 use crate::pnp::{solve_pnp_ransac, PnpError, PnpOutcome, RansacParams};
 use autodiff::Tape;
@@ -110,6 +111,31 @@ fn pnp_in_given_frame(
     Ok((pixels, outcome, features))
 }
 
+/// A loaded sample (grey mean-removed image, depth, intrinsics, capped and possibly augmented
+/// points) prepared for `preset` with the pyramid at `limits`: the loader's output as the
+/// network takes it (training and evaluation both start here).
+pub fn prepare_sample(
+    preset: &Preset,
+    sample: &Sample,
+    limits: &[usize],
+) -> Result<Prepared, ModelError> {
+    let depth = DepthImage::new(
+        sample.width,
+        sample.height,
+        sample.depth.iter().map(|&v| v as u16).collect(),
+    )
+    .map_err(|e| ModelError::Input(e.to_string()))?;
+    prepare_grey(
+        preset,
+        sample.image.clone(),
+        (sample.width as u32, sample.height as u32),
+        Some(&depth),
+        &sample.intrinsics,
+        &sample.points,
+        limits,
+    )
+}
+
 /// Evaluates a sample loaded without augmentation (`LoaderConfig::evaluation`): its points are
 /// in the fragment frame and `sample.transform` is the ground truth.
 pub fn evaluate_sample(
@@ -117,7 +143,7 @@ pub fn evaluate_sample(
     sample: &Sample,
     pnp: &RansacParams,
 ) -> Result<PairEvaluation, EvalError> {
-    let prepared = Prepared::from_sample(&model.preset, sample, model.limits())?;
+    let prepared = prepare_sample(&model.preset, sample, model.limits())?;
     evaluate_prepared(model, &prepared, &sample.intrinsics, &sample.transform, pnp)
 }
 

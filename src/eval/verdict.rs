@@ -12,14 +12,14 @@
 //! Conventions: pixels (row, col) in the image as given (where PnP ran), metres in 3D; every
 //! feature is 0 without a pose; everything is deterministic (no sampling, sums in input order).
 
-use crate::geometry::Intrinsics;
+use crate::geometry::{covariance_eigenvalues, Intrinsics};
 use crate::model::input::Prepared;
 use crate::model::matching::CoarsePair;
 use crate::model::network::Correspondence;
 use crate::model::patches::ImagePatches;
 use crate::model::preset::Preset;
 use crate::pnp::{sq_error_in_front, PnpOutcome};
-use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
+use nalgebra::{DMatrix, DVector, Vector3};
 
 /// Number of features the logistic part reads.
 pub const NUM_FEATURES: usize = 7;
@@ -156,27 +156,6 @@ pub fn hull_area(pixels: &[[f64; 2]]) -> f64 {
         })
         .sum();
     twice.abs() / 2.0
-}
-
-/// Eigenvalues of the covariance of `points`, largest first (zeros for no point).
-pub fn covariance_eigenvalues(points: &[Vector3<f64>]) -> [f64; 3] {
-    if points.is_empty() {
-        return [0.0; 3];
-    }
-    let n = points.len() as f64;
-    let mean = points.iter().sum::<Vector3<f64>>() / n;
-    let cov = points
-        .iter()
-        .map(|p| (p - mean) * (p - mean).transpose())
-        .sum::<Matrix3<f64>>()
-        / n;
-    let mut e: Vec<f64> = cov
-        .symmetric_eigenvalues()
-        .iter()
-        .map(|v| v.max(0.0))
-        .collect();
-    e.sort_by(|a, b| b.total_cmp(a));
-    [e[0], e[1], e[2]]
 }
 
 /// √ of the second largest covariance eigenvalue: the points' extent across their main line.

@@ -9,6 +9,7 @@
 //!   (docs/method/06-patches.md §6.1) and projection (docs/method/06-patches.md §6.2).
 //! - [`depth`]: 16-bit millimetre depth PNGs ([`DepthImage`]).
 //! - [`cloud_io`]: PLY / `.npy` / ascii PCD readers ([`read_cloud`]), PLY and `.npy` writers.
+//! - [`correspondences`]: the ground-truth pixel–point pairs of a posed RGB-D pair (§6.6).
 //! - [`grid`]: voxel barycentres ([`grid_subsample`]) in a deterministic voxel order.
 //! - [`search`]: [`PointIndex`], exact nearest / kNN / radius search (ties by index) on kiddo.
 //! - [`pyramid`]: the KPFCNN pyramid (docs/method/03-point-backbone.md §3.1), neighbour-limit
@@ -16,6 +17,7 @@
 
 pub mod camera;
 pub mod cloud_io;
+pub mod correspondences;
 pub mod depth;
 pub mod grid;
 pub mod pyramid;
@@ -24,6 +26,7 @@ pub mod search;
 
 pub use camera::{BackProjection, CameraError, Intrinsics};
 pub use cloud_io::{read_cloud, CloudError};
+pub use correspondences::{ground_truth_correspondences, GtCorrespondences};
 pub use depth::{DepthError, DepthImage};
 pub use grid::{grid_subsample, GridError};
 pub use pyramid::{
@@ -35,6 +38,27 @@ pub use search::{Neighbor, NeighborTable, PointIndex, SearchError};
 
 use std::io::Write;
 use std::path::Path;
+
+/// Eigenvalues of the covariance of `points`, largest first (zeros for no point).
+pub fn covariance_eigenvalues(points: &[nalgebra::Vector3<f64>]) -> [f64; 3] {
+    if points.is_empty() {
+        return [0.0; 3];
+    }
+    let n = points.len() as f64;
+    let mean = points.iter().sum::<nalgebra::Vector3<f64>>() / n;
+    let cov = points
+        .iter()
+        .map(|p| (p - mean) * (p - mean).transpose())
+        .sum::<nalgebra::Matrix3<f64>>()
+        / n;
+    let mut e: Vec<f64> = cov
+        .symmetric_eigenvalues()
+        .iter()
+        .map(|v| v.max(0.0))
+        .collect();
+    e.sort_by(|a, b| b.total_cmp(a));
+    [e[0], e[1], e[2]]
+}
 
 /// Writes `bytes` to a sibling temporary file, then renames it onto `path`, so readers never see
 /// a half-written file.

@@ -9,8 +9,9 @@ use super::point_backbone::PointGraph;
 use super::preset::Preset;
 use super::ModelError;
 use crate::data::colour::{grayscale, remove_mean};
-use crate::data::loader::{ground_truth_correspondences, Sample};
-use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig, Rigid};
+use crate::geometry::{
+    build_pyramid, ground_truth_correspondences, DepthImage, Intrinsics, PyramidConfig, Rigid,
+};
 use crate::rng::SplitMix64;
 use image::imageops::{resize, FilterType};
 use image::{DynamicImage, ImageBuffer, Luma};
@@ -104,7 +105,7 @@ pub fn screen(
         .iter()
         .map(|p| nalgebra::Vector3::from(p.map(f64::from)))
         .collect();
-    let e = crate::eval::verdict::covariance_eigenvalues(&points);
+    let e = crate::geometry::covariance_eigenvalues(&points);
     let floor = MIN_CLOUD_SPREAD_M * MIN_CLOUD_SPREAD_M;
     if e[1] < floor {
         let shape = if e[0] < floor {
@@ -274,30 +275,6 @@ pub fn prepare_grey(
 }
 
 impl Prepared {
-    /// A loaded sample (grey mean-removed image, depth, intrinsics, capped and possibly
-    /// augmented points) prepared for `preset` with the pyramid at `limits`.
-    pub fn from_sample(
-        preset: &Preset,
-        sample: &Sample,
-        limits: &[usize],
-    ) -> Result<Prepared, ModelError> {
-        let depth = DepthImage::new(
-            sample.width,
-            sample.height,
-            sample.depth.iter().map(|&v| v as u16).collect(),
-        )
-        .map_err(|e| ModelError::Input(e.to_string()))?;
-        prepare_grey(
-            preset,
-            sample.image.clone(),
-            (sample.width as u32, sample.height as u32),
-            Some(&depth),
-            &sample.intrinsics,
-            &sample.points,
-            limits,
-        )
-    }
-
     /// The depth at the network's input size as a depth image (for ground truth at that size).
     pub fn depth_image(&self, preset: &Preset) -> Option<DepthImage> {
         let mm = self.depth_mm.as_ref()?;

@@ -199,7 +199,7 @@ fn network_input(
     limits: &[usize],
     rng: &mut SplitMix64,
 ) -> Result<(Prepared, Vec<(u32, u32)>), TrainError> {
-    let prepared = Prepared::from_sample(preset, sample, limits)?;
+    let prepared = crate::eval::prepare_sample(preset, sample, limits)?;
     let samples = prepared.fine_samples(preset, &sample.transform, rng)?;
     Ok((prepared, samples))
 }
