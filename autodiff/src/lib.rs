@@ -19,6 +19,7 @@ mod optim;
 mod params;
 pub mod pool;
 pub mod rng;
+pub mod simd;
 mod tape;
 mod tensor;
 

@@ -121,6 +121,9 @@ fn first_paragraph(rendered: &str) -> String {
 }
 
 pub fn run(cli: Cli) -> Result<Finished, CliError> {
+    // The engine reads MATR_SIMD on first use and would fall back to its baseline build on a
+    // value it does not know: refuse that here instead.
+    autodiff::simd::requested()?;
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new()
             .num_threads(n as usize)

@@ -86,25 +86,17 @@ pub fn influences(nb: &Neighborhood, kernel: &[f32], sigma: f32) -> Tensor {
     let mut h = autodiff::pool::overwritten(m * k * p);
     h.par_chunks_mut(k * p).enumerate().for_each(|(q, row)| {
         let table = &nb.table[q * k..(q + 1) * k];
-        query_influences(nb.queries[q], table, nb.supports, &blocks, sigma, row);
+        let query = nb.queries[q];
+        query_influences(query, table, nb.supports, &blocks, sigma, row);
     });
     Tensor::new(&[m, k, p], h).expect("M·K·P influences")
 }
 
-/// One query's `[K, P]` influences (the rows of [`influences`]). Compiled for AVX2 when the CPU
-/// has it: 8 lanes of square roots and divisions instead of the baseline's 4, each exact in
-/// both, so the same bits.
-fn query_influences(
-    query: [f32; 3],
-    table: &[u32],
-    supports: &[[f32; 3]],
-    blocks: &[[[f32; LANES]; 3]],
-    sigma: f32,
-    out: &mut [f32],
-) {
-    #[inline(always)]
-    fn body(
-        qp: [f32; 3],
+autodiff::simd_kernel! {
+    /// One query's `[K, P]` influences (the rows of [`influences`]); a `simd_kernel!` (8 lanes of
+    /// square roots and divisions, each exact, instead of 4).
+    fn query_influences(
+        query: [f32; 3],
         table: &[u32],
         supports: &[[f32; 3]],
         blocks: &[[[f32; LANES]; 3]],
@@ -117,7 +109,7 @@ fn query_influences(
                 hs.fill(0.0);
                 continue;
             };
-            let d = [s[0] - qp[0], s[1] - qp[1], s[2] - qp[2]];
+            let d = [s[0] - query[0], s[1] - query[1], s[2] - query[2]];
             for ([kx, ky, kz], out) in blocks.iter().zip(hs.chunks_mut(LANES)) {
                 let mut lane = [0f32; LANES];
                 for i in 0..LANES {
@@ -129,25 +121,6 @@ fn query_influences(
             }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(
-            qp: [f32; 3],
-            table: &[u32],
-            supports: &[[f32; 3]],
-            blocks: &[[[f32; LANES]; 3]],
-            sigma: f32,
-            out: &mut [f32],
-        ) {
-            body(qp, table, supports, blocks, sigma, out)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(query, table, supports, blocks, sigma, out) };
-        }
-    }
-    body(query, table, supports, blocks, sigma, out)
 }
 
 /// `[M, 1]` of 1 / max(1, number of neighbours whose feature row sums to > 0) (§3.3).
@@ -328,6 +301,29 @@ impl KpResidualBlock {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The influence `simd_kernel!` (the AVX2 + FMA build when the CPU has it) gives its
+    /// baseline build's bits.
+    #[test]
+    fn influences_give_the_baseline_bits() {
+        let mut rng = autodiff::rng::SplitMix64::new(4);
+        let mut point = || [0; 3].map(|_| rng.uniform(-1.0, 1.0));
+        let supports: Vec<[f32; 3]> = (0..40).map(|_| point()).collect();
+        let query = point();
+        let mut blocks = vec![[[f32::INFINITY; LANES]; 3]; 2];
+        for (i, [x, y, z]) in (0..2 * LANES - 1).map(|_| point()).enumerate() {
+            let b = &mut blocks[i / LANES];
+            (b[0][i % LANES], b[1][i % LANES], b[2][i % LANES]) = (x, y, z);
+        }
+        // Entries up to 40 inclusive: 40 is the sentinel.
+        let table: Vec<u32> = (0..41).rev().step_by(3).collect();
+        let p = 2 * LANES - 1;
+        let (mut got, mut want) = (vec![0.0; table.len() * p], vec![0.0; table.len() * p]);
+        query_influences(query, &table, &supports, &blocks, 0.7, &mut got);
+        query_influences::baseline(query, &table, &supports, &blocks, 0.7, &mut want);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&got), bits(&want));
+    }
 
     #[test]
     fn influences_match_the_formula_and_sentinels_are_zero() {

@@ -204,14 +204,11 @@ pub(crate) fn gather_max(x: &Tensor, table: &[u32], k: usize) -> Result<(Tensor,
     Ok((Tensor::from_parts(vec![m, c], out), arg))
 }
 
-/// One output row of `gather_max`: the channel-wise maximum over the `neighbours`' rows of x
-/// (`zeros` for a sentinel) and the winning row of each channel. Compiled for AVX2 when the
-/// CPU has it: the selects are compute-bound, and 8 lanes instead of the baseline's 4 took a
-/// level-1 max pooling (4774 queries, K 42, 64 channels) from 11–13 to 6 ms. The same
-/// operations either way, so the same bits.
-fn max_row(o: &mut [f32], a: &mut [u32], neighbours: &[u32], x: &[f32], zeros: &[f32]) {
-    #[inline(always)]
-    fn rows(o: &mut [f32], a: &mut [u32], neighbours: &[u32], x: &[f32], zeros: &[f32]) {
+crate::simd_kernel! {
+    /// One output row of `gather_max`: the channel-wise maximum over the `neighbours`' rows of x
+    /// (`zeros` for a sentinel) and the winning row of each channel; a `simd_kernel!` (the selects
+    /// are compute-bound).
+    fn max_row(o: &mut [f32], a: &mut [u32], neighbours: &[u32], x: &[f32], zeros: &[f32]) {
         let c = o.len();
         o.fill(f32::NEG_INFINITY);
         a.fill(SENTINEL_WON);
@@ -229,18 +226,6 @@ fn max_row(o: &mut [f32], a: &mut [u32], neighbours: &[u32], x: &[f32], zeros: &
             }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn rows_avx2(o: &mut [f32], a: &mut [u32], nb: &[u32], x: &[f32], z: &[f32]) {
-            rows(o, a, nb, x, z)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { rows_avx2(o, a, neighbours, x, zeros) };
-        }
-    }
-    rows(o, a, neighbours, x, zeros)
 }
 
 /// Adjoint of `gather_max`: each output gradient goes to its winning row (sequential: one
@@ -321,14 +306,8 @@ pub(crate) fn neighbor_sum(
         let queries = |(t, o): (usize, &mut [f32])| {
             let first = t * QUERIES_PER_TASK;
             let q = first..first + o.len() / c;
-            interpolation_sums(
-                o,
-                &table[q.start * k..q.end * k],
-                &wd[q.start * k..q.end * k],
-                xd,
-                c,
-                k,
-            );
+            let (t, w) = (&table[q.start * k..q.end * k], &wd[q.start * k..q.end * k]);
+            interpolation_sums(o, t, w, xd, c, k);
         };
         if c > 0 {
             out.par_chunks_mut(QUERIES_PER_TASK * c)
@@ -361,19 +340,17 @@ pub(crate) fn neighbor_sum(
     Ok(Tensor::from_parts(vec![m, p, c], out))
 }
 
-/// The interpolation's forward for consecutive queries: `out` row q = Σ_k w[q, k] · x[table[q,
-/// k]] over the query's K entries in table order (sentinels skipped). Compiled for AVX2 when
-/// the CPU has it (8 lanes instead of the baseline's 4; the same multiplies and adds, no
-/// fused ones, so the same bits).
-fn interpolation_sums(
-    out: &mut [f32],
-    table: &[u32],
-    weights: &[f32],
-    x: &[f32],
-    c: usize,
-    k: usize,
-) {
-    fn sums(out: &mut [f32], table: &[u32], weights: &[f32], x: &[f32], c: usize, k: usize) {
+crate::simd_kernel! {
+    /// The interpolation's forward for consecutive queries: `out` row q = Σ_k w[q, k] · x[table[q,
+    /// k]] over the query's K entries in table order (sentinels skipped); a `simd_kernel!`.
+    fn interpolation_sums(
+        out: &mut [f32],
+        table: &[u32],
+        weights: &[f32],
+        x: &[f32],
+        c: usize,
+        k: usize,
+    ) {
         if k == 0 {
             return out.fill(0.0);
         }
@@ -390,39 +367,19 @@ fn interpolation_sums(
             }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn sums_avx2(
-            out: &mut [f32],
-            table: &[u32],
-            weights: &[f32],
-            x: &[f32],
-            c: usize,
-            k: usize,
-        ) {
-            sums(out, table, weights, x, c, k)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { sums_avx2(out, table, weights, x, c, k) };
-        }
-    }
-    sums(out, table, weights, x, c, k)
 }
 
-/// The interpolation's adjoint for consecutive queries: w[q, k] · g[q] added into row
-/// table[q, k] of `dx`, query by query in table order (sentinels skipped); AVX2 as
-/// [`interpolation_sums`].
-fn interpolation_scatter(
-    dx: &mut [f32],
-    table: &[u32],
-    weights: &[f32],
-    g: &[f32],
-    c: usize,
-    k: usize,
-) {
-    fn scatter(dx: &mut [f32], table: &[u32], weights: &[f32], g: &[f32], c: usize, k: usize) {
+crate::simd_kernel! {
+    /// The interpolation's adjoint for consecutive queries: w[q, k] · g[q] added into row
+    /// table[q, k] of `dx`, query by query in table order (sentinels skipped); a `simd_kernel!`.
+    fn interpolation_scatter(
+        dx: &mut [f32],
+        table: &[u32],
+        weights: &[f32],
+        g: &[f32],
+        c: usize,
+        k: usize,
+    ) {
         if k == 0 {
             return;
         }
@@ -438,25 +395,6 @@ fn interpolation_scatter(
             }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn scatter_avx2(
-            dx: &mut [f32],
-            table: &[u32],
-            weights: &[f32],
-            g: &[f32],
-            c: usize,
-            k: usize,
-        ) {
-            scatter(dx, table, weights, g, c, k)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { scatter_avx2(dx, table, weights, g, c, k) };
-        }
-    }
-    scatter(dx, table, weights, g, c, k)
 }
 
 /// Queries per rayon task of the neighbour sums (one scratch of K rows per task).
@@ -515,14 +453,8 @@ pub(crate) fn neighbor_sum_backward(
         if p == 1 {
             // One weight per neighbour: w · g[q] straight into each source row.
             let (q, gq) = (&queries, &gd[queries.start * c..queries.end * c]);
-            interpolation_scatter(
-                &mut dx,
-                &table[q.start * k..q.end * k],
-                &wd[q.start * k..q.end * k],
-                gq,
-                c,
-                k,
-            );
+            let (t, w) = (&table[q.start * k..q.end * k], &wd[q.start * k..q.end * k]);
+            interpolation_scatter(&mut dx, t, w, gq, c, k);
             return dx;
         }
         let mut rows = vec![0.0f32; k * c];
@@ -567,6 +499,37 @@ pub(crate) fn neighbor_sum_backward(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The `simd_kernel!`s (the AVX2 + FMA build when the CPU has it) give their baseline
+    /// build's bits: the max pooling row and the interpolation's sums and scatter.
+    #[test]
+    fn kernels_give_the_baseline_bits() {
+        let mut rng = crate::rng::SplitMix64::new(5);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for (n, m, k, c) in [(9, 4, 3, 1), (50, 20, 7, 13), (200, 64, 42, 64)] {
+            let x = rng.uniform_vec(n * c, -2.0, 2.0);
+            // Entries up to n inclusive: n is the sentinel.
+            let table: Vec<u32> = (0..m * k)
+                .map(|_| (rng.next_u64() % (n as u64 + 1)) as u32)
+                .collect();
+            let w = rng.uniform_vec(m * k, 0.0, 1.0);
+            let zeros = vec![0.0f32; c];
+            let nb = &table[..k];
+            let (mut o1, mut a1, mut o2, mut a2) = (vec![0.0; c], vec![0; c], vec![0.0; c], vec![0; c]);
+            max_row(&mut o1, &mut a1, nb, &x, &zeros);
+            max_row::baseline(&mut o2, &mut a2, nb, &x, &zeros);
+            assert_eq!((bits(&o1), a1), (bits(&o2), a2), "max row, C {c}");
+            let (mut got, mut want) = (vec![0.0; m * c], vec![0.0; m * c]);
+            interpolation_sums(&mut got, &table, &w, &x, c, k);
+            interpolation_sums::baseline(&mut want, &table, &w, &x, c, k);
+            assert_eq!(bits(&got), bits(&want), "interpolation sums, C {c}");
+            let g = rng.uniform_vec(m * c, -1.0, 1.0);
+            let (mut got, mut want) = (vec![0.0; n * c], vec![0.0; n * c]);
+            interpolation_scatter(&mut got, &table, &w, &g, c, k);
+            interpolation_scatter::baseline(&mut want, &table, &w, &g, c, k);
+            assert_eq!(bits(&got), bits(&want), "interpolation scatter, C {c}");
+        }
+    }
 
     #[test]
     fn gather_rows_with_sentinel() {

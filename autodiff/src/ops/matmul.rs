@@ -95,29 +95,10 @@ fn split_for(dst: &MatMut<'_, f32>, a: &MatRef<'_, f32>, b: &MatRef<'_, f32>) ->
     }
 }
 
-/// faer's AVX-512 kernels return with the upper halves of the vector registers dirty, and until
-/// a `vzeroupper` every later legacy-SSE instruction on that core (the engine's compiled f32 code,
-/// libm's `expf`) pays a state-transition penalty (measured in docs/performance.md, "The
-/// network"). Every faer product here is followed by this.
-#[inline]
-pub(crate) fn clear_upper_state() {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx")]
-        unsafe fn zero_upper() {
-            std::arch::x86_64::_mm256_zeroupper()
-        }
-        if std::arch::is_x86_feature_detected!("avx") {
-            // SAFETY: the CPU has AVX (checked just above).
-            unsafe { zero_upper() }
-        }
-    }
-}
-
 /// A sequential faer product `dst (+)= a · b`, leaving the vector state clean.
 pub(crate) fn faer_seq(dst: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
     faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, Par::Seq);
-    clear_upper_state();
+    crate::simd::clear_upper_state();
 }
 
 /// `dst (+)= a · b` with an explicit parallelism: sequential faer, or one of the [`Split`]s
@@ -141,7 +122,7 @@ pub fn gemm_with(
     match split_for(&dst, &a, &b) {
         Split::FaerParallel => {
             faer::linalg::matmul::matmul(dst, beta, a, b, 1.0f32, par);
-            rayon::broadcast(|_| clear_upper_state());
+            rayon::broadcast(|_| crate::simd::clear_upper_state());
         }
         Split::Bands => bands(dst, beta, a, b),
         Split::TransposedBands => transposed_bands(dst, beta, a, b),

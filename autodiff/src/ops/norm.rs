@@ -36,31 +36,16 @@ fn check_affine(
     Ok(())
 }
 
-/// Mean and rstd of `v`, both sums in f64 over 8 interleaved partial sums: one running sum is a
-/// chain of dependent adds, which made the statistics of a large GroupNorm latency-bound.
-/// Compiled for AVX2 when the CPU has it (4 f64 lanes instead of 2, the same operations in the
-/// same order, so the same bits): GroupNorm + LeakyReLU forward on [1, 32, 120, 160] 0.20 ->
-/// 0.14 ms. (The backward's f64 sums gained nothing from the same treatment.)
-fn stats(v: &[f32], eps: f32) -> (f32, f32) {
-    #[inline(always)]
-    fn body(v: &[f32], eps: f32) -> (f32, f32) {
+crate::simd_kernel! {
+    /// Mean and rstd of `v`, both sums in f64 over 8 interleaved partial sums: one running sum is a
+    /// chain of dependent adds, which made the statistics of a large GroupNorm latency-bound. A
+    /// `simd_kernel!` (4 f64 lanes instead of 2).
+    fn stats(v: &[f32], eps: f32) -> (f32, f32) {
         let n = v.len().max(1) as f64;
         let mean = lane_sum_with::<f64, 8>(v, |x| x as f64) / n;
         let var = lane_sum_with::<f64, 8>(v, |x| (x as f64 - mean).powi(2)) / n;
         (mean as f32, (1.0 / (var + eps as f64).sqrt()) as f32)
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(v: &[f32], eps: f32) -> (f32, f32) {
-            body(v, eps)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(v, eps) };
-        }
-    }
-    body(v, eps)
 }
 
 /// The two sums Σ f(a[i], b[i]) in f64, in the order of [`stats`]' sums.
@@ -475,14 +460,8 @@ pub(crate) fn group_norm_backward(
                 let mut acc = vec![0.0f64; 2 * c];
                 let span = first * c..(first + n) * c;
                 let leaky = leaky.map(|(y, a)| (&y[span.clone()], a));
-                point_grad_sums(
-                    &xd[span.clone()],
-                    &gd[span],
-                    leaky,
-                    &mean_c,
-                    &rstd_c,
-                    &mut acc,
-                );
+                let (xs, gs) = (&xd[span.clone()], &gd[span]);
+                point_grad_sums(xs, gs, leaky, &mean_c, &rstd_c, &mut acc);
                 acc
             });
             dw.copy_from_slice(&sums[..c]);
@@ -503,7 +482,8 @@ pub(crate) fn group_norm_backward(
             per_rows(&mut dx, c, |first, d| {
                 let span = first * c..first * c + d.len();
                 let leaky = leaky.map(|(y, a)| (&y[span.clone()], a));
-                point_grad_dx(&xd[span.clone()], &gd[span], leaky, per_channel, d);
+                let (xs, gs) = (&xd[span.clone()], &gd[span]);
+                point_grad_dx(xs, gs, leaky, per_channel, d);
             });
         }
     }
@@ -511,73 +491,43 @@ pub(crate) fn group_norm_backward(
     [Tensor::from_parts(x.shape().to_vec(), dx), f(dw), f(db)]
 }
 
-/// Point-layout GroupNorm backward, Σ over rows of g·x̂ and of g per channel into
-/// `acc = [dw | db]` (rows of `c` = `mean_c.len()` values). Compiled for AVX2 when the CPU has
-/// it: the f64 sums are compute-bound, and 4 f64 lanes instead of the baseline's 2 (with
-/// [`point_grad_dx`]) took a backward of GroupNorm + LeakyReLU on [4774, 128] from 3.7 to 2.5 ms
-/// and on [10 000, 64] from 3.8 to 2.7. The same operations in the same order either way, so
-/// the same bits.
-fn point_grad_sums(
-    x: &[f32],
-    g: &[f32],
-    leaky: Option<(&[f32], f32)>,
-    mean_c: &[f32],
-    rstd_c: &[f32],
-    acc: &mut [f64],
-) {
-    #[inline(always)]
-    fn body<const LEAKY: bool>(
+crate::simd_kernel! {
+    /// Point-layout GroupNorm backward, Σ over rows of g·x̂ and of g per channel into
+    /// `acc = [dw | db]` (rows of `c` = `mean_c.len()` values); a `simd_kernel!` (the f64 sums are
+    /// compute-bound: 4 f64 lanes instead of 2).
+    fn point_grad_sums(
         x: &[f32],
         g: &[f32],
-        (y, slope): (&[f32], f32),
+        leaky: Option<(&[f32], f32)>,
         mean_c: &[f32],
         rstd_c: &[f32],
         acc: &mut [f64],
     ) {
-        let c = mean_c.len();
-        let (dws, dbs) = acc.split_at_mut(c);
-        let rows = x.chunks_exact(c).zip(g.chunks_exact(c));
-        for ((xs, gs), ys) in rows.zip(y.chunks_exact(c)) {
-            for ch in 0..c {
-                let g = upstream::<LEAKY>(gs[ch], ys[ch], slope);
-                dws[ch] += (g * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
-                dbs[ch] += g as f64;
-            }
-        }
-    }
-    // Without the activation y is not read: g stands in for it.
-    let (is_leaky, ys) = match leaky {
-        Some(ys) => (true, ys),
-        None => (false, (g, 0.0)),
-    };
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2<const LEAKY: bool>(
+        #[inline(always)]
+        fn sums<const LEAKY: bool>(
             x: &[f32],
             g: &[f32],
-            ys: (&[f32], f32),
-            m: &[f32],
-            r: &[f32],
+            (y, slope): (&[f32], f32),
+            mean_c: &[f32],
+            rstd_c: &[f32],
             acc: &mut [f64],
         ) {
-            body::<LEAKY>(x, g, ys, m, r, acc)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe {
-                if is_leaky {
-                    body_avx2::<true>(x, g, ys, mean_c, rstd_c, acc)
-                } else {
-                    body_avx2::<false>(x, g, ys, mean_c, rstd_c, acc)
+            let c = mean_c.len();
+            let (dws, dbs) = acc.split_at_mut(c);
+            let rows = x.chunks_exact(c).zip(g.chunks_exact(c));
+            for ((xs, gs), ys) in rows.zip(y.chunks_exact(c)) {
+                for ch in 0..c {
+                    let g = upstream::<LEAKY>(gs[ch], ys[ch], slope);
+                    dws[ch] += (g * (xs[ch] - mean_c[ch]) * rstd_c[ch]) as f64;
+                    dbs[ch] += g as f64;
                 }
-            };
+            }
         }
-    }
-    if is_leaky {
-        body::<true>(x, g, ys, mean_c, rstd_c, acc)
-    } else {
-        body::<false>(x, g, ys, mean_c, rstd_c, acc)
+        // Without the activation y is not read: g stands in for it.
+        match leaky {
+            Some(ys) => sums::<true>(x, g, ys, mean_c, rstd_c, acc),
+            None => sums::<false>(x, g, (g, 0.0), mean_c, rstd_c, acc),
+        }
     }
 }
 
@@ -592,67 +542,41 @@ fn upstream<const LEAKY: bool>(g: f32, y: f32, slope: f32) -> f32 {
     }
 }
 
-/// Point-layout GroupNorm backward, dx = rstd·(g·w − mean(g·w) − x̂·mean(g·w·x̂)) per row, with
-/// `[mean, rstd, w, mean(g·w), mean(g·w·x̂)]` spread per channel; AVX2 as [`point_grad_sums`].
-fn point_grad_dx(
-    x: &[f32],
-    g: &[f32],
-    leaky: Option<(&[f32], f32)>,
-    per_channel: [&[f32]; 5],
-    dx: &mut [f32],
-) {
-    #[inline(always)]
-    fn body<const LEAKY: bool>(
+crate::simd_kernel! {
+    /// Point-layout GroupNorm backward, dx = rstd·(g·w − mean(g·w) − x̂·mean(g·w·x̂)) per row, with
+    /// `[mean, rstd, w, mean(g·w), mean(g·w·x̂)]` spread per channel; a `simd_kernel!`.
+    fn point_grad_dx(
         x: &[f32],
         g: &[f32],
-        (y, slope): (&[f32], f32),
-        [mean, rstd, w, mgh, mghx]: [&[f32]; 5],
+        leaky: Option<(&[f32], f32)>,
+        per_channel: [&[f32]; 5],
         dx: &mut [f32],
     ) {
-        let c = mean.len();
-        let rows = x
-            .chunks_exact(c)
-            .zip(g.chunks_exact(c))
-            .zip(y.chunks_exact(c));
-        for (((xs, gs), ys), dxs) in rows.zip(dx.chunks_exact_mut(c)) {
-            for ch in 0..c {
-                let g = upstream::<LEAKY>(gs[ch], ys[ch], slope);
-                let xh = (xs[ch] - mean[ch]) * rstd[ch];
-                dxs[ch] = rstd[ch] * (g * w[ch] - mgh[ch] - xh * mghx[ch]);
-            }
-        }
-    }
-    let (is_leaky, ys) = match leaky {
-        Some(ys) => (true, ys),
-        None => (false, (g, 0.0)),
-    };
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2<const LEAKY: bool>(
+        #[inline(always)]
+        fn rows<const LEAKY: bool>(
             x: &[f32],
             g: &[f32],
-            ys: (&[f32], f32),
-            pc: [&[f32]; 5],
+            (y, slope): (&[f32], f32),
+            [mean, rstd, w, mgh, mghx]: [&[f32]; 5],
             dx: &mut [f32],
         ) {
-            body::<LEAKY>(x, g, ys, pc, dx)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe {
-                if is_leaky {
-                    body_avx2::<true>(x, g, ys, per_channel, dx)
-                } else {
-                    body_avx2::<false>(x, g, ys, per_channel, dx)
+            let c = mean.len();
+            let rows = x
+                .chunks_exact(c)
+                .zip(g.chunks_exact(c))
+                .zip(y.chunks_exact(c));
+            for (((xs, gs), ys), dxs) in rows.zip(dx.chunks_exact_mut(c)) {
+                for ch in 0..c {
+                    let g = upstream::<LEAKY>(gs[ch], ys[ch], slope);
+                    let xh = (xs[ch] - mean[ch]) * rstd[ch];
+                    dxs[ch] = rstd[ch] * (g * w[ch] - mgh[ch] - xh * mghx[ch]);
                 }
-            };
+            }
         }
-    }
-    if is_leaky {
-        body::<true>(x, g, ys, per_channel, dx)
-    } else {
-        body::<false>(x, g, ys, per_channel, dx)
+        match leaky {
+            Some(ys) => rows::<true>(x, g, ys, per_channel, dx),
+            None => rows::<false>(x, g, (g, 0.0), per_channel, dx),
+        }
     }
 }
 
@@ -660,6 +584,40 @@ fn point_grad_dx(
 mod tests {
     use super::*;
     use crate::rng::SplitMix64;
+
+    /// The `simd_kernel!`s (the AVX2 + FMA build when the CPU has it) give their baseline
+    /// build's bits: the statistics and both point-layout backward passes, with and without
+    /// the fused LeakyReLU.
+    #[test]
+    fn kernels_give_the_baseline_bits() {
+        let mut rng = SplitMix64::new(8);
+        for (rows, c) in [(1, 1), (7, 5), (33, 64)] {
+            let x = rng.uniform_vec(rows * c, -2.0, 3.0);
+            let got = stats(&x, 1e-5);
+            let want = stats::baseline(&x, 1e-5);
+            assert_eq!(
+                (got.0.to_bits(), got.1.to_bits()),
+                (want.0.to_bits(), want.1.to_bits()),
+                "stats, {rows}×{c}"
+            );
+            let g = rng.uniform_vec(rows * c, -1.0, 1.0);
+            let y = rng.uniform_vec(rows * c, -1.0, 1.0);
+            let pc: Vec<Vec<f32>> = (0..5).map(|_| rng.uniform_vec(c, 0.5, 1.5)).collect();
+            let per_channel = [&pc[0][..], &pc[1], &pc[2], &pc[3], &pc[4]];
+            for leaky in [None, Some((&y[..], 0.1))] {
+                let (mut got, mut want) = (vec![0.0f64; 2 * c], vec![0.0f64; 2 * c]);
+                point_grad_sums(&x, &g, leaky, &pc[0], &pc[1], &mut got);
+                point_grad_sums::baseline(&x, &g, leaky, &pc[0], &pc[1], &mut want);
+                let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "grad sums, {rows}×{c}");
+                let (mut got, mut want) = (vec![0.0f32; rows * c], vec![0.0f32; rows * c]);
+                point_grad_dx(&x, &g, leaky, per_channel, &mut got);
+                point_grad_dx::baseline(&x, &g, leaky, per_channel, &mut want);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "grad dx, {rows}×{c}");
+            }
+        }
+    }
 
     /// Naive GroupNorm reference in f64 for an explicit list of element sets.
     fn naive(

@@ -168,7 +168,8 @@ pub(crate) fn logsumexp(x: &Tensor, axis: usize, keepdim: bool) -> Result<Tensor
     // rows), so that a single slice, the loss's [R, C] along axis 0, still uses every thread.
     let group = |(t, dst): (usize, &mut [f32])| {
         let (o, i0) = (t / inner.div_ceil(LANES), t % inner.div_ceil(LANES) * LANES);
-        lse_columns(&d[o * n * inner..(o + 1) * n * inner], inner, i0, dst);
+        let slice = &d[o * n * inner..(o + 1) * n * inner];
+        lse_columns(slice, inner, i0, dst);
     };
     // Lane groups never straddle two outer slices: each slice's groups are cut on their own.
     let groups = out
@@ -199,36 +200,21 @@ fn lse_finish(m: f32, s: f64) -> f32 {
     }
 }
 
-/// logsumexp of one contiguous row. Compiled for AVX2 when the CPU has it (8 lanes of
-/// `exp_nonpositive` instead of 4; the same operations, no fused ones, so the same bits).
-fn lse_row(row: &[f32]) -> f32 {
-    #[inline(always)]
-    fn body(row: &[f32]) -> f32 {
+crate::simd_kernel! {
+    /// logsumexp of one contiguous row; a `simd_kernel!` (the lane exponential is compute-bound).
+    fn lse_row(row: &[f32]) -> f32 {
         let m = lane_max(row);
         lse_finish(
             m,
             lane_sum_with::<f64, 8>(row, |v| exp_nonpositive(v - m) as f64),
         )
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(row: &[f32]) -> f32 {
-            body(row)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(row) };
-        }
-    }
-    body(row)
 }
 
-/// logsumexp down the rows of the `[n, inner]` slice `d` for the `dst.len()` ≤ LANES columns
-/// from `i0` on; AVX2 as [`lse_row`].
-fn lse_columns(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
-    #[inline(always)]
-    fn body(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
+crate::simd_kernel! {
+    /// logsumexp down the rows of the `[n, inner]` slice `d` for the `dst.len()` ≤ LANES columns
+    /// from `i0` on; a `simd_kernel!` as [`lse_row`].
+    fn lse_columns(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
         let (n, w) = (d.len() / inner, dst.len());
         let mut m = [f32::NEG_INFINITY; LANES];
         for k in 0..n {
@@ -246,18 +232,6 @@ fn lse_columns(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
             *o = lse_finish(m[j], s[j]);
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(d: &[f32], inner: usize, i0: usize, dst: &mut [f32]) {
-            body(d, inner, i0, dst)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(d, inner, i0, dst) };
-        }
-    }
-    body(d, inner, i0, dst)
 }
 
 /// d logsumexp: g · exp(x − lse), broadcast along `axis`, by contiguous rows ([`lse_grad_row`]).
@@ -275,7 +249,8 @@ pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usi
             let r = t * per + i;
             let o = if inner == 1 { r } else { r / n };
             let at = o * params..(o + 1) * params;
-            lse_grad_row(out, &d[r * row..(r + 1) * row], &l[at.clone()], &gd[at]);
+            let (x, l, g) = (&d[r * row..(r + 1) * row], &l[at.clone()], &gd[at]);
+            lse_grad_row(out, x, l, g);
         }
     };
     if row > 0 {
@@ -288,14 +263,11 @@ pub(crate) fn logsumexp_backward(x: &Tensor, lse: &Tensor, g: &Tensor, axis: usi
     Tensor::from_parts(x.shape().to_vec(), dx)
 }
 
-/// One row of [`logsumexp_backward`]: `out = g · e^(x − l)` (0 where l = −∞, an all −∞ slice),
-/// with `l`, `g` one value for the whole row or one per element. On the lane exponential
-/// ([`exp_nonpositive`]), compiled for AVX2 when the CPU has it. Against libm's `expf` in one
-/// index-computing loop over each slice (sequential when there was one slice), a [1008, 413]
-/// backward took 1.6 → 0.20 ms along columns and 1.0 → 0.18 ms along rows.
-fn lse_grad_row(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
-    #[inline(always)]
-    fn body(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
+crate::simd_kernel! {
+    /// One row of [`logsumexp_backward`]: `out = g · e^(x − l)` (0 where l = −∞, an all −∞ slice),
+    /// with `l`, `g` one value for the whole row or one per element; on the lane exponential
+    /// ([`exp_nonpositive`], not libm's `expf`), a `simd_kernel!`.
+    fn lse_grad_row(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
         let term = |x: f32, l: f32, g: f32| {
             let e = exp_nonpositive(x - l);
             if l == f32::NEG_INFINITY {
@@ -315,18 +287,6 @@ fn lse_grad_row(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
                 .for_each(|(o, (&x, (&l, &g)))| *o = term(x, l, g));
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(out: &mut [f32], x: &[f32], l: &[f32], g: &[f32]) {
-            body(out, x, l, g)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(out, x, l, g) };
-        }
-    }
-    body(out, x, l, g)
 }
 
 /// Accumulators of the lane reductions: independent chains the compiler keeps in vector
@@ -424,34 +384,16 @@ pub(crate) fn exp_nonpositive(x: f32) -> f32 {
     }
 }
 
-/// Softmax of each `n`-long row of `p`, in place: max, exponentials ([`exp_nonpositive`]) and
-/// sum in vector lanes, compiled for AVX2 when the CPU has it. Its exponentials are
-/// compute-bound (about 40 % of an attention forward at 768 tokens, single-threaded), and 8
-/// lanes instead of the baseline's 4 took a 768 × 768 × 4-head softmax from 4.0 to 2.7 ms. The
-/// same operations in the same order either way (no FMA contraction), so the same bits.
-pub(crate) fn softmax_rows(p: &mut [f32], n: usize) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn rows_avx2(p: &mut [f32], n: usize) {
-            softmax_rows_baseline(p, n)
+crate::simd_kernel! {
+    /// Softmax of each `n`-long row of `p`, in place: max, exponentials ([`exp_nonpositive`]) and
+    /// sum in vector lanes; a `simd_kernel!` (its exponentials are compute-bound).
+    pub(crate) fn softmax_rows(p: &mut [f32], n: usize) {
+        for row in p.chunks_exact_mut(n) {
+            let m = lane_max(row);
+            row.iter_mut().for_each(|x| *x = exp_nonpositive(*x - m));
+            let inv = 1.0 / lane_sum(row, |x| x);
+            row.iter_mut().for_each(|x| *x *= inv);
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { rows_avx2(p, n) };
-        }
-    }
-    softmax_rows_baseline(p, n)
-}
-
-/// [`softmax_rows`] as the baseline build compiles it.
-#[inline(always)]
-fn softmax_rows_baseline(p: &mut [f32], n: usize) {
-    for row in p.chunks_exact_mut(n) {
-        let m = lane_max(row);
-        row.iter_mut().for_each(|x| *x = exp_nonpositive(*x - m));
-        let inv = 1.0 / lane_sum(row, |x| x);
-        row.iter_mut().for_each(|x| *x *= inv);
     }
 }
 
@@ -648,16 +590,40 @@ pub(crate) fn l2_normalize_backward(
 mod tests {
     use super::*;
 
-    /// The AVX2 build of the row softmax gives the baseline build's bits.
+    /// The `simd_kernel!`s (the AVX2 + FMA build when the CPU has it) give their baseline
+    /// build's bits: softmax rows, logsumexp along rows and down columns, and its backward.
     #[test]
-    fn row_softmax_builds_agree_bit_for_bit() {
+    fn kernels_give_the_baseline_bits() {
         let mut rng = crate::rng::SplitMix64::new(21);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         for n in [1, 7, 16, 33, 768] {
             let x = Tensor::uniform(&[5, n], -30.0, 30.0, &mut rng);
             let (mut got, mut want) = (x.data().to_vec(), x.data().to_vec());
             softmax_rows(&mut got, n);
-            softmax_rows_baseline(&mut want, n);
-            assert_eq!(got, want, "n {n}");
+            softmax_rows::baseline(&mut want, n);
+            assert_eq!(bits(&got), bits(&want), "softmax rows, n {n}");
+            let row = x.data();
+            let (got, want) = (lse_row(row), lse_row::baseline(row));
+            assert_eq!(got.to_bits(), want.to_bits(), "logsumexp row, n {n}");
+            for inner in [1, 3, LANES] {
+                let d = &row[..row.len() / inner * inner];
+                let (mut got, mut want) = ([0.0f32; LANES], [0.0f32; LANES]);
+                lse_columns(d, inner, 0, &mut got[..inner]);
+                lse_columns::baseline(d, inner, 0, &mut want[..inner]);
+                assert_eq!(bits(&got), bits(&want), "logsumexp columns, n {n}");
+            }
+            let g = rng.uniform_vec(5 * n, -1.0, 1.0);
+            let l: Vec<f32> = (0..5 * n).map(|i| lse_row(&row[i / n * n..][..n])).collect();
+            let (x, l1, g1) = (&row[..n], &l[..1], &g[..1]);
+            let (mut got, mut want) = (vec![0.0; n], vec![0.0; n]);
+            lse_grad_row(&mut got, x, l1, g1);
+            lse_grad_row::baseline(&mut want, x, l1, g1);
+            assert_eq!(bits(&got), bits(&want), "logsumexp backward, one lse, n {n}");
+            let (x, l, g) = (&row[..], &l[..], &g[..]);
+            let (mut got, mut want) = (vec![0.0; 5 * n], vec![0.0; 5 * n]);
+            lse_grad_row(&mut got, x, l, g);
+            lse_grad_row::baseline(&mut want, x, l, g);
+            assert_eq!(bits(&got), bits(&want), "logsumexp backward, n {n}");
         }
     }
 

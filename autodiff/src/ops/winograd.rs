@@ -50,23 +50,25 @@ pub(super) fn filters(
     u
 }
 
-/// V = Bᵀ d B for every 4×4 tile of `block` (`[≥ 2·tile_rows + 2, width, c]` pixel-major; tile
-/// (ty, tx) starts at pixel (2ty, 2tx)) into `v` (`[16][tile_rows·tiles_x][c]`).
-pub(super) fn input_tiles(
-    block: &[f32],
-    width: usize,
-    c: usize,
-    (tile_rows, tiles_x): (usize, usize),
-    v: &mut [f32],
-) {
-    #[inline(always)]
-    fn body(block: &[f32], width: usize, c: usize, tiles: (usize, usize), v: &mut [f32]) {
-        let plane = tiles.0 * tiles.1 * c;
-        for ty in 0..tiles.0 {
-            for tx in 0..tiles.1 {
-                let t = ty * tiles.1 + tx;
-                let at =
-                    |r: usize, q: usize, ch: usize| ((2 * ty + r) * width + 2 * tx + q) * c + ch;
+crate::simd_kernel! {
+    /// V = Bᵀ d B for every 4×4 tile of `block` (`[≥ 2·tile_rows + 2, width, c]` pixel-major; tile
+    /// (ty, tx) starts at pixel (2ty, 2tx)) into `v` (`[16][tile_rows·tiles_x][c]`); a
+    /// `simd_kernel!`.
+    pub(super) fn input_tiles(
+        block: &[f32],
+        width: usize,
+        c: usize,
+        tiles: (usize, usize),
+        v: &mut [f32],
+    ) {
+        let (tile_rows, tiles_x) = tiles;
+        let plane = tile_rows * tiles_x * c;
+        for ty in 0..tile_rows {
+            for tx in 0..tiles_x {
+                let t = ty * tiles_x + tx;
+                let at = |r: usize, q: usize, ch: usize| {
+                    ((2 * ty + r) * width + 2 * tx + q) * c + ch
+                };
                 let mut ch = 0;
                 while ch + 8 <= c {
                     input_tile::<8>(block, &at, ch, v, plane, t * c + ch);
@@ -79,24 +81,6 @@ pub(super) fn input_tiles(
             }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(
-            block: &[f32],
-            width: usize,
-            c: usize,
-            t: (usize, usize),
-            v: &mut [f32],
-        ) {
-            body(block, width, c, t, v)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(block, width, c, (tile_rows, tiles_x), v) };
-        }
-    }
-    body(block, width, c, (tile_rows, tiles_x), v)
 }
 
 /// One tile's V for L channels from `ch` on: Bᵀ d B with Bᵀ = [1 0 −1 0; 0 1 1 0; 0 −1 1 0;
@@ -137,23 +121,24 @@ fn input_tile<const L: usize>(
     }
 }
 
-/// y = Aᵀ M A for every tile, Aᵀ = [1 1 1 0; 0 1 −1 −1], from `m` (`[16][tiles][o]`) into
-/// `out` (`[2·tile_rows, 2·tiles_x, o]` pixel-major).
-pub(super) fn output_tiles(
-    m: &[f32],
-    o: usize,
-    (tile_rows, tiles_x): (usize, usize),
-    out: &mut [f32],
-) {
-    #[inline(always)]
-    fn body(m: &[f32], o: usize, tiles: (usize, usize), out: &mut [f32]) {
-        let plane = tiles.0 * tiles.1 * o;
-        let width = 2 * tiles.1;
-        for ty in 0..tiles.0 {
-            for tx in 0..tiles.1 {
-                let t = ty * tiles.1 + tx;
-                let at =
-                    |i: usize, j: usize, ch: usize| ((2 * ty + i) * width + 2 * tx + j) * o + ch;
+crate::simd_kernel! {
+    /// y = Aᵀ M A for every tile, Aᵀ = [1 1 1 0; 0 1 −1 −1], from `m` (`[16][tiles][o]`) into
+    /// `out` (`[2·tile_rows, 2·tiles_x, o]` pixel-major); a `simd_kernel!`.
+    pub(super) fn output_tiles(
+        m: &[f32],
+        o: usize,
+        tiles: (usize, usize),
+        out: &mut [f32],
+    ) {
+        let (tile_rows, tiles_x) = tiles;
+        let plane = tile_rows * tiles_x * o;
+        let width = 2 * tiles_x;
+        for ty in 0..tile_rows {
+            for tx in 0..tiles_x {
+                let t = ty * tiles_x + tx;
+                let at = |i: usize, j: usize, ch: usize| {
+                    ((2 * ty + i) * width + 2 * tx + j) * o + ch
+                };
                 let mut ch = 0;
                 while ch + 8 <= o {
                     output_tile::<8>(m, plane, t * o + ch, &at, ch, out);
@@ -166,18 +151,6 @@ pub(super) fn output_tiles(
             }
         }
     }
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        unsafe fn body_avx2(m: &[f32], o: usize, t: (usize, usize), out: &mut [f32]) {
-            body(m, o, t, out)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2 (checked just above).
-            return unsafe { body_avx2(m, o, (tile_rows, tiles_x), out) };
-        }
-    }
-    body(m, o, (tile_rows, tiles_x), out)
 }
 
 /// One tile's 2×2 outputs for L channels from `ch` on.
@@ -225,7 +198,8 @@ fn sub<const L: usize>(a: [f32; L], b: [f32; L]) -> [f32; L] {
 mod tests {
     use super::*;
 
-    /// One output tile through the transforms equals the direct 3×3 correlation (f64 reference).
+    /// One output tile through the transforms equals the direct 3×3 correlation (f64 reference),
+    /// and both transforms as `simd_kernel!`s give their baseline build's bits.
     #[test]
     fn transforms_give_the_direct_convolution() {
         let mut rng = crate::rng::SplitMix64::new(11);
@@ -242,7 +216,11 @@ mod tests {
         let u = filters(o, c, tap);
         let t = tiles.0 * tiles.1;
         let mut v = vec![0.0; 16 * t * c];
-        input_tiles(&x, width, c, tiles, &mut v);
+        input_tiles::baseline(&x, width, c, tiles, &mut v);
+        let mut wide = vec![0.0; 16 * t * c];
+        input_tiles(&x, width, c, tiles, &mut wide);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&wide), bits(&v), "input transform");
         let mut m = vec![0.0; 16 * t * o];
         for xi in 0..16 {
             for tt in 0..t {
@@ -254,7 +232,10 @@ mod tests {
             }
         }
         let mut y = vec![0.0; 2 * tiles.0 * 2 * tiles.1 * o];
-        output_tiles(&m, o, tiles, &mut y);
+        output_tiles::baseline(&m, o, tiles, &mut y);
+        let mut wide = vec![0.0; y.len()];
+        output_tiles(&m, o, tiles, &mut wide);
+        assert_eq!(bits(&wide), bits(&y), "output transform");
         for oy in 0..2 * tiles.0 {
             for ox in 0..2 * tiles.1 {
                 for oc in 0..o {
