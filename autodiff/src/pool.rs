@@ -12,9 +12,8 @@ use std::sync::Mutex;
 pub const MIN_POOLED_LEN: usize = 1 << 16;
 /// Most bytes the pool holds by default; past it the oldest buffers are freed. Idle pooled
 /// buffers count in the resident memory, so a process that cares more about peak memory than
-/// about page faults lowers the cap with [`set_max_bytes`] (the KPFCNN encoder's forward +
-/// backward with `retain_only` checkpoints peaks at 578 MB with this cap, 563 MB with 256 MiB:
-/// `benches/kpconv.rs`).
+/// about page faults lowers the cap with [`set_max_bytes`] (what that saves:
+/// docs/performance.md, `pool.rs`).
 pub const MAX_POOLED_BYTES: usize = 2 << 30;
 
 struct Pool {

@@ -7,10 +7,10 @@
 //! Why one op: composed from split, batched products, softmax and merge, the [H, nq, nm] scores
 //! went through memory four times per layer, and the head split and merge were copies of their
 //! own. Here each block of a head's query rows is scored, normalised and multiplied while it sits
-//! in L2, and the heads are read in place as column slices: 0.63–0.87 of the composition's time
-//! at the transformer's sizes, forward and forward + backward (`cargo bench -p autodiff --bench
-//! attention`, with the AVX2 softmax below). The softmax is the engine's lane softmax, so only the GEMMs' blocking can change
-//! a result's rounding.
+//! in L2, and the heads are read in place as column slices (faster than the composition at the
+//! transformer's sizes: `cargo bench -p autodiff --bench attention`, docs/performance.md). The
+//! softmax is the engine's lane softmax, so only the GEMMs' blocking can change a result's
+//! rounding.
 //!
 //! Backward, with G = do: dv_h = Σ_blocks P_blkᵀ G_blk, dP = G_blk v_hᵀ,
 //! dS = P ⊙ (dP − rowsum(P ⊙ dP)), dq_blk = dS k_h, dk_h = Σ_blocks dSᵀ q_blk.

@@ -9,8 +9,7 @@
 //! 9 of depth 128 in a channel-major buffer, faster per block (docs/performance.md)). The block's
 //! pixels are the product's rows (a channel-major accumulator += windowᵀ · W_rowᵀ), so faer's
 //! 24-row microkernel runs along pixels: with the output channels as rows, 32 or 128 of them
-//! left 8 rows to its narrow remainder kernel (32 channels at 120×160: 2.9 → 2.6 ms forward,
-//! docs/performance.md). The Wp − OW columns past each row are computed and thrown away (2 of
+//! left 8 rows to its narrow remainder kernel (docs/performance.md). The Wp − OW columns past each row are computed and thrown away (2 of
 //! 322 for a 3×3 on 320 columns). Backward: dX is the same forward with the
 //! kernel flipped and transposed (padding d·(k−1) − p), dW_group += dY · windowᵀ with dY widened
 //! to Wp by zero columns, so the thrown-away columns contribute nothing. A 3×3 undilated kernel
@@ -43,8 +42,7 @@ const BLOCK_PIXELS: usize = 320;
 
 /// Output maps of at most this many pixels (the patch pyramid's 12×16 and 6×8) are one im2col
 /// block per sample whose product is split over the threads, whatever the stride: cut into
-/// row blocks, each thread's product is too small to run at speed (128 channels at 12×16,
-/// stride 1, forward + backward: 2.7 ms by shifted GEMMs, docs/performance.md).
+/// row blocks, each thread's product is too small to run at speed (docs/performance.md).
 const WHOLE_MAP_PIXELS: usize = BLOCK_PIXELS;
 
 /// Sizes of one convolution.
@@ -470,9 +468,7 @@ fn stride1_conv(
 /// Whether Winograd beats the shifted GEMMs: a 3×3 undilated kernel with at least 64 input and
 /// output channels over at least 4096 output pixels. Its 16 products are [tiles, C]·[C, O]; at
 /// 32 channels they are too thin for faer and the transforms cost as much as they save, and a
-/// small map gives each block too few tiles (forward against the shifted GEMMs,
-/// docs/performance.md: 32 channels at 120×160 and 240×320 1.0–1.05×, 128 at 30×40 1.25×; 64 at
-/// 60×80 and 120×160 0.83×, 128 to 256 at 120×160 to 480×640 0.64–0.79×, 512 at 60×80 0.96×).
+/// small map gives each block too few tiles (docs/performance.md, `conv.rs`).
 fn winograd_pays(s: &Shift) -> bool {
     s.kh == 3 && s.kw == 3 && s.d == 1 && s.c.min(s.o) >= 64 && s.oh() * s.ow() >= 4096
 }
@@ -682,8 +678,8 @@ struct TileRow([f32; TILE]);
 
 impl TileRow {
     /// Copies `src` (at most `TILE` values) to the row's start. A full row is a fixed-size copy
-    /// (vector moves) rather than a `memmove` call: those calls took about 4 % of the paper
-    /// image backbone's forward (docs/performance.md).
+    /// (vector moves) rather than a `memmove` call, which a run-time length makes of it and
+    /// which showed in profiles (docs/performance.md).
     #[inline(always)]
     fn load(&mut self, src: &[f32]) {
         match <&[f32; TILE]>::try_from(src) {

@@ -37,8 +37,8 @@ pub(crate) fn leaky_relu(v: f32, slope: f32) -> f32 {
 
 /// LeakyReLU's backward: g where the input x was above 0, g · slope otherwise. Written as a
 /// product with a selected factor (g · 1 is g, so the same bits as the two branches): as a
-/// branch it was compiled as one, and on irregular signs the mispredictions made a GroupNorm +
-/// LeakyReLU backward on [4774, 128] points 2.15 ms instead of 0.49.
+/// branch it was compiled as one, and on a feature map's irregular signs the mispredictions
+/// dominated the pass (docs/performance.md).
 #[inline(always)]
 pub(crate) fn leaky_relu_grad(g: f32, x: f32, slope: f32) -> f32 {
     g * if x > 0.0 { 1.0 } else { slope }

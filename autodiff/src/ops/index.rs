@@ -301,8 +301,7 @@ pub(crate) fn neighbor_sum(
     if p == 1 {
         // One weight per neighbour (the decoder's interpolation): each row is a weighted sum
         // of K rows of x, accumulated in place. The gather and a [1, K]·[K, C] product per
-        // query cost more than the sum itself (the three interpolations of a cpu-preset
-        // step: 12.3 → 6.7 ms forward).
+        // query cost more than the sum itself.
         let queries = |(t, o): (usize, &mut [f32])| {
             let first = t * QUERIES_PER_TASK;
             let q = first..first + o.len() / c;
@@ -438,9 +437,7 @@ pub(crate) fn neighbor_sum_backward(
     let (gd, wd) = (g.data(), weights.data());
     // Enough queries per block to outweigh clearing and summing its n·c copy. With one weight
     // per neighbour a query adds only K·C values, and its scattered adds into copies larger
-    // than L2 made more blocks slower: the largest interpolation of a cpu-preset step (10 000
-    // queries, K 42, C 128) took 4.0–4.3 ms backward with 2 blocks, 6.4–12.6 with 4 and
-    // 7.5–14.5 with 8.
+    // than L2 made more blocks slower (docs/performance.md, `index.rs`).
     let blocks = if p == 1 {
         INTERPOLATION_BLOCKS.min(m.max(1))
     } else {

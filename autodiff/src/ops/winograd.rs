@@ -164,7 +164,7 @@ fn output_tile<const L: usize>(
     out: &mut [f32],
 ) {
     // columns[q][r] = M[r][q]: plain loads (built with `array::from_fn`, the loads were not
-    // inlined into the AVX2 body: ~1 % of a cpu-preset training step in `try_from_fn`).
+    // inlined into the AVX2 build).
     let mut columns = [[[0f32; L]; 4]; 4];
     for (q, column) in columns.iter_mut().enumerate() {
         for (r, v) in column.iter_mut().enumerate() {
