@@ -512,7 +512,8 @@ mod tests {
             let w = rng.uniform_vec(m * k, 0.0, 1.0);
             let zeros = vec![0.0f32; c];
             let nb = &table[..k];
-            let (mut o1, mut a1, mut o2, mut a2) = (vec![0.0; c], vec![0; c], vec![0.0; c], vec![0; c]);
+            let (mut o1, mut a1, mut o2, mut a2) =
+                (vec![0.0; c], vec![0; c], vec![0.0; c], vec![0; c]);
             max_row(&mut o1, &mut a1, nb, &x, &zeros);
             max_row::baseline(&mut o2, &mut a2, nb, &x, &zeros);
             assert_eq!((bits(&o1), a1), (bits(&o2), a2), "max row, C {c}");

@@ -613,13 +613,19 @@ mod tests {
                 assert_eq!(bits(&got), bits(&want), "logsumexp columns, n {n}");
             }
             let g = rng.uniform_vec(5 * n, -1.0, 1.0);
-            let l: Vec<f32> = (0..5 * n).map(|i| lse_row(&row[i / n * n..][..n])).collect();
+            let l: Vec<f32> = (0..5 * n)
+                .map(|i| lse_row(&row[i / n * n..][..n]))
+                .collect();
             let (x, l1, g1) = (&row[..n], &l[..1], &g[..1]);
             let (mut got, mut want) = (vec![0.0; n], vec![0.0; n]);
             lse_grad_row(&mut got, x, l1, g1);
             lse_grad_row::baseline(&mut want, x, l1, g1);
-            assert_eq!(bits(&got), bits(&want), "logsumexp backward, one lse, n {n}");
-            let (x, l, g) = (&row[..], &l[..], &g[..]);
+            assert_eq!(
+                bits(&got),
+                bits(&want),
+                "logsumexp backward, one lse, n {n}"
+            );
+            let (x, l, g) = (row, &l[..], &g[..]);
             let (mut got, mut want) = (vec![0.0; 5 * n], vec![0.0; 5 * n]);
             lse_grad_row(&mut got, x, l, g);
             lse_grad_row::baseline(&mut want, x, l, g);
