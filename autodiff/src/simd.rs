@@ -3,11 +3,11 @@
 //!
 //! A hot loop is written once, as plain Rust whose loops the compiler can vectorise, in a
 //! [`simd_kernel!`](crate::simd_kernel!): it runs compiled for AVX2 + FMA when the CPU has both
-//! (8 f32 lanes), else as the baseline x86-64 build compiles it (SSE2, 4 lanes). Both builds run the same IEEE operations in the same order: the compiler vectorises
-//! only across independent lanes, never reassociates a float sum (the lane-order sums of
-//! `ops/reduce.rs` fix their order in the code) and never fuses a multiply and an add (Rust does
-//! not contract `a * b + c`), so the two give the same bits. The tests compare each kernel with
-//! its baseline build.
+//! (8 f32 lanes), else as the baseline x86-64 build compiles it (SSE2, 4 lanes). Both builds run
+//! the same IEEE operations in the same order: the compiler vectorises only across independent
+//! lanes, never reassociates a float sum (the lane-order sums of `ops/reduce.rs` fix their order
+//! in the code) and never fuses a multiply and an add (Rust does not contract `a * b + c`), so
+//! the two give the same bits. The tests compare each kernel with its baseline build.
 //!
 //! `MATR_SIMD=off` forces the baseline build everywhere (read once per process; `on` or unset:
 //! by the CPU). `.ci/run` runs the engine's tests once more with it, so the baseline paths are
@@ -62,7 +62,9 @@ fn cpu_has_avx2_fma() -> bool {
 /// compiler can vectorise, no generics, each argument a name): `name(...)` runs it compiled for
 /// AVX2 + FMA when [`wide`](crate::simd::wide), else as the baseline build compiles it, and
 /// `name::baseline(...)` always as the baseline build (the tests hold the two to the same bits).
-/// The body is inlined into both builds, so each is vectorised for its own instruction set.
+/// The body is inlined into both builds, so each is vectorised for its own instruction set; the
+/// AVX2 build is a named `#[target_feature]` function, not a closure, because the compiler need
+/// not inline a closure into it and then compiles it for the baseline (docs/performance.md).
 #[macro_export]
 macro_rules! simd_kernel {
     (
