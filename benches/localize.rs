@@ -3,13 +3,17 @@
 //! The map: redkitchen/seq-01 (650 frames) with its last 10 % held out, or, when the shared data
 //! is absent, a generated `matr synth` scene (2 × 60 frames at 640×480). Weights:
 //! MATR_BENCH_WEIGHTS (default `weights/cpu.npz`), or a seeded random cpu model when that file
-//! is absent or does not load. MATR_BENCH_IMAGES (default 2) held-out frames are localised
+//! is absent or does not load. MATR_BENCH_IMAGES (default 3) held-out frames are localised
 //! without and with a prior (the frame's true pose: the frustum selection and a registration are
-//! timed, not the accuracy).
+//! timed, not the accuracy), first cold (a fresh `Localizer` per image, as one `matr localize`),
+//! then warm (one `Localizer` for all, as `matr eval-localize`: each crop's point sides are
+//! built once).
 //!
 //! Rows: the map build (frames per second and the 1000-frame projection, points, crops), and
-//! per localisation the time of the candidate selection (the coarse ranking of every crop, or the
-//! frustum test), of the network's registrations and of PnP.
+//! per localisation the wall time (and the process's CPU time: 100 ticks per second) of the
+//! image side, the candidate selection (the coarse ranking of every crop, or the frustum test),
+//! the network's registrations and PnP, and across both the point pyramids, the point
+//! backbones (with the number of point sides built) and the fusion and matching of every pair.
 //!
 //! Run: `cargo bench --bench localize`.
 
@@ -17,7 +21,7 @@ use matr::data::colour::seven_scenes_zoom;
 use matr::data::sequence::find_seven_scenes_sequences;
 use matr::geometry::DepthImage;
 use matr::map::build::{build_map, mapped_frames, BuildOptions};
-use matr::map::localize::{localize, LocalizeOptions, Prior, Query};
+use matr::map::localize::{LocalizeOptions, Localizer, Prior, Query};
 use matr::model::{Model, Preset};
 use matr::pnp::RansacParams;
 use matr::synth::{write_sequence, SynthConfig};
@@ -86,7 +90,7 @@ fn main() {
     let images: usize = std::env::var("MATR_BENCH_IMAGES")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(2);
+        .unwrap_or(3);
     let seq = &sequences[0];
     let held_out: Vec<_> = seq
         .frames
@@ -95,59 +99,105 @@ fn main() {
         .step_by(10)
         .take(images)
         .collect();
-    for frame in held_out {
-        let colour = image::open(&frame.colour).unwrap().to_rgb8();
-        let colour = if rescale {
-            seven_scenes_zoom(&colour, seq.intrinsics.cx(), seq.intrinsics.cy())
-        } else {
-            colour
-        };
-        let image = image::DynamicImage::ImageRgb8(colour);
-        let depth = DepthImage::read_png(&frame.depth).unwrap();
-        let query = Query {
-            image: &image,
-            depth: Some(&depth),
-            intrinsics: &seq.intrinsics,
-        };
-        for prior in [
-            None,
-            Some(Prior {
-                camera_to_world: frame.camera_to_world,
-                radius: 3.0,
-            }),
-        ] {
-            let options = LocalizeOptions {
-                prior,
-                top: 2,
-                rank_points: 10_000,
-                min_inliers: 4,
-                ransac: RansacParams::default(),
-            };
-            let label = if prior.is_some() {
-                "prior   "
+    let queries: Vec<(u32, image::DynamicImage, DepthImage, matr::geometry::Rigid)> = held_out
+        .iter()
+        .map(|frame| {
+            let colour = image::open(&frame.colour).unwrap().to_rgb8();
+            let colour = if rescale {
+                seven_scenes_zoom(&colour, seq.intrinsics.cx(), seq.intrinsics.cy())
             } else {
-                "no prior"
+                colour
             };
-            match localize(&model, &map, &query, &options) {
-                Ok(loc) => {
-                    let t = loc.timings;
-                    println!(
-                        "  frame {:>4} {label}: {:>6.0} ms total = select {:>5.0} ms ({} \
-                         candidates of {} crops) + network {:>5.0} ms + PnP {:>4.0} ms ({} \
-                         registrations)",
-                        frame.number,
-                        t.total_ms,
-                        t.select_ms,
-                        loc.candidates.len(),
-                        map.crops.len(),
-                        t.network_ms,
-                        t.pnp_ms,
-                        loc.attempts.len()
-                    );
+            let depth = DepthImage::read_png(&frame.depth).unwrap();
+            (
+                frame.number,
+                image::DynamicImage::ImageRgb8(colour),
+                depth,
+                frame.camera_to_world,
+            )
+        })
+        .collect();
+    let options = LocalizeOptions {
+        top: 2,
+        rank_points: 10_000,
+        min_inliers: 4,
+        ransac: RansacParams::default(),
+    };
+    // Cold: a fresh localizer per image (one `matr localize`); warm: one localizer for every
+    // image (`matr eval-localize`), each crop's point sides kept from the images before.
+    let mut warm = Localizer::new(&model, &map, options.clone()).expect("a map with crops");
+    for pass in ["cold", "warm"] {
+        for (number, image, depth, truth) in &queries {
+            for prior in [
+                None,
+                Some(Prior {
+                    camera_to_world: *truth,
+                    radius: 3.0,
+                }),
+            ] {
+                let query = Query {
+                    image,
+                    depth: Some(depth),
+                    intrinsics: &seq.intrinsics,
+                    prior,
+                };
+                let mut cold;
+                let localizer = if pass == "cold" {
+                    cold = Localizer::new(&model, &map, options.clone()).expect("a map with crops");
+                    &mut cold
+                } else {
+                    &mut warm
+                };
+                let label = if prior.is_some() {
+                    "prior   "
+                } else {
+                    "no prior"
+                };
+                let cpu = cpu_seconds();
+                match localizer.localize(&query) {
+                    Ok(loc) => {
+                        let t = loc.timings;
+                        println!(
+                            "  {pass} frame {number:>4} {label}: {:>6.0} ms (cpu {:>5.1} s) = \
+                             image {:>4.0} + select {:>5.0} ({} of {} crops) + network {:>5.0} \
+                             + PnP {:>3.0} ({} registrations); pyramids {:>5.0}, point \
+                             backbones {:>5.0} ({} sides built), fusion and matching {:>5.0}",
+                            t.total_ms,
+                            cpu_seconds() - cpu,
+                            t.image_ms,
+                            t.select_ms,
+                            loc.candidates.len(),
+                            map.crops.len(),
+                            t.network_ms,
+                            t.pnp_ms,
+                            loc.attempts.len(),
+                            t.pyramids_ms,
+                            t.points_ms,
+                            t.point_sides_built,
+                            t.fusion_ms,
+                        );
+                    }
+                    Err(e) => println!("  {pass} frame {number:>4} {label}: {e}"),
                 }
-                Err(e) => println!("  frame {:>4} {label}: {e}", frame.number),
             }
         }
     }
     let _ = std::fs::remove_dir_all(&tmp);
+}
+
+/// CPU seconds of this process so far (user + system, from /proc/self/stat; 0 elsewhere): on a
+/// shared host the wall time depends on the other jobs, the CPU time much less.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // Fields after the command's closing parenthesis; utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest
+        .split_whitespace()
+        .skip(11)
+        .take(2)
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    f.iter().sum::<f64>() / 100.0
 }

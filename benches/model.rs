@@ -105,10 +105,10 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
     )
     .map_err(|e| e.to_string())?;
     let (h, w) = (preset.image.height, preset.image.width);
-    let mm = p.depth_mm.clone().unwrap();
+    let mm = p.image.depth_mm.clone().unwrap();
     let depth_in =
         DepthImage::new(w, h, mm.iter().map(|&v| v as u16).collect()).map_err(|e| e.to_string())?;
-    let [fx, fy, cx, cy] = p.intrinsics.map(f64::from);
+    let [fx, fy, cx, cy] = p.image.intrinsics.map(f64::from);
     let k_in = Intrinsics::new(fx, fy, cx, cy).map_err(|e| e.to_string())?;
     let identity = matr::geometry::Rigid::identity();
     let gt =
@@ -127,11 +127,14 @@ fn prepare_inputs(seq: &Path, out: &Path) -> Result<String, String> {
         .map_err(|e| e.to_string())?
         .ok_or("no loss on the bench pair")?;
     let mut members = vec![
-        ("image".to_string(), npy(&[h, w], p.image.iter().copied())),
+        (
+            "image".to_string(),
+            npy(&[h, w], p.image.grey.iter().copied()),
+        ),
         ("depth".to_string(), npy(&[h, w], mm.iter().copied())),
         (
             "intrinsics".to_string(),
-            npy(&[4], p.intrinsics.iter().copied()),
+            npy(&[4], p.image.intrinsics.iter().copied()),
         ),
         (
             "samples".to_string(),

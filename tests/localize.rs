@@ -432,3 +432,115 @@ fn eval_localize_reports_the_relocalisation_metrics_of_the_other_camera_path() {
         );
     }
 }
+
+/// The shared-feature path (the image side once, each crop's point side once, matched apart)
+/// gives exactly what `register_pair` gives on the same image and crop cloud: the same
+/// correspondences, pose and verdict features; the ranking's encoder-only point side gives the
+/// coarse pairs of `forward_eval`; and a `Localizer` that kept its point sides from an earlier
+/// image localises as a fresh one does.
+#[test]
+fn the_shared_sides_register_exactly_as_register_pair() {
+    use matr::eval::register::{capped, register_pair, register_sides};
+    use matr::map::localize::{LocalizeOptions, Localizer, Query};
+    use matr::model::input::{prepare, prepare_cloud, prepare_image};
+    use matr::model::network::{
+        coarse_sides, forward_eval, image_side, point_side, FineMap, ModuleTimes,
+    };
+    use matr::pnp::RansacParams;
+    let r = room();
+    let model = matr::model::Model::load(
+        &fixtures().join("tiny/weights.npz"),
+        Some(fixtures().join("tiny.json").to_str().unwrap()),
+    )
+    .unwrap();
+    let map = read_map(&r.map).unwrap();
+    let image = image::open(frame("seq-02", 12, "color.png")).unwrap();
+    let depth = matr::geometry::DepthImage::read_png(&frame("seq-02", 12, "depth.png")).unwrap();
+    let v: Vec<f64> = r
+        .intrinsics
+        .split(',')
+        .map(|t| t.parse().unwrap())
+        .collect();
+    let k = matr::geometry::Intrinsics::new(v[0], v[1], v[2], v[3]).unwrap();
+    let params = RansacParams::default();
+    let prepared = prepare_image(&model.preset, &image, Some(&depth), &k).unwrap();
+    let side = image_side(
+        &model,
+        &prepared.grey,
+        prepared.depth_mm.as_deref(),
+        prepared.intrinsics,
+    )
+    .unwrap();
+    let mut matched = 0;
+    for crop in &map.crops {
+        let cloud = map.crop_cloud(crop);
+        let direct = register_pair(&model, &image, Some(&depth), &k, &cloud, &params).unwrap();
+        let cloud = capped(cloud, model.preset.point.max_points_test, params.seed);
+        let graph = prepare_cloud(&cloud, model.limits()).unwrap();
+        let points = point_side(&model, graph.clone(), true).unwrap();
+        let shared = register_sides(
+            &model,
+            &prepared,
+            &side,
+            &points,
+            cloud.clone(),
+            &k,
+            &params,
+        )
+        .unwrap();
+        assert_eq!(shared.correspondences, direct.correspondences);
+        assert_eq!(shared.pixels, direct.pixels);
+        assert_eq!(shared.outcome, direct.outcome);
+        assert_eq!(shared.features, direct.features);
+        assert_eq!(shared.cloud, direct.cloud);
+        matched += shared.correspondences.len();
+        // The ranking's side (no decoder) and forward_eval agree on the coarse pairs.
+        let whole = prepare(
+            &model.preset,
+            &image,
+            Some(&depth),
+            &k,
+            &cloud,
+            model.limits(),
+        )
+        .unwrap();
+        let mut tape = autodiff::Tape::inference();
+        let eval = forward_eval(&mut tape, &model, &whole.pair(None), FineMap::Patches).unwrap();
+        let encoder_only = point_side(&model, graph, false).unwrap();
+        assert!(encoder_only.fine.is_none());
+        let mut times = ModuleTimes::default();
+        let coarse = coarse_sides(&model, &side, &encoder_only, &mut times).unwrap();
+        assert_eq!(coarse, eval.coarse);
+    }
+    assert!(matched > 0, "no correspondence to compare");
+    // Kept point sides change nothing: a second image through the same localizer, then the
+    // first again, equals the first through a fresh one.
+    let options = LocalizeOptions {
+        top: 2,
+        rank_points: 10_000,
+        min_inliers: 4,
+        ransac: params,
+    };
+    let other = image::open(frame("seq-02", 3, "color.png")).unwrap();
+    let other_depth =
+        matr::geometry::DepthImage::read_png(&frame("seq-02", 3, "depth.png")).unwrap();
+    let query = |image, depth| Query {
+        image,
+        depth: Some(depth),
+        intrinsics: &k,
+        prior: None,
+    };
+    let fresh = Localizer::new(&model, &map, options.clone())
+        .unwrap()
+        .localize(&query(&image, &depth))
+        .unwrap();
+    let mut warm = Localizer::new(&model, &map, options).unwrap();
+    let _ = warm.localize(&query(&other, &other_depth));
+    let again = warm.localize(&query(&image, &depth)).unwrap();
+    assert_eq!(again.crop, fresh.crop);
+    assert_eq!(again.candidates, fresh.candidates);
+    assert_eq!(again.attempts, fresh.attempts);
+    assert_eq!(again.camera_to_world, fresh.camera_to_world);
+    assert!(fresh.timings.point_sides_built > map.crops.len());
+    assert!(again.timings.point_sides_built <= 2, "{:?}", again.timings);
+}

@@ -439,7 +439,7 @@ fn register_pair_agrees_with_evaluation() {
     assert!(!r.pixels.is_empty());
     assert_eq!(r.pixels, e.pixels);
     assert_eq!(r.outcome, e.pnp);
-    assert!(r.prepared.resized.is_some());
+    assert!(r.prepared.image.resized.is_some());
 }
 
 /// The verdict on constructed registrations: exact correspondences of a wall seen head-on

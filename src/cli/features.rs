@@ -106,21 +106,21 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
         .transpose()?;
     let prepared = prepare(&model.preset, &image, depth.as_ref(), &k, &cloud, &limits)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
-    if let Some((from, to)) = prepared.resized {
+    if let Some((from, to)) = prepared.image.resized {
         eprintln!(
             "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
-            from.0, from.1, to.0, to.1, prepared.intrinsics
+            from.0, from.1, to.0, to.1, prepared.image.intrinsics
         );
     }
     let transform = pose.map(|t| t.to_f32_row_major());
     let pair = prepared.pair(transform);
     let (h, w) = (model.preset.image.height, model.preset.image.width);
     let mut out = Archive::default();
-    out.floats("image", &[h, w], &prepared.image);
-    if let Some(d) = &prepared.depth_mm {
+    out.floats("image", &[h, w], &prepared.image.grey);
+    if let Some(d) = &prepared.image.depth_mm {
         out.floats("depth", &[h, w], d);
     }
-    out.floats("intrinsics", &[4], &prepared.intrinsics);
+    out.floats("intrinsics", &[4], &prepared.image.intrinsics);
     if let Some(t) = &transform {
         out.floats("transform", &[4, 4], t);
     }
@@ -209,7 +209,7 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
     eprintln!("{} coarse pairs, {} fine correspondences", c.len(), m.len());
     drop(tape);
 
-    if let (Some(t), true) = (pose, prepared.depth_mm.is_some()) {
+    if let (Some(t), true) = (pose, prepared.image.depth_mm.is_some()) {
         // Both losses on a training tape, with ground-truth pairs at the network's input size.
         let mut rng = crate::rng::SplitMix64::new(args.seed);
         let samples = prepared.fine_samples(&model.preset, &t, &mut rng)?;

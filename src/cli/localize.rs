@@ -6,7 +6,8 @@
 //! `{"pose": 4×4 camera → map (as pose.txt), "transform": 4×4 map → camera, "crop": i,
 //!   "crop_centre": [x, y, z], "inliers": n, "correspondences": m, "mode": "prior"|"ranked",
 //!   "candidates": [{"crop", "score"}], "attempts": [{"crop", "inliers", "correspondences"}],
-//!   "timings": {"select_ms", "network_ms", "pnp_ms", "total_ms"}}`;
+//!   "timings": {"image_ms", "select_ms", "network_ms", "pnp_ms", "total_ms", "pyramids_ms",
+//!   "points_ms", "fusion_ms", "point_sides_built"}}`;
 //! `--out` writes the same, `--viz` the picture, both atomically and only after a localisation.
 //! No localisation (no crop in the prior's frustum, no crop with enough inliers) is an error:
 //! one line, exit 1, nothing written.
@@ -18,7 +19,7 @@ use crate::data::sequence::{find_seven_scenes_sequences, read_pose_txt};
 use crate::geometry::DepthImage;
 use crate::map::file::read_map;
 use crate::map::localize::{
-    localize, pose_errors, summarise, Candidate, LocalizeOptions, Prior, Query, RelocSummary,
+    pose_errors, summarise, Candidate, LocalizeOptions, Localizer, Prior, Query, RelocSummary,
     Timings,
 };
 use crate::map::{Map, MapError};
@@ -59,9 +60,8 @@ pub struct SearchArgs {
 }
 
 impl SearchArgs {
-    fn options(&self, prior: Option<Prior>) -> LocalizeOptions {
+    fn options(&self) -> LocalizeOptions {
         LocalizeOptions {
-            prior,
             top: self.top as usize,
             rank_points: self.rank_points as usize,
             min_inliers: self.min_inliers as usize,
@@ -169,23 +169,29 @@ pub fn run(args: &LocalizeArgs) -> Result<(), CliError> {
     };
     let map = load_map(&args.map)?;
     let model = super::load_model(&args.search.weights, args.search.preset.as_deref())?;
-    let options = args.search.options(prior);
+    let options = args.search.options();
     let query = Query {
         image: &image,
         depth: depth.as_ref(),
         intrinsics: &k,
+        prior,
     };
-    let loc = localize(&model, &map, &query, &options).map_err(|e| about(&args.image, e))?;
+    let threshold_px = options.ransac.threshold_px;
+    let loc = Localizer::new(&model, &map, options)
+        .and_then(|mut l| l.localize(&query))
+        .map_err(|e| about(&args.image, e))?;
     let t = loc.timings;
     eprintln!(
         "{} crops, {} candidates, {} registered; crop {} won with {} inliers of {} \
-         correspondences; select {:.0} ms, network {:.0} ms, PnP {:.0} ms, total {:.0} ms",
+         correspondences; image {:.0} ms, select {:.0} ms, network {:.0} ms, PnP {:.0} ms, \
+         total {:.0} ms",
         map.crops.len(),
         loc.candidates.len(),
         loc.attempts.len(),
         loc.crop,
         loc.registration.inliers,
         loc.registration.pixels.len(),
+        t.image_ms,
         t.select_ms,
         t.network_ms,
         t.pnp_ms,
@@ -204,7 +210,7 @@ pub fn run(args: &LocalizeArgs) -> Result<(), CliError> {
         timings: t,
     })?;
     if let Some(path) = &args.viz {
-        let picture = loc.picture(&map, &image, &k, options.ransac.threshold_px);
+        let picture = loc.picture(&map, &image, &k, threshold_px);
         crate::viz::write_png(path, &picture).map_err(|e| format!("{}: {e}", path.display()))?;
     }
     if let Some(path) = &args.out {
@@ -293,7 +299,9 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
         refuse_zoom_of_registered_colour(&sequences)?;
     }
     let model = super::load_model(&args.search.weights, args.search.preset.as_deref())?;
-    let options = args.search.options(None);
+    let options = args.search.options();
+    let pnp = options.ransac.mode.name();
+    let mut localizer = Localizer::new(&model, &map, options)?;
     let mut chosen = Vec::new();
     for seq in &sequences {
         let frames = seq
@@ -338,9 +346,10 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
             image: &image,
             depth: depth.as_ref(),
             intrinsics: &seq.intrinsics,
+            prior: None,
         };
         let clock = Instant::now();
-        let outcome = localize(&model, &map, &query, &options);
+        let outcome = localizer.localize(&query);
         seconds += clock.elapsed().as_secs_f64();
         let mut r = ImageResult {
             scene: seq.scene.clone(),
@@ -424,7 +433,7 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
             stride: args.stride,
             top: args.search.top,
             min_inliers: args.search.min_inliers,
-            pnp: options.ransac.mode.name(),
+            pnp,
             seed: args.search.seed,
             images: results,
             scenes,

@@ -100,10 +100,10 @@ pub fn run(args: &RegisterArgs) -> Result<Finished, CliError> {
     let params = args.pnp.params(args.seed);
     let r = register_pair(&model, &image, depth.as_ref(), &k, &cloud, &params)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
-    if let Some((from, to)) = r.prepared.resized {
+    if let Some((from, to)) = r.prepared.image.resized {
         eprintln!(
             "resized the image from {}×{} to the preset's {}×{} (intrinsics scaled to {:?})",
-            from.0, from.1, to.0, to.1, r.prepared.intrinsics
+            from.0, from.1, to.0, to.1, r.prepared.image.intrinsics
         );
     }
     eprintln!(

@@ -91,7 +91,7 @@ fn pnp_in_given_frame(
 ) -> Result<(Vec<[f64; 2]>, PnpOutcome, verdict::VerdictFeatures), EvalError> {
     let pixels: Vec<[f64; 2]> = correspondences
         .iter()
-        .map(|c| original_pixel(prepared.resized, c.pixel))
+        .map(|c| original_pixel(prepared.image.resized, c.pixel))
         .collect();
     let points: Vec<Vector3<f64>> = correspondences
         .iter()

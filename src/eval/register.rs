@@ -7,8 +7,11 @@
 use super::verdict::{Verdict, VerdictFeatures};
 use super::EvalError;
 use crate::geometry::{DepthImage, Intrinsics};
-use crate::model::input::{prepare, Prepared};
-use crate::model::network::{forward_eval, Correspondence, FineMap, ModuleTimes};
+use crate::model::input::{prepare, Prepared, PreparedImage};
+use crate::model::matching::CoarsePair;
+use crate::model::network::{
+    forward_eval, match_sides, Correspondence, FineMap, ImageSide, ModuleTimes, PointSide,
+};
 use crate::model::Model;
 use crate::pnp::{PnpOutcome, RansacParams};
 use crate::viz;
@@ -67,6 +70,17 @@ impl Registration {
     }
 }
 
+/// `cloud` capped at `cap` points (when it has more) by a permutation seeded with `seed`.
+pub fn capped(cloud: Vec<[f32; 3]>, cap: Option<usize>, seed: u64) -> Vec<[f32; 3]> {
+    match cap {
+        Some(cap) if cloud.len() > cap => {
+            let order = crate::rng::SplitMix64::new(seed).permutation(cloud.len());
+            order[..cap].iter().map(|&i| cloud[i]).collect()
+        }
+        _ => cloud,
+    }
+}
+
 /// Network and PnP-RANSAC on one pair: `image` (any size: resized to the preset's), `depth`
 /// (same size) if any, `k` of the image as given, `cloud` non-empty and finite (capped at the
 /// preset's `max_points_test` by a permutation seeded with `params.seed`).
@@ -78,30 +92,78 @@ pub fn register_pair(
     cloud: &[[f32; 3]],
     params: &RansacParams,
 ) -> Result<Registration, EvalError> {
-    let mut cloud = cloud.to_vec();
-    if let Some(cap) = model.preset.point.max_points_test {
-        if cloud.len() > cap {
-            let order = crate::rng::SplitMix64::new(params.seed).permutation(cloud.len());
-            cloud = order[..cap].iter().map(|&i| cloud[i]).collect();
-        }
-    }
+    let cloud = capped(
+        cloud.to_vec(),
+        model.preset.point.max_points_test,
+        params.seed,
+    );
     let prepared = prepare(&model.preset, image, depth, k, &cloud, model.limits())?;
     let mut tape = Tape::inference();
     let eval = forward_eval(&mut tape, model, &prepared.pair(None), FineMap::Patches)?;
     drop(tape);
+    let matches = Matches {
+        coarse: eval.coarse,
+        correspondences: eval.correspondences,
+        times: eval.times,
+    };
+    with_pnp(model, prepared, cloud, matches, k, params)
+}
+
+/// [`register_pair`] from the two sides of inference computed apart ([`match_sides`]):
+/// `image` prepared as [`register_pair`] prepares it, with its `image_side`, and `points` the
+/// point side of `cloud` (capped as [`register_pair`] caps it). The same inputs give the same
+/// correspondences and pose; `times` holds only the matching's parts (the sides have their own).
+pub fn register_sides(
+    model: &Model,
+    image: &PreparedImage,
+    image_side: &ImageSide,
+    points: &PointSide,
+    cloud: Vec<[f32; 3]>,
+    k: &Intrinsics,
+    params: &RansacParams,
+) -> Result<Registration, EvalError> {
+    let m = match_sides(model, image_side, points)?;
+    let prepared = Prepared {
+        image: image.clone(),
+        graph: points.graph.clone(),
+    };
+    let matches = Matches {
+        coarse: m.coarse,
+        correspondences: m.correspondences,
+        times: m.times,
+    };
+    with_pnp(model, prepared, cloud, matches, k, params)
+}
+
+/// What the network gave for one pair.
+struct Matches {
+    coarse: Vec<CoarsePair>,
+    correspondences: Vec<Correspondence>,
+    times: ModuleTimes,
+}
+
+/// PnP-RANSAC and the verdict's features on the network's `matches`.
+fn with_pnp(
+    model: &Model,
+    prepared: Prepared,
+    cloud: Vec<[f32; 3]>,
+    matches: Matches,
+    k: &Intrinsics,
+    params: &RansacParams,
+) -> Result<Registration, EvalError> {
     let clock = Instant::now();
     let (pixels, outcome, features) = super::pnp_in_given_frame(
         model,
-        &eval.correspondences,
-        &eval.coarse,
+        &matches.correspondences,
+        &matches.coarse,
         &prepared,
         k,
         params,
     )?;
     Ok(Registration {
         pnp_ms: clock.elapsed().as_secs_f64() * 1e3,
-        times: eval.times,
-        correspondences: eval.correspondences,
+        times: matches.times,
+        correspondences: matches.correspondences,
         pixels,
         outcome,
         features,

@@ -113,7 +113,7 @@ impl VerdictFeatures {
 
 /// The image as given: its size before any resize, else the preset's.
 fn given_size(preset: &Preset, prepared: &Prepared) -> (u32, u32) {
-    prepared.resized.map_or(
+    prepared.image.resized.map_or(
         (preset.image.width as u32, preset.image.height as u32),
         |(from, _)| from,
     )

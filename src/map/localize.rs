@@ -1,22 +1,30 @@
-//! Localising one image in a map (`matr localize`, `matr eval-localize`):
+//! Localising images in a map (`matr localize`, `matr eval-localize`) with a [`Localizer`]:
 //!
 //! 1. candidates: with a prior pose (a tracker's last camera-to-world), the crops inside its
 //!    frustum ([`frustum_crops`]); without one, every crop ranked by the network's coarse
-//!    matching against the image ([`rank_crops`]: the coarse stage is a fraction of a full
-//!    registration);
-//! 2. registration against the best few candidates ([`register_pair`]: fine matching and
-//!    PnP-RANSAC), the winner by PnP inliers (the lower crop index on a tie);
+//!    matching against the image (the coarse stage is a fraction of a full registration);
+//! 2. registration against the best few candidates (fine matching and PnP-RANSAC, what
+//!    [`crate::eval::register::register_pair`] gives on the crop's cloud), the winner by PnP
+//!    inliers (the lower crop index on a tie);
 //! 3. the winner's crop → camera pose composed into the map's frame (module doc of [`super`]).
+//!
+//! The network's image side and point side are independent until the transformer
+//! ([`crate::model::network::ImageSide`], [`PointSide`]): per image the image side runs once,
+//! shared by the ranking and the registrations; per crop each point side (the ranking's, of a
+//! `rank_points` subsample, encoder only; the registration's, of the cloud as `register_pair`
+//! caps it) is built at its first use, pyramid and backbone, and kept for every later image.
 //!
 //! The registration is a closure in [`localize_with`], so tests can feed an exact one and check
 //! every other step against the truth.
 
 use super::{Map, MapError};
-use crate::eval::register::register_pair;
-use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig, Rigid};
-use crate::model::input::prepare;
-use crate::model::network::coarse_stage;
-use crate::model::{Model, PointGraph};
+use crate::eval::register::{capped, register_sides, Registration};
+use crate::geometry::{DepthImage, Intrinsics, Rigid};
+use crate::model::input::{prepare_cloud, prepare_image, PreparedImage};
+use crate::model::network::{
+    coarse_sides, image_side, point_side, ImageSide, ModuleTimes, PointSide,
+};
+use crate::model::Model;
 use crate::pnp::RansacParams;
 use crate::viz;
 use image::DynamicImage;
@@ -36,6 +44,8 @@ pub struct Query<'a> {
     pub depth: Option<&'a DepthImage>,
     /// Of the image as given.
     pub intrinsics: &'a Intrinsics,
+    /// A tracker's last known pose, when there is one: only the crops in its frustum are tried.
+    pub prior: Option<Prior>,
 }
 
 /// A tracker's last known pose.
@@ -48,7 +58,6 @@ pub struct Prior {
 
 #[derive(Clone, Debug)]
 pub struct LocalizeOptions {
-    pub prior: Option<Prior>,
     /// Candidates registered (the best by frustum share or by coarse score).
     pub top: usize,
     /// Points per crop in the coarse ranking (a seeded subsample; the training cap's density).
@@ -75,8 +84,22 @@ pub struct CropRegistration {
     /// The correspondences: pixels (row, col) in the image as given, crop-frame points.
     pub pixels: Vec<[f64; 2]>,
     pub points: Vec<[f32; 3]>,
+    /// The network's part: the crop's point side when built for it, and the matching.
     pub network_ms: f64,
     pub pnp_ms: f64,
+}
+
+impl CropRegistration {
+    fn of(r: Registration, network_ms: f64) -> Self {
+        CropRegistration {
+            transform: r.outcome.transform().copied(),
+            inliers: r.outcome.inlier_count(),
+            points: r.points(),
+            pixels: r.pixels,
+            network_ms,
+            pnp_ms: r.pnp_ms,
+        }
+    }
 }
 
 /// One crop tried: its index, the inliers and correspondences it gave.
@@ -87,15 +110,27 @@ pub struct Attempt {
     pub correspondences: usize,
 }
 
-/// Where the time went, milliseconds.
+/// Where the time went, milliseconds: `total_ms` is `image_ms` + `select_ms` + `network_ms` +
+/// `pnp_ms` and the bookkeeping; `pyramids_ms`, `points_ms` and `fusion_ms` split the network's
+/// share of the selection and the registrations by kind.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Timings {
+    /// Preparing the image and its side of the network (once per image).
+    pub image_ms: f64,
     /// Choosing the candidates (frustum test, or the coarse ranking of every crop).
     pub select_ms: f64,
-    /// The registrations: the network's fine stage and PnP-RANSAC, per candidate tried.
+    /// The registrations' network (the point sides built for them and the matching).
     pub network_ms: f64,
     pub pnp_ms: f64,
     pub total_ms: f64,
+    /// Point pyramids built for this image (none when every point side was kept from before).
+    pub pyramids_ms: f64,
+    /// Point backbones run for this image.
+    pub points_ms: f64,
+    /// The transformer, the patch pyramid and matching, over every crop matched.
+    pub fusion_ms: f64,
+    /// Point sides built for this image (ranking and registration).
+    pub point_sides_built: usize,
 }
 
 /// A localised image.
@@ -194,128 +229,185 @@ fn sort_candidates(c: &mut [Candidate]) {
     c.sort_by(|a, b| b.score.total_cmp(&a.score).then(a.crop.cmp(&b.crop)));
 }
 
-/// `cloud` capped at `cap` points by a permutation seeded with `seed` (as `register_pair` caps).
-fn capped(cloud: Vec<[f32; 3]>, cap: usize, seed: u64) -> Vec<[f32; 3]> {
-    if cloud.len() <= cap {
-        return cloud;
-    }
-    let order = crate::rng::SplitMix64::new(seed).permutation(cloud.len());
-    order[..cap].iter().map(|&i| cloud[i]).collect()
+/// A crop's two point sides (see the module doc).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum SideKind {
+    /// A `rank_points` subsample, encoder only.
+    Ranking,
+    /// The cloud as `register_pair` caps it, decoded.
+    Registration,
 }
 
-/// Every crop ranked by the network's coarse matching against the image ([`coarse_stage`]),
-/// each crop's cloud capped at `rank_points` (seeded by `seed`); best score first.
-pub fn rank_crops(
-    model: &Model,
-    map: &Map,
-    query: &Query,
-    rank_points: usize,
-    seed: u64,
-) -> Result<Vec<Candidate>, MapError> {
-    let clouds: Vec<Vec<[f32; 3]>> = map
-        .crops
-        .iter()
-        .map(|c| capped(map.crop_cloud(c), rank_points, seed))
-        .collect();
-    let Some(first) = clouds.first() else {
-        return Err(MapError::Invalid("the map has no crop".into()));
-    };
-    // The image as the network takes it (the cloud here only completes the call).
-    let prepared = prepare(
-        &model.preset,
-        query.image,
-        query.depth,
-        query.intrinsics,
-        first,
-        model.limits(),
-    )
-    .map_err(crate::eval::EvalError::from)?;
-    let config = PyramidConfig::with_limits(model.limits().to_vec());
-    let graphs = clouds
-        .iter()
-        .enumerate()
-        .map(|(i, cloud)| {
-            build_pyramid(cloud, &config)
-                .map(|p| PointGraph::from(&p))
-                .map_err(|e| MapError::Invalid(format!("crop {i}: point pyramid: {e}")))
-        })
-        .collect::<Result<Vec<_>, _>>()?;
-    let refs: Vec<&PointGraph> = graphs.iter().collect();
-    let coarse = coarse_stage(
-        model,
-        &prepared.image,
-        prepared.depth_mm.as_deref(),
-        prepared.intrinsics,
-        &refs,
-    )
-    .map_err(crate::eval::EvalError::from)?;
-    let mut out: Vec<Candidate> = coarse
-        .iter()
-        .enumerate()
-        .map(|(crop, pairs)| Candidate {
-            crop,
-            score: pairs
-                .iter()
-                .map(|p| 1.0 - (p.distance as f64).powi(2) / 2.0)
-                .sum(),
-        })
-        .collect();
-    sort_candidates(&mut out);
-    Ok(out)
+/// A model and a map, with each crop's point sides built at their first use and kept for every
+/// later image (see the module doc). The options are fixed: the sides depend on the seed and
+/// on `rank_points`.
+pub struct Localizer<'a> {
+    model: &'a Model,
+    map: &'a Map,
+    options: LocalizeOptions,
+    ranking: Vec<Option<PointSide>>,
+    registration: Vec<Option<PointSide>>,
 }
 
-/// Localises `query` in `map` with the network (see the module doc).
-pub fn localize(
-    model: &Model,
-    map: &Map,
-    query: &Query,
-    options: &LocalizeOptions,
-) -> Result<Localization, MapError> {
-    let clock = Instant::now();
-    let candidates = match &options.prior {
-        Some(prior) => {
-            let size = (query.image.width(), query.image.height());
-            frustum_crops(map, prior, query.intrinsics, size)?
+impl<'a> Localizer<'a> {
+    pub fn new(
+        model: &'a Model,
+        map: &'a Map,
+        options: LocalizeOptions,
+    ) -> Result<Localizer<'a>, MapError> {
+        if map.crops.is_empty() {
+            return Err(MapError::Invalid("the map has no crop".into()));
         }
-        None => rank_crops(model, map, query, options.rank_points, options.ransac.seed)?,
-    };
-    let select_ms = clock.elapsed().as_secs_f64() * 1e3;
-    let mut loc = localize_with(map, candidates, options, |_, cloud| {
-        let r = register_pair(
+        let n = map.crops.len();
+        Ok(Localizer {
             model,
-            query.image,
-            query.depth,
-            query.intrinsics,
-            cloud,
-            &options.ransac,
-        )?;
-        Ok(CropRegistration {
-            transform: r.outcome.transform().copied(),
-            inliers: r.outcome.inlier_count(),
-            points: r.points(),
-            pixels: r.pixels,
-            network_ms: r.times.total(),
-            pnp_ms: r.pnp_ms,
+            map,
+            options,
+            ranking: (0..n).map(|_| None).collect(),
+            registration: (0..n).map(|_| None).collect(),
         })
-    })?;
-    loc.timings.select_ms = select_ms;
-    loc.timings.total_ms = clock.elapsed().as_secs_f64() * 1e3;
-    Ok(loc)
+    }
+
+    pub fn options(&self) -> &LocalizeOptions {
+        &self.options
+    }
+
+    /// Localises `query` (see the module doc).
+    pub fn localize(&mut self, query: &Query) -> Result<Localization, MapError> {
+        let clock = Instant::now();
+        let model = self.model;
+        let mut t = Timings::default();
+        let image = prepare_image(&model.preset, query.image, query.depth, query.intrinsics)
+            .map_err(crate::eval::EvalError::from)?;
+        let side = image_side(
+            model,
+            &image.grey,
+            image.depth_mm.as_deref(),
+            image.intrinsics,
+        )
+        .map_err(crate::eval::EvalError::from)?;
+        t.image_ms = clock.elapsed().as_secs_f64() * 1e3;
+        let selecting = Instant::now();
+        let candidates = match &query.prior {
+            Some(prior) => {
+                let size = (query.image.width(), query.image.height());
+                frustum_crops(self.map, prior, query.intrinsics, size)?
+            }
+            None => self.rank(&side, &mut t)?,
+        };
+        t.select_ms = selecting.elapsed().as_secs_f64() * 1e3;
+        let (map, options) = (self.map, self.options.clone());
+        let mut loc = localize_with(map, candidates, &options, |crop| {
+            self.register(crop, &image, &side, query.intrinsics, &mut t)
+        })?;
+        t.network_ms = loc.timings.network_ms;
+        t.pnp_ms = loc.timings.pnp_ms;
+        t.total_ms = clock.elapsed().as_secs_f64() * 1e3;
+        loc.timings = t;
+        Ok(loc)
+    }
+
+    /// Every crop ranked by the network's coarse matching against the image side: the score
+    /// of a crop is the sum over its coarse pairs of the cosine similarity 1 − d²/2 of their node
+    /// features; best first.
+    fn rank(&mut self, side: &ImageSide, t: &mut Timings) -> Result<Vec<Candidate>, MapError> {
+        let mut out = Vec::with_capacity(self.map.crops.len());
+        for crop in 0..self.map.crops.len() {
+            let model = self.model;
+            let points = self.point_side(SideKind::Ranking, crop, t)?;
+            let mut times = ModuleTimes::default();
+            let pairs = coarse_sides(model, side, points, &mut times)
+                .map_err(crate::eval::EvalError::from)?;
+            t.fusion_ms += times.total();
+            out.push(Candidate {
+                crop,
+                score: pairs
+                    .iter()
+                    .map(|p| 1.0 - (p.distance as f64).powi(2) / 2.0)
+                    .sum(),
+            });
+        }
+        sort_candidates(&mut out);
+        Ok(out)
+    }
+
+    /// The registration of the image against `crop`.
+    fn register(
+        &mut self,
+        crop: usize,
+        image: &PreparedImage,
+        side: &ImageSide,
+        k: &Intrinsics,
+        t: &mut Timings,
+    ) -> Result<CropRegistration, MapError> {
+        let (model, ransac) = (self.model, self.options.ransac.clone());
+        let cloud = self.cloud(crop, SideKind::Registration, ransac.seed);
+        let built = t.pyramids_ms + t.points_ms;
+        let points = self.point_side(SideKind::Registration, crop, t)?;
+        let built = t.pyramids_ms + t.points_ms - built;
+        let r = register_sides(model, image, side, points, cloud, k, &ransac)?;
+        t.fusion_ms += r.times.total();
+        let network_ms = built + r.times.total();
+        Ok(CropRegistration::of(r, network_ms))
+    }
+
+    /// The cloud of `crop`'s point side of `kind` (seeded by `seed`), crop frame.
+    fn cloud(&self, crop: usize, kind: SideKind, seed: u64) -> Vec<[f32; 3]> {
+        let cap = match kind {
+            SideKind::Ranking => Some(self.options.rank_points),
+            SideKind::Registration => self.model.preset.point.max_points_test,
+        };
+        capped(self.map.crop_cloud(&self.map.crops[crop]), cap, seed)
+    }
+
+    /// `crop`'s point side of `kind`, built now unless kept from before.
+    fn point_side(
+        &mut self,
+        kind: SideKind,
+        crop: usize,
+        t: &mut Timings,
+    ) -> Result<&PointSide, MapError> {
+        let present = match kind {
+            SideKind::Ranking => self.ranking[crop].is_some(),
+            SideKind::Registration => self.registration[crop].is_some(),
+        };
+        if !present {
+            let cloud = self.cloud(crop, kind, self.options.ransac.seed);
+            let clock = Instant::now();
+            let about =
+                |e: crate::model::ModelError| MapError::Invalid(format!("crop {crop}: {e}"));
+            let graph = prepare_cloud(&cloud, self.model.limits()).map_err(about)?;
+            t.pyramids_ms += clock.elapsed().as_secs_f64() * 1e3;
+            let side =
+                point_side(self.model, graph, kind == SideKind::Registration).map_err(about)?;
+            t.points_ms += side.ms;
+            t.point_sides_built += 1;
+            match kind {
+                SideKind::Ranking => self.ranking[crop] = Some(side),
+                SideKind::Registration => self.registration[crop] = Some(side),
+            }
+        }
+        let slot = match kind {
+            SideKind::Ranking => &self.ranking[crop],
+            SideKind::Registration => &self.registration[crop],
+        };
+        Ok(slot.as_ref().expect("built above"))
+    }
 }
 
 /// Steps 2 and 3 of the module doc on `candidates` (best first), with `register` giving the
-/// registration of the image against a crop (its index and its cloud in the local frame).
+/// registration of the image against a crop (by its index).
 pub fn localize_with(
     map: &Map,
     candidates: Vec<Candidate>,
     options: &LocalizeOptions,
-    mut register: impl FnMut(usize, &[[f32; 3]]) -> Result<CropRegistration, MapError>,
+    mut register: impl FnMut(usize) -> Result<CropRegistration, MapError>,
 ) -> Result<Localization, MapError> {
     let mut timings = Timings::default();
     let mut attempts = Vec::new();
     let mut best: Option<(usize, CropRegistration)> = None;
     for c in candidates.iter().take(options.top.max(1)) {
-        let r = register(c.crop, &map.crop_cloud(&map.crops[c.crop]))?;
+        let r = register(c.crop)?;
         timings.network_ms += r.network_ms;
         timings.pnp_ms += r.pnp_ms;
         attempts.push(Attempt {
@@ -470,9 +562,8 @@ mod tests {
         }
     }
 
-    fn options(prior: Option<Prior>) -> LocalizeOptions {
+    fn options() -> LocalizeOptions {
         LocalizeOptions {
-            prior,
             top: 2,
             rank_points: 10_000,
             min_inliers: 12,
@@ -485,14 +576,13 @@ mod tests {
     fn exact_registration(
         map: &Map,
         crop: usize,
-        cloud: &[[f32; 3]],
         truth: &Rigid,
         k: &Intrinsics,
     ) -> CropRegistration {
         let crop_to_camera = truth.inverse().compose(&map.crops[crop].crop_to_world);
         let mut pixels = Vec::new();
         let mut points = Vec::new();
-        for p in cloud {
+        for p in &map.crop_cloud(&map.crops[crop]) {
             let c = crop_to_camera.apply(&p.map(f64::from));
             let [row, col] = k.project(&c);
             if c[2] > 0.1 && (0.0..480.0).contains(&row) && (0.0..640.0).contains(&col) {
@@ -536,8 +626,8 @@ mod tests {
         let candidates = frustum_crops(&map, &prior, &k, (640, 480)).unwrap();
         assert_eq!(candidates.len(), 1, "{candidates:?}");
         assert_eq!(candidates[0].crop, 1);
-        let loc = localize_with(&map, candidates, &options(Some(prior)), |crop, cloud| {
-            Ok(exact_registration(&map, crop, cloud, &truth, &k))
+        let loc = localize_with(&map, candidates, &options(), |crop| {
+            Ok(exact_registration(&map, crop, &truth, &k))
         })
         .unwrap();
         assert_eq!(loc.crop, 1);
@@ -601,15 +691,15 @@ mod tests {
                 score: 1.0,
             },
         ];
-        let loc = localize_with(&map, both.clone(), &options(None), |crop, cloud| {
-            Ok(exact_registration(&map, crop, cloud, &truth, &k))
+        let loc = localize_with(&map, both.clone(), &options(), |crop| {
+            Ok(exact_registration(&map, crop, &truth, &k))
         })
         .unwrap();
         assert_eq!(loc.crop, 0);
         assert_eq!(loc.attempts.len(), 2);
         let (t, r) = pose_errors(&loc.camera_to_world, &truth);
         assert!(t < 1e-6 && r < 1e-6, "{t} m, {r}°");
-        let e = localize_with(&map, both, &options(None), |_, _| {
+        let e = localize_with(&map, both, &options(), |_| {
             Ok(CropRegistration {
                 transform: Some(Rigid::identity()),
                 inliers: 11,

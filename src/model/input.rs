@@ -120,22 +120,29 @@ pub fn screen(
     Ok(())
 }
 
-/// A prepared pair; borrow it as a [`PairInput`] with [`Prepared::pair`].
-pub struct Prepared {
-    pub image: Vec<f32>,
+/// The image side of a prepared pair, at the preset's size.
+#[derive(Clone, Debug)]
+pub struct PreparedImage {
+    /// Grey, mean-removed, row-major H·W.
+    pub grey: Vec<f32>,
     pub depth_mm: Option<Vec<f32>>,
     pub intrinsics: [f32; 4],
-    pub graph: PointGraph,
     /// `Some((from, to))` (width, height) when the image was resized.
     pub resized: Option<((u32, u32), (u32, u32))>,
+}
+
+/// A prepared pair; borrow it as a [`PairInput`] with [`Prepared::pair`].
+pub struct Prepared {
+    pub image: PreparedImage,
+    pub graph: PointGraph,
 }
 
 impl Prepared {
     pub fn pair(&self, transform: Option<[f32; 16]>) -> PairInput<'_> {
         PairInput {
-            image: &self.image,
-            depth_mm: self.depth_mm.as_deref(),
-            intrinsics: self.intrinsics,
+            image: &self.image.grey,
+            depth_mm: self.image.depth_mm.as_deref(),
+            intrinsics: self.image.intrinsics,
             graph: &self.graph,
             transform,
         }
@@ -197,8 +204,32 @@ pub fn prepare(
     cloud: &[[f32; 3]],
     limits: &[usize],
 ) -> Result<Prepared, ModelError> {
+    Ok(Prepared {
+        image: prepare_image(preset, image, depth, k)?,
+        graph: prepare_cloud(cloud, limits)?,
+    })
+}
+
+/// The image side of [`prepare`].
+pub fn prepare_image(
+    preset: &Preset,
+    image: &DynamicImage,
+    depth: Option<&DepthImage>,
+    k: &Intrinsics,
+) -> Result<PreparedImage, ModelError> {
     let size = (image.width(), image.height());
-    prepare_grey(preset, grayscale(image), size, depth, k, cloud, limits)
+    prepare_grey_image(preset, grayscale(image), size, depth, k)
+}
+
+/// The cloud side of [`prepare`]: the graph pyramid of `cloud` at `limits`.
+pub fn prepare_cloud(cloud: &[[f32; 3]], limits: &[usize]) -> Result<PointGraph, ModelError> {
+    if cloud.is_empty() {
+        return Err(ModelError::Input("the cloud is empty".into()));
+    }
+    let config = PyramidConfig::with_limits(limits.to_vec());
+    let pyramid = build_pyramid(cloud, &config)
+        .map_err(|e| ModelError::Input(format!("point pyramid: {e}")))?;
+    Ok(PointGraph::from(&pyramid))
 }
 
 /// [`prepare`] from a grey image already converted (`width × height` values; a mean-removed
@@ -206,12 +237,26 @@ pub fn prepare(
 pub fn prepare_grey(
     preset: &Preset,
     grey: Vec<f32>,
-    (w, h): (u32, u32),
+    size: (u32, u32),
     depth: Option<&DepthImage>,
     k: &Intrinsics,
     cloud: &[[f32; 3]],
     limits: &[usize],
 ) -> Result<Prepared, ModelError> {
+    Ok(Prepared {
+        image: prepare_grey_image(preset, grey, size, depth, k)?,
+        graph: prepare_cloud(cloud, limits)?,
+    })
+}
+
+/// The image side of [`prepare_grey`].
+fn prepare_grey_image(
+    preset: &Preset,
+    grey: Vec<f32>,
+    (w, h): (u32, u32),
+    depth: Option<&DepthImage>,
+    k: &Intrinsics,
+) -> Result<PreparedImage, ModelError> {
     if grey.len() != (w * h) as usize {
         return Err(ModelError::Input(format!(
             "a {w}×{h} image needs {} values, got {}",
@@ -247,17 +292,10 @@ pub fn prepare_grey(
                 .collect()
         }
     });
-    if cloud.is_empty() {
-        return Err(ModelError::Input("the cloud is empty".into()));
-    }
-    let config = PyramidConfig::with_limits(limits.to_vec());
-    let pyramid = build_pyramid(cloud, &config)
-        .map_err(|e| ModelError::Input(format!("point pyramid: {e}")))?;
-    Ok(Prepared {
-        image: grey,
+    Ok(PreparedImage {
+        grey,
         depth_mm,
         intrinsics: scale_intrinsics(k, (w, h), resized.map_or((w, h), |r| r.1)),
-        graph: PointGraph::from(&pyramid),
         resized,
     })
 }
@@ -289,7 +327,7 @@ impl Prepared {
 
     /// The depth at the network's input size as a depth image (for ground truth at that size).
     pub fn depth_image(&self, preset: &Preset) -> Option<DepthImage> {
-        let mm = self.depth_mm.as_ref()?;
+        let mm = self.image.depth_mm.as_ref()?;
         let (w, h) = (preset.image.width, preset.image.height);
         DepthImage::new(w, h, mm.iter().map(|&v| v as u16).collect()).ok()
     }
@@ -327,7 +365,7 @@ impl Prepared {
 
     /// The intrinsics at the network's input size.
     pub fn input_intrinsics(&self) -> Result<Intrinsics, ModelError> {
-        let [fx, fy, cx, cy] = self.intrinsics.map(f64::from);
+        let [fx, fy, cx, cy] = self.image.intrinsics.map(f64::from);
         Intrinsics::new(fx, fy, cx, cy).map_err(|e| ModelError::Input(e.to_string()))
     }
 }

@@ -176,67 +176,183 @@ pub fn features(
     pair: &PairInput,
     fine_pixels: Option<Vec<u32>>,
 ) -> Result<Features, ModelError> {
-    let p = &model.preset;
-    let (h, w) = (p.image.height, p.image.width);
-    if pair.image.len() != h * w {
-        return Err(ModelError::Input(format!(
-            "image of {} pixels for a {h}×{w} preset",
-            pair.image.len()
-        )));
-    }
-    let weights = &model.weights;
     let mut times = ModuleTimes::default();
     let mut clock = Instant::now();
-    let image = tape.constant(Tensor::new(&[1, 1, h, w], pair.image.to_vec()).map_err(engine)?);
     let fine = match &fine_pixels {
         Some(p) => FinePixels::Only(p),
         None => FinePixels::All,
     };
-    let img = model
-        .image
-        .forward(tape, weights, image, fine)
-        .map_err(engine)?;
+    let img = image_forward(tape, model, pair.image, fine)?;
     times.image_backbone = lap(&mut clock);
     let pcd = model
         .point
-        .forward(tape, weights, pair.graph)
+        .forward(tape, &model.weights, pair.graph)
         .map_err(engine)?;
     times.point_backbone = lap(&mut clock);
-    let fused = model
-        .transformer
-        .forward(tape, weights, img.l4, pcd.stages[3], &pair.graph.points[3])
-        .map_err(engine)?;
-    let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
-    times.transformer = lap(&mut clock);
-    let image_nodes = model
-        .pyramid
-        .forward(tape, weights, fused.image)
-        .map_err(engine)?;
-    times.patch_pyramid = lap(&mut clock);
-    let patches = ImagePatches::for_preset(p).map_err(ModelError::Patches)?;
-    let point_patches = partition_points(
-        &pair.graph.points[0],
+    let fused = fuse(
+        tape,
+        model,
+        img.l4,
+        pcd.stages[3],
         &pair.graph.points[3],
-        p.point.patch_points,
-    )
-    .map_err(|e| ModelError::Input(format!("point patches: {e}")))?;
-    let depth = match pair.depth_mm {
-        Some(d) => Some(back_project(d, h, w, pair.intrinsics).map_err(ModelError::Patches)?),
-        None => None,
-    };
+        &mut times,
+    )?;
+    clock = Instant::now();
+    let patches = ImagePatches::for_preset(&model.preset).map_err(ModelError::Patches)?;
+    let point_patches = point_patches(model, pair.graph)?;
+    let depth = back_projection(model, pair.depth_mm, pair.intrinsics)?;
     times.patches = lap(&mut clock);
     Ok(Features {
         image: img,
         fine_pixels,
         points: pcd,
         blocks: fused.blocks,
-        image_nodes,
-        point_nodes,
+        image_nodes: fused.image_nodes,
+        point_nodes: fused.point_nodes,
         patches,
         point_patches,
         depth,
         times,
     })
+}
+
+/// The image backbone on `image` (grey, mean-removed, the preset's H·W), F_img at `fine`.
+fn image_forward(
+    tape: &mut Tape,
+    model: &Model,
+    image: &[f32],
+    fine: FinePixels,
+) -> Result<ImageFeatures, ModelError> {
+    let (h, w) = (model.preset.image.height, model.preset.image.width);
+    if image.len() != h * w {
+        return Err(ModelError::Input(format!(
+            "image of {} pixels for a {h}×{w} preset",
+            image.len()
+        )));
+    }
+    let x = tape.constant(Tensor::new(&[1, 1, h, w], image.to_vec()).map_err(engine)?);
+    model
+        .image
+        .forward(tape, &model.weights, x, fine)
+        .map_err(engine)
+}
+
+/// The point patches of `graph`'s level-3 nodes.
+fn point_patches(model: &Model, graph: &PointGraph) -> Result<PointPatches, ModelError> {
+    partition_points(
+        &graph.points[0],
+        &graph.points[3],
+        model.preset.point.patch_points,
+    )
+    .map_err(|e| ModelError::Input(format!("point patches: {e}")))
+}
+
+/// The depth map (mm, the preset's H·W) back-projected, when there is one.
+fn back_projection(
+    model: &Model,
+    depth_mm: Option<&[f32]>,
+    intrinsics: [f32; 4],
+) -> Result<Option<BackProjection>, ModelError> {
+    let (h, w) = (model.preset.image.height, model.preset.image.width);
+    depth_mm
+        .map(|d| back_project(d, h, w, intrinsics).map_err(ModelError::Patches))
+        .transpose()
+}
+
+/// What the fusion of both sides gives.
+struct Fused {
+    blocks: Vec<(Var, Var)>,
+    image_nodes: Var,
+    point_nodes: Var,
+}
+
+/// The transformer on the coarse image map `l4` and the coarse point features `s4` of the
+/// level-3 `nodes`, then the patch pyramid: the unit node features of both sides; adds the
+/// transformer's and the pyramid's time to `times`.
+fn fuse(
+    tape: &mut Tape,
+    model: &Model,
+    l4: Var,
+    s4: Var,
+    nodes: &[[f32; 3]],
+    times: &mut ModuleTimes,
+) -> Result<Fused, ModelError> {
+    let weights = &model.weights;
+    let mut clock = Instant::now();
+    let fused = model
+        .transformer
+        .forward(tape, weights, l4, s4, nodes)
+        .map_err(engine)?;
+    let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
+    times.transformer += lap(&mut clock);
+    let image_nodes = model
+        .pyramid
+        .forward(tape, weights, fused.image)
+        .map_err(engine)?;
+    times.patch_pyramid += lap(&mut clock);
+    Ok(Fused {
+        blocks: fused.blocks,
+        image_nodes,
+        point_nodes,
+    })
+}
+
+/// Coarse matching (§7.1) of unit node features.
+fn coarse_pairs(
+    model: &Model,
+    image_nodes: &Tensor,
+    point_nodes: &Tensor,
+    image_valid: &[bool],
+    point_patches: &PointPatches,
+) -> Result<Vec<CoarsePair>, ModelError> {
+    coarse_matching(
+        image_nodes,
+        point_nodes,
+        image_valid,
+        &point_patches.node_valid,
+        &model.preset.matching,
+    )
+    .map_err(ModelError::Matching)
+}
+
+/// Fine matching (§8) in the `coarse` pairs' patches from the unit fine features of the
+/// patches' sampled pixels (`pixels`, `[P, c]`) and of the level-0 points (`points`,
+/// `[N_0, c]`), and the correspondences with their geometry (`cloud` the level-0 points).
+#[allow(clippy::too_many_arguments)]
+fn fine_correspondences(
+    model: &Model,
+    coarse: &[CoarsePair],
+    patches: &ImagePatches,
+    point_patches: &PointPatches,
+    pixels: &Tensor,
+    points: &Tensor,
+    depth: Option<&BackProjection>,
+    cloud: &[[f32; 3]],
+) -> Result<(Vec<FineMatch>, Vec<Correspondence>), ModelError> {
+    let fine = fine_matching(
+        coarse,
+        patches,
+        point_patches,
+        pixels,
+        points,
+        &model.preset.matching,
+    )
+    .map_err(ModelError::Matching)?;
+    let width = model.preset.image.width;
+    let correspondences = fine
+        .iter()
+        .map(|c| {
+            let flat = c.pixel[0] as usize * width + c.pixel[1] as usize;
+            Correspondence {
+                pixel: c.pixel,
+                point: c.point,
+                pixel_point: depth.map_or([0.0; 3], |d| d.points[flat]),
+                cloud_point: cloud[c.point as usize],
+                score: c.score,
+            }
+        })
+        .collect();
+    Ok((fine, correspondences))
 }
 
 /// Unit fine features `[P, c]` of `pixels` (flat indices): F_img's rows when the forward
@@ -398,47 +514,32 @@ pub fn forward_eval(
     };
     let mut times = f.times;
     let mut clock = Instant::now();
-    let m = &model.preset.matching;
     let image_valid = f
         .patches
         .node_validity(f.depth.as_ref())
         .map_err(ModelError::Patches)?;
-    let coarse = coarse_matching(
+    let coarse = coarse_pairs(
+        model,
         tape.value(f.image_nodes),
         tape.value(f.point_nodes),
         &image_valid,
-        &f.point_patches.node_valid,
-        m,
-    )
-    .map_err(ModelError::Matching)?;
+        &f.point_patches,
+    )?;
     let fi = pixel_features(tape, &f, &sampled).map_err(engine)?;
     let fp = tape
         .l2_normalize(f.points.f_pcd, 1, 1e-12)
         .map_err(engine)?;
-    let fine = fine_matching(
+    let (fine, correspondences) = fine_correspondences(
+        model,
         &coarse,
         &f.patches,
         &f.point_patches,
         tape.value(fi),
         tape.value(fp),
-        m,
-    )
-    .map_err(ModelError::Matching)?;
+        f.depth.as_ref(),
+        &pair.graph.points[0],
+    )?;
     times.head = lap(&mut clock);
-    let width = model.preset.image.width;
-    let correspondences = fine
-        .iter()
-        .map(|c| {
-            let flat = c.pixel[0] as usize * width + c.pixel[1] as usize;
-            Correspondence {
-                pixel: c.pixel,
-                point: c.point,
-                pixel_point: f.depth.as_ref().map_or([0.0; 3], |d| d.points[flat]),
-                cloud_point: pair.graph.points[0][c.point as usize],
-                score: c.score,
-            }
-        })
-        .collect();
     let overlaps = match (pair.transform, f.depth.as_ref()) {
         (Some(t), Some(depth)) => {
             let camera = project_points(&pair.graph.points[0], &t, pair.intrinsics)
@@ -462,78 +563,156 @@ pub fn forward_eval(
     })
 }
 
-/// The coarse stage alone (§7.1) of one image against several clouds, for ranking the clouds
-/// (`matr localize` without a prior, [`crate::map::localize`]): the image backbone runs once
-/// (the transformer takes only its coarse map L4), then per cloud the point backbone, the
-/// transformer, the patch pyramid and coarse matching, each on its own inference tape, with the
-/// image-node validity of [`forward_eval`]. Each cloud gets the coarse pairs
-/// [`forward_eval`] would give on its pair (the same operations on the same values); what is
-/// saved is the fine stage and all but one image backbone pass.
-///
-/// `image` and `depth_mm` are at the preset's size (as [`PairInput`]'s), `intrinsics` too.
-pub fn coarse_stage(
+/// The image side of inference as values, for matching one image against many clouds
+/// ([`crate::map::localize`]): everything before the transformer depends on the image alone, so
+/// it runs once per image. The fine features are those [`forward_eval`] reads
+/// ([`FineMap::Patches`]).
+pub struct ImageSide {
+    /// The coarse map L4 `[1, 4b, H/8, W/8]`.
+    pub l4: Tensor,
+    /// Unit fine features of the patches' sampled pixels `[P, c]`.
+    pub fine: Tensor,
+    pub patches: ImagePatches,
+    pub depth: Option<BackProjection>,
+    /// Image-node validity (from the depth when there is one, as [`forward_eval`]'s).
+    pub node_valid: Vec<bool>,
+    /// Wall time, milliseconds.
+    pub ms: f64,
+}
+
+/// The point side of inference as values for one cloud's `graph`: everything before the
+/// transformer depends on the cloud alone, so it runs once per cloud, whatever the image.
+pub struct PointSide {
+    pub graph: PointGraph,
+    /// The coarse point features S4 `[N_3, C]`.
+    pub s4: Tensor,
+    /// Unit fine features F_pcd `[N_0, c]`, when decoded (fine matching reads them; the
+    /// coarse stage does not).
+    pub fine: Option<Tensor>,
+    pub patches: PointPatches,
+    /// Wall time, milliseconds.
+    pub ms: f64,
+}
+
+/// The [`ImageSide`] of `image` and `depth_mm` (at the preset's size, as [`PairInput`]'s) with
+/// `intrinsics` at that size.
+pub fn image_side(
     model: &Model,
     image: &[f32],
     depth_mm: Option<&[f32]>,
     intrinsics: [f32; 4],
-    graphs: &[&PointGraph],
-) -> Result<Vec<Vec<CoarsePair>>, ModelError> {
-    let p = &model.preset;
-    let (h, w) = (p.image.height, p.image.width);
-    if image.len() != h * w {
-        return Err(ModelError::Input(format!(
-            "image of {} pixels for a {h}×{w} preset",
-            image.len()
-        )));
-    }
-    let weights = &model.weights;
-    let patches = ImagePatches::for_preset(p).map_err(ModelError::Patches)?;
-    let depth = match depth_mm {
-        Some(d) => Some(back_project(d, h, w, intrinsics).map_err(ModelError::Patches)?),
-        None => None,
-    };
-    let image_valid = patches
+) -> Result<ImageSide, ModelError> {
+    let clock = Instant::now();
+    let patches = ImagePatches::for_preset(&model.preset).map_err(ModelError::Patches)?;
+    let sampled = patches.sampled_pixels();
+    let mut tape = Tape::inference();
+    let img = image_forward(&mut tape, model, image, FinePixels::Only(&sampled))?;
+    let fine = tape.l2_normalize(img.f_img, 1, 1e-12).map_err(engine)?;
+    let depth = back_projection(model, depth_mm, intrinsics)?;
+    let node_valid = patches
         .node_validity(depth.as_ref())
         .map_err(ModelError::Patches)?;
-    let l4 = {
-        let mut tape = Tape::inference();
-        let x = tape.constant(Tensor::new(&[1, 1, h, w], image.to_vec()).map_err(engine)?);
-        // The backbone has no exit before its fine head: one pixel keeps that head negligible.
-        let img = model
-            .image
-            .forward(&mut tape, weights, x, FinePixels::Only(&[0]))
+    Ok(ImageSide {
+        l4: tape.value(img.l4).clone(),
+        fine: tape.value(fine).clone(),
+        patches,
+        depth,
+        node_valid,
+        ms: clock.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// The [`PointSide`] of `graph`: the point encoder, and the decoder too when `decode`.
+pub fn point_side(model: &Model, graph: PointGraph, decode: bool) -> Result<PointSide, ModelError> {
+    let clock = Instant::now();
+    let mut tape = Tape::inference();
+    let encoding = model
+        .point
+        .encode(&mut tape, &model.weights, &graph)
+        .map_err(engine)?;
+    let fine = if decode {
+        let (_, f_pcd) = model
+            .point
+            .decode(&mut tape, &model.weights, &graph, &encoding.stages)
             .map_err(engine)?;
-        tape.value(img.l4).clone()
+        let unit = tape.l2_normalize(f_pcd, 1, 1e-12).map_err(engine)?;
+        Some(tape.value(unit).clone())
+    } else {
+        None
     };
-    graphs
-        .iter()
-        .map(|graph| {
-            let mut tape = Tape::inference();
-            let l4 = tape.constant(l4.clone());
-            let pcd = model
-                .point
-                .forward(&mut tape, weights, graph)
-                .map_err(engine)?;
-            let fused = model
-                .transformer
-                .forward(&mut tape, weights, l4, pcd.stages[3], &graph.points[3])
-                .map_err(engine)?;
-            let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
-            let image_nodes = model
-                .pyramid
-                .forward(&mut tape, weights, fused.image)
-                .map_err(engine)?;
-            let point_patches =
-                partition_points(&graph.points[0], &graph.points[3], p.point.patch_points)
-                    .map_err(|e| ModelError::Input(format!("point patches: {e}")))?;
-            coarse_matching(
-                tape.value(image_nodes),
-                tape.value(point_nodes),
-                &image_valid,
-                &point_patches.node_valid,
-                &p.matching,
-            )
-            .map_err(ModelError::Matching)
-        })
-        .collect()
+    let patches = point_patches(model, &graph)?;
+    Ok(PointSide {
+        s4: tape.value(encoding.stages[3]).clone(),
+        fine,
+        patches,
+        graph,
+        ms: clock.elapsed().as_secs_f64() * 1e3,
+    })
+}
+
+/// The coarse stage (§7.1) of one image side against one point side: the transformer, the
+/// patch pyramid and coarse matching, on an inference tape; the pairs [`forward_eval`] gives on
+/// the same image and cloud (the same operations on the same values). Adds the time of each
+/// part to `times`.
+pub fn coarse_sides(
+    model: &Model,
+    image: &ImageSide,
+    points: &PointSide,
+    times: &mut ModuleTimes,
+) -> Result<Vec<CoarsePair>, ModelError> {
+    let mut tape = Tape::inference();
+    let l4 = tape.constant(image.l4.clone());
+    let s4 = tape.constant(points.s4.clone());
+    let fused = fuse(&mut tape, model, l4, s4, &points.graph.points[3], times)?;
+    let clock = Instant::now();
+    let coarse = coarse_pairs(
+        model,
+        tape.value(fused.image_nodes),
+        tape.value(fused.point_nodes),
+        &image.node_valid,
+        &points.patches,
+    )?;
+    times.head += clock.elapsed().as_secs_f64() * 1e3;
+    Ok(coarse)
+}
+
+/// What matching one image side against one point side gives ([`match_sides`]).
+pub struct SideMatches {
+    pub coarse: Vec<CoarsePair>,
+    pub fine: Vec<FineMatch>,
+    pub correspondences: Vec<Correspondence>,
+    /// The transformer, the patch pyramid and matching (the sides' own times are theirs).
+    pub times: ModuleTimes,
+}
+
+/// [`coarse_sides`], then fine matching: the correspondences [`forward_eval`] gives on the same
+/// image and cloud. The point side must be decoded.
+pub fn match_sides(
+    model: &Model,
+    image: &ImageSide,
+    points: &PointSide,
+) -> Result<SideMatches, ModelError> {
+    let fine_points = points.fine.as_ref().ok_or_else(|| {
+        ModelError::Input("fine matching needs the decoded point side (F_pcd)".into())
+    })?;
+    let mut times = ModuleTimes::default();
+    let coarse = coarse_sides(model, image, points, &mut times)?;
+    let clock = Instant::now();
+    let (fine, correspondences) = fine_correspondences(
+        model,
+        &coarse,
+        &image.patches,
+        &points.patches,
+        &image.fine,
+        fine_points,
+        image.depth.as_ref(),
+        &points.graph.points[0],
+    )?;
+    times.head += clock.elapsed().as_secs_f64() * 1e3;
+    Ok(SideMatches {
+        coarse,
+        fine,
+        correspondences,
+        times,
+    })
 }

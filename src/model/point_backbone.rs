@@ -74,6 +74,15 @@ pub struct PointFeatures {
     pub f_pcd: Var,
 }
 
+/// The encoder's outputs ([`PointBackbone::encode`]).
+#[derive(Clone, Debug)]
+pub struct PointEncoding {
+    /// Output of encoder1_1, then of every residual block in order (11 in all).
+    pub blocks: Vec<Var>,
+    /// Stage outputs S1..S4.
+    pub stages: [Var; 4],
+}
+
 /// Residual blocks after encoder1_1: (name, query level, strided, input width, output width),
 /// widths in multiples of init_dim.
 const RESIDUALS: [(&str, usize, bool, usize, usize); 10] = [
@@ -132,12 +141,31 @@ impl PointBackbone {
         }
     }
 
+    /// The whole backbone: [`PointBackbone::encode`], then [`PointBackbone::decode`].
     pub fn forward(
         &self,
         tape: &mut Tape,
         w: &Weights,
         graph: &PointGraph,
     ) -> Result<PointFeatures, Error> {
+        let PointEncoding { blocks, stages } = self.encode(tape, w, graph)?;
+        let (decoders, f_pcd) = self.decode(tape, w, graph, &stages)?;
+        Ok(PointFeatures {
+            blocks,
+            stages,
+            decoders,
+            f_pcd,
+        })
+    }
+
+    /// The encoder: every block's output and the stage features S1..S4 (S4 is all the
+    /// transformer and coarse matching read).
+    pub fn encode(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        graph: &PointGraph,
+    ) -> Result<PointEncoding, Error> {
         let n0 = graph.points[0].len();
         let ones = tape.constant(Tensor::full(&[n0, 1], 1.0));
         let nb = graph.neighborhood(&graph.neighbors[0], 0, 0);
@@ -157,7 +185,20 @@ impl PointBackbone {
                 stages.push(x);
             }
         }
-        let stages: [Var; 4] = stages.try_into().expect("four stages");
+        Ok(PointEncoding {
+            blocks,
+            stages: stages.try_into().expect("four stages"),
+        })
+    }
+
+    /// The decoder on the encoder's `stages`: decoder3, decoder2, decoder1 outputs and F_pcd.
+    pub fn decode(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        graph: &PointGraph,
+        stages: &[Var; 4],
+    ) -> Result<([Var; 3], Var), Error> {
         let mut up = stages[3];
         let mut decoders = Vec::with_capacity(3);
         for (d, level) in self.decoders.iter().zip([2usize, 1, 0]) {
@@ -169,12 +210,7 @@ impl PointBackbone {
             decoders.push(up);
         }
         let f_pcd = self.out_proj.forward(tape, w, up)?;
-        Ok(PointFeatures {
-            blocks,
-            stages,
-            decoders: decoders.try_into().expect("three decoders"),
-            f_pcd,
-        })
+        Ok((decoders.try_into().expect("three decoders"), f_pcd))
     }
 }
 
