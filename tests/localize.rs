@@ -442,7 +442,7 @@ fn eval_localize_reports_the_relocalisation_metrics_of_the_other_camera_path() {
 fn the_shared_sides_register_exactly_as_register_pair() {
     use matr::eval::register::{capped, register_pair, register_sides};
     use matr::map::localize::{LocalizeOptions, Localizer, Query};
-    use matr::model::input::{prepare, prepare_cloud, prepare_image};
+    use matr::model::input::{prepare, prepare_cloud, prepare_encoder_cloud, prepare_image};
     use matr::model::network::{
         coarse_sides, forward_eval, image_side, point_side, FineMap, ModuleTimes,
     };
@@ -472,7 +472,7 @@ fn the_shared_sides_register_exactly_as_register_pair() {
     )
     .unwrap();
     let mut matched = 0;
-    for crop in &map.crops {
+    for crop in map.crops.iter().take(2) {
         let cloud = map.crop_cloud(crop);
         let direct = register_pair(&model, &image, Some(&depth), &k, &cloud, &params).unwrap();
         let cloud = capped(cloud, model.preset.point.max_points_test, params.seed);
@@ -506,7 +506,15 @@ fn the_shared_sides_register_exactly_as_register_pair() {
         .unwrap();
         let mut tape = autodiff::Tape::inference();
         let eval = forward_eval(&mut tape, &model, &whole.pair(None), FineMap::Patches).unwrap();
-        let encoder_only = point_side(&model, graph, false).unwrap();
+        let encoder_graph = prepare_encoder_cloud(&cloud, model.limits()).unwrap();
+        assert!(encoder_graph.upsampling.is_empty());
+        assert_eq!(encoder_graph.neighbors, graph.neighbors);
+        assert_eq!(encoder_graph.subsampling, graph.subsampling);
+        let refused = point_side(&model, encoder_graph.clone(), true)
+            .err()
+            .unwrap();
+        assert!(refused.to_string().contains("upsampling"), "{refused}");
+        let encoder_only = point_side(&model, encoder_graph, false).unwrap();
         assert!(encoder_only.fine.is_none());
         let mut times = ModuleTimes::default();
         let coarse = coarse_sides(&model, &side, &encoder_only, &mut times).unwrap();

@@ -27,8 +27,8 @@ pub use cloud_io::{read_cloud, CloudError};
 pub use depth::{DepthError, DepthImage};
 pub use grid::{grid_subsample, GridError};
 pub use pyramid::{
-    build_pyramid, calibrate_neighbor_limits, partition_points, PointPatches, Pyramid,
-    PyramidConfig, PyramidError,
+    build_encoder_pyramid, build_pyramid, calibrate_neighbor_limits, partition_points,
+    PointPatches, Pyramid, PyramidConfig, PyramidError,
 };
 pub use se3::{Rigid, Se3Error};
 pub use search::{Neighbor, NeighborTable, PointIndex, SearchError};

@@ -95,7 +95,8 @@ pub struct Pyramid {
     pub neighbors: Vec<NeighborTable>,
     /// `subsampling[l]`: level l+1 → level l, radius r_l, limit `nl[l]`.
     pub subsampling: Vec<NeighborTable>,
-    /// `upsampling[l]`: level l → level l+1, radius 2·r_l, limit `nl[l+1]`.
+    /// `upsampling[l]`: level l → level l+1, radius 2·r_l, limit `nl[l+1]` (empty from
+    /// [`build_encoder_pyramid`]).
     pub upsampling: Vec<NeighborTable>,
 }
 
@@ -114,6 +115,23 @@ fn subsample_levels(
 
 /// Builds the pyramid of `points` (each level searched with one k-d tree, queries in parallel).
 pub fn build_pyramid(points: &[[f32; 3]], config: &PyramidConfig) -> Result<Pyramid, PyramidError> {
+    build(points, config, true)
+}
+
+/// [`build_pyramid`] without the `upsampling` tables (left empty): what the point encoder
+/// reads, for a coarse stage that does not decode; the other tables are the same.
+pub fn build_encoder_pyramid(
+    points: &[[f32; 3]],
+    config: &PyramidConfig,
+) -> Result<Pyramid, PyramidError> {
+    build(points, config, false)
+}
+
+fn build(
+    points: &[[f32; 3]],
+    config: &PyramidConfig,
+    with_upsampling: bool,
+) -> Result<Pyramid, PyramidError> {
     let levels = config.num_levels;
     if levels == 0 || config.neighbor_limits.len() != levels {
         return Err(PyramidError::BadConfig(format!(
@@ -138,11 +156,13 @@ pub fn build_pyramid(points: &[[f32; 3]], config: &PyramidConfig) -> Result<Pyra
         neighbors.push(indexes[l].radius_table(&level_points[l], r, limits[l])?);
         if l + 1 < levels {
             subsampling.push(indexes[l].radius_table(&level_points[l + 1], r, limits[l])?);
-            upsampling.push(indexes[l + 1].radius_table(
-                &level_points[l],
-                2.0 * r,
-                limits[l + 1],
-            )?);
+            if with_upsampling {
+                upsampling.push(indexes[l + 1].radius_table(
+                    &level_points[l],
+                    2.0 * r,
+                    limits[l + 1],
+                )?);
+            }
         }
     }
     Ok(Pyramid {

@@ -20,7 +20,7 @@
 use super::{Map, MapError};
 use crate::eval::register::{capped, register_sides, Registration};
 use crate::geometry::{DepthImage, Intrinsics, Rigid};
-use crate::model::input::{prepare_cloud, prepare_image, PreparedImage};
+use crate::model::input::{prepare_cloud, prepare_encoder_cloud, prepare_image, PreparedImage};
 use crate::model::network::{
     coarse_sides, image_side, point_side, ImageSide, ModuleTimes, PointSide,
 };
@@ -376,7 +376,11 @@ impl<'a> Localizer<'a> {
             let clock = Instant::now();
             let about =
                 |e: crate::model::ModelError| MapError::Invalid(format!("crop {crop}: {e}"));
-            let graph = prepare_cloud(&cloud, self.model.limits()).map_err(about)?;
+            let graph = match kind {
+                SideKind::Ranking => prepare_encoder_cloud(&cloud, self.model.limits()),
+                SideKind::Registration => prepare_cloud(&cloud, self.model.limits()),
+            }
+            .map_err(about)?;
             t.pyramids_ms += clock.elapsed().as_secs_f64() * 1e3;
             let side =
                 point_side(self.model, graph, kind == SideKind::Registration).map_err(about)?;

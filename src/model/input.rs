@@ -10,7 +10,10 @@ use super::preset::Preset;
 use super::ModelError;
 use crate::data::colour::{grayscale, remove_mean};
 use crate::data::loader::{ground_truth_correspondences, Sample};
-use crate::geometry::{build_pyramid, DepthImage, Intrinsics, PyramidConfig, Rigid};
+use crate::geometry::{
+    build_encoder_pyramid, build_pyramid, DepthImage, Intrinsics, Pyramid, PyramidConfig,
+    PyramidError, Rigid,
+};
 use crate::rng::SplitMix64;
 use image::imageops::{resize, FilterType};
 use image::{DynamicImage, ImageBuffer, Luma};
@@ -223,12 +226,29 @@ pub fn prepare_image(
 
 /// The cloud side of [`prepare`]: the graph pyramid of `cloud` at `limits`.
 pub fn prepare_cloud(cloud: &[[f32; 3]], limits: &[usize]) -> Result<PointGraph, ModelError> {
+    graph(cloud, limits, build_pyramid)
+}
+
+/// [`prepare_cloud`] for the point encoder alone (no upsampling tables: the decoder refuses
+/// it), for a coarse stage that does not decode.
+pub fn prepare_encoder_cloud(
+    cloud: &[[f32; 3]],
+    limits: &[usize],
+) -> Result<PointGraph, ModelError> {
+    graph(cloud, limits, build_encoder_pyramid)
+}
+
+fn graph(
+    cloud: &[[f32; 3]],
+    limits: &[usize],
+    build: fn(&[[f32; 3]], &PyramidConfig) -> Result<Pyramid, PyramidError>,
+) -> Result<PointGraph, ModelError> {
     if cloud.is_empty() {
         return Err(ModelError::Input("the cloud is empty".into()));
     }
     let config = PyramidConfig::with_limits(limits.to_vec());
-    let pyramid = build_pyramid(cloud, &config)
-        .map_err(|e| ModelError::Input(format!("point pyramid: {e}")))?;
+    let pyramid =
+        build(cloud, &config).map_err(|e| ModelError::Input(format!("point pyramid: {e}")))?;
     Ok(PointGraph::from(&pyramid))
 }
 

@@ -2,7 +2,12 @@
 //! both backbones, the fusion transformer, the patch pyramid, then
 //! - [`forward_train`]: patches, overlaps and the two losses (no matching), on a training tape;
 //! - [`forward_eval`]: coarse and fine matching on an inference tape, the correspondences with
-//!   their scores, and, when a pose is given, the ground-truth overlaps.
+//!   their scores, and, when a pose is given, the ground-truth overlaps;
+//! - the same inference in two sides computed apart, for one image against many clouds
+//!   ([`image_side`], [`point_side`], then [`coarse_sides`] or [`match_sides`] per pair): the
+//!   image backbone and the point backbone, and the transformer up to its first
+//!   cross-attention, each see one side only. Both paths run the same functions on the same
+//!   values, so they give the same bits.
 //!
 //! Inputs are the model's own float32 boundary (`[fx, fy, cx, cy]`, a row-major 4×4 cloud →
 //! camera transform), as in [`super::patches`].
@@ -12,6 +17,7 @@ use super::matching::{coarse_matching, fine_matching, CoarsePair, FineMatch};
 use super::patches::{
     back_project, patch_overlaps, project_points, ImagePatches, OverlapRadii, PatchOverlap,
 };
+use super::transformer::FusedTokens;
 use super::{FinePixels, ImageFeatures, Model, ModelError, PointFeatures, PointGraph};
 use crate::geometry::{partition_points, BackProjection, PointPatches};
 use autodiff::{Tape, Tensor, Var};
@@ -277,17 +283,47 @@ fn fuse(
     nodes: &[[f32; 3]],
     times: &mut ModuleTimes,
 ) -> Result<Fused, ModelError> {
-    let weights = &model.weights;
-    let mut clock = Instant::now();
+    let clock = Instant::now();
     let fused = model
         .transformer
-        .forward(tape, weights, l4, s4, nodes)
+        .forward(tape, &model.weights, l4, s4, nodes)
         .map_err(engine)?;
+    node_features(tape, model, fused, clock, times)
+}
+
+/// [`fuse`] from the tokens of each side after the transformer's leading self-attention blocks
+/// ([`FusionTransformer::image_tokens`](super::FusionTransformer::image_tokens),
+/// [`FusionTransformer::point_tokens`](super::FusionTransformer::point_tokens)).
+fn fuse_tokens(
+    tape: &mut Tape,
+    model: &Model,
+    image: Var,
+    points: Var,
+    times: &mut ModuleTimes,
+) -> Result<Fused, ModelError> {
+    let clock = Instant::now();
+    let fused = model
+        .transformer
+        .fuse(tape, &model.weights, image, points)
+        .map_err(engine)?;
+    node_features(tape, model, fused, clock, times)
+}
+
+/// The unit point node features and the patch pyramid's unit image node features of the
+/// transformer's output; the transformer's time (since `start`) and the pyramid's go to `times`.
+fn node_features(
+    tape: &mut Tape,
+    model: &Model,
+    fused: FusedTokens,
+    start: Instant,
+    times: &mut ModuleTimes,
+) -> Result<Fused, ModelError> {
+    let mut clock = start;
     let point_nodes = tape.l2_normalize(fused.points, 1, 1e-12).map_err(engine)?;
     times.transformer += lap(&mut clock);
     let image_nodes = model
         .pyramid
-        .forward(tape, weights, fused.image)
+        .forward(tape, &model.weights, fused.image)
         .map_err(engine)?;
     times.patch_pyramid += lap(&mut clock);
     Ok(Fused {
@@ -564,12 +600,12 @@ pub fn forward_eval(
 }
 
 /// The image side of inference as values, for matching one image against many clouds
-/// ([`crate::map::localize`]): everything before the transformer depends on the image alone, so
-/// it runs once per image. The fine features are those [`forward_eval`] reads
+/// ([`crate::map::localize`]): everything before the transformer's first cross-attention
+/// depends on the image alone, so it runs once per image. The fine features are those [`forward_eval`] reads
 /// ([`FineMap::Patches`]).
 pub struct ImageSide {
-    /// The coarse map L4 `[1, 4b, H/8, W/8]`.
-    pub l4: Tensor,
+    /// The image tokens after the transformer's leading self-attention blocks `[gh·gw, d]`.
+    pub tokens: Tensor,
     /// Unit fine features of the patches' sampled pixels `[P, c]`.
     pub fine: Tensor,
     pub patches: ImagePatches,
@@ -581,11 +617,12 @@ pub struct ImageSide {
 }
 
 /// The point side of inference as values for one cloud's `graph`: everything before the
-/// transformer depends on the cloud alone, so it runs once per cloud, whatever the image.
+/// transformer's first cross-attention depends on the cloud alone, so it runs once per cloud,
+/// whatever the image.
 pub struct PointSide {
     pub graph: PointGraph,
-    /// The coarse point features S4 `[N_3, C]`.
-    pub s4: Tensor,
+    /// The point tokens after the transformer's leading self-attention blocks `[N_3, d]`.
+    pub tokens: Tensor,
     /// Unit fine features F_pcd `[N_0, c]`, when decoded (fine matching reads them; the
     /// coarse stage does not).
     pub fine: Option<Tensor>,
@@ -608,12 +645,16 @@ pub fn image_side(
     let mut tape = Tape::inference();
     let img = image_forward(&mut tape, model, image, FinePixels::Only(&sampled))?;
     let fine = tape.l2_normalize(img.f_img, 1, 1e-12).map_err(engine)?;
+    let tokens = model
+        .transformer
+        .image_tokens(&mut tape, &model.weights, img.l4)
+        .map_err(engine)?;
     let depth = back_projection(model, depth_mm, intrinsics)?;
     let node_valid = patches
         .node_validity(depth.as_ref())
         .map_err(ModelError::Patches)?;
     Ok(ImageSide {
-        l4: tape.value(img.l4).clone(),
+        tokens: tape.value(*tokens.last().expect("tokens")).clone(),
         fine: tape.value(fine).clone(),
         patches,
         depth,
@@ -640,9 +681,18 @@ pub fn point_side(model: &Model, graph: PointGraph, decode: bool) -> Result<Poin
     } else {
         None
     };
+    let tokens = model
+        .transformer
+        .point_tokens(
+            &mut tape,
+            &model.weights,
+            encoding.stages[3],
+            &graph.points[3],
+        )
+        .map_err(engine)?;
     let patches = point_patches(model, &graph)?;
     Ok(PointSide {
-        s4: tape.value(encoding.stages[3]).clone(),
+        tokens: tape.value(*tokens.last().expect("tokens")).clone(),
         fine,
         patches,
         graph,
@@ -650,8 +700,8 @@ pub fn point_side(model: &Model, graph: PointGraph, decode: bool) -> Result<Poin
     })
 }
 
-/// The coarse stage (§7.1) of one image side against one point side: the transformer, the
-/// patch pyramid and coarse matching, on an inference tape; the pairs [`forward_eval`] gives on
+/// The coarse stage (§7.1) of one image side against one point side: the transformer from its
+/// first cross-attention on, the patch pyramid and coarse matching, on an inference tape; the pairs [`forward_eval`] gives on
 /// the same image and cloud (the same operations on the same values). Adds the time of each
 /// part to `times`.
 pub fn coarse_sides(
@@ -661,9 +711,9 @@ pub fn coarse_sides(
     times: &mut ModuleTimes,
 ) -> Result<Vec<CoarsePair>, ModelError> {
     let mut tape = Tape::inference();
-    let l4 = tape.constant(image.l4.clone());
-    let s4 = tape.constant(points.s4.clone());
-    let fused = fuse(&mut tape, model, l4, s4, &points.graph.points[3], times)?;
+    let ti = tape.constant(image.tokens.clone());
+    let tp = tape.constant(points.tokens.clone());
+    let fused = fuse_tokens(&mut tape, model, ti, tp, times)?;
     let clock = Instant::now();
     let coarse = coarse_pairs(
         model,

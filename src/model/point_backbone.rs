@@ -191,7 +191,8 @@ impl PointBackbone {
         })
     }
 
-    /// The decoder on the encoder's `stages`: decoder3, decoder2, decoder1 outputs and F_pcd.
+    /// The decoder on the encoder's `stages`: decoder3, decoder2, decoder1 outputs and F_pcd;
+    /// `graph` needs its upsampling tables.
     pub fn decode(
         &self,
         tape: &mut Tape,
@@ -199,6 +200,16 @@ impl PointBackbone {
         graph: &PointGraph,
         stages: &[Var; 4],
     ) -> Result<([Var; 3], Var), Error> {
+        if graph.upsampling.len() < self.decoders.len() {
+            return Err(Error::Shape {
+                op: "point_decoder",
+                detail: format!(
+                    "{} upsampling tables for {} decoder levels (an encoder-only pyramid)",
+                    graph.upsampling.len(),
+                    self.decoders.len()
+                ),
+            });
+        }
         let mut up = stages[3];
         let mut decoders = Vec::with_capacity(3);
         for (d, level) in self.decoders.iter().zip([2usize, 1, 0]) {

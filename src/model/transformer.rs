@@ -177,7 +177,9 @@ impl FusionTransformer {
         }
     }
 
-    /// `l4` `[1, C, h, w]`, `s4` `[N_3, C']`, `points` the N_3 level-3 points (fragment frame).
+    /// `l4` `[1, C, h, w]`, `s4` `[N_3, C']`, `points` the N_3 level-3 points (fragment frame):
+    /// [`FusionTransformer::image_tokens`], [`FusionTransformer::point_tokens`], then
+    /// [`FusionTransformer::fuse`].
     pub fn forward(
         &self,
         tape: &mut Tape,
@@ -186,6 +188,29 @@ impl FusionTransformer {
         s4: Var,
         points: &[[f32; 3]],
     ) -> Result<FusedTokens, Error> {
+        let image = self.image_tokens(tape, w, l4)?;
+        let point = self.point_tokens(tape, w, s4, points)?;
+        let (ti, tp) = (
+            *image.last().expect("tokens"),
+            *point.last().expect("tokens"),
+        );
+        let mut fused = self.fuse(tape, w, ti, tp)?;
+        let leading = image.into_iter().zip(point).skip(1);
+        fused.blocks.splice(0..0, leading);
+        Ok(fused)
+    }
+
+    /// The blocks before the first cross-attention: each side attends to itself only there.
+    fn leading(&self) -> usize {
+        self.layers
+            .iter()
+            .take_while(|(_, kind)| *kind == BlockKind::SelfAttention)
+            .count()
+    }
+
+    /// The image tokens `[gh·gw, d]` of `l4` `[1, C, h, w]` (grid positions embedded), then after
+    /// each leading self-attention block: they depend on the image alone.
+    pub fn image_tokens(&self, tape: &mut Tape, w: &Weights, l4: Var) -> Result<Vec<Var>, Error> {
         let [gh, gw] = self.grid;
         let c = tape.get(l4, "transformer")?.shape()[1];
         let img = tape.resize_bilinear(l4, gh, gw)?;
@@ -202,6 +227,22 @@ impl FusionTransformer {
         let pix: Vec<f32> = (0..gh * gw)
             .flat_map(|n| [axis(n / gw, gh), axis(n % gw, gw)])
             .collect();
+        let img_emb = tape.constant(fourier_embedding(&pix, 2));
+        let a = self.img_in_proj.forward(tape, w, img)?;
+        let e = self.img_emb_proj.forward(tape, w, img_emb)?;
+        let ti = tape.add(a, e)?;
+        self.self_blocks(tape, w, ti)
+    }
+
+    /// The point tokens `[N_3, d]` of `s4` at the level-3 `points` (centred positions
+    /// embedded), then after each leading self-attention block: they depend on the cloud alone.
+    pub fn point_tokens(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        s4: Var,
+        points: &[[f32; 3]],
+    ) -> Result<Vec<Var>, Error> {
         let mean = points.iter().fold([0.0f64; 3], |m, p| {
             [m[0] + p[0] as f64, m[1] + p[1] as f64, m[2] + p[2] as f64]
         });
@@ -210,16 +251,36 @@ impl FusionTransformer {
             .iter()
             .flat_map(|p| (0..3).map(move |a| (p[a] as f64 - mean[a] / count) as f32))
             .collect();
-        let img_emb = tape.constant(fourier_embedding(&pix, 2));
         let pcd_emb = tape.constant(fourier_embedding(&centred, 3));
-        let a = self.img_in_proj.forward(tape, w, img)?;
-        let e = self.img_emb_proj.forward(tape, w, img_emb)?;
-        let mut ti = tape.add(a, e)?;
         let a = self.pcd_in_proj.forward(tape, w, s4)?;
         let e = self.pcd_emb_proj.forward(tape, w, pcd_emb)?;
-        let mut tp = tape.add(a, e)?;
+        let tp = tape.add(a, e)?;
+        self.self_blocks(tape, w, tp)
+    }
+
+    /// `tokens`, then after each leading self-attention block.
+    fn self_blocks(&self, tape: &mut Tape, w: &Weights, tokens: Var) -> Result<Vec<Var>, Error> {
+        let mut out = vec![tokens];
+        for (layer, _) in &self.layers[..self.leading()] {
+            let x = *out.last().expect("tokens");
+            out.push(layer.forward(tape, w, x, x)?);
+        }
+        Ok(out)
+    }
+
+    /// The blocks from the first cross-attention on, on the image tokens `ti` and point tokens
+    /// `tp` of [`FusionTransformer::image_tokens`] and [`FusionTransformer::point_tokens`], and
+    /// the output projection; `blocks` holds those blocks' tokens.
+    pub fn fuse(
+        &self,
+        tape: &mut Tape,
+        w: &Weights,
+        ti: Var,
+        tp: Var,
+    ) -> Result<FusedTokens, Error> {
+        let (mut ti, mut tp) = (ti, tp);
         let mut blocks = Vec::with_capacity(self.layers.len());
-        for (layer, kind) in &self.layers {
+        for (layer, kind) in &self.layers[self.leading()..] {
             match kind {
                 BlockKind::SelfAttention => {
                     ti = layer.forward(tape, w, ti, ti)?;
