@@ -1,5 +1,6 @@
-//! k-d tree search against brute force: exact neighbour sets AND order (ties by index), on seeded
-//! random clouds, including clouds on an integer lattice where distance ties are everywhere.
+//! Spatial search (the k-d tree's queries, the cell grid's radius tables) against brute force:
+//! exact neighbour sets AND order (ties by index), on seeded random clouds, including clouds on an
+//! integer lattice where distance ties are everywhere.
 
 use matr::geometry::search::dist2;
 use matr::geometry::{Neighbor, PointIndex, SearchError};
@@ -93,16 +94,39 @@ fn check_case(seed: u64, n_sup: usize, n_q: usize, lattice: bool, radius: f64, l
 }
 
 #[test]
-fn kiddo_matches_brute_force_over_seeds_sizes_and_radii() {
+fn search_matches_brute_force_over_seeds_sizes_and_radii() {
     let mut case = 0;
     for &(n_sup, n_q) in &[(1, 20), (5, 50), (300, 200), (2000, 300)] {
-        for &radius in &[0.0, 0.0625, 0.125, 0.3] {
+        // 0.01 makes the radius table's grid widen its cells past the radius; 3.0 covers all.
+        for &radius in &[0.0, 0.01, 0.0625, 0.125, 0.3, 3.0] {
             for lattice in [false, true] {
                 for limit in [1, 12, 1000] {
                     check_case(case, n_sup, n_q, lattice, radius, limit);
                     case += 1;
                 }
             }
+        }
+    }
+}
+
+#[test]
+fn radius_tables_of_queries_beyond_the_supports_are_exact() {
+    let mut rng = Rng::new(7);
+    let supports = cloud(&mut rng, 500, true);
+    let index = PointIndex::new(&supports).unwrap();
+    // Far on every side, just past the bounding box, and on its faces.
+    let mut queries = vec![[100.0, 0.0, 0.0], [0.0, -100.0, 0.0], [0.0, 0.0, 1e4]];
+    queries.extend([[1.05f32, 0.0, 0.4], [-1.05, 0.5, 0.0], [0.0, 0.55, 0.85]]);
+    queries.extend(supports.iter().take(20).map(|p| [p[0], p[1], 0.0]));
+    for radius in [0.0, 0.06, 0.2] {
+        let table = index.radius_table(&queries, radius, 1000).unwrap();
+        for (i, q) in queries.iter().enumerate() {
+            let want: Vec<u32> = brute_sorted(&supports, q)
+                .iter()
+                .take_while(|n| n.dist2 <= radius * radius)
+                .map(|n| n.index)
+                .collect();
+            assert_eq!(table.neighbors(i), &want[..], "r {radius} query {q:?}");
         }
     }
 }

@@ -71,7 +71,22 @@ pub struct Neighbor {
 /// Sorts by (distance, index): the module's tie rule. (Distances are ≥ 0, where the f64 bit
 /// pattern orders like the value, so the key is a cheap integer pair.)
 fn sort_neighbors(list: &mut [Neighbor]) {
-    list.sort_unstable_by_key(|n| (n.dist2.to_bits(), n.index));
+    list.sort_unstable_by_key(neighbor_order);
+}
+
+/// The order of results: (distance, support index), a total order (indices are unique).
+fn neighbor_order(n: &Neighbor) -> (u64, u32) {
+    (n.dist2.to_bits(), n.index)
+}
+
+/// The first `limit` of `list` in [`neighbor_order`], sorted: the rest is cut by a selection
+/// first, so only what is kept gets sorted.
+fn keep_nearest(list: &mut Vec<Neighbor>, limit: usize) {
+    if limit < list.len() {
+        list.select_nth_unstable_by_key(limit, neighbor_order);
+        list.truncate(limit);
+    }
+    sort_neighbors(list);
 }
 
 /// An M × `width` table of support indices, row-major; row i holds the neighbours of query i in
@@ -250,8 +265,7 @@ impl PointIndex {
     fn within_into(&self, q: &[f32; 3], radius: f64, limit: usize, scratch: &mut Vec<Neighbor>) {
         scratch.clear();
         self.collect_within(q, radius * radius, scratch);
-        sort_neighbors(scratch);
-        scratch.truncate(limit);
+        keep_nearest(scratch, limit);
     }
 
     /// Some support within √r2 of `q` (kiddo's nearest when it qualifies), or `None`.
@@ -353,7 +367,9 @@ impl PointIndex {
 
     /// The KPConv neighbour table (docs/method/03-point-backbone.md §3.1): for every query,
     /// supports within `radius` sorted by distance, truncated to `limit`, padded with the sentinel;
-    /// width = the longest row (≤ `limit`). Queries and supports may be different sets.
+    /// width = the longest row (≤ `limit`). Queries and supports may be different sets. The
+    /// candidates come from a [`CellGrid`] of the supports rather than the tree (a whole table's
+    /// queries at one radius: a few cells each); the exact rule decides, as everywhere here.
     pub fn radius_table(
         &self,
         queries: &[[f32; 3]],
@@ -362,13 +378,139 @@ impl PointIndex {
     ) -> Result<NeighborTable, SearchError> {
         check_queries(queries)?;
         check_radius(radius)?;
+        let grid = CellGrid::new(&self.points, radius);
+        let r2 = radius * radius;
         let lists = queries
             .par_iter()
             .map_init(Vec::new, |scratch, q| {
-                self.within_into(q, radius, limit, scratch);
+                scratch.clear();
+                grid.visit_within(q, radius, |index, p| {
+                    let d2 = dist2(q, p);
+                    if d2 <= r2 {
+                        scratch.push(Neighbor { index, dist2: d2 });
+                    }
+                });
+                keep_nearest(scratch, limit);
                 scratch.iter().map(|n| n.index).collect()
             })
             .collect();
         Ok(NeighborTable::from_lists(lists, self.sentinel()))
+    }
+}
+
+/// The most cells a [`CellGrid`] holds per support (and at least [`MIN_GRID_CELLS`]): a radius
+/// small for the cloud's extent gets larger cells instead of a sparse array.
+const CELLS_PER_SUPPORT: usize = 8;
+const MIN_GRID_CELLS: usize = 4096;
+
+/// Supports binned on a uniform grid of cubic cells at least the search radius wide, anchored at
+/// their bounding box's lower corner: the ball of a query meets at most 3 cells per axis, whose
+/// members are its candidates. Cells are x fastest; members keep ascending index in a cell.
+struct CellGrid {
+    origin: [f64; 3],
+    cell: f64,
+    dims: [usize; 3],
+    /// Members of cell c: `members[starts[c]..starts[c + 1]]`.
+    starts: Vec<u32>,
+    /// (support index, coordinates), by cell.
+    members: Vec<(u32, [f32; 3])>,
+}
+
+impl CellGrid {
+    /// `points` finite and non-empty (a [`PointIndex`]'s), `radius` finite and ≥ 0.
+    fn new(points: &[[f32; 3]], radius: f64) -> CellGrid {
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in points {
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a] as f64);
+                hi[a] = hi[a].max(p[a] as f64);
+            }
+        }
+        let budget = (CELLS_PER_SUPPORT * points.len()).max(MIN_GRID_CELLS) as f64;
+        let extent: [f64; 3] = std::array::from_fn(|a| hi[a] - lo[a]);
+        let cells_at =
+            |cell: f64| -> f64 { extent.iter().map(|e| (e / cell).floor() + 1.0).product() };
+        // Never narrower than the radius; widened until the array fits the budget.
+        let mut cell = radius.max(extent.iter().fold(0.0, |m: f64, &e| m.max(e)) * 1e-6);
+        if cell <= 0.0 {
+            cell = 1.0;
+        }
+        while cells_at(cell) > budget {
+            cell *= (cells_at(cell) / budget).cbrt().max(1.01);
+        }
+        let dims: [usize; 3] = std::array::from_fn(|a| (extent[a] / cell).floor() as usize + 1);
+        let grid = CellGrid {
+            origin: lo,
+            cell,
+            dims,
+            starts: Vec::new(),
+            members: Vec::new(),
+        };
+        let bins: Vec<usize> = points
+            .iter()
+            .map(|p| {
+                let c = std::array::from_fn(|a| grid.axis_cell(p[a] as f64, a));
+                grid.flat(c)
+            })
+            .collect();
+        let mut starts = vec![0u32; dims.iter().product::<usize>() + 1];
+        for &b in &bins {
+            starts[b + 1] += 1;
+        }
+        for c in 1..starts.len() {
+            starts[c] += starts[c - 1];
+        }
+        let mut fill = starts.clone();
+        let mut members = vec![(0u32, [0.0f32; 3]); points.len()];
+        for (i, (&b, p)) in bins.iter().zip(points).enumerate() {
+            members[fill[b] as usize] = (i as u32, *p);
+            fill[b] += 1;
+        }
+        CellGrid {
+            starts,
+            members,
+            ..grid
+        }
+    }
+
+    /// The cell along axis `a` of coordinate `x`, clamped to the grid.
+    fn axis_cell(&self, x: f64, a: usize) -> usize {
+        let c = ((x - self.origin[a]) / self.cell).floor();
+        (c.max(0.0) as usize).min(self.dims[a] - 1)
+    }
+
+    fn flat(&self, [x, y, z]: [usize; 3]) -> usize {
+        (z * self.dims[1] + y) * self.dims[0] + x
+    }
+
+    /// Calls `found(index, point)` for every support in the cells the ball of `radius` around
+    /// `q` (finite) meets: a superset of the supports within `radius`. The range is taken over
+    /// the radius enlarged by [`CANDIDATE_MARGIN`] (and a margin for the coordinates' rounding),
+    /// so no support within `radius` by [`dist2`] is left out.
+    fn visit_within(&self, q: &[f32; 3], radius: f64, mut found: impl FnMut(u32, &[f32; 3])) {
+        let mut range = [(0usize, 0usize); 3];
+        for (a, r) in range.iter_mut().enumerate() {
+            let x = q[a] as f64;
+            let reach = radius * (1.0 + CANDIDATE_MARGIN) + 1e-9 * (1.0 + x.abs());
+            let (from, to) = (x - reach - self.origin[a], x + reach - self.origin[a]);
+            let last = (self.dims[a] - 1) as f64;
+            if to < 0.0 || (from / self.cell).floor() > last {
+                return;
+            }
+            *r = (self.axis_cell(x - reach, a), self.axis_cell(x + reach, a));
+        }
+        for z in range[2].0..=range[2].1 {
+            for y in range[1].0..=range[1].1 {
+                let row = self.flat([0, y, z]);
+                let (from, to) = (
+                    self.starts[row + range[0].0] as usize,
+                    self.starts[row + range[0].1 + 1] as usize,
+                );
+                for (index, p) in &self.members[from..to] {
+                    found(*index, p);
+                }
+            }
+        }
     }
 }
