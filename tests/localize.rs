@@ -552,3 +552,100 @@ fn the_shared_sides_register_exactly_as_register_pair() {
     assert!(fresh.timings.point_sides_built > map.crops.len());
     assert!(again.timings.point_sides_built <= 2, "{:?}", again.timings);
 }
+
+/// `matr map --data` reads raw sequences through every reader of `matr prepare`: the same
+/// rendered frames (a box room, known poses) as a TUM folder, an own capture (`--dataset poses`)
+/// and RGB-D Scenes V2 each map into the world frame of their poses: every map point lies on the
+/// room's walls, and every frame is in the map. A reader's flag given to another layout is
+/// refused.
+#[test]
+fn map_reads_tum_own_captures_and_rgbd_scenes_v2() {
+    use data_support::{pose, render, write_depth, write_rgb, write_rgbd_v2, write_tum};
+    use data_support::{HEIGHT, K, ROOM, WIDTH};
+    const FRAMES: usize = 12;
+    let dir = TempDir::new("map-readers");
+    let tum = write_tum(dir.path(), "desk", FRAMES);
+    let own = dir.path().join("capture");
+    for sub in ["images", "depth"] {
+        std::fs::create_dir_all(own.join(sub)).unwrap();
+    }
+    let mut poses = String::new();
+    for i in 0..FRAMES {
+        let (depth, rgb) = render(i);
+        write_rgb(&own.join(format!("images/{i:04}.png")), &rgb, WIDTH, HEIGHT);
+        write_depth(
+            &own.join(format!("depth/{i:04}.png")),
+            &depth,
+            WIDTH,
+            HEIGHT,
+        );
+        let m = pose(i);
+        let row: Vec<String> = m.transpose().iter().map(|v| format!("{v:.17e}")).collect();
+        poses.push_str(&(row.join(" ") + "\n"));
+    }
+    std::fs::write(own.join("poses.txt"), poses).unwrap();
+    std::fs::write(
+        own.join("K.txt"),
+        format!("{} 0 {}\n0 {} {}\n0 0 1\n", K[0], K[2], K[1], K[3]),
+    )
+    .unwrap();
+    let v2 = dir.path().join("rgbdv2");
+    write_rgbd_v2(&v2, 1, FRAMES);
+    let k = format!("{},{},{},{}", K[0], K[1], K[2], K[3]);
+    let cases: [(&str, &Path, Vec<&str>); 3] = [
+        ("tum", &tum, vec!["--intrinsics", &k]),
+        ("poses", &own, vec![]),
+        ("rgbdv2", &v2, vec![]),
+    ];
+    for (dataset, data, extra) in cases {
+        let out = dir.path().join(format!("{dataset}.map"));
+        let mut args = vec![
+            "map",
+            "--dataset",
+            dataset,
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(&extra);
+        let err = ok(&matr(&args));
+        assert!(
+            err.contains(&format!("{FRAMES} frames")),
+            "{dataset}: {err}"
+        );
+        let map = read_map(&out).unwrap();
+        assert_eq!(map.frames.len(), FRAMES, "{dataset}");
+        assert!(
+            map.points.len() > 1000,
+            "{dataset}: {} points",
+            map.points.len()
+        );
+        // A voxel's barycentre lies on its wall, or within a voxel of an edge's two walls.
+        let off_wall = |p: &[f32; 3]| {
+            (0..3)
+                .map(|a| (ROOM[a] - (p[a] as f64).abs()).abs())
+                .fold(f64::INFINITY, f64::min)
+        };
+        let worst = map.points.iter().map(off_wall).fold(0.0, f64::max);
+        assert!(worst < 0.025, "{dataset}: a point {worst} m off the walls");
+    }
+    // --ground-truth is the TUM reader's.
+    let out = dir.path().join("bad.map");
+    let run = matr(&[
+        "map",
+        "--data",
+        own.to_str().unwrap(),
+        "--dataset",
+        "poses",
+        "--ground-truth",
+        "gt.txt",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    refused(
+        &run,
+        "--ground-truth applies to --dataset tum only",
+        &[&out],
+    );
+}

@@ -150,11 +150,11 @@ fn a_three_by_two_capture_prepares_and_loads_with_scaled_intrinsics() {
             (k[2] + 0.5) * sx - 0.5,
             (k[3] + 0.5) * sy - 0.5,
         ];
-        for (a, b) in input.intrinsics.iter().zip(scaled) {
+        for (a, b) in input.image.intrinsics.iter().zip(scaled) {
             assert!(
                 (*a as f64 - b).abs() < 1e-4,
                 "{:?} vs {scaled:?}",
-                input.intrinsics
+                input.image.intrinsics
             );
         }
         // The labels still hold at the input size: the cloud lands on the resized depth.

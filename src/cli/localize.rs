@@ -12,10 +12,11 @@
 //! No localisation (no crop in the prior's frustum, no crop with enough inliers) is an error:
 //! one line, exit 1, nothing written.
 
+use super::prepare::{read_sequences, DatasetArg, ReaderArgs};
 use super::{CliError, PnpMode};
 use crate::data::colour::seven_scenes_zoom;
 use crate::data::prepare::{refuse_zoom_of_registered_colour, to_millimetres};
-use crate::data::sequence::{find_seven_scenes_sequences, read_pose_txt};
+use crate::data::sequence::read_pose_txt;
 use crate::geometry::DepthImage;
 use crate::map::file::read_map;
 use crate::map::localize::{
@@ -232,19 +233,21 @@ pub struct EvalLocalizeArgs {
     /// A map file written by `matr map`.
     #[arg(long)]
     pub map: PathBuf,
-    /// 7-Scenes-style sequences whose poses share the map's world frame (the map's own
-    /// sequences, whose mapped frames are skipped, or other sequences of its scene).
+    /// Sequences whose poses share the map's world frame (the map's own sequences, whose mapped
+    /// frames are skipped, or other sequences of its scene), laid out as --dataset says.
     #[arg(long)]
     pub data: PathBuf,
+    /// Dataset layout of --data, with the flags of its reader as `matr prepare` takes them.
+    #[arg(long, value_enum, default_value = "7scenes")]
+    pub dataset: DatasetArg,
+    #[command(flatten)]
+    pub reader: ReaderArgs,
     /// Localise every N-th frame not in the map.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
     pub stride: u32,
     /// At most this many images per sequence (the first ones of the stride).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_images: Option<u32>,
-    /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
-    #[arg(long)]
-    pub no_rescale: bool,
     /// Localise from colour alone (every image patch valid), without the frames' depth.
     #[arg(long)]
     pub no_depth: bool,
@@ -294,8 +297,9 @@ struct EvalLocalizeOutput {
 pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
     let start = Instant::now();
     let map = load_map(&args.map)?;
-    let sequences = find_seven_scenes_sequences(&args.data)?;
-    if !args.no_rescale {
+    let sequences = read_sequences(args.dataset, &args.data, &args.reader)?;
+    let rescale_colour = args.reader.rescale_colour(args.dataset);
+    if rescale_colour {
         refuse_zoom_of_registered_colour(&sequences)?;
     }
     let model = super::load_model(&args.search.weights, args.search.preset.as_deref())?;
@@ -327,10 +331,10 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
         let colour = image::open(&frame.colour)
             .map_err(|e| format!("{}: cannot read the image: {e}", frame.colour.display()))?
             .to_rgb8();
-        let colour = if args.no_rescale {
-            colour
-        } else {
+        let colour = if rescale_colour {
             seven_scenes_zoom(&colour, seq.intrinsics.cx(), seq.intrinsics.cy())
+        } else {
+            colour
         };
         let image = DynamicImage::ImageRgb8(colour);
         let depth = if args.no_depth {

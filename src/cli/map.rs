@@ -1,12 +1,12 @@
-//! `matr map` (docs/commands.md): every frame of 7-Scenes-style RGB-D sequences fused into one
-//! coloured world cloud and cut into crops ([`crate::map`]); writes the map file `--out MAP`
+//! `matr map` (docs/commands.md): every frame of RGB-D sequences (read by any reader of
+//! `matr prepare`) fused into one coloured world cloud and cut into crops ([`crate::map`]); writes the map file `--out MAP`
 //! and, beside it, the cloud as a binary PLY with colour (`MAP` with the extension `.ply`), both
 //! atomically and only once the whole map is built. stdout gets nothing; stderr the progress and
 //! one summary line.
 
+use super::prepare::{read_sequences, DatasetArg, ReaderArgs};
 use super::CliError;
 use crate::data::prepare::refuse_zoom_of_registered_colour;
-use crate::data::sequence::find_seven_scenes_sequences;
 use crate::map::build::{build_map, BuildOptions};
 use crate::map::file::write_map;
 use crate::map::{DEFAULT_CROP_SIZE, DEFAULT_VOXEL};
@@ -16,10 +16,15 @@ use std::time::Instant;
 #[derive(clap::Args, Debug)]
 #[command(allow_hyphen_values = true)]
 pub struct MapArgs {
-    /// 7-Scenes-style sequences (frame-XXXXXX.{color.png,depth.png,pose.txt}): a sequence
-    /// folder, a scene folder of sequences or a dataset folder of scenes.
+    /// The sequences, laid out as --dataset says (7scenes: a sequence folder, a scene folder of
+    /// sequences or a dataset folder of scenes; the other layouts as `matr prepare --root`).
     #[arg(long)]
     pub data: PathBuf,
+    /// Dataset layout of --data, with the flags of its reader as `matr prepare` takes them.
+    #[arg(long, value_enum, default_value = "7scenes")]
+    pub dataset: DatasetArg,
+    #[command(flatten)]
+    pub reader: ReaderArgs,
     /// The map file to write; the coloured PLY goes beside it (same name, extension .ply).
     #[arg(long)]
     pub out: PathBuf,
@@ -33,9 +38,6 @@ pub struct MapArgs {
     /// with `matr eval-localize`).
     #[arg(long, value_name = "F")]
     pub hold_out_last: Option<f64>,
-    /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
-    #[arg(long)]
-    pub no_rescale: bool,
     /// Replace existing output files.
     #[arg(long)]
     pub force: bool,
@@ -66,8 +68,8 @@ pub fn run(args: &MapArgs) -> Result<(), CliError> {
             .into());
         }
     }
-    let sequences = find_seven_scenes_sequences(&args.data)?;
-    let rescale_colour = !args.no_rescale;
+    let sequences = read_sequences(args.dataset, &args.data, &args.reader)?;
+    let rescale_colour = args.reader.rescale_colour(args.dataset);
     if rescale_colour {
         refuse_zoom_of_registered_colour(&sequences)?;
     }

@@ -12,7 +12,7 @@ use crate::data::tum::{
     find_tum_sequences, TumOptions, TumSequence, GROUND_TRUTH, MAX_GROUND_TRUTH_GAP,
     TUM_DEPTH_SCALE,
 };
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
@@ -53,6 +53,47 @@ pub enum PoseDirectionArg {
     WorldToCamera,
 }
 
+/// How RGB-D sequences are read: the flags of each reader of `matr prepare`, shared by the
+/// commands that read raw sequences (`matr map`, `matr eval-localize`).
+#[derive(clap::Args, Debug)]
+pub struct ReaderArgs {
+    /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
+    #[arg(long)]
+    pub no_rescale: bool,
+    /// tum, poses: intrinsics "fx,fy,cx,cy"; a negative focal length mirrors that axis (tum
+    /// default: a camera-intrinsics.txt in the sequence folder or its parent, else
+    /// 525,525,319.5,239.5; poses default: the --intrinsics-file).
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    /// tum, poses: depth PNG units per metre (default 5000 for tum, 1000 for poses).
+    #[arg(long)]
+    pub depth_scale: Option<f64>,
+    /// tum: the ground-truth file of each sequence folder.
+    #[arg(long, value_name = "NAME")]
+    pub ground_truth: Option<String>,
+    /// poses: the image folder, relative to the root folder.
+    #[arg(long, value_name = "DIR")]
+    pub images: Option<PathBuf>,
+    /// poses: the depth folder, relative to the root folder.
+    #[arg(long, value_name = "DIR")]
+    pub depths: Option<PathBuf>,
+    /// poses: the pose file (one pose per image, in name order), relative to the root folder.
+    #[arg(long, value_name = "FILE")]
+    pub poses: Option<PathBuf>,
+    /// poses: the 3x3 K file, relative to the root folder (read without --intrinsics).
+    #[arg(long, value_name = "FILE")]
+    pub intrinsics_file: Option<PathBuf>,
+    /// poses: pair depth files with images by file stem or by rank (default stem).
+    #[arg(long = "match", value_enum)]
+    pub matching: Option<MatchArg>,
+    /// poses: the layout of a pose line (default matrix).
+    #[arg(long, value_enum)]
+    pub poses_format: Option<PosesFormatArg>,
+    /// poses: which way the poses map (default camera-to-world).
+    #[arg(long, value_enum)]
+    pub pose_direction: Option<PoseDirectionArg>,
+}
+
 #[derive(clap::Args, Debug)]
 // Values may start with `-`, so `--min-overlap -0.5` meets the range check instead of
 // clap taking it for a flag (see the module doc of `cli`).
@@ -75,65 +116,41 @@ pub struct PrepareArgs {
     /// Keep pairs with at least this overlap (default 0.5 for 7scenes and tum, 0.3 for rgbdv2).
     #[arg(long, value_name = "F")]
     pub min_overlap: Option<f64>,
-    /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
-    #[arg(long)]
-    pub no_rescale: bool,
-    /// tum, poses: intrinsics "fx,fy,cx,cy"; a negative focal length mirrors that axis (tum
-    /// default: a camera-intrinsics.txt in the sequence folder or its parent, else
-    /// 525,525,319.5,239.5; poses default: the --intrinsics-file).
-    #[arg(long)]
-    pub intrinsics: Option<String>,
-    /// tum, poses: depth PNG units per metre (default 5000 for tum, 1000 for poses).
-    #[arg(long)]
-    pub depth_scale: Option<f64>,
-    /// tum: the ground-truth file of each sequence folder.
-    #[arg(long, value_name = "NAME")]
-    pub ground_truth: Option<String>,
-    /// poses: the image folder, relative to --root.
-    #[arg(long, value_name = "DIR")]
-    pub images: Option<PathBuf>,
-    /// poses: the depth folder, relative to --root.
-    #[arg(long, value_name = "DIR")]
-    pub depths: Option<PathBuf>,
-    /// poses: the pose file (one pose per image, in name order), relative to --root.
-    #[arg(long, value_name = "FILE")]
-    pub poses: Option<PathBuf>,
-    /// poses: the 3x3 K file, relative to --root (read without --intrinsics).
-    #[arg(long, value_name = "FILE")]
-    pub intrinsics_file: Option<PathBuf>,
-    /// poses: pair depth files with images by file stem or by rank (default stem).
-    #[arg(long = "match", value_enum)]
-    pub matching: Option<MatchArg>,
-    /// poses: the layout of a pose line (default matrix).
-    #[arg(long, value_enum)]
-    pub poses_format: Option<PosesFormatArg>,
-    /// poses: which way the poses map (default camera-to-world).
-    #[arg(long, value_enum)]
-    pub pose_direction: Option<PoseDirectionArg>,
+    #[command(flatten)]
+    pub reader: ReaderArgs,
     /// Replace an existing output folder.
     #[arg(long)]
     pub force: bool,
 }
 
-pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
-    let start = Instant::now();
-    let dataset = match args.dataset {
-        DatasetArg::SevenScenes => DatasetKind::SevenScenes,
-        DatasetArg::RgbdV2 => DatasetKind::RgbdV2,
-        DatasetArg::Tum => DatasetKind::Tum,
-        DatasetArg::Poses => DatasetKind::Poses,
-    };
-    let min_overlap = args.min_overlap.unwrap_or(dataset.default_min_overlap());
-    if !(0.0..=1.0).contains(&min_overlap) {
-        return Err(format!("--min-overlap {min_overlap}: must be within [0, 1]").into());
+impl DatasetArg {
+    pub fn kind(self) -> DatasetKind {
+        match self {
+            DatasetArg::SevenScenes => DatasetKind::SevenScenes,
+            DatasetArg::RgbdV2 => DatasetKind::RgbdV2,
+            DatasetArg::Tum => DatasetKind::Tum,
+            DatasetArg::Poses => DatasetKind::Poses,
+        }
     }
-    if args.out.exists() && !args.force {
-        return Err(format!(
-            "{}: already exists (use --force to replace it)",
-            args.out.display()
-        )
-        .into());
+}
+
+impl ReaderArgs {
+    /// Whether colour gets the 7-Scenes zoom: 7-Scenes without `--no-rescale` (the other
+    /// datasets' colour is registered to depth already).
+    pub fn rescale_colour(&self, dataset: DatasetArg) -> bool {
+        dataset.kind() == DatasetKind::SevenScenes && !self.no_rescale
     }
+}
+
+/// The sequences under `root` as `dataset` lays them out, read with `reader`'s flags (a flag
+/// of another reader is refused); the TUM and own-capture readers say on stderr what they found.
+pub fn read_sequences(
+    dataset: DatasetArg,
+    root: &Path,
+    reader: &ReaderArgs,
+) -> Result<Vec<Sequence>, CliError> {
+    let kind = dataset.kind();
+    let args = reader;
     let reader_flags = [
         (args.intrinsics.is_some(), "--intrinsics", "tum or poses"),
         (args.depth_scale.is_some(), "--depth-scale", "tum or poses"),
@@ -147,7 +164,7 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
         (args.pose_direction.is_some(), "--pose-direction", "poses"),
     ];
     for (given, flag, datasets) in reader_flags {
-        let applies = match dataset {
+        let applies = match kind {
             DatasetKind::Tum => datasets.contains("tum"),
             DatasetKind::Poses => datasets.contains("poses"),
             DatasetKind::SevenScenes | DatasetKind::RgbdV2 => false,
@@ -156,18 +173,35 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
             return Err(format!("{flag} applies to --dataset {datasets} only").into());
         }
     }
-    let sequences = match dataset {
-        DatasetKind::SevenScenes => find_seven_scenes_sequences(&args.root)?,
-        DatasetKind::RgbdV2 => find_rgbd_v2_sequences(&args.root)?,
-        DatasetKind::Tum => read_tum(args)?,
-        DatasetKind::Poses => read_poses(args)?,
-    };
+    Ok(match kind {
+        DatasetKind::SevenScenes => find_seven_scenes_sequences(root)?,
+        DatasetKind::RgbdV2 => find_rgbd_v2_sequences(root)?,
+        DatasetKind::Tum => read_tum(root, args)?,
+        DatasetKind::Poses => read_poses(root, args)?,
+    })
+}
+
+pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
+    let start = Instant::now();
+    let dataset = args.dataset.kind();
+    let min_overlap = args.min_overlap.unwrap_or(dataset.default_min_overlap());
+    if !(0.0..=1.0).contains(&min_overlap) {
+        return Err(format!("--min-overlap {min_overlap}: must be within [0, 1]").into());
+    }
+    if args.out.exists() && !args.force {
+        return Err(format!(
+            "{}: already exists (use --force to replace it)",
+            args.out.display()
+        )
+        .into());
+    }
+    let sequences = read_sequences(args.dataset, &args.root, &args.reader)?;
     let options = PrepareOptions {
         dataset,
         image_stride: args.image_stride.map(|n| n as usize),
         min_overlap,
         // RGB-D Scenes V2 and TUM RGB-D frames are registered already.
-        rescale_colour: dataset == DatasetKind::SevenScenes && !args.no_rescale,
+        rescale_colour: args.reader.rescale_colour(args.dataset),
         force: args.force,
     };
     let summary = prepare(&sequences, &args.out, &options)?;
@@ -192,7 +226,7 @@ pub fn run(args: &PrepareArgs) -> Result<(), CliError> {
 }
 
 /// `--depth-scale`, or `default`; a positive number.
-fn depth_scale(args: &PrepareArgs, default: f64) -> Result<f64, CliError> {
+fn depth_scale(args: &ReaderArgs, default: f64) -> Result<f64, CliError> {
     let depth_scale = args.depth_scale.unwrap_or(default);
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(format!("--depth-scale {depth_scale}: expected a positive number").into());
@@ -201,7 +235,7 @@ fn depth_scale(args: &PrepareArgs, default: f64) -> Result<f64, CliError> {
 }
 
 /// `--intrinsics` as four numbers, signs unchecked.
-fn intrinsics_values(args: &PrepareArgs) -> Result<Option<[f64; 4]>, CliError> {
+fn intrinsics_values(args: &ReaderArgs) -> Result<Option<[f64; 4]>, CliError> {
     Ok(args
         .intrinsics
         .as_deref()
@@ -219,8 +253,8 @@ fn describe_mirror(mirror: &AxisMirror) -> String {
     }
 }
 
-/// Reads the capture of `--root` and says on stderr what was found.
-fn read_poses(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
+/// Reads the capture of `root` and says on stderr what was found.
+fn read_poses(root: &Path, args: &ReaderArgs) -> Result<Vec<Sequence>, CliError> {
     let options = PosesOptions {
         images: args.images.clone().unwrap_or_else(|| "images".into()),
         depths: args.depths.clone().unwrap_or_else(|| "depth".into()),
@@ -247,7 +281,7 @@ fn read_poses(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
             PoseDirectionArg::WorldToCamera => PoseDirection::WorldToCamera,
         },
     };
-    let capture = read_poses_sequence(&args.root, &options)?;
+    let capture = read_poses_sequence(root, &options)?;
     eprintln!("{}", describe_poses(&capture, &options));
     Ok(vec![capture.sequence])
 }
@@ -289,9 +323,9 @@ fn describe_poses(s: &PosesSequence, options: &PosesOptions) -> String {
     )
 }
 
-/// Reads the TUM sequences of `--root` and says on stderr, per sequence, how its frames were
+/// Reads the TUM sequences of `root` and says on stderr, per sequence, how its frames were
 /// found and which intrinsics it uses.
-fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
+fn read_tum(root: &Path, args: &ReaderArgs) -> Result<Vec<Sequence>, CliError> {
     let options = TumOptions {
         intrinsics: intrinsics_values(args)?,
         depth_scale: depth_scale(args, TUM_DEPTH_SCALE)?,
@@ -300,7 +334,7 @@ fn read_tum(args: &PrepareArgs) -> Result<Vec<Sequence>, CliError> {
             .clone()
             .unwrap_or_else(|| GROUND_TRUTH.into()),
     };
-    let sequences = find_tum_sequences(&args.root, &options)?;
+    let sequences = find_tum_sequences(root, &options)?;
     for s in &sequences {
         eprintln!("{}", describe(s));
     }
