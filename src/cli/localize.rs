@@ -251,6 +251,10 @@ pub struct EvalLocalizeArgs {
     /// Localise from colour alone (every image patch valid), without the frames' depth.
     #[arg(long)]
     pub no_depth: bool,
+    /// Give every image its true pose as the prior (the crops in its frustum, within the default
+    /// prior radius): the registration's errors without the ranking's.
+    #[arg(long)]
+    pub truth_prior: bool,
     /// Also write every image's result and the summary here (JSON, atomically).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -285,6 +289,7 @@ struct EvalLocalizeOutput {
     map: String,
     data: String,
     stride: u32,
+    truth_prior: bool,
     top: u32,
     min_inliers: u32,
     pnp: &'static str,
@@ -350,7 +355,10 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
             image: &image,
             depth: depth.as_ref(),
             intrinsics: &seq.intrinsics,
-            prior: None,
+            prior: args.truth_prior.then_some(Prior {
+                camera_to_world: frame.camera_to_world,
+                radius: DEFAULT_PRIOR_RADIUS,
+            }),
         };
         let clock = Instant::now();
         let outcome = localizer.localize(&query);
@@ -435,6 +443,7 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
             map: args.map.display().to_string(),
             data: args.data.display().to_string(),
             stride: args.stride,
+            truth_prior: args.truth_prior,
             top: args.search.top,
             min_inliers: args.search.min_inliers,
             pnp,

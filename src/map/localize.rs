@@ -340,7 +340,7 @@ impl<'a> Localizer<'a> {
         k: &Intrinsics,
         t: &mut Timings,
     ) -> Result<CropRegistration, MapError> {
-        let (model, ransac) = (self.model, self.options.ransac.clone());
+        let (model, ransac) = (self.model, self.options.ransac);
         let cloud = self.cloud(crop, SideKind::Registration, ransac.seed);
         let built = t.pyramids_ms + t.points_ms;
         let points = self.point_side(SideKind::Registration, crop, t)?;
