@@ -8,8 +8,9 @@
 //!    inliers (the lower crop index on a tie);
 //! 3. the winner's crop → camera pose composed into the map's frame (module doc of [`super`]).
 //!
-//! The network's image side and point side are independent until the transformer
-//! ([`crate::model::network::ImageSide`], [`PointSide`]): per image the image side runs once,
+//! The network's image side and point side are independent until the transformer's first
+//! cross-attention ([`crate::model::network::ImageSide`], [`PointSide`]): per image the image
+//! side runs once,
 //! shared by the ranking and the registrations; per crop each point side (the ranking's, of a
 //! `rank_points` subsample, encoder only; the registration's, of the cloud as `register_pair`
 //! caps it) is built at its first use, pyramid and backbone, and kept for every later image.
