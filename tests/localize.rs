@@ -432,3 +432,220 @@ fn eval_localize_reports_the_relocalisation_metrics_of_the_other_camera_path() {
         );
     }
 }
+
+/// The shared-feature path (the image side once, each crop's point side once, matched apart)
+/// gives exactly what `register_pair` gives on the same image and crop cloud: the same
+/// correspondences, pose and verdict features; the ranking's encoder-only point side gives the
+/// coarse pairs of `forward_eval`; and a `Localizer` that kept its point sides from an earlier
+/// image localises as a fresh one does.
+#[test]
+fn the_shared_sides_register_exactly_as_register_pair() {
+    use matr::eval::register::{capped, register_pair, register_sides};
+    use matr::map::localize::{LocalizeOptions, Localizer, Query};
+    use matr::model::input::{prepare, prepare_cloud, prepare_encoder_cloud, prepare_image};
+    use matr::model::network::{
+        coarse_sides, forward_eval, image_side, point_side, FineMap, ModuleTimes,
+    };
+    use matr::pnp::RansacParams;
+    let r = room();
+    let model = matr::model::Model::load(
+        &fixtures().join("tiny/weights.npz"),
+        Some(fixtures().join("tiny.json").to_str().unwrap()),
+    )
+    .unwrap();
+    let map = read_map(&r.map).unwrap();
+    let image = image::open(frame("seq-02", 12, "color.png")).unwrap();
+    let depth = matr::geometry::DepthImage::read_png(&frame("seq-02", 12, "depth.png")).unwrap();
+    let v: Vec<f64> = r
+        .intrinsics
+        .split(',')
+        .map(|t| t.parse().unwrap())
+        .collect();
+    let k = matr::geometry::Intrinsics::new(v[0], v[1], v[2], v[3]).unwrap();
+    let params = RansacParams::default();
+    let prepared = prepare_image(&model.preset, &image, Some(&depth), &k).unwrap();
+    let side = image_side(
+        &model,
+        &prepared.grey,
+        prepared.depth_mm.as_deref(),
+        prepared.intrinsics,
+    )
+    .unwrap();
+    let mut matched = 0;
+    for crop in map.crops.iter().take(2) {
+        let cloud = map.crop_cloud(crop);
+        let direct = register_pair(&model, &image, Some(&depth), &k, &cloud, &params).unwrap();
+        let cloud = capped(cloud, model.preset.point.max_points_test, params.seed);
+        let graph = prepare_cloud(&cloud, model.limits()).unwrap();
+        let points = point_side(&model, graph.clone(), true).unwrap();
+        let shared = register_sides(
+            &model,
+            &prepared,
+            &side,
+            &points,
+            cloud.clone(),
+            &k,
+            &params,
+        )
+        .unwrap();
+        assert_eq!(shared.correspondences, direct.correspondences);
+        assert_eq!(shared.pixels, direct.pixels);
+        assert_eq!(shared.outcome, direct.outcome);
+        assert_eq!(shared.features, direct.features);
+        assert_eq!(shared.cloud, direct.cloud);
+        matched += shared.correspondences.len();
+        // The ranking's side (no decoder) and forward_eval agree on the coarse pairs.
+        let whole = prepare(
+            &model.preset,
+            &image,
+            Some(&depth),
+            &k,
+            &cloud,
+            model.limits(),
+        )
+        .unwrap();
+        let mut tape = autodiff::Tape::inference();
+        let eval = forward_eval(&mut tape, &model, &whole.pair(None), FineMap::Patches).unwrap();
+        let encoder_graph = prepare_encoder_cloud(&cloud, model.limits()).unwrap();
+        assert!(encoder_graph.upsampling.is_empty());
+        assert_eq!(encoder_graph.neighbors, graph.neighbors);
+        assert_eq!(encoder_graph.subsampling, graph.subsampling);
+        let refused = point_side(&model, encoder_graph.clone(), true)
+            .err()
+            .unwrap();
+        assert!(refused.to_string().contains("upsampling"), "{refused}");
+        let encoder_only = point_side(&model, encoder_graph, false).unwrap();
+        assert!(encoder_only.fine.is_none());
+        let mut times = ModuleTimes::default();
+        let coarse = coarse_sides(&model, &side, &encoder_only, &mut times).unwrap();
+        assert_eq!(coarse, eval.coarse);
+    }
+    assert!(matched > 0, "no correspondence to compare");
+    // Kept point sides change nothing: a second image through the same localizer, then the
+    // first again, equals the first through a fresh one.
+    let options = LocalizeOptions {
+        top: 2,
+        rank_points: 10_000,
+        min_inliers: 4,
+        ransac: params,
+    };
+    let other = image::open(frame("seq-02", 3, "color.png")).unwrap();
+    let other_depth =
+        matr::geometry::DepthImage::read_png(&frame("seq-02", 3, "depth.png")).unwrap();
+    let query = |image, depth| Query {
+        image,
+        depth: Some(depth),
+        intrinsics: &k,
+        prior: None,
+    };
+    let fresh = Localizer::new(&model, &map, options.clone())
+        .unwrap()
+        .localize(&query(&image, &depth))
+        .unwrap();
+    let mut warm = Localizer::new(&model, &map, options).unwrap();
+    let _ = warm.localize(&query(&other, &other_depth));
+    let again = warm.localize(&query(&image, &depth)).unwrap();
+    assert_eq!(again.crop, fresh.crop);
+    assert_eq!(again.candidates, fresh.candidates);
+    assert_eq!(again.attempts, fresh.attempts);
+    assert_eq!(again.camera_to_world, fresh.camera_to_world);
+    assert!(fresh.timings.point_sides_built > map.crops.len());
+    assert!(again.timings.point_sides_built <= 2, "{:?}", again.timings);
+}
+
+/// `matr map --data` reads raw sequences through every reader of `matr prepare`: the same
+/// rendered frames (a box room, known poses) as a TUM folder, an own capture (`--dataset poses`)
+/// and RGB-D Scenes V2 each map into the world frame of their poses: every map point lies on the
+/// room's walls, and every frame is in the map. A reader's flag given to another layout is
+/// refused.
+#[test]
+fn map_reads_tum_own_captures_and_rgbd_scenes_v2() {
+    use data_support::{pose, render, write_depth, write_rgb, write_rgbd_v2, write_tum};
+    use data_support::{HEIGHT, K, ROOM, WIDTH};
+    const FRAMES: usize = 12;
+    let dir = TempDir::new("map-readers");
+    let tum = write_tum(dir.path(), "desk", FRAMES);
+    let own = dir.path().join("capture");
+    for sub in ["images", "depth"] {
+        std::fs::create_dir_all(own.join(sub)).unwrap();
+    }
+    let mut poses = String::new();
+    for i in 0..FRAMES {
+        let (depth, rgb) = render(i);
+        write_rgb(&own.join(format!("images/{i:04}.png")), &rgb, WIDTH, HEIGHT);
+        write_depth(
+            &own.join(format!("depth/{i:04}.png")),
+            &depth,
+            WIDTH,
+            HEIGHT,
+        );
+        let m = pose(i);
+        let row: Vec<String> = m.transpose().iter().map(|v| format!("{v:.17e}")).collect();
+        poses.push_str(&(row.join(" ") + "\n"));
+    }
+    std::fs::write(own.join("poses.txt"), poses).unwrap();
+    std::fs::write(
+        own.join("K.txt"),
+        format!("{} 0 {}\n0 {} {}\n0 0 1\n", K[0], K[2], K[1], K[3]),
+    )
+    .unwrap();
+    let v2 = dir.path().join("rgbdv2");
+    write_rgbd_v2(&v2, 1, FRAMES);
+    let k = format!("{},{},{},{}", K[0], K[1], K[2], K[3]);
+    let cases: [(&str, &Path, Vec<&str>); 3] = [
+        ("tum", &tum, vec!["--intrinsics", &k]),
+        ("poses", &own, vec![]),
+        ("rgbdv2", &v2, vec![]),
+    ];
+    for (dataset, data, extra) in cases {
+        let out = dir.path().join(format!("{dataset}.map"));
+        let mut args = vec![
+            "map",
+            "--dataset",
+            dataset,
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend(&extra);
+        let err = ok(&matr(&args));
+        assert!(
+            err.contains(&format!("{FRAMES} frames")),
+            "{dataset}: {err}"
+        );
+        let map = read_map(&out).unwrap();
+        assert_eq!(map.frames.len(), FRAMES, "{dataset}");
+        assert!(
+            map.points.len() > 1000,
+            "{dataset}: {} points",
+            map.points.len()
+        );
+        // A voxel's barycentre lies on its wall, or within a voxel of an edge's two walls.
+        let off_wall = |p: &[f32; 3]| {
+            (0..3)
+                .map(|a| (ROOM[a] - (p[a] as f64).abs()).abs())
+                .fold(f64::INFINITY, f64::min)
+        };
+        let worst = map.points.iter().map(off_wall).fold(0.0, f64::max);
+        assert!(worst < 0.025, "{dataset}: a point {worst} m off the walls");
+    }
+    // --ground-truth is the TUM reader's.
+    let out = dir.path().join("bad.map");
+    let run = matr(&[
+        "map",
+        "--data",
+        own.to_str().unwrap(),
+        "--dataset",
+        "poses",
+        "--ground-truth",
+        "gt.txt",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    refused(
+        &run,
+        "--ground-truth applies to --dataset tum only",
+        &[&out],
+    );
+}

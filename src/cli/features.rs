@@ -82,7 +82,7 @@ pub fn run(args: &FeaturesArgs) -> Result<(), CliError> {
         .transpose()?;
     let prepared = prepare(&model.preset, &image, depth.as_ref(), &k, &cloud, &limits)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
-    if let Some(note) = prepared.resize_note() {
+    if let Some(note) = prepared.image.resize_note() {
         eprintln!("{note}");
     }
     let dump = pair_arrays(&model, &prepared, &limits, pose, args.seed)?;

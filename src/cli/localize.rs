@@ -6,19 +6,21 @@
 //! `{"pose": 4×4 camera → map (as pose.txt), "transform": 4×4 map → camera, "crop": i,
 //!   "crop_centre": [x, y, z], "inliers": n, "correspondences": m, "mode": "prior"|"ranked",
 //!   "candidates": [{"crop", "score"}], "attempts": [{"crop", "inliers", "correspondences"}],
-//!   "timings": {"select_ms", "network_ms", "pnp_ms", "total_ms"}}`;
+//!   "timings": {"image_ms", "select_ms", "network_ms", "pnp_ms", "total_ms", "pyramids_ms",
+//!   "points_ms", "fusion_ms", "point_sides_built"}}`;
 //! `--out` writes the same, `--viz` the picture, both atomically and only after a localisation.
 //! No localisation (no crop in the prior's frustum, no crop with enough inliers) is an error:
 //! one line, exit 1, nothing written.
 
+use super::prepare::{read_sequences, DatasetArg, ReaderArgs};
 use super::{CliError, PnpMode};
 use crate::data::colour::seven_scenes_zoom;
 use crate::data::prepare::{refuse_zoom_of_registered_colour, to_millimetres};
-use crate::data::sequence::{find_seven_scenes_sequences, read_pose_txt};
+use crate::data::sequence::read_pose_txt;
 use crate::geometry::DepthImage;
 use crate::map::file::read_map;
 use crate::map::localize::{
-    localize, pose_errors, summarise, Candidate, LocalizeOptions, Prior, Query, RelocSummary,
+    pose_errors, summarise, Candidate, LocalizeOptions, Localizer, Prior, Query, RelocSummary,
     Timings,
 };
 use crate::map::{Map, MapError};
@@ -59,9 +61,8 @@ pub struct SearchArgs {
 }
 
 impl SearchArgs {
-    fn options(&self, prior: Option<Prior>) -> LocalizeOptions {
+    fn options(&self) -> LocalizeOptions {
         LocalizeOptions {
-            prior,
             top: self.top as usize,
             rank_points: self.rank_points as usize,
             min_inliers: self.min_inliers as usize,
@@ -169,23 +170,29 @@ pub fn run(args: &LocalizeArgs) -> Result<(), CliError> {
     };
     let map = load_map(&args.map)?;
     let model = super::load_model(&args.search.weights, args.search.preset.as_deref())?;
-    let options = args.search.options(prior);
+    let options = args.search.options();
     let query = Query {
         image: &image,
         depth: depth.as_ref(),
         intrinsics: &k,
+        prior,
     };
-    let loc = localize(&model, &map, &query, &options).map_err(|e| about(&args.image, e))?;
+    let threshold_px = options.ransac.threshold_px;
+    let loc = Localizer::new(&model, &map, options)
+        .and_then(|mut l| l.localize(&query))
+        .map_err(|e| about(&args.image, e))?;
     let t = loc.timings;
     eprintln!(
         "{} crops, {} candidates, {} registered; crop {} won with {} inliers of {} \
-         correspondences; select {:.0} ms, network {:.0} ms, PnP {:.0} ms, total {:.0} ms",
+         correspondences; image {:.0} ms, select {:.0} ms, network {:.0} ms, PnP {:.0} ms, \
+         total {:.0} ms",
         map.crops.len(),
         loc.candidates.len(),
         loc.attempts.len(),
         loc.crop,
         loc.registration.inliers,
         loc.registration.pixels.len(),
+        t.image_ms,
         t.select_ms,
         t.network_ms,
         t.pnp_ms,
@@ -204,7 +211,7 @@ pub fn run(args: &LocalizeArgs) -> Result<(), CliError> {
         timings: t,
     })?;
     if let Some(path) = &args.viz {
-        let picture = loc.picture(&map, &image, &k, options.ransac.threshold_px);
+        let picture = loc.picture(&map, &image, &k, threshold_px);
         crate::viz::write_png(path, &picture).map_err(|e| format!("{}: {e}", path.display()))?;
     }
     if let Some(path) = &args.out {
@@ -226,22 +233,28 @@ pub struct EvalLocalizeArgs {
     /// A map file written by `matr map`.
     #[arg(long)]
     pub map: PathBuf,
-    /// 7-Scenes-style sequences whose poses share the map's world frame (the map's own
-    /// sequences, whose mapped frames are skipped, or other sequences of its scene).
+    /// Sequences whose poses share the map's world frame (the map's own sequences, whose mapped
+    /// frames are skipped, or other sequences of its scene), laid out as --dataset says.
     #[arg(long)]
     pub data: PathBuf,
+    /// Dataset layout of --data, with the flags of its reader as `matr prepare` takes them.
+    #[arg(long, value_enum, default_value = "7scenes")]
+    pub dataset: DatasetArg,
+    #[command(flatten)]
+    pub reader: ReaderArgs,
     /// Localise every N-th frame not in the map.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(1..))]
     pub stride: u32,
     /// At most this many images per sequence (the first ones of the stride).
     #[arg(long, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_images: Option<u32>,
-    /// Do not apply the 7-Scenes 585/525 colour zoom (colour already registered to depth).
-    #[arg(long)]
-    pub no_rescale: bool,
     /// Localise from colour alone (every image patch valid), without the frames' depth.
     #[arg(long)]
     pub no_depth: bool,
+    /// Give every image its true pose as the prior (the crops in its frustum, within the default
+    /// prior radius): the registration's errors without the ranking's.
+    #[arg(long)]
+    pub truth_prior: bool,
     /// Also write every image's result and the summary here (JSON, atomically).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -276,6 +289,7 @@ struct EvalLocalizeOutput {
     map: String,
     data: String,
     stride: u32,
+    truth_prior: bool,
     top: u32,
     min_inliers: u32,
     pnp: &'static str,
@@ -288,12 +302,15 @@ struct EvalLocalizeOutput {
 pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
     let start = Instant::now();
     let map = load_map(&args.map)?;
-    let sequences = find_seven_scenes_sequences(&args.data)?;
-    if !args.no_rescale {
+    let sequences = read_sequences(args.dataset, &args.data, &args.reader)?;
+    let rescale_colour = args.reader.rescale_colour(args.dataset);
+    if rescale_colour {
         refuse_zoom_of_registered_colour(&sequences)?;
     }
     let model = super::load_model(&args.search.weights, args.search.preset.as_deref())?;
-    let options = args.search.options(None);
+    let options = args.search.options();
+    let pnp = options.ransac.mode.name();
+    let mut localizer = Localizer::new(&model, &map, options)?;
     let mut chosen = Vec::new();
     for seq in &sequences {
         let frames = seq
@@ -319,10 +336,10 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
         let colour = image::open(&frame.colour)
             .map_err(|e| format!("{}: cannot read the image: {e}", frame.colour.display()))?
             .to_rgb8();
-        let colour = if args.no_rescale {
-            colour
-        } else {
+        let colour = if rescale_colour {
             seven_scenes_zoom(&colour, seq.intrinsics.cx(), seq.intrinsics.cy())
+        } else {
+            colour
         };
         let image = DynamicImage::ImageRgb8(colour);
         let depth = if args.no_depth {
@@ -338,9 +355,13 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
             image: &image,
             depth: depth.as_ref(),
             intrinsics: &seq.intrinsics,
+            prior: args.truth_prior.then_some(Prior {
+                camera_to_world: frame.camera_to_world,
+                radius: DEFAULT_PRIOR_RADIUS,
+            }),
         };
         let clock = Instant::now();
-        let outcome = localize(&model, &map, &query, &options);
+        let outcome = localizer.localize(&query);
         seconds += clock.elapsed().as_secs_f64();
         let mut r = ImageResult {
             scene: seq.scene.clone(),
@@ -422,9 +443,10 @@ pub fn run_eval(args: &EvalLocalizeArgs) -> Result<(), CliError> {
             map: args.map.display().to_string(),
             data: args.data.display().to_string(),
             stride: args.stride,
+            truth_prior: args.truth_prior,
             top: args.search.top,
             min_inliers: args.search.min_inliers,
-            pnp: options.ransac.mode.name(),
+            pnp,
             seed: args.search.seed,
             images: results,
             scenes,

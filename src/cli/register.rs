@@ -100,7 +100,7 @@ pub fn run(args: &RegisterArgs) -> Result<Finished, CliError> {
     let params = args.pnp.params(args.seed);
     let r = register_pair(&model, &image, depth.as_ref(), &k, &cloud, &params)
         .map_err(|e| format!("{}: {e}", args.image.display()))?;
-    if let Some(note) = r.prepared.resize_note() {
+    if let Some(note) = r.prepared.image.resize_note() {
         eprintln!("{note}");
     }
     eprintln!(

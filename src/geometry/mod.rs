@@ -30,8 +30,8 @@ pub use correspondences::{ground_truth_correspondences, GtCorrespondences};
 pub use depth::{DepthError, DepthImage};
 pub use grid::{grid_subsample, GridError};
 pub use pyramid::{
-    build_pyramid, calibrate_neighbor_limits, partition_points, PointPatches, Pyramid,
-    PyramidConfig, PyramidError,
+    build_encoder_pyramid, build_pyramid, calibrate_neighbor_limits, partition_points,
+    PointPatches, Pyramid, PyramidConfig, PyramidError,
 };
 pub use se3::{Rigid, Se3Error};
 pub use search::{Neighbor, NeighborTable, PointIndex, SearchError};

@@ -56,11 +56,11 @@ pub fn pair_arrays(
     let pair = prepared.pair(transform);
     let (h, w) = (model.preset.image.height, model.preset.image.width);
     let mut out = Archive::default();
-    out.floats("image", &[h, w], &prepared.image);
-    if let Some(d) = &prepared.depth_mm {
+    out.floats("image", &[h, w], &prepared.image.grey);
+    if let Some(d) = &prepared.image.depth_mm {
         out.floats("depth", &[h, w], d);
     }
-    out.floats("intrinsics", &[4], &prepared.intrinsics);
+    out.floats("intrinsics", &[4], &prepared.image.intrinsics);
     if let Some(t) = &transform {
         out.floats("transform", &[4, 4], t);
     }
@@ -150,7 +150,7 @@ pub fn pair_arrays(
     drop(tape);
 
     let mut losses = None;
-    if let (Some(t), true) = (pose, prepared.depth_mm.is_some()) {
+    if let (Some(t), true) = (pose, prepared.image.depth_mm.is_some()) {
         // Both losses on a training tape, with ground-truth pairs at the network's input size.
         let mut rng = crate::rng::SplitMix64::new(seed);
         let samples = prepared.fine_samples(&model.preset, &t, &mut rng)?;
