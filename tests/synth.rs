@@ -5,10 +5,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use image::{ColorType, GenericImageView};
+use matr::data::sequence::REGISTERED_COLOUR_MARKER;
 use matr::geometry::{DepthImage, Intrinsics, Rigid};
-use matr::synth::{
-    room_camera, write_sequence, Scene, SensorNoise, SynthConfig, REGISTERED_COLOUR_MARKER,
-};
+use matr::synth::{room_camera, write_sequence, Scene, SensorNoise, SynthConfig};
 use nalgebra::{Matrix3, Vector3};
 
 const W: u32 = 320;

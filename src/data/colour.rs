@@ -1,48 +1,13 @@
 //! Colour handling: reading images with errors in words, the 7-Scenes 585/525 zoom
 //! (docs/method/01-data.md §1.3) and the model's grayscale input (§1.2).
 
-use image::{DynamicImage, ImageError, ImageFormat, RgbImage};
+use crate::geometry::depth::image_error_sentence;
+use image::{DynamicImage, RgbImage};
 use std::path::Path;
 
 /// Opens and decodes the PNG or JPEG at `path`; the error is a sentence naming the file.
 pub fn read_image(path: &Path) -> Result<DynamicImage, String> {
     image::open(path).map_err(|e| format!("{}: {}", path.display(), image_error_sentence(&e)))
-}
-
-/// An image decoder's error as a sentence (the decoders' own texts are debug dumps, such as
-/// `Format error decoding Png: ChunkType { type: \0\0\0\0, … }`).
-pub fn image_error_sentence(e: &ImageError) -> String {
-    let kind = |format: Option<ImageFormat>| match format {
-        Some(ImageFormat::Png) => "PNG",
-        Some(ImageFormat::Jpeg) => "JPEG",
-        _ => "PNG or JPEG",
-    };
-    match e {
-        ImageError::IoError(io) if io.kind() == std::io::ErrorKind::NotFound => {
-            "no such file".into()
-        }
-        ImageError::IoError(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
-            "is not a readable image: the file is truncated".into()
-        }
-        ImageError::IoError(io) => format!("cannot be read: {io}"),
-        ImageError::Decoding(d) => {
-            let format = match d.format_hint() {
-                image::error::ImageFormatHint::Exact(f) => Some(f),
-                _ => None,
-            };
-            format!(
-                "is not a readable {}: the file is truncated or corrupt",
-                kind(format)
-            )
-        }
-        ImageError::Unsupported(_) => {
-            "is not a PNG or JPEG image (an unknown or unsupported format)".into()
-        }
-        ImageError::Limits(_) => "is too large an image to decode".into(),
-        ImageError::Parameter(_) | ImageError::Encoding(_) => {
-            "is not a readable PNG or JPEG: the file is truncated or corrupt".into()
-        }
-    }
 }
 
 /// Focal length of the 7-Scenes depth camera, whose intrinsics the zoomed colour image adopts.

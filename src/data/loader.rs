@@ -389,8 +389,12 @@ pub fn load_sample(
 
     let mut depth =
         DepthImage::read_png(&depth_path).map_err(|e| DataError::about(&depth_path, e))?;
-    let decoded = image::open(&image_path)
-        .map_err(|e| DataError::format(&image_path, super::colour::image_error_sentence(&e)))?;
+    let decoded = image::open(&image_path).map_err(|e| {
+        DataError::format(
+            &image_path,
+            crate::geometry::depth::image_error_sentence(&e),
+        )
+    })?;
     let found = (decoded.width(), decoded.height());
     let expected = (depth.width as u32, depth.height as u32);
     if found != expected {

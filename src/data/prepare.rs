@@ -589,7 +589,7 @@ fn generator_marker(seq: &Sequence) -> Option<PathBuf> {
     let marker = seq
         .dir
         .parent()?
-        .join(crate::synth::REGISTERED_COLOUR_MARKER);
+        .join(super::sequence::REGISTERED_COLOUR_MARKER);
     marker.exists().then_some(marker)
 }
 
@@ -730,7 +730,12 @@ fn write_image(
     tmp: &Path,
 ) -> Result<(), DataError> {
     let colour = image::open(&frame.colour)
-        .map_err(|e| DataError::format(&frame.colour, super::colour::image_error_sentence(&e)))?
+        .map_err(|e| {
+            DataError::format(
+                &frame.colour,
+                crate::geometry::depth::image_error_sentence(&e),
+            )
+        })?
         .to_rgb8();
     if colour.dimensions() != size {
         return Err(DataError::SizeMismatch {

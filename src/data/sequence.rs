@@ -15,6 +15,11 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+/// The file beside `camera-intrinsics.txt` that marks a generated scene: its colour is rendered
+/// with the depth's intrinsics, so `matr prepare` must not apply the 7-Scenes 585/525 colour zoom
+/// to it (and refuses to, naming this file).
+pub const REGISTERED_COLOUR_MARKER: &str = "synth.json";
+
 /// One RGB-D frame: its files and its camera-to-world pose.
 #[derive(Clone, Debug)]
 pub struct Frame {

@@ -4,7 +4,7 @@ use std::fmt;
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
-use image::{DynamicImage, ImageBuffer, ImageFormat, ImageReader, Luma};
+use image::{DynamicImage, ImageBuffer, ImageError, ImageFormat, ImageReader, Luma};
 
 use super::write_atomic;
 
@@ -75,9 +75,7 @@ impl DepthImage {
             .map_err(|e| io(format!("cannot open: {e}")))?
             .with_guessed_format()
             .map_err(|e| io(format!("cannot read: {e}")))?;
-        let decoded = reader
-            .decode()
-            .map_err(|e| io(crate::data::colour::image_error_sentence(&e)))?;
+        let decoded = reader.decode().map_err(|e| io(image_error_sentence(&e)))?;
         match decoded {
             DynamicImage::ImageLuma16(buffer) => {
                 let (width, height) = (buffer.width() as usize, buffer.height() as usize);
@@ -118,5 +116,42 @@ impl DepthImage {
             .write_to(&mut bytes, ImageFormat::Png)
             .map_err(|e| io(format!("cannot encode PNG: {e}")))?;
         write_atomic(path, bytes.get_ref()).map_err(|e| io(format!("cannot write: {e}")))
+    }
+}
+
+/// An image decoder's error as a sentence, for every image reader (depth here, colour in
+/// `data::colour`) (the decoders' own texts are debug dumps, such as
+/// `Format error decoding Png: ChunkType { type: \0\0\0\0, … }`).
+pub fn image_error_sentence(e: &ImageError) -> String {
+    let kind = |format: Option<ImageFormat>| match format {
+        Some(ImageFormat::Png) => "PNG",
+        Some(ImageFormat::Jpeg) => "JPEG",
+        _ => "PNG or JPEG",
+    };
+    match e {
+        ImageError::IoError(io) if io.kind() == std::io::ErrorKind::NotFound => {
+            "no such file".into()
+        }
+        ImageError::IoError(io) if io.kind() == std::io::ErrorKind::UnexpectedEof => {
+            "is not a readable image: the file is truncated".into()
+        }
+        ImageError::IoError(io) => format!("cannot be read: {io}"),
+        ImageError::Decoding(d) => {
+            let format = match d.format_hint() {
+                image::error::ImageFormatHint::Exact(f) => Some(f),
+                _ => None,
+            };
+            format!(
+                "is not a readable {}: the file is truncated or corrupt",
+                kind(format)
+            )
+        }
+        ImageError::Unsupported(_) => {
+            "is not a PNG or JPEG image (an unknown or unsupported format)".into()
+        }
+        ImageError::Limits(_) => "is too large an image to decode".into(),
+        ImageError::Parameter(_) | ImageError::Encoding(_) => {
+            "is not a readable PNG or JPEG: the file is truncated or corrupt".into()
+        }
     }
 }

@@ -55,5 +55,5 @@ pub use rooms::{room_camera, PathKind, RoomCamera};
 pub use scene::Scene;
 pub use sequence::{
     format_matrix, frame_noise_seed, write_rooms, write_sequence, SynthConfig, SynthError,
-    SynthOutput, REGISTERED_COLOUR_MARKER,
+    SynthOutput,
 };

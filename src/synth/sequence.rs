@@ -13,6 +13,7 @@ use rayon::prelude::*;
 use super::render::SensorNoise;
 use super::rooms::room_camera;
 use super::scene::Scene;
+use crate::data::sequence::REGISTERED_COLOUR_MARKER;
 use crate::geometry::{Intrinsics, Rigid};
 use crate::progress::Progress;
 use crate::rng::hash2;
@@ -312,11 +313,6 @@ pub fn write_rooms(
 pub fn frame_noise_seed(seed: u64, sequence: usize, frame: usize) -> u64 {
     hash2(seed ^ 0x5E75_0A15, ((sequence as u64) << 32) | frame as u64)
 }
-
-/// The file beside `camera-intrinsics.txt` that marks a generated scene: its colour is rendered
-/// with the depth's intrinsics, so `matr prepare` must not apply the 7-Scenes 585/525 colour zoom
-/// to it (and refuses to, naming this file).
-pub const REGISTERED_COLOUR_MARKER: &str = "synth.json";
 
 /// `seq-01` for sequence 0, as in 7-Scenes.
 fn sequence_name(sequence: usize) -> String {
