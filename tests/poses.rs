@@ -8,7 +8,7 @@ use data_support::*;
 use matr::data::loader::{load_sample, LoaderConfig, PreparedDataset};
 use matr::eval::prepare_sample;
 use matr::model::preset::Preset;
-use nalgebra::{Matrix4, Rotation3, Unit, UnitQuaternion, Vector3};
+use nalgebra::{Matrix4, Rotation3, Unit, Vector3};
 use serde_json::Value;
 use std::path::Path;
 
@@ -213,17 +213,8 @@ fn negative_fy_gives_correct_labels_with_both_readers() {
         let units: Vec<u16> = mm.iter().map(|&d| d * 5).collect();
         write_depth(&icl.join(format!("depth/{i}.png")), &units, w, h);
         associations.push_str(&format!("{i} depth/{i}.png {i} rgb/{i}.png\n"));
-        let q = UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
-        gt.push_str(&format!(
-            "{i} {} {} {} {} {} {} {}\n",
-            m[(0, 3)],
-            m[(1, 3)],
-            m[(2, 3)],
-            q.i,
-            q.j,
-            q.k,
-            q.w
-        ));
+        let fields = tum_pose_fields(&m).map(|v| v.to_string()).join(" ");
+        gt.push_str(&format!("{i} {fields}\n"));
     }
     std::fs::write(capture.join("poses.txt"), poses).unwrap();
     std::fs::write(icl.join("associations.txt"), associations).unwrap();
@@ -331,18 +322,8 @@ fn files_paired_by_order_and_tum_pose_lines() {
             HEIGHT,
         );
         let m = pose(i);
-        let q = UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
-        lines.push_str(&format!(
-            "{}\t{}\t{}\t{}\t{}\t{}\t{}\t{}\t\n",
-            100.5 + i as f64,
-            m[(0, 3)],
-            m[(1, 3)],
-            m[(2, 3)],
-            q.i,
-            q.j,
-            q.k,
-            q.w
-        ));
+        let fields = tum_pose_fields(&m).map(|v| v.to_string()).join("\t");
+        lines.push_str(&format!("{}\t{fields}\t\n", 100.5 + i as f64));
     }
     std::fs::write(root.join("truth.txt"), lines).unwrap();
     let common = [

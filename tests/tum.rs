@@ -305,22 +305,13 @@ fn reader_equals_brute_force_reading_on_awkward_listings() {
     samples.sort_by(f64::total_cmp);
     for s in &samples {
         let m = pose_at((s - t0) * 7.0);
-        let q = nalgebra::UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
         let time = if *s == exact {
             colour_times[60].clone()
         } else {
             format!("{s:.4}")
         };
-        gt.push_str(&format!(
-            "{time} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4} {:.4}\n",
-            m[(0, 3)],
-            m[(1, 3)],
-            m[(2, 3)],
-            q.i,
-            q.j,
-            q.k,
-            q.w
-        ));
+        let fields = tum_pose_fields(&m).map(|v| format!("{v:.4}")).join(" ");
+        gt.push_str(&format!("{time} {fields}\n"));
     }
     std::fs::write(dir.join("groundtruth.txt"), gt).unwrap();
 

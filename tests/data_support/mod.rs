@@ -249,17 +249,8 @@ pub fn write_tum(root: &Path, name: &str, frames: usize) -> PathBuf {
             break;
         }
         let m = pose_at((s - TUM_T0) * TUM_HZ);
-        let q = UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
-        gt.push_str(&format!(
-            "{s} {} {} {} {} {} {} {}\n",
-            m[(0, 3)],
-            m[(1, 3)],
-            m[(2, 3)],
-            q.i,
-            q.j,
-            q.k,
-            q.w
-        ));
+        let fields = tum_pose_fields(&m).map(|v| v.to_string()).join(" ");
+        gt.push_str(&format!("{s} {fields}\n"));
         k += 1;
     }
     std::fs::write(dir.join("groundtruth.txt"), gt).unwrap();
@@ -402,4 +393,10 @@ pub fn files_under(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     }
     out.sort();
     out
+}
+
+/// A camera-to-world pose as the seven fields of a TUM trajectory line: tx ty tz qx qy qz qw.
+pub fn tum_pose_fields(m: &Matrix4<f64>) -> [f64; 7] {
+    let q = UnitQuaternion::from_matrix(&m.fixed_view::<3, 3>(0, 0).into_owned());
+    [m[(0, 3)], m[(1, 3)], m[(2, 3)], q.i, q.j, q.k, q.w]
 }
